@@ -1,0 +1,500 @@
+//! Message contracts of the quadrotor pipeline.
+//!
+//! Everything two processes must agree on lives here and only here: the message types (fixed
+//! layout, `#[repr(C)]`, zero-copy), their versioned type names, the topic table (name, rate,
+//! QoS), the base rate and the stage names. A process opens services from [`TOPICS`] and from
+//! nowhere else.
+//!
+//! Layout rules, checked by the tests at the bottom of this file:
+//! * every field is 8 bytes wide or an array of 8-byte words, so a message has no implicit padding
+//!   and its bytes are also its CDR body (used by the recorder);
+//! * the type name carries a layout version (`quad.RawImu.v1`); a change of layout must bump it,
+//!   so that a stale binary fails to open the service with an error naming both versions.
+
+use iceoryx2::prelude::*;
+
+pub mod topics;
+pub use topics::*;
+
+/// Base tick rate of the pipeline (the control loop), in Hz.
+pub const BASE_RATE_HZ: u32 = 500;
+/// Base tick period in nanoseconds.
+pub const TICK_NS: u64 = 1_000_000_000 / BASE_RATE_HZ as u64;
+/// Base tick period in seconds.
+pub const TICK_S: f64 = 1.0 / BASE_RATE_HZ as f64;
+/// Standard gravity used for the accelerometer's raw unit ("g").
+pub const G0: f64 = 9.80665;
+
+/// Sim time (ns) of a tick.
+pub const fn tick_time_ns(tick: u64) -> u64 {
+    tick * TICK_NS
+}
+
+/// Header carried by every message: the tick and sim time of the plant sample it derives from,
+/// the instance that published it, and that instance's sequence number on this topic.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Header.v1")]
+pub struct Header {
+    pub tick: u64,
+    pub sim_time_ns: u64,
+    pub instance_id: u64,
+    pub seq: u64,
+}
+
+impl Header {
+    pub fn at(tick: u64) -> Self {
+        Header {
+            tick,
+            sim_time_ns: tick_time_ns(tick),
+            instance_id: 0,
+            seq: 0,
+        }
+    }
+}
+
+/// A message that travels on exactly one topic of the table.
+pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Default + Send + 'static {
+    /// The topic this type travels on.
+    const TOPIC: &'static TopicSpec;
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+    /// Rejects NaN, ±Inf and physically absurd values. Consumers call this on every input.
+    fn validate(&self) -> Result<(), Invalid>;
+    /// The versioned type name checked by iceoryx2 when a service is opened.
+    fn versioned_name() -> &'static str {
+        // SAFETY: the derive only returns a static string.
+        unsafe { <Self as ZeroCopySend>::type_name() }
+    }
+}
+
+/// Why a message was rejected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Invalid {
+    pub field: &'static str,
+    pub value: f64,
+}
+
+impl core::fmt::Display for Invalid {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "field `{}` has invalid value {}", self.field, self.value)
+    }
+}
+impl std::error::Error for Invalid {}
+
+fn check(field: &'static str, v: f64, limit: f64) -> Result<(), Invalid> {
+    if v.is_finite() && v.abs() <= limit {
+        Ok(())
+    } else {
+        Err(Invalid { field, value: v })
+    }
+}
+
+fn check_all(field: &'static str, v: &[f64], limit: f64) -> Result<(), Invalid> {
+    v.iter().try_for_each(|x| check(field, *x, limit))
+}
+
+macro_rules! message {
+    ($ty:ident, $topic:ident, |$s:ident| $body:block) => {
+        impl Message for $ty {
+            const TOPIC: &'static TopicSpec = &$topic;
+            fn header(&self) -> &Header {
+                &self.header
+            }
+            fn header_mut(&mut self) -> &mut Header {
+                &mut self.header
+            }
+            fn validate(&self) -> Result<(), Invalid> {
+                let $s = self;
+                $body
+            }
+        }
+    };
+}
+
+// ---------------------------------------------------------------------------------------------
+// Plant → stack
+// ---------------------------------------------------------------------------------------------
+
+/// Raw IMU sample in sensor units and sensor axes: gyro in deg/s, accelerometer in g.
+/// Sampled at 1 kHz inside the plant, delivered at the base rate as the mean of the two samples.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.RawImu.v1")]
+pub struct RawImu {
+    pub header: Header,
+    pub gyro_dps: [f64; 3],
+    pub accel_g: [f64; 3],
+}
+message!(RawImu, RAW_IMU, |m| {
+    check_all("gyro_dps", &m.gyro_dps, 1.0e5)?;
+    check_all("accel_g", &m.accel_g, 1.0e3)
+});
+
+/// Range sensor status codes.
+pub mod range_status {
+    pub const VALID: u64 = 0;
+    /// Below the sensor's minimum distance.
+    pub const TOO_LOW: u64 = 1;
+    /// Beyond the sensor's maximum distance.
+    pub const OUT_OF_RANGE: u64 = 2;
+}
+
+/// Time-of-flight range along body −z, in metres.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Range.v1")]
+pub struct Range {
+    pub header: Header,
+    pub distance_m: f64,
+    /// One of [`range_status`].
+    pub status: u64,
+}
+message!(Range, RANGE, |m| { check("distance_m", m.distance_m, 100.0) });
+
+/// Optical flow over one window: integer counts, delivered also in rad/s.
+/// Convention: σ1 = ω_y − v_bx/Δ, σ2 = −ω_x − v_by/Δ.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Flow.v1")]
+pub struct Flow {
+    pub header: Header,
+    pub flow_rad_s: [f64; 2],
+    pub window_s: f64,
+    pub counts: [i64; 2],
+    /// 1 when the surface is close enough for the sensor to track (quality), else 0.
+    pub valid: u64,
+}
+message!(Flow, FLOW, |m| {
+    check_all("flow_rad_s", &m.flow_rad_s, 1.0e3)?;
+    check("window_s", m.window_s, 1.0)
+});
+
+/// Event bits in [`Truth::events`].
+pub mod truth_events {
+    pub const COLLISION: u64 = 1;
+    pub const CRASH: u64 = 2;
+    pub const TOUCHDOWN: u64 = 4;
+    pub const LIFTOFF: u64 = 8;
+    /// The plant stops after this sample.
+    pub const END: u64 = 16;
+}
+
+/// Ground truth of the plant. Never read by the stack; for recording and scoring only.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Truth.v1")]
+pub struct Truth {
+    pub header: Header,
+    /// World position (x forward, y left, z up), m.
+    pub position: [f64; 3],
+    /// World velocity, m/s.
+    pub velocity: [f64; 3],
+    /// Attitude quaternion body→world (w, x, y, z).
+    pub quaternion: [f64; 4],
+    /// Roll, pitch, yaw (ZYX Euler), rad.
+    pub euler: [f64; 3],
+    /// Body rates, rad/s.
+    pub body_rates: [f64; 3],
+    /// Rotor speeds, rad/s.
+    pub rotor_speed: [f64; 4],
+    /// Thrust per rotor, N.
+    pub rotor_thrust: [f64; 4],
+    /// Speed at the last impact (collision or touchdown), m/s.
+    pub impact_speed: f64,
+    pub on_ground: u64,
+    /// Bits of [`truth_events`] raised at this sample (collision, crash, ...).
+    pub events: u64,
+}
+message!(Truth, TRUTH, |_m| { Ok(()) });
+
+/// Rotor tachometer of the motor-stand rig.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Tachometer.v1")]
+pub struct Tachometer {
+    pub header: Header,
+    pub rotor_speed: [f64; 4],
+}
+message!(Tachometer, TACHOMETER, |m| {
+    check_all("rotor_speed", &m.rotor_speed, 1.0e5)
+});
+
+// ---------------------------------------------------------------------------------------------
+// Stack
+// ---------------------------------------------------------------------------------------------
+
+/// Calibration states of the sensor frontend.
+pub mod cal_state {
+    /// Collecting a stationary window.
+    pub const COLLECTING: u64 = 0;
+    /// Bias valid: the stack may arm.
+    pub const VALID: u64 = 1;
+}
+
+/// Calibrated IMU in SI units and body axes, with the frontend's calibration state.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.ImuCal.v1")]
+pub struct ImuCal {
+    pub header: Header,
+    /// Bias-corrected body rates, rad/s.
+    pub gyro: [f64; 3],
+    /// Specific force, body axes, m/s².
+    pub accel: [f64; 3],
+    /// Gyro bias in use (rad/s).
+    pub gyro_bias: [f64; 3],
+    /// Running sums over the current still window (for resume): Σω, Σω².
+    pub win_sum: [f64; 3],
+    pub win_sumsq: [f64; 3],
+    /// Accelerometer magnitude min / max over the window, m/s².
+    pub win_acc_min: f64,
+    pub win_acc_max: f64,
+    pub win_count: u64,
+    /// Times the still window was restarted because the vehicle moved.
+    pub restarts: u64,
+    /// One of [`cal_state`].
+    pub cal_state: u64,
+}
+message!(ImuCal, IMU, |m| {
+    check_all("gyro", &m.gyro, 1.0e3)?;
+    check_all("accel", &m.accel, 1.0e4)?;
+    check_all("gyro_bias", &m.gyro_bias, 10.0)
+});
+
+/// Attitude estimate with the filter's full state.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Attitude.v1")]
+pub struct AttitudeEst {
+    pub header: Header,
+    /// Roll, pitch, yaw, rad.
+    pub euler: [f64; 3],
+    /// Body rates used, rad/s.
+    pub rates: [f64; 3],
+    /// Roll and pitch from the accelerometer alone, rad.
+    pub accel_angles: [f64; 2],
+    /// Mixing weight ρ of the complementary filter in use.
+    pub rho: f64,
+    /// 0: gyro only, 1: complementary.
+    pub mode: u64,
+    /// 1 once the sensor frontend's calibration was valid.
+    pub valid: u64,
+}
+message!(AttitudeEst, ATTITUDE, |m| {
+    check_all("euler", &m.euler, 1.0e4)?;
+    check_all("rates", &m.rates, 1.0e3)
+});
+
+/// Height, vertical and horizontal velocity, dead-reckoned position.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.HeightFlow.v1")]
+pub struct HeightEst {
+    pub header: Header,
+    /// Height above the floor, m.
+    pub height: f64,
+    /// Vertical velocity, m/s.
+    pub vz: f64,
+    /// Horizontal velocity in the body-yaw frame, m/s.
+    pub v_body: [f64; 2],
+    /// Dead-reckoned horizontal position, world frame, m.
+    pub position: [f64; 2],
+    /// Last tilt-corrected range measurement and the raw range, m.
+    pub h_meas: f64,
+    pub range_raw: f64,
+    /// Last velocity measured from flow (before smoothing), m/s.
+    pub v_flow_meas: [f64; 2],
+    pub last_range_tick: u64,
+    pub last_flow_tick: u64,
+    pub range_rejected: u64,
+    pub flow_rejected: u64,
+    /// 1 once a valid range measurement was fused.
+    pub height_valid: u64,
+}
+message!(HeightEst, HEIGHT, |m| {
+    check("height", m.height, 1.0e3)?;
+    check("vz", m.vz, 1.0e3)?;
+    check_all("v_body", &m.v_body, 1.0e3)?;
+    check_all("position", &m.position, 1.0e4)
+});
+
+/// Mission phases of the commander.
+pub mod phase {
+    pub const WAIT_CAL: u64 = 0;
+    pub const SPIN_UP: u64 = 1;
+    pub const TAKE_OFF: u64 = 2;
+    pub const HOVER: u64 = 3;
+    pub const LAND: u64 = 4;
+    pub const LANDED: u64 = 5;
+    pub const NAMES: [&str; 6] = ["wait_cal", "spin_up", "take_off", "hover", "land", "landed"];
+}
+
+/// The commander's setpoint and state.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Setpoint.v1")]
+pub struct Setpoint {
+    pub header: Header,
+    pub height: f64,
+    /// Horizontal position to hold (world), m.
+    pub position: [f64; 2],
+    pub yaw: f64,
+    /// Scripted attitude override (roll, pitch) for experiments, rad; used when `override_att`.
+    pub attitude: [f64; 2],
+    /// Altitude integrator state (thrust trim, m/s²).
+    pub alt_integral: f64,
+    /// One of [`phase`].
+    pub phase: u64,
+    /// Tick at which the current phase began.
+    pub phase_tick: u64,
+    pub override_att: u64,
+    pub armed: u64,
+}
+message!(Setpoint, SETPOINT, |m| {
+    check("height", m.height, 1.0e3)?;
+    check_all("position", &m.position, 1.0e4)?;
+    check("yaw", m.yaw, 1.0e4)
+});
+
+/// Output of the outer loops: desired attitude and total thrust.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.AttitudeCmd.v1")]
+pub struct AttitudeCmd {
+    pub header: Header,
+    /// Desired roll, pitch, yaw, rad.
+    pub euler: [f64; 3],
+    /// Desired body rates from the angle loop, rad/s.
+    pub rates: [f64; 3],
+    /// Commanded horizontal acceleration (yaw frame) and vertical acceleration, m/s².
+    pub accel: [f64; 3],
+    /// Total thrust, N.
+    pub thrust: f64,
+}
+message!(AttitudeCmd, ATTITUDE_CMD, |m| {
+    check_all("euler", &m.euler, 1.0e3)?;
+    check("thrust", m.thrust, 1.0e3)
+});
+
+/// Total thrust and body moments for the mixer.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.ThrustMoments.v1")]
+pub struct ThrustMoments {
+    pub header: Header,
+    /// Total thrust, N.
+    pub thrust: f64,
+    /// Body moments, N·m.
+    pub moments: [f64; 3],
+    pub armed: u64,
+    pub phase: u64,
+}
+message!(ThrustMoments, THRUST_MOMENTS, |m| {
+    check("thrust", m.thrust, 100.0)?;
+    check_all("moments", &m.moments, 10.0)
+});
+
+/// Bits of [`MotorPwm::flags`].
+pub mod motor_flags {
+    pub const ARMED: u64 = 1;
+    /// Holding the last command (input stale).
+    pub const HOLD: u64 = 2;
+    /// Levelling out and descending (input stale for longer).
+    pub const DESCEND: u64 = 4;
+    /// Motors stopped by failsafe.
+    pub const STOPPED: u64 = 8;
+    /// Desaturation changed the command.
+    pub const SATURATED: u64 = 16;
+}
+
+/// PWM per motor, 0..255 (≤ 0 stops the rotor).
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.MotorPwm.v1")]
+pub struct MotorPwm {
+    pub header: Header,
+    pub pwm: [f64; 4],
+    /// Per-motor thrust the mixer asked for after desaturation, N.
+    pub thrust: [f64; 4],
+    pub flags: u64,
+    /// PWM values clamped to 0..255 since start.
+    pub clamped: u64,
+}
+message!(MotorPwm, MOTOR_PWM, |m| {
+    check_all("pwm", &m.pwm, 1.0e4)?;
+    check_all("thrust", &m.thrust, 1.0e3)
+});
+
+// ---------------------------------------------------------------------------------------------
+// Infrastructure
+// ---------------------------------------------------------------------------------------------
+
+/// Lifecycle event codes of [`StageStatus`].
+pub mod lifecycle {
+    pub const START: u64 = 0;
+    pub const HEARTBEAT: u64 = 1;
+    pub const EXIT: u64 = 2;
+    pub const RESTART: u64 = 3;
+    pub const SWAP: u64 = 4;
+    pub const REJECTED_INPUT: u64 = 5;
+    pub const NAMES: [&str; 6] = ["start", "heartbeat", "exit", "restart", "swap", "rejected_input"];
+}
+
+/// Lifecycle event / heartbeat of a stage instance.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.StageStatus.v1")]
+pub struct StageStatus {
+    pub header: Header,
+    /// Index into [`STAGES`].
+    pub stage: u64,
+    /// One of [`lifecycle`].
+    pub event: u64,
+    pub pid: u64,
+    /// Exit status (for EXIT), else 0.
+    pub status: i64,
+    pub steps: u64,
+    pub rejected: u64,
+    pub layout_version: u64,
+    /// Free text (NUL padded), e.g. the binary path or the rejection reason.
+    pub text: [u64; 8],
+}
+message!(StageStatus, STAGE_STATUS, |_m| { Ok(()) });
+
+impl StageStatus {
+    pub fn set_text(&mut self, s: &str) {
+        let mut bytes = [0u8; 64];
+        let n = s.len().min(63);
+        bytes[..n].copy_from_slice(&s.as_bytes()[..n]);
+        for (i, w) in self.text.iter_mut().enumerate() {
+            *w = u64::from_le_bytes(bytes[i * 8..i * 8 + 8].try_into().unwrap());
+        }
+    }
+    pub fn text(&self) -> String {
+        let bytes: Vec<u8> = self.text.iter().flat_map(|w| w.to_le_bytes()).collect();
+        let end = bytes.iter().position(|b| *b == 0).unwrap_or(bytes.len());
+        String::from_utf8_lossy(&bytes[..end]).into_owned()
+    }
+}
+
+/// Acknowledgement of an observer (monitor, recorder): every sample up to `header.tick` consumed.
+/// In lockstep the plant never runs more than [`OBSERVER_WINDOW`] ticks ahead of it.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.ObserverAck.v1")]
+pub struct ObserverAck {
+    pub header: Header,
+    pub lost: u64,
+}
+message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
+
+/// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Smaller than
+/// every observed topic's subscriber buffer, so no sample is ever overwritten.
+pub const OBSERVER_WINDOW: u64 = 64;
+
+/// Layout version of the whole message set (bumped with any `.vN` above).
+pub const LAYOUT_VERSION: u64 = 1;
+
+#[cfg(test)]
+mod tests;

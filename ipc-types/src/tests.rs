@@ -1,0 +1,93 @@
+use super::*;
+use core::mem::{align_of, size_of};
+
+/// Sizes are part of the contract: a change here must come with a new `.vN` in the type name.
+#[test]
+fn sizes_and_alignment_are_fixed() {
+    let expect: &[(&str, usize, usize)] = &[
+        (Header::type_name_of(), size_of::<Header>(), 32),
+        (RawImu::versioned_name(), size_of::<RawImu>(), 80),
+        (Range::versioned_name(), size_of::<Range>(), 48),
+        (Flow::versioned_name(), size_of::<Flow>(), 80),
+        (Truth::versioned_name(), size_of::<Truth>(), 248),
+        (Tachometer::versioned_name(), size_of::<Tachometer>(), 64),
+        (ImuCal::versioned_name(), size_of::<ImuCal>(), 192),
+        (AttitudeEst::versioned_name(), size_of::<AttitudeEst>(), 120),
+        (HeightEst::versioned_name(), size_of::<HeightEst>(), 152),
+        (Setpoint::versioned_name(), size_of::<Setpoint>(), 120),
+        (AttitudeCmd::versioned_name(), size_of::<AttitudeCmd>(), 112),
+        (ThrustMoments::versioned_name(), size_of::<ThrustMoments>(), 80),
+        (MotorPwm::versioned_name(), size_of::<MotorPwm>(), 112),
+        (StageStatus::versioned_name(), size_of::<StageStatus>(), 152),
+        (ObserverAck::versioned_name(), size_of::<ObserverAck>(), 40),
+    ];
+    for (name, got, want) in expect {
+        assert_eq!(got, want, "size of {name}");
+    }
+    for a in [
+        align_of::<RawImu>(),
+        align_of::<Truth>(),
+        align_of::<MotorPwm>(),
+        align_of::<StageStatus>(),
+        align_of::<HeightEst>(),
+    ] {
+        assert_eq!(a, 8);
+    }
+}
+
+impl Header {
+    fn type_name_of() -> &'static str {
+        unsafe { <Header as ZeroCopySend>::type_name() }
+    }
+}
+
+#[test]
+fn type_names_carry_versions_and_topics_are_unique() {
+    let mut names = std::collections::HashSet::new();
+    for t in TOPICS.iter() {
+        let tn = (t.type_name)();
+        assert!(tn.starts_with("quad."), "{tn}");
+        let v = tn.rsplit('.').next().unwrap();
+        assert!(
+            v.starts_with('v') && v[1..].parse::<u32>().is_ok(),
+            "type name {tn} has no layout version"
+        );
+        assert!(names.insert(t.name), "topic {} twice", t.name);
+        assert!(t.max_buffer as u64 > 2 * OBSERVER_WINDOW);
+    }
+}
+
+#[test]
+fn message_topic_binding_matches_table() {
+    assert_eq!(RawImu::TOPIC.name, "quad/raw_imu");
+    assert_eq!((MotorPwm::TOPIC.type_name)(), MotorPwm::versioned_name());
+    assert!(RANGE.due(0) && RANGE.due(10) && !RANGE.due(5));
+    assert!(HEIGHT.due(5) && FLOW.due(5));
+    // every tick with a range or flow sample is a height tick
+    for k in 0..100 {
+        assert_eq!(RANGE.due(k) || FLOW.due(k), HEIGHT.due(k));
+    }
+}
+
+#[test]
+fn validation_rejects_nan_inf_and_absurd() {
+    let mut m = RawImu::default();
+    assert!(m.validate().is_ok());
+    m.gyro_dps[1] = f64::NAN;
+    let e = m.validate().unwrap_err();
+    assert_eq!(e.field, "gyro_dps");
+    m.gyro_dps[1] = f64::INFINITY;
+    assert!(m.validate().is_err());
+    let mut t = ThrustMoments::default();
+    t.thrust = 1.0e9;
+    assert!(t.validate().is_err());
+}
+
+#[test]
+fn stage_status_text_round_trip() {
+    let mut s = StageStatus::default();
+    s.set_text("target/release/quad-stage");
+    assert_eq!(s.text(), "target/release/quad-stage");
+    assert_eq!(Stage::from_name("mixer"), Some(Stage::Mixer));
+    assert_eq!(Stage::Heightflow.name(), "heightflow");
+}

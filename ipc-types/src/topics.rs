@@ -1,0 +1,153 @@
+//! The topic table: every topic of the pipeline with its rate and QoS, and the stage names.
+
+use crate::*;
+
+/// A topic of the pipeline: one message type, one active writer, a rate and a QoS.
+#[derive(Debug)]
+pub struct TopicSpec {
+    /// iceoryx2 service name (inside the pipeline's `global.prefix` domain).
+    pub name: &'static str,
+    /// Versioned type name of the payload (see [`Message::type_name`]).
+    pub type_name: fn() -> &'static str,
+    /// Published on ticks `k` with `k % divider == 0`; 0 means event-driven (no fixed rate).
+    pub divider: u64,
+    /// Stage that writes it (index into [`STAGES`]).
+    pub writer: Stage,
+    /// Samples kept for late joiners (a restarted stage resumes from its last output).
+    pub history: usize,
+    /// Largest buffer a subscriber may ask for (observers need more than [`OBSERVER_WINDOW`]).
+    pub max_buffer: usize,
+    /// Publishers: the active writer plus one for a hot-swap or replay instance.
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+}
+
+impl TopicSpec {
+    /// Is a sample due at this tick?
+    pub fn due(&self, tick: u64) -> bool {
+        self.divider != 0 && tick % self.divider == 0
+    }
+    /// Rate in Hz (0 for event-driven topics).
+    pub fn rate_hz(&self) -> f64 {
+        if self.divider == 0 {
+            0.0
+        } else {
+            BASE_RATE_HZ as f64 / self.divider as f64
+        }
+    }
+}
+
+/// Processes of the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u64)]
+pub enum Stage {
+    Plant = 0,
+    Sensors = 1,
+    Attitude = 2,
+    Heightflow = 3,
+    Controller = 4,
+    Mixer = 5,
+    Recorder = 6,
+    Supervisor = 7,
+    Monitor = 8,
+}
+
+/// Stage names as used on the command line, indexed by `Stage as usize`.
+pub const STAGES: [&str; 9] = [
+    "plant",
+    "sensors",
+    "attitude",
+    "heightflow",
+    "controller",
+    "mixer",
+    "recorder",
+    "supervisor",
+    "monitor",
+];
+
+impl Stage {
+    pub const ALL: [Stage; 9] = [
+        Stage::Plant,
+        Stage::Sensors,
+        Stage::Attitude,
+        Stage::Heightflow,
+        Stage::Controller,
+        Stage::Mixer,
+        Stage::Recorder,
+        Stage::Supervisor,
+        Stage::Monitor,
+    ];
+    pub fn name(self) -> &'static str {
+        STAGES[self as usize]
+    }
+    pub fn from_name(s: &str) -> Option<Stage> {
+        Stage::ALL.iter().copied().find(|st| st.name() == s)
+    }
+}
+
+const fn topic(
+    name: &'static str,
+    type_name: fn() -> &'static str,
+    divider: u64,
+    writer: Stage,
+) -> TopicSpec {
+    TopicSpec {
+        name,
+        type_name,
+        divider,
+        writer,
+        history: 1,
+        max_buffer: 256,
+        max_publishers: 2,
+        max_subscribers: 8,
+        max_nodes: 16,
+    }
+}
+
+pub static RAW_IMU: TopicSpec = topic("quad/raw_imu", RawImu::versioned_name, 1, Stage::Plant);
+pub static RANGE: TopicSpec = topic("quad/range", Range::versioned_name, 10, Stage::Plant);
+pub static FLOW: TopicSpec = topic("quad/flow", Flow::versioned_name, 5, Stage::Plant);
+pub static TRUTH: TopicSpec = topic("quad/truth", Truth::versioned_name, 1, Stage::Plant);
+/// Only on the motor-stand rig.
+pub static TACHOMETER: TopicSpec =
+    topic("quad/rig/tachometer", Tachometer::versioned_name, 1, Stage::Plant);
+pub static IMU: TopicSpec = topic("quad/imu", ImuCal::versioned_name, 1, Stage::Sensors);
+pub static ATTITUDE: TopicSpec =
+    topic("quad/attitude", AttitudeEst::versioned_name, 1, Stage::Attitude);
+/// Published on every tick on which range or flow was sampled.
+pub static HEIGHT: TopicSpec = topic("quad/height", HeightEst::versioned_name, 5, Stage::Heightflow);
+pub static SETPOINT: TopicSpec = topic("quad/setpoint", Setpoint::versioned_name, 1, Stage::Controller);
+pub static ATTITUDE_CMD: TopicSpec =
+    topic("quad/attitude_cmd", AttitudeCmd::versioned_name, 1, Stage::Controller);
+pub static THRUST_MOMENTS: TopicSpec =
+    topic("quad/thrust_moments", ThrustMoments::versioned_name, 1, Stage::Controller);
+pub static MOTOR_PWM: TopicSpec = topic("quad/motor_pwm", MotorPwm::versioned_name, 1, Stage::Mixer);
+pub static STAGE_STATUS: TopicSpec = TopicSpec {
+    max_publishers: 12,
+    max_nodes: 24,
+    ..topic("quad/lifecycle", StageStatus::versioned_name, 0, Stage::Supervisor)
+};
+pub static OBSERVER_ACK: TopicSpec =
+    topic("quad/observer_ack", ObserverAck::versioned_name, 0, Stage::Monitor);
+
+/// Every topic, in pipeline order.
+pub static TOPICS: [&TopicSpec; 14] = [
+    &RAW_IMU,
+    &RANGE,
+    &FLOW,
+    &TRUTH,
+    &TACHOMETER,
+    &IMU,
+    &ATTITUDE,
+    &HEIGHT,
+    &SETPOINT,
+    &ATTITUDE_CMD,
+    &THRUST_MOMENTS,
+    &MOTOR_PWM,
+    &STAGE_STATUS,
+    &OBSERVER_ACK,
+];
+
+/// Heartbeat period of every stage, in ticks (0.5 s).
+pub const HEARTBEAT_TICKS: u64 = 250;

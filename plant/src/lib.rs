@@ -1,0 +1,13 @@
+//! The plant: the world the stack flies in. A deterministic library ([`Plant`]) plus its process
+//! (`src/bin/plant.rs`), which publishes sensors and ground truth and applies motor commands.
+//!
+//! The stack never reads the plant's truth profile; it flies on parameters it identified.
+
+pub mod profile;
+pub mod sim;
+
+pub use profile::{load_toml, parse_toml, Profile};
+pub use sim::{Frame, Plant, PlantOptions, Rig};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,667 @@
+//! The plant: 6-DOF rigid body, motors, aerodynamics, contact, room and sensors.
+//!
+//! Deterministic: the same profile, options and PWM sequence give bit-identical output.
+
+use crate::profile::{Profile, GRAVITY};
+use ipc_types::*;
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// RK4 substeps per base tick (2 kHz integration).
+pub const SUBSTEPS: usize = 4;
+/// IMU samples per base tick (1 kHz), taken at the end of every `SUBSTEPS / IMU_PER_TICK` substeps.
+pub const IMU_PER_TICK: usize = 2;
+
+/// What holds the vehicle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Rig {
+    /// Free flight in the room.
+    #[default]
+    Free,
+    /// Clamped on a motor stand; a tachometer reads each rotor's speed.
+    Stand,
+    /// Hinged about body x, hanging sideways (body y up): thrust tilts it against gravity.
+    Pendulum,
+}
+
+impl std::str::FromStr for Rig {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "free" => Ok(Rig::Free),
+            "stand" => Ok(Rig::Stand),
+            "pendulum" => Ok(Rig::Pendulum),
+            _ => Err(format!("unknown rig `{s}` (free, stand, pendulum)")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct PlantOptions {
+    pub seed: u64,
+    pub noise: bool,
+    pub rig: Rig,
+}
+
+impl Default for PlantOptions {
+    fn default() -> Self {
+        PlantOptions {
+            seed: 1,
+            noise: true,
+            rig: Rig::Free,
+        }
+    }
+}
+
+/// Everything the plant emits for one tick.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Frame {
+    pub imu: RawImu,
+    pub range: Option<Range>,
+    pub flow: Option<Flow>,
+    pub truth: Truth,
+    pub tacho: Option<Tachometer>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Body {
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    q: UnitQuaternion<f64>,
+    w: Vector3<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Deriv {
+    dp: Vector3<f64>,
+    dv: Vector3<f64>,
+    dq: Quaternion<f64>,
+    dw: Vector3<f64>,
+}
+
+/// The simulated world.
+pub struct Plant {
+    pub profile: Profile,
+    opts: PlantOptions,
+    rng: ChaCha8Rng,
+    tick: u64,
+    body: Body,
+    /// Pendulum deflection β and rate (pendulum rig only).
+    beta: f64,
+    beta_dot: f64,
+    omega: [f64; 4],
+    rotor_angle: [f64; 4],
+    on_ground: bool,
+    ended: bool,
+    events: u64,
+    impact_speed: f64,
+    /// Seconds of motor-on time (battery drain).
+    motor_time: f64,
+    gyro_bias: Vector3<f64>,
+    flow_acc: [f64; 2],
+    flow_frac: [f64; 2],
+    flow_ticks: u64,
+    imu_acc: ([f64; 3], [f64; 3], usize),
+    jinv: Matrix3<f64>,
+    j: Matrix3<f64>,
+    imu_rot: Matrix3<f64>,
+    tone_amp: [f64; 3],
+    omega_mid: f64,
+    omega_max: f64,
+    last_frame: Frame,
+    pub clamped_pwm: u64,
+}
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    rng.sample::<f64, _>(StandardNormal)
+}
+
+fn v3(a: [f64; 3]) -> Vector3<f64> {
+    Vector3::new(a[0], a[1], a[2])
+}
+
+fn m3(a: [[f64; 3]; 3]) -> Matrix3<f64> {
+    Matrix3::from_row_slice(&[
+        a[0][0], a[0][1], a[0][2], a[1][0], a[1][1], a[1][2], a[2][0], a[2][1], a[2][2],
+    ])
+}
+
+/// ZYX Euler angles (roll, pitch, yaw) of a body→world rotation.
+pub fn euler_of(q: &UnitQuaternion<f64>) -> [f64; 3] {
+    let (r, p, y) = q.euler_angles();
+    [r, p, y]
+}
+
+impl Plant {
+    pub fn new(profile: Profile, opts: PlantOptions) -> Plant {
+        let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        let j = m3(profile.body.inertia);
+        let jinv = j.try_inverse().expect("inertia is invertible");
+        let imu_rot = m3(profile.imu.rotation);
+        let gyro_bias = if opts.noise {
+            Vector3::from_fn(|_, _| gauss(&mut rng) * profile.imu.gyro_bias_sigma)
+        } else {
+            Vector3::zeros()
+        };
+        // Tonal vibration amplitude per axis so that, at hover, the tone carries
+        // `vibration_tonal_share` of the vibration variance seen after the 2-sample mean.
+        let imu = &profile.imu;
+        let delta = ipc_types::TICK_S / IMU_PER_TICK as f64;
+        let c2 = (imu.hover_rotor_speed * delta / 2.0).cos().powi(2);
+        let tone_amp = std::array::from_fn(|i| {
+            let vib = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
+            (imu.vibration_tonal_share * vib / (2.0 * c2.max(0.05))).sqrt()
+        });
+        let omega_mid = profile.omega_from_pwm(127.5);
+        let omega_max = profile.omega_from_pwm(255.0);
+        let r = &profile.room;
+        let mut body = Body {
+            p: v3(r.start),
+            v: Vector3::zeros(),
+            q: UnitQuaternion::from_euler_angles(0.0, 0.0, r.start_yaw),
+            w: Vector3::zeros(),
+        };
+        if opts.rig != Rig::Free {
+            body.p = Vector3::new(0.0, 0.0, 1.0);
+        }
+        let mut plant = Plant {
+            profile,
+            opts,
+            rng,
+            tick: 0,
+            body,
+            beta: 0.0,
+            beta_dot: 0.0,
+            omega: [0.0; 4],
+            rotor_angle: [0.0; 4],
+            on_ground: opts.rig == Rig::Free,
+            ended: false,
+            events: 0,
+            impact_speed: 0.0,
+            motor_time: 0.0,
+            gyro_bias,
+            flow_acc: [0.0; 2],
+            flow_frac: [0.0; 2],
+            flow_ticks: 0,
+            imu_acc: ([0.0; 3], [0.0; 3], 0),
+            jinv,
+            j,
+            imu_rot,
+            tone_amp,
+            omega_mid,
+            omega_max,
+            last_frame: Frame::default(),
+            clamped_pwm: 0,
+        };
+        if opts.rig == Rig::Pendulum {
+            plant.body.q = plant.pendulum_attitude();
+        }
+        plant.sample_imu();
+        plant.last_frame = plant.make_frame();
+        plant
+    }
+
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+    pub fn ended(&self) -> bool {
+        self.ended
+    }
+    /// The frame of the current tick.
+    pub fn frame(&self) -> &Frame {
+        &self.last_frame
+    }
+    pub fn options(&self) -> PlantOptions {
+        self.opts
+    }
+
+    /// Puts the vehicle in flight at a given state (tests and scripted experiments).
+    pub fn place(&mut self, position: [f64; 3], velocity: [f64; 3], euler: [f64; 3], omega: [f64; 4]) {
+        self.body = Body {
+            p: v3(position),
+            v: v3(velocity),
+            q: UnitQuaternion::from_euler_angles(euler[0], euler[1], euler[2]),
+            w: Vector3::zeros(),
+        };
+        self.omega = omega;
+        self.on_ground = self.opts.rig == Rig::Free && position[2] <= 0.0;
+        self.last_frame = self.make_frame();
+    }
+
+    /// Rotor speed that holds the weight with all four rotors equal (out of ground effect).
+    pub fn hover_omega(&self) -> f64 {
+        (self.profile.body.mass * GRAVITY / (4.0 * self.profile.motor.kappa)).sqrt()
+    }
+
+    /// The PWM that commands rotor speed `omega` (true map; for tests, never for the stack).
+    pub fn true_pwm_for(&self, omega: f64) -> f64 {
+        self.profile.motor.pwm_offset + self.profile.motor.pwm_slope * omega
+    }
+
+    fn pendulum_attitude(&self) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_euler_angles(std::f64::consts::FRAC_PI_2 - self.beta, 0.0, 0.0)
+    }
+
+    /// Battery voltage ratio (1 when full).
+    fn battery_ratio(&self) -> f64 {
+        let m = &self.profile.motor;
+        let frac = (self.motor_time / m.battery_drain_s).min(1.0);
+        (m.battery_full_v + (m.battery_empty_v - m.battery_full_v) * frac) / m.battery_full_v
+    }
+
+    fn rotor_thrust(&self, omega: f64, height: f64) -> f64 {
+        let m = &self.profile.motor;
+        let a = &self.profile.aero;
+        let s = ((omega - self.omega_mid) / (self.omega_max - self.omega_mid)).clamp(0.0, 1.0);
+        let loss = 1.0 - m.high_throttle_thrust_loss * s;
+        let h = (height + a.rotor_height).max(a.rotor_radius);
+        let ge = if h < a.ground_effect_height {
+            let f = |h: f64| (a.rotor_radius / (4.0 * h)).powi(2);
+            (a.ground_effect_coeff * (f(h) - f(a.ground_effect_height))).min(a.ground_effect_max)
+        } else {
+            0.0
+        };
+        m.kappa * omega * omega * loss * (1.0 + ge)
+    }
+
+    /// Rotor thrusts, body force and body torque for a state and rotor speeds.
+    fn forces(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
+        let h = if self.opts.rig == Rig::Free { b.p.z } else { 10.0 };
+        let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], h));
+        let l = self.profile.body.arm_length;
+        let k = self.profile.body.yaw_torque_ratio;
+        let torque = Vector3::new(
+            l * (t[0] - t[1] - t[2] + t[3]),
+            l * (-t[0] - t[1] + t[2] + t[3]),
+            k * (t[0] - t[1] + t[2] - t[3]),
+        );
+        let v_body = b.q.inverse_transform_vector(&b.v);
+        let sum_om: f64 = om.iter().sum();
+        let drag = -v3(self.profile.aero.drag).component_mul(&v_body) * sum_om;
+        let force = Vector3::new(0.0, 0.0, t.iter().sum()) + drag;
+        (t, force, torque)
+    }
+
+    fn deriv(&self, b: &Body, om: &[f64; 4]) -> Deriv {
+        let (_, f_body, tau) = self.forces(b, om);
+        let m = self.profile.body.mass;
+        let dv = b.q.transform_vector(&f_body) / m - Vector3::new(0.0, 0.0, GRAVITY);
+        let dw = self.jinv * (tau - b.w.cross(&(self.j * b.w)));
+        let dq = b.q.into_inner() * Quaternion::new(0.0, b.w.x, b.w.y, b.w.z) * 0.5;
+        Deriv {
+            dp: b.v,
+            dv,
+            dq,
+            dw,
+        }
+    }
+
+    fn advance(b: &Body, d: &Deriv, h: f64) -> Body {
+        Body {
+            p: b.p + d.dp * h,
+            v: b.v + d.dv * h,
+            q: UnitQuaternion::new_normalize(b.q.into_inner() + d.dq * h),
+            w: b.w + d.dw * h,
+        }
+    }
+
+    /// Rotor speeds at time `t` into a substep (exact first-order lag towards `cmd`).
+    fn omega_at(&self, start: &[f64; 4], cmd: &[f64; 4], t: f64) -> [f64; 4] {
+        let m = &self.profile.motor;
+        std::array::from_fn(|i| {
+            let tau = if cmd[i] >= start[i] { m.tau_up } else { m.tau_down };
+            cmd[i] + (start[i] - cmd[i]) * (-t / tau).exp()
+        })
+    }
+
+    /// Integrates one base tick with `pwm` held, and returns the frame of the next tick.
+    pub fn step(&mut self, pwm: &[f64; 4]) -> &Frame {
+        if self.ended {
+            return &self.last_frame;
+        }
+        self.events = 0;
+        let sag = self.battery_ratio();
+        let cmd: [f64; 4] = std::array::from_fn(|i| {
+            let p = pwm[i];
+            if !(0.0..=255.0).contains(&p) || !p.is_finite() {
+                self.clamped_pwm += 1;
+            }
+            let p = if p.is_finite() { p.clamp(0.0, 255.0) } else { 0.0 };
+            self.profile.omega_from_pwm(p) * sag
+        });
+        let h = ipc_types::TICK_S / SUBSTEPS as f64;
+        for sub in 0..SUBSTEPS {
+            let om0 = self.omega;
+            let om_mid = self.omega_at(&om0, &cmd, h / 2.0);
+            let om1 = self.omega_at(&om0, &cmd, h);
+            match self.opts.rig {
+                Rig::Free => self.substep_free(&om0, &om_mid, &om1, h),
+                Rig::Stand => {}
+                Rig::Pendulum => self.substep_pendulum(&om0, &om_mid, &om1, h),
+            }
+            for i in 0..4 {
+                self.rotor_angle[i] =
+                    (self.rotor_angle[i] + 0.5 * (om0[i] + om1[i]) * h) % std::f64::consts::TAU;
+            }
+            self.omega = om1;
+            if om1.iter().any(|o| *o > 0.0) {
+                self.motor_time += h;
+            }
+            self.integrate_flow(h);
+            if (sub + 1) % (SUBSTEPS / IMU_PER_TICK) == 0 {
+                self.sample_imu();
+            }
+            if self.ended {
+                break;
+            }
+        }
+        self.tick += 1;
+        self.last_frame = self.make_frame();
+        &self.last_frame
+    }
+
+    fn substep_free(&mut self, om0: &[f64; 4], om_mid: &[f64; 4], om1: &[f64; 4], h: f64) {
+        let weight = self.profile.body.mass * GRAVITY;
+        if self.on_ground {
+            let (t, _, _) = self.forces(&self.body, om1);
+            let lift: f64 = t.iter().sum::<f64>() * self.body.q.transform_vector(&Vector3::z()).z;
+            if lift <= weight {
+                return;
+            }
+            self.on_ground = false;
+            self.events |= truth_events::LIFTOFF;
+        }
+        let b = self.body;
+        let k1 = self.deriv(&b, om0);
+        let k2 = self.deriv(&Self::advance(&b, &k1, h / 2.0), om_mid);
+        let k3 = self.deriv(&Self::advance(&b, &k2, h / 2.0), om_mid);
+        let k4 = self.deriv(&Self::advance(&b, &k3, h), om1);
+        let comb = |a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>, d: Vector3<f64>| {
+            (a + b * 2.0 + c * 2.0 + d) * (h / 6.0)
+        };
+        let dq = (k1.dq + k2.dq * 2.0 + k3.dq * 2.0 + k4.dq) * (h / 6.0);
+        self.body = Body {
+            p: b.p + comb(k1.dp, k2.dp, k3.dp, k4.dp),
+            v: b.v + comb(k1.dv, k2.dv, k3.dv, k4.dv),
+            q: UnitQuaternion::new_normalize(b.q.into_inner() + dq),
+            w: b.w + comb(k1.dw, k2.dw, k3.dw, k4.dw),
+        };
+        self.contact();
+    }
+
+    /// Floor, walls and ceiling.
+    fn contact(&mut self) {
+        let room = &self.profile.room;
+        let r = self.profile.body.collision_radius;
+        let p = self.body.p;
+        let v = self.body.v;
+        for i in 0..2 {
+            if p[i].abs() > room.size[i] / 2.0 - r {
+                self.impact_speed = v[i].abs();
+                self.events |= truth_events::COLLISION | truth_events::END;
+                self.ended = true;
+            }
+        }
+        if p.z > room.size[2] - r {
+            self.impact_speed = v.z.abs();
+            self.events |= truth_events::COLLISION | truth_events::END;
+            self.ended = true;
+        }
+        if p.z < 0.0 {
+            let speed = -v.z;
+            let up = self.body.q.transform_vector(&Vector3::z()).z;
+            let tilt = up.clamp(-1.0, 1.0).acos().to_degrees();
+            self.impact_speed = speed;
+            self.events |= truth_events::TOUCHDOWN;
+            if speed > self.profile.contact.crash_speed || tilt > self.profile.contact.tip_over_deg
+            {
+                self.events |= truth_events::CRASH | truth_events::END;
+                self.ended = true;
+            }
+            // rest level on the floor, keeping the heading
+            let (_, _, yaw) = self.body.q.euler_angles();
+            self.body = Body {
+                p: Vector3::new(p.x, p.y, 0.0),
+                v: Vector3::zeros(),
+                q: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+                w: Vector3::zeros(),
+            };
+            self.on_ground = true;
+        }
+    }
+
+    fn pendulum_inertia(&self) -> f64 {
+        let l = self.profile.rig.pendulum_arm;
+        self.profile.body.mass * l * l + self.j[(0, 0)]
+    }
+
+    fn pendulum_accel(&self, beta: f64, beta_dot: f64, om: &[f64; 4]) -> f64 {
+        let b = Body {
+            q: UnitQuaternion::from_euler_angles(std::f64::consts::FRAC_PI_2 - beta, 0.0, 0.0),
+            ..self.body
+        };
+        let (t, _, tau) = self.forces(&b, om);
+        let l = self.profile.rig.pendulum_arm;
+        let m = self.profile.body.mass;
+        let total: f64 = t.iter().sum();
+        (l * total - m * GRAVITY * l * beta.sin()
+            - tau.x
+            - self.profile.rig.pendulum_damping * beta_dot)
+            / self.pendulum_inertia()
+    }
+
+    fn substep_pendulum(&mut self, om0: &[f64; 4], om_mid: &[f64; 4], om1: &[f64; 4], h: f64) {
+        let (b0, d0) = (self.beta, self.beta_dot);
+        let a1 = self.pendulum_accel(b0, d0, om0);
+        let (b2, d2) = (b0 + d0 * h / 2.0, d0 + a1 * h / 2.0);
+        let a2 = self.pendulum_accel(b2, d2, om_mid);
+        let (b3, d3) = (b0 + d2 * h / 2.0, d0 + a2 * h / 2.0);
+        let a3 = self.pendulum_accel(b3, d3, om_mid);
+        let (b4, d4) = (b0 + d3 * h, d0 + a3 * h);
+        let a4 = self.pendulum_accel(b4, d4, om1);
+        self.beta = b0 + (d0 + 2.0 * d2 + 2.0 * d3 + d4) * h / 6.0;
+        self.beta_dot = d0 + (a1 + 2.0 * a2 + 2.0 * a3 + a4) * h / 6.0;
+        // hard stops at ±90°
+        if self.beta.abs() > std::f64::consts::FRAC_PI_2 {
+            self.beta = self.beta.clamp(-std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2);
+            self.beta_dot = 0.0;
+        }
+        self.body.q = self.pendulum_attitude();
+        self.body.w = Vector3::new(-self.beta_dot, 0.0, 0.0);
+    }
+
+    /// True specific force in body axes (what an ideal accelerometer reads).
+    fn specific_force(&self) -> Vector3<f64> {
+        let up = Vector3::new(0.0, 0.0, GRAVITY);
+        let a_world = match self.opts.rig {
+            Rig::Free if !self.on_ground => self.deriv(&self.body, &self.omega).dv,
+            Rig::Pendulum => {
+                let l = self.profile.rig.pendulum_arm;
+                let (b, bd) = (self.beta, self.beta_dot);
+                let bdd = self.pendulum_accel(b, bd, &self.omega);
+                // bob at pivot − l·(0, sin β, cos β)
+                -l * Vector3::new(
+                    0.0,
+                    b.cos() * bdd - b.sin() * bd * bd,
+                    -b.sin() * bdd - b.cos() * bd * bd,
+                )
+            }
+            _ => Vector3::zeros(),
+        };
+        self.body.q.inverse_transform_vector(&(a_world + up))
+    }
+
+    /// One 1 kHz IMU sample, accumulated into the tick's mean.
+    fn sample_imu(&mut self) {
+        let imu = self.profile.imu.clone();
+        let mut gyro = self.body.w;
+        let mut acc = self.specific_force();
+        if self.opts.noise {
+            let dt = ipc_types::TICK_S / IMU_PER_TICK as f64;
+            // Gauss–Markov bias walk
+            let decay = (-dt / imu.gyro_bias_tau).exp();
+            for i in 0..3 {
+                self.gyro_bias[i] =
+                    self.gyro_bias[i] * decay + imu.gyro_bias_walk * dt.sqrt() * gauss(&mut self.rng);
+            }
+            let s: [f64; 4] = std::array::from_fn(|i| (self.omega[i] / imu.hover_rotor_speed).powi(2));
+            let s_mean = s.iter().sum::<f64>() / 4.0;
+            const PHASE: [f64; 4] = [0.0, 1.5707963267948966, 1.5707963267948966, 3.141592653589793];
+            let root2 = std::f64::consts::SQRT_2;
+            for i in 0..3 {
+                let vib2 = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
+                let broadband = ((1.0 - imu.vibration_tonal_share) * vib2).sqrt() * s_mean;
+                let tone: f64 = (0..4)
+                    .map(|r| s[r] * (self.rotor_angle[r] + PHASE[r] + i as f64).sin())
+                    .sum::<f64>()
+                    * self.tone_amp[i];
+                gyro[i] += self.gyro_bias[i]
+                    + root2 * (imu.gyro_sigma_off * gauss(&mut self.rng) + broadband * gauss(&mut self.rng))
+                    + tone;
+                let avib = (imu.accel_sigma_hover[i].powi(2) - imu.accel_sigma_off.powi(2)).max(0.0).sqrt();
+                acc[i] += imu.accel_bias[i]
+                    + root2 * (imu.accel_sigma_off * gauss(&mut self.rng) + avib * s_mean * gauss(&mut self.rng));
+            }
+        }
+        let g = self.imu_rot * gyro;
+        let a = self.imu_rot * acc;
+        let (sg, sa, n) = &mut self.imu_acc;
+        for i in 0..3 {
+            sg[i] += g[i];
+            sa[i] += a[i];
+        }
+        *n += 1;
+    }
+
+    /// Integrates the true optical flow over a substep (in counts).
+    fn integrate_flow(&mut self, h: f64) {
+        let (sig, _) = self.true_flow();
+        let c = self.profile.flow.rad_per_count;
+        for i in 0..2 {
+            self.flow_acc[i] += sig[i] * h / c;
+        }
+    }
+
+    /// True flow (σ1, σ2) in rad/s and whether the sensor tracks.
+    fn true_flow(&self) -> ([f64; 2], bool) {
+        let up = self.body.q.transform_vector(&Vector3::z()).z;
+        let fl = &self.profile.flow;
+        let height = if self.opts.rig == Rig::Free { self.body.p.z } else { 1.0 };
+        if height < fl.min_height || up < 0.3 {
+            return ([0.0; 2], false);
+        }
+        let delta = height / up;
+        let vb = self.body.q.inverse_transform_vector(&self.body.v);
+        let w = self.body.w;
+        let s1 = (w.y - vb.x / delta).clamp(-fl.saturation, fl.saturation);
+        let s2 = (-w.x - vb.y / delta).clamp(-fl.saturation, fl.saturation);
+        ([s1, s2], true)
+    }
+
+    fn make_frame(&mut self) -> Frame {
+        let tick = self.tick;
+        let hdr = Header::at(tick);
+        let (sg, sa, n) = self.imu_acc;
+        let nn = n.max(1) as f64;
+        let imu = RawImu {
+            header: hdr,
+            gyro_dps: std::array::from_fn(|i| (sg[i] / nn).to_degrees()),
+            accel_g: std::array::from_fn(|i| sa[i] / nn / G0),
+        };
+        self.imu_acc = ([0.0; 3], [0.0; 3], 0);
+        let range = RANGE.due(tick).then(|| self.range_sample(hdr));
+        let flow = FLOW.due(tick).then(|| self.flow_sample(hdr));
+        let (t, _, _) = self.forces(&self.body, &self.omega);
+        let q = self.body.q;
+        let truth = Truth {
+            header: hdr,
+            position: self.body.p.into(),
+            velocity: self.body.v.into(),
+            quaternion: [q.w, q.i, q.j, q.k],
+            euler: euler_of(&q),
+            body_rates: self.body.w.into(),
+            rotor_speed: self.omega,
+            rotor_thrust: t,
+            impact_speed: self.impact_speed,
+            on_ground: self.on_ground as u64,
+            events: self.events,
+        };
+        let tacho = (self.opts.rig == Rig::Stand).then(|| Tachometer {
+            header: hdr,
+            rotor_speed: std::array::from_fn(|i| {
+                let n = if self.opts.noise {
+                    self.profile.rig.tacho_sigma * gauss(&mut self.rng)
+                } else {
+                    0.0
+                };
+                self.omega[i] + n
+            }),
+        });
+        Frame {
+            imu,
+            range,
+            flow,
+            truth,
+            tacho,
+        }
+    }
+
+    fn range_sample(&mut self, header: Header) -> Range {
+        let rs = self.profile.range.clone();
+        let up = self.body.q.transform_vector(&Vector3::z()).z;
+        let height = if self.opts.rig == Rig::Free { self.body.p.z } else { 1.0 };
+        let d = if up > 0.1 { height / up } else { f64::INFINITY };
+        let sigma = if d <= rs.near_m {
+            rs.sigma_near
+        } else {
+            rs.sigma_near + (rs.sigma_far - rs.sigma_near) * ((d - rs.near_m) / (rs.max_m - rs.near_m)).min(1.0)
+        };
+        let noise = if self.opts.noise { sigma * gauss(&mut self.rng) } else { 0.0 };
+        let (distance_m, status) = if d < rs.min_m {
+            (rs.min_m, range_status::TOO_LOW)
+        } else if d > rs.max_m {
+            (rs.max_m, range_status::OUT_OF_RANGE)
+        } else {
+            (d + noise, range_status::VALID)
+        };
+        Range {
+            header,
+            distance_m,
+            status,
+        }
+    }
+
+    fn flow_sample(&mut self, header: Header) -> Flow {
+        let (_, valid) = self.true_flow();
+        let window = ipc_types::TICK_S * FLOW.divider as f64;
+        let mut counts = [0i64; 2];
+        if valid {
+            for i in 0..2 {
+                let ideal = self.flow_frac[i] + self.flow_acc[i];
+                let q = ideal.round();
+                self.flow_frac[i] = ideal - q;
+                let n = if self.opts.noise {
+                    (self.profile.flow.noise_counts * gauss(&mut self.rng)).round()
+                } else {
+                    0.0
+                };
+                counts[i] = (q + n) as i64;
+            }
+        } else {
+            self.flow_frac = [0.0; 2];
+        }
+        self.flow_acc = [0.0; 2];
+        self.flow_ticks += 1;
+        let c = self.profile.flow.rad_per_count;
+        Flow {
+            header,
+            flow_rad_s: [counts[0] as f64 * c / window, counts[1] as f64 * c / window],
+            window_s: window,
+            counts,
+            valid: valid as u64,
+        }
+    }
+}
