@@ -406,6 +406,8 @@ pub mod motor_flags {
     pub const STOPPED: u64 = 8;
     /// Desaturation changed the command.
     pub const SATURATED: u64 = 16;
+    /// The commander has landed: the mission is over (the plant ends the run).
+    pub const MISSION_DONE: u64 = 32;
 }
 
 /// PWM per motor, 0..255 (≤ 0 stops the rotor).

@@ -1,0 +1,263 @@
+//! Height and horizontal-velocity estimator.
+//!
+//! * height: tilt-corrected range h = d·cos φ·cos θ, fused by a predictor–corrector with weight
+//!   `height_mix` on each new measurement; vertical velocity from successive measurements, same
+//!   weight;
+//! * horizontal velocity from optical flow with gyro compensation (rates averaged over the flow
+//!   window) and height scaling: v_bx = (ω_y − σ1)·Δ, v_by = (−ω_x − σ2)·Δ, Δ = h/(cos φ cos θ),
+//!   smoothed with weight `flow_smoothing` on the previous estimate;
+//! * invalid, too-low, out-of-range, saturated and stale (older than `max_age_s`) samples are
+//!   rejected and counted;
+//! * dead-reckoned horizontal position (world frame, rotated by the yaw estimate).
+//!
+//! Steps on every attitude sample; publishes on ticks where range or flow was sampled.
+
+use ipc_types::*;
+use quad_config::{HeightFlow as Cfg, StackConfig};
+
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    cfg: Cfg,
+    out: HeightEst,
+    gyro_sum: [f64; 2],
+    gyro_n: u32,
+    last_tick: Option<u64>,
+}
+
+/// Is a sample taken at `sample` no older than `max_age` seconds at tick `now`?
+fn fresh(max_age: f64, now: u64, sample: u64) -> bool {
+    now >= sample && (now - sample) as f64 * TICK_S <= max_age + 1e-9
+}
+
+impl Estimator {
+    pub fn new(cfg: &StackConfig) -> Estimator {
+        Estimator {
+            cfg: cfg.gains.height_flow.clone(),
+            out: HeightEst::default(),
+            gyro_sum: [0.0; 2],
+            gyro_n: 0,
+            last_tick: None,
+        }
+    }
+
+    /// A fresh instance that continues from the last published output.
+    pub fn resume(cfg: &StackConfig, last: &HeightEst) -> Estimator {
+        let mut e = Estimator::new(cfg);
+        e.out = *last;
+        e.last_tick = Some(last.header.tick);
+        e
+    }
+
+    pub fn state(&self) -> &HeightEst {
+        &self.out
+    }
+
+    /// One tick: `att` is this tick's attitude; `range`/`flow` are given on ticks they were due
+    /// (and arrived). Returns the estimate on ticks where [`HEIGHT`] is due.
+    pub fn step(&mut self, att: &AttitudeEst, range: Option<&Range>, flow: Option<&Flow>) -> Option<HeightEst> {
+        let tick = att.header.tick;
+        let dt = match self.last_tick {
+            Some(t) if tick > t => (tick - t) as f64 * TICK_S,
+            Some(_) => 0.0,
+            None => TICK_S,
+        };
+        self.last_tick = Some(tick);
+        let c = self.cfg.clone();
+        let (roll, pitch, yaw) = (att.euler[0], att.euler[1], att.euler[2]);
+        let tilt_cos = roll.cos() * pitch.cos();
+        let o = &mut self.out;
+
+        // predict
+        o.height = (o.height + o.vz * dt).max(0.0);
+        let (s, cy) = yaw.sin_cos();
+        o.position[0] += (cy * o.v_body[0] - s * o.v_body[1]) * dt;
+        o.position[1] += (s * o.v_body[0] + cy * o.v_body[1]) * dt;
+        self.gyro_sum[0] += att.rates[0];
+        self.gyro_sum[1] += att.rates[1];
+        self.gyro_n += 1;
+
+        if let Some(r) = range {
+            let ok = r.status == range_status::VALID
+                && r.validate().is_ok()
+                && r.distance_m >= c.range_min
+                && r.distance_m <= c.range_max
+                && tilt_cos >= c.min_tilt_cos
+                && fresh(c.max_age_s, tick, r.header.tick);
+            if ok {
+                let h_meas = if c.tilt_correction { r.distance_m * tilt_cos } else { r.distance_m };
+                if o.height_valid == 0 {
+                    o.height = h_meas;
+                    o.vz = 0.0;
+                    o.height_valid = 1;
+                } else {
+                    let w = c.height_mix;
+                    let gap = (r.header.tick.saturating_sub(o.last_range_tick)).max(1) as f64 * TICK_S;
+                    let vz_meas = (h_meas - o.h_meas) / gap;
+                    o.height = (1.0 - w) * o.height + w * h_meas;
+                    o.vz = (1.0 - w) * o.vz + w * vz_meas;
+                }
+                o.h_meas = h_meas;
+                o.last_range_tick = r.header.tick;
+            } else {
+                o.range_rejected += 1;
+            }
+            o.range_raw = r.distance_m;
+        }
+
+        if let Some(f) = flow {
+            let ok = f.valid == 1
+                && f.validate().is_ok()
+                && f.flow_rad_s.iter().all(|x| x.abs() < c.flow_saturation)
+                && o.height_valid == 1
+                && o.height >= c.flow_min_height
+                && tilt_cos >= c.min_tilt_cos
+                && fresh(c.max_age_s, tick, f.header.tick);
+            let n = self.gyro_n.max(1) as f64;
+            let (wx, wy) = if c.gyro_compensation {
+                (self.gyro_sum[0] / n, self.gyro_sum[1] / n)
+            } else {
+                (0.0, 0.0)
+            };
+            self.gyro_sum = [0.0; 2];
+            self.gyro_n = 0;
+            if ok {
+                let delta = o.height / tilt_cos;
+                let meas = [(wy - f.flow_rad_s[0]) * delta, (-wx - f.flow_rad_s[1]) * delta];
+                let a = c.flow_smoothing;
+                for i in 0..2 {
+                    o.v_body[i] = a * o.v_body[i] + (1.0 - a) * meas[i];
+                }
+                o.v_flow_meas = meas;
+                o.last_flow_tick = f.header.tick;
+            } else {
+                o.flow_rejected += 1;
+                if o.height < c.flow_min_height {
+                    // too low for flow: on or near the floor, where the vehicle is not translating
+                    let a = c.flow_smoothing;
+                    o.v_body = o.v_body.map(|v| a * v);
+                }
+            }
+        }
+        o.header = att.header;
+        HEIGHT.due(tick).then_some(*o)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn att(tick: u64, euler: [f64; 3], rates: [f64; 3]) -> AttitudeEst {
+        AttitudeEst { header: Header::at(tick), euler, rates, valid: 1, ..Default::default() }
+    }
+    fn range(tick: u64, d: f64) -> Range {
+        Range { header: Header::at(tick), distance_m: d, status: range_status::VALID }
+    }
+    fn flow(tick: u64, s: [f64; 2]) -> Flow {
+        Flow { header: Header::at(tick), flow_rad_s: s, window_s: 0.01, counts: [0; 2], valid: 1 }
+    }
+
+    /// Runs `ticks` ticks of a constant situation, feeding range and flow when due.
+    fn run(e: &mut Estimator, ticks: u64, euler: [f64; 3], rates: [f64; 3], d: f64, s: [f64; 2]) -> HeightEst {
+        let mut last = None;
+        for k in 0..ticks {
+            let r = RANGE.due(k).then(|| range(k, d));
+            let f = FLOW.due(k).then(|| flow(k, s));
+            if let Some(o) = e.step(&att(k, euler, rates), r.as_ref(), f.as_ref()) {
+                last = Some(o);
+            }
+        }
+        last.unwrap()
+    }
+
+    #[test]
+    fn tilt_correction_recovers_height() {
+        let cfg = StackConfig::defaults();
+        let mut e = Estimator::new(&cfg);
+        let (r, p) = (0.3f64, -0.2f64);
+        let h = 0.5;
+        let d = h / (r.cos() * p.cos());
+        let o = run(&mut e, 500, [r, p, 0.0], [0.0; 3], d, [0.0; 2]);
+        assert!((o.height - h).abs() < 1e-9, "{}", o.height);
+        assert!(o.vz.abs() < 1e-9);
+        // without the correction the slant range is taken as height
+        let mut c2 = cfg.clone();
+        c2.gains.height_flow.tilt_correction = false;
+        let o = run(&mut Estimator::new(&c2), 500, [r, p, 0.0], [0.0; 3], d, [0.0; 2]);
+        assert!((o.height - d).abs() < 1e-9);
+    }
+
+    #[test]
+    fn pure_rotation_over_floor_gives_zero_velocity() {
+        // rotating at ω_y = 0.5 rad/s, still: the sensor sees σ1 = ω_y, σ2 = −ω_x
+        let cfg = StackConfig::defaults();
+        let w = [-0.3, 0.5, 0.0];
+        let o = run(&mut Estimator::new(&cfg), 500, [0.0; 3], w, 0.5, [w[1], -w[0]]);
+        assert!(o.v_body[0].abs() < 1e-12 && o.v_body[1].abs() < 1e-12, "{:?}", o.v_body);
+        // without gyro compensation the rotation reads as velocity
+        let mut c2 = cfg.clone();
+        c2.gains.height_flow.gyro_compensation = false;
+        let o = run(&mut Estimator::new(&c2), 500, [0.0; 3], w, 0.5, [w[1], -w[0]]);
+        assert!((o.v_body[0] + 0.25).abs() < 1e-6, "{:?}", o.v_body);
+    }
+
+    #[test]
+    fn translation_is_height_scaled() {
+        // v_bx = 0.2 m/s at 0.5 m: σ1 = −v/Δ = −0.4 rad/s
+        let cfg = StackConfig::defaults();
+        let o = run(&mut Estimator::new(&cfg), 1000, [0.0; 3], [0.0; 3], 0.5, [-0.4, 0.2]);
+        assert!((o.v_body[0] - 0.2).abs() < 1e-9 && (o.v_body[1] + 0.1).abs() < 1e-9, "{:?}", o.v_body);
+        // dead-reckoned over 2 s, with the smoothing's lag
+        assert!((o.position[0] - 0.4).abs() < 0.02, "{:?}", o.position);
+    }
+
+    #[test]
+    fn bad_samples_are_rejected_and_counted() {
+        let cfg = StackConfig::defaults();
+        let mut e = Estimator::new(&cfg);
+        run(&mut e, 100, [0.0; 3], [0.0; 3], 0.5, [0.0; 2]);
+        let before = *e.state();
+        let k = 100;
+        // NaN, too low, out of range, stale
+        for r in [range(k, f64::NAN), range(k, 0.01), range(k, 9.0), range(k - 50, 0.7)] {
+            e.step(&att(k, [0.0; 3], [0.0; 3]), Some(&r), None);
+        }
+        let mut bad = range(k, 0.7);
+        bad.status = range_status::OUT_OF_RANGE;
+        e.step(&att(k, [0.0; 3], [0.0; 3]), Some(&bad), None);
+        let s = e.state();
+        assert_eq!(s.range_rejected - before.range_rejected, 5);
+        assert!((s.height - 0.5).abs() < 1e-6, "held {}", s.height);
+        let mut f = flow(k, [f64::INFINITY, 0.0]);
+        e.step(&att(k, [0.0; 3], [0.0; 3]), None, Some(&f));
+        f = flow(k, [9.0, 0.0]);
+        e.step(&att(k, [0.0; 3], [0.0; 3]), None, Some(&f));
+        assert_eq!(e.state().flow_rejected - before.flow_rejected, 2);
+        assert_eq!(e.state().v_body, before.v_body);
+    }
+
+    #[test]
+    fn resume_is_seamless() {
+        let cfg = StackConfig::defaults();
+        let mut a = Estimator::new(&cfg);
+        let mut last = None;
+        for k in 0..100 {
+            let r = RANGE.due(k).then(|| range(k, 0.3 + k as f64 * 1e-3));
+            let f = FLOW.due(k).then(|| flow(k, [0.1, 0.0]));
+            if let Some(o) = a.step(&att(k, [0.0; 3], [0.0; 3]), r.as_ref(), f.as_ref()) {
+                last = Some(o);
+            }
+        }
+        // resume right after a published tick (k = 95 was the last due tick)
+        let mut b = Estimator::resume(&cfg, &last.unwrap());
+        for k in 100..200 {
+            let r = RANGE.due(k).then(|| range(k, 0.3 + k as f64 * 1e-3));
+            let f = FLOW.due(k).then(|| flow(k, [0.1, 0.0]));
+            let x = a.step(&att(k, [0.0; 3], [0.0; 3]), r.as_ref(), f.as_ref());
+            let y = b.step(&att(k, [0.0; 3], [0.0; 3]), r.as_ref(), f.as_ref());
+            if k >= 105 {
+                assert_eq!(x.map(|o| o.height), y.map(|o| o.height));
+            }
+        }
+    }
+}

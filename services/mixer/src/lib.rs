@@ -1,0 +1,193 @@
+//! Mixer: total thrust and body moments → per-motor thrust through the inverse of the allocation
+//! matrix derived from the identified geometry, whole-vector desaturation (roll/pitch first, then
+//! yaw, then collective), per-motor thrust → Ω = √(T/κ) → PWM through the identified map.
+//!
+//! Layout (x forward, y left, z up): rotor 1 (+x,+y), 2 (+x,−y), 3 (−x,−y), 4 (−x,+y);
+//! τx = l(f1 − f2 − f3 + f4), τy = l(−f1 − f2 + f3 + f4), τz = k(f1 − f2 + f3 − f4).
+//! (The write-up prints +1/k in three rows: a typo — opposite-spinning pairs need opposite signs.)
+
+use ipc_types::*;
+use nalgebra::{Matrix4, Vector4};
+use quad_config::StackConfig;
+
+#[derive(Debug, Clone)]
+pub struct Mixer {
+    /// [F, τx, τy, τz] = allocation · f
+    pub allocation: Matrix4<f64>,
+    /// f = mixer · [F, τx, τy, τz]
+    pub mixer: Matrix4<f64>,
+    kappa: f64,
+    pwm_offset: f64,
+    pwm_slope: f64,
+    f_min: f64,
+    f_max: f64,
+    clamped: u64,
+}
+
+/// Allocation matrix of the X layout above.
+pub fn allocation(l: f64, k: f64) -> Matrix4<f64> {
+    Matrix4::new(
+        1.0, 1.0, 1.0, 1.0, //
+        l, -l, -l, l, //
+        -l, -l, l, l, //
+        k, -k, k, -k,
+    )
+}
+
+impl Mixer {
+    pub fn new(cfg: &StackConfig) -> Mixer {
+        let v = &cfg.vehicle;
+        let a = allocation(v.arm_length, v.yaw_torque_ratio);
+        let m = a.try_inverse().expect("allocation is invertible for l, k > 0");
+        let omega = |pwm: f64| ((pwm - v.pwm_offset) / v.pwm_slope).max(0.0);
+        Mixer {
+            allocation: a,
+            mixer: m,
+            kappa: v.kappa,
+            pwm_offset: v.pwm_offset,
+            pwm_slope: v.pwm_slope,
+            f_min: v.kappa * omega(cfg.gains.mixer.pwm_idle).powi(2),
+            f_max: v.kappa * omega(255.0).powi(2),
+            clamped: 0,
+        }
+    }
+
+    /// Per-motor thrusts within [f_min, f_max] that keep the roll/pitch moment exactly when it
+    /// fits, giving up yaw first and collective thrust second. Returns (thrusts, saturated).
+    pub fn desaturate(&self, thrust: f64, moments: [f64; 3]) -> ([f64; 4], bool) {
+        let col = |j: usize| Vector4::from_iterator(self.mixer.column(j).iter().copied());
+        let base = col(0) * thrust;
+        let rp = col(1) * moments[0] + col(2) * moments[1];
+        let yaw = col(3) * moments[2];
+        let span = self.f_max - self.f_min;
+        let range = |v: &Vector4<f64>| v.max() - v.min();
+        let mut diff = rp;
+        let mut saturated = false;
+        if range(&rp) > span {
+            diff = rp * (span / range(&rp));
+            saturated = true;
+        } else {
+            // largest yaw share s in [0, 1] with range(rp + s·yaw) ≤ span (bisection; monotone)
+            let (mut lo, mut hi) = (0.0, 1.0);
+            if range(&(rp + yaw)) <= span {
+                lo = 1.0;
+            } else {
+                saturated = true;
+                for _ in 0..40 {
+                    let mid = 0.5 * (lo + hi);
+                    if range(&(rp + yaw * mid)) <= span {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+            }
+            diff = diff + yaw * lo;
+        }
+        // shift the collective so that every motor fits
+        let mean = base[0];
+        let shift_lo = self.f_min - diff.min();
+        let shift_hi = self.f_max - diff.max();
+        let c = mean.clamp(shift_lo, shift_hi.max(shift_lo));
+        if (c - mean).abs() > 1e-15 {
+            saturated = true;
+        }
+        let f = diff.add_scalar(c);
+        (std::array::from_fn(|i| f[i].clamp(self.f_min, self.f_max)), saturated)
+    }
+
+    pub fn pwm_for_thrust(&self, f: f64) -> f64 {
+        self.pwm_offset + self.pwm_slope * (f.max(0.0) / self.kappa).sqrt()
+    }
+
+    pub fn step(&mut self, cmd: &ThrustMoments) -> MotorPwm {
+        let mut out = MotorPwm { header: cmd.header, ..Default::default() };
+        if cmd.phase == phase::LANDED {
+            out.flags |= motor_flags::MISSION_DONE;
+        }
+        if cmd.armed == 0 || cmd.validate().is_err() {
+            out.clamped = self.clamped;
+            return out;
+        }
+        let (f, sat) = self.desaturate(cmd.thrust, cmd.moments);
+        out.thrust = f;
+        out.flags |= motor_flags::ARMED;
+        if sat {
+            out.flags |= motor_flags::SATURATED;
+        }
+        for i in 0..4 {
+            let p = self.pwm_for_thrust(f[i]);
+            if !(0.0..=255.0).contains(&p) {
+                self.clamped += 1;
+            }
+            out.pwm[i] = p.clamp(0.0, 255.0);
+        }
+        out.clamped = self.clamped;
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mixer_times_allocation_is_identity_and_signs_match_geometry() {
+        let cfg = StackConfig::defaults();
+        let m = Mixer::new(&cfg);
+        let i = m.mixer * m.allocation;
+        assert!((i - Matrix4::identity()).abs().max() < 1e-12);
+        let (l, k) = (cfg.vehicle.arm_length, cfg.vehicle.yaw_torque_ratio);
+        // f_i = ¼ (F ± n1/l ± n2/l ± n3/k), sign rows 1:(+,−,+) 2:(−,−,−) 3:(−,+,+) 4:(+,+,−)
+        let rows = [[1.0, -1.0, 1.0], [-1.0, -1.0, -1.0], [-1.0, 1.0, 1.0], [1.0, 1.0, -1.0]];
+        for (r, s) in rows.iter().enumerate() {
+            assert!((m.mixer[(r, 0)] - 0.25).abs() < 1e-12);
+            assert!((m.mixer[(r, 1)] - 0.25 * s[0] / l).abs() < 1e-9);
+            assert!((m.mixer[(r, 2)] - 0.25 * s[1] / l).abs() < 1e-9);
+            assert!((m.mixer[(r, 3)] - 0.25 * s[2] / k).abs() < 1e-9);
+        }
+        // yaw signs alternate: opposite-spinning pairs (the write-up's typo had three equal)
+        let yaw: Vec<f64> = (0..4).map(|r| m.mixer[(r, 3)].signum()).collect();
+        assert_eq!(yaw.iter().sum::<f64>(), 0.0);
+    }
+
+    #[test]
+    fn desaturation_keeps_roll_pitch_moment() {
+        let cfg = StackConfig::defaults();
+        let m = Mixer::new(&cfg);
+        // near full thrust, with roll, pitch and yaw demands: collective and yaw give way
+        let thrust = 4.0 * m.f_max * 0.97;
+        let n = [2.0e-4, -1.5e-4, 3.0e-4];
+        let (f, sat) = m.desaturate(thrust, n);
+        assert!(sat);
+        let out = m.allocation * Vector4::from(f);
+        assert!((out[1] - n[0]).abs() < 1e-12 && (out[2] - n[1]).abs() < 1e-12, "{out:?}");
+        assert!(out[0] < thrust && out[3].abs() < n[2].abs());
+        assert!(f.iter().all(|x| *x >= m.f_min - 1e-15 && *x <= m.f_max + 1e-15));
+        // unsaturated: exact
+        let (f, sat) = m.desaturate(0.3, [1e-5, 1e-5, 1e-6]);
+        assert!(!sat);
+        let out = m.allocation * Vector4::from(f);
+        assert!((out[0] - 0.3).abs() < 1e-12 && (out[3] - 1e-6).abs() < 1e-15);
+    }
+
+    #[test]
+    fn thrust_to_pwm_through_identified_map_and_arming() {
+        let cfg = StackConfig::defaults();
+        let mut m = Mixer::new(&cfg);
+        let mut cmd = ThrustMoments { thrust: 0.032 * 9.81, armed: 0, ..Default::default() };
+        assert_eq!(m.step(&cmd).pwm, [0.0; 4], "motors stay off until armed");
+        cmd.armed = 1;
+        let o = m.step(&cmd);
+        let omega = (0.032 * 9.81 / 4.0 / cfg.vehicle.kappa).sqrt();
+        let pwm = cfg.vehicle.pwm_offset + cfg.vehicle.pwm_slope * omega;
+        assert!(o.pwm.iter().all(|p| (p - pwm).abs() < 1e-9), "{:?} vs {pwm}", o.pwm);
+        assert!(o.flags & motor_flags::ARMED != 0);
+        // NaN command: motors off, not NaN
+        cmd.thrust = f64::NAN;
+        assert_eq!(m.step(&cmd).pwm, [0.0; 4]);
+        // absurd thrust: clamped to 255
+        cmd.thrust = 50.0;
+        assert!(m.step(&cmd).pwm.iter().all(|p| *p <= 255.0));
+    }
+}

@@ -1,0 +1,342 @@
+//! The stack's configuration: the vehicle as identified by our characterization tools
+//! (`config/vehicle.toml`) and the gains and mission (`config/gains.toml`).
+//!
+//! The stack never reads the plant's truth profile. Every key is required; a missing, unknown or
+//! malformed key is an error that names the file and the key.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Loads a TOML file into `T`; errors name the file, the line and the offending key.
+pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    parse_toml(&text, &path.display().to_string())
+}
+
+/// Parses TOML text; `origin` names the source in errors.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> anyhow::Result<T> {
+    toml::from_str(text).map_err(|e| {
+        let loc = e
+            .span()
+            .map(|s| {
+                let line = text[..s.start.min(text.len())].lines().count().max(1);
+                format!(" (line {line})")
+            })
+            .unwrap_or_default();
+        anyhow::anyhow!("{origin}{loc}: {}", e.message())
+    })
+}
+
+/// The vehicle as identified (mass from a scale, geometry from a ruler, the rest from our
+/// characterization experiments).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Vehicle {
+    pub mass: f64,
+    /// Inertia diagonal, kg m².
+    pub inertia: [f64; 3],
+    pub arm_length: f64,
+    pub yaw_torque_ratio: f64,
+    /// PWM = pwm_offset + pwm_slope · Ω.
+    pub pwm_offset: f64,
+    pub pwm_slope: f64,
+    /// T = kappa · Ω².
+    pub kappa: f64,
+    pub gravity: f64,
+    /// Sensor axes = imu_rotation · body axes.
+    pub imu_rotation: [[f64; 3]; 3],
+    /// Where these numbers came from (tool, date, data).
+    pub provenance: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// Samples in the still window for the gyro bias.
+    pub window: u64,
+    /// Largest per-axis gyro variance of a still window, (rad/s)².
+    pub max_gyro_var: f64,
+    /// Largest |ω| of any sample while still, rad/s (turn-on bias included).
+    pub max_gyro_abs: f64,
+    /// Accelerometer magnitude must stay within this of gravity, m/s².
+    pub accel_tolerance: f64,
+    /// Largest change of accelerometer magnitude within the window, m/s².
+    pub max_accel_change: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttitudeMode {
+    GyroOnly,
+    Complementary,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AttitudeEstimator {
+    pub mode: AttitudeMode,
+    /// Complementary filter weight ρ of the accelerometer angle per 500 Hz tick.
+    pub rho: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeightFlow {
+    /// Weight of a new range measurement in height and vertical velocity (write-up: 0.3).
+    pub height_mix: f64,
+    /// Weight kept on the previous horizontal velocity when a flow sample arrives (write-up: 0.7).
+    pub flow_smoothing: f64,
+    /// Range and flow samples older than this are rejected, s.
+    pub max_age_s: f64,
+    pub range_min: f64,
+    pub range_max: f64,
+    /// Flow is not trusted below this height, m.
+    pub flow_min_height: f64,
+    pub flow_saturation: f64,
+    /// Samples taken with cos φ cos θ below this are rejected.
+    pub min_tilt_cos: f64,
+    /// Optical flow sign and gyro compensation on (off only for the write-up's comparison).
+    pub gyro_compensation: bool,
+    /// Tilt correction h = d cos φ cos θ on (off only for the write-up's comparison).
+    pub tilt_correction: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AttitudeControl {
+    /// Rate-loop time constants roll, pitch, yaw, s.
+    pub tau_rate: [f64; 3],
+    /// Angle-loop time constants roll, pitch, yaw, s.
+    pub tau_angle: [f64; 3],
+    /// Largest commanded tilt, deg.
+    pub max_tilt_deg: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HoverControl {
+    /// Horizontal velocity time constant τh: a = −v/τh, s.
+    pub tau_velocity: f64,
+    /// Weak position hold on the dead-reckoned position.
+    pub position_hold: bool,
+    /// Position time constant: a += −(p − p_des)/(τh·τp), s.
+    pub tau_position: f64,
+    /// Altitude loop natural frequency ωn (rad/s) and damping ζ.
+    pub height_omega_n: f64,
+    pub height_zeta: f64,
+    /// Integral of the height error into a thrust trim (1/s³; 0 = off, as in the write-up).
+    pub height_ki: f64,
+    /// Largest commanded vertical acceleration magnitude, m/s².
+    pub max_accel_z: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mission {
+    pub takeoff_height: f64,
+    pub spin_up_s: f64,
+    pub takeoff_s: f64,
+    /// Hover time before landing, s.
+    pub hover_s: f64,
+    pub land_speed: f64,
+    /// Scripted attitude steps (experiments): (time after hover start s, roll deg, pitch deg).
+    pub attitude_steps: Vec<[f64; 3]>,
+    /// Duration of each scripted attitude step, s.
+    pub step_hold_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mixer {
+    /// PWM of an armed motor at idle.
+    pub pwm_idle: f64,
+    /// Failsafe: hold the last command for this long, s.
+    pub hold_s: f64,
+    /// then level out and descend until this age, s; then stop the motors.
+    pub descend_s: f64,
+    /// Thrust fraction of the weight while descending blind.
+    pub descend_thrust: f64,
+}
+
+/// Gains, estimator weights and mission (`config/gains.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gains {
+    pub calibration: Calibration,
+    pub attitude_estimator: AttitudeEstimator,
+    pub height_flow: HeightFlow,
+    pub attitude_control: AttitudeControl,
+    pub hover: HoverControl,
+    pub mission: Mission,
+    pub mixer: Mixer,
+}
+
+/// Everything the stack flies on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StackConfig {
+    pub vehicle: Vehicle,
+    pub gains: Gains,
+}
+
+impl StackConfig {
+    pub fn load(vehicle: &Path, gains: &Path) -> anyhow::Result<StackConfig> {
+        let cfg = StackConfig {
+            vehicle: load_toml(vehicle)?,
+            gains: load_toml(gains)?,
+        };
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    /// `config/vehicle.toml` and `config/gains.toml` under `dir`.
+    pub fn load_dir(dir: &Path) -> anyhow::Result<StackConfig> {
+        Self::load(&dir.join("vehicle.toml"), &dir.join("gains.toml"))
+    }
+
+    /// The repository's defaults, compiled in (the same text as `config/*.toml`).
+    pub fn defaults() -> StackConfig {
+        StackConfig {
+            vehicle: parse_toml(DEFAULT_VEHICLE, "config/vehicle.toml").expect("default vehicle"),
+            gains: parse_toml(DEFAULT_GAINS, "config/gains.toml").expect("default gains"),
+        }
+    }
+
+    /// Physical sanity of the values (beyond their syntax).
+    pub fn check(&self) -> anyhow::Result<()> {
+        let v = &self.vehicle;
+        let g = &self.gains;
+        let positive = [
+            ("vehicle.mass", v.mass),
+            ("vehicle.arm_length", v.arm_length),
+            ("vehicle.yaw_torque_ratio", v.yaw_torque_ratio),
+            ("vehicle.pwm_slope", v.pwm_slope),
+            ("vehicle.kappa", v.kappa),
+            ("vehicle.gravity", v.gravity),
+            ("gains.attitude_control.tau_rate", g.attitude_control.tau_rate.iter().cloned().fold(f64::INFINITY, f64::min)),
+            ("gains.attitude_control.tau_angle", g.attitude_control.tau_angle.iter().cloned().fold(f64::INFINITY, f64::min)),
+            ("gains.hover.tau_velocity", g.hover.tau_velocity),
+            ("gains.hover.tau_position", g.hover.tau_position),
+            ("gains.hover.height_omega_n", g.hover.height_omega_n),
+            ("gains.mission.takeoff_height", g.mission.takeoff_height),
+            ("gains.mission.land_speed", g.mission.land_speed),
+            ("gains.calibration.window", g.calibration.window as f64),
+        ];
+        for (k, x) in positive {
+            if !(x.is_finite() && x > 0.0) {
+                anyhow::bail!("key `{k}` must be a positive number, got {x}");
+            }
+        }
+        for (k, x) in [
+            ("gains.attitude_estimator.rho", g.attitude_estimator.rho),
+            ("gains.height_flow.height_mix", g.height_flow.height_mix),
+            ("gains.height_flow.flow_smoothing", g.height_flow.flow_smoothing),
+        ] {
+            if !(0.0..=1.0).contains(&x) {
+                anyhow::bail!("key `{k}` must lie in 0..1, got {x}");
+            }
+        }
+        if v.inertia.iter().any(|i| !(i.is_finite() && *i > 0.0)) {
+            anyhow::bail!("key `vehicle.inertia` must be three positive numbers");
+        }
+        Ok(())
+    }
+
+    /// Applies `section.key=value` overrides (for `swap --set` and sweeps); the value is TOML.
+    pub fn with_overrides(&self, sets: &[String]) -> anyhow::Result<StackConfig> {
+        let mut gains = toml::Table::try_from(&self.gains)?;
+        let mut vehicle = toml::Table::try_from(&self.vehicle)?;
+        for s in sets {
+            let (key, value) = s
+                .split_once('=')
+                .ok_or_else(|| anyhow::anyhow!("override `{s}` is not key=value"))?;
+            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .map_err(|e| anyhow::anyhow!("override `{s}`: bad value: {}", e.message()))?
+                .remove("v")
+                .unwrap();
+            let mut parts: Vec<&str> = key.trim().split('.').collect();
+            let table = if parts[0] == "vehicle" {
+                parts.remove(0);
+                &mut vehicle
+            } else {
+                if parts[0] == "gains" {
+                    parts.remove(0);
+                }
+                &mut gains
+            };
+            let (last, path) = parts.split_last().ok_or_else(|| anyhow::anyhow!("empty key in `{s}`"))?;
+            let mut t = table;
+            for p in path {
+                t = t
+                    .get_mut(*p)
+                    .and_then(|v| v.as_table_mut())
+                    .ok_or_else(|| anyhow::anyhow!("override `{s}`: no section `{p}`"))?;
+            }
+            if !t.contains_key(*last) {
+                anyhow::bail!("override `{s}`: no key `{last}`");
+            }
+            t.insert(last.to_string(), value);
+        }
+        let cfg = StackConfig {
+            vehicle: vehicle.try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("override: {}", e.message()))?,
+            gains: gains.try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("override: {}", e.message()))?,
+        };
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    /// Default location of the config folder: `$QUAD_CONFIG`, else `config/` of the repository.
+    pub fn default_dir() -> PathBuf {
+        std::env::var_os("QUAD_CONFIG")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config")))
+    }
+}
+
+pub const DEFAULT_VEHICLE: &str = include_str!("../../../config/vehicle.toml");
+pub const DEFAULT_GAINS: &str = include_str!("../../../config/gains.toml");
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_parse_and_check() {
+        let c = StackConfig::defaults();
+        c.check().unwrap();
+        assert_eq!(c.gains.attitude_estimator.rho, 0.01);
+    }
+
+    #[test]
+    fn errors_name_file_and_key() {
+        let bad = DEFAULT_GAINS.replace("rho = 0.01", "rhoo = 0.01");
+        let e = parse_toml::<Gains>(&bad, "config/gains.toml").unwrap_err().to_string();
+        assert!(e.contains("config/gains.toml") && e.contains("rhoo"), "{e}");
+        let missing = DEFAULT_VEHICLE.replace("kappa = ", "# kappa = ");
+        let e = parse_toml::<Vehicle>(&missing, "v.toml").unwrap_err().to_string();
+        assert!(e.contains("v.toml") && e.contains("kappa"), "{e}");
+        let wrong = DEFAULT_VEHICLE.replace("mass = 0.032", "mass = \"heavy\"");
+        let e = parse_toml::<Vehicle>(&wrong, "v.toml").unwrap_err().to_string();
+        assert!(e.contains("line"), "{e}");
+    }
+
+    #[test]
+    fn overrides_apply_and_reject_unknown_keys() {
+        let c = StackConfig::defaults();
+        let d = c.with_overrides(&["attitude_estimator.rho=0.05".into()]).unwrap();
+        assert_eq!(d.gains.attitude_estimator.rho, 0.05);
+        let d = c.with_overrides(&["vehicle.mass=0.04".into()]).unwrap();
+        assert_eq!(d.vehicle.mass, 0.04);
+        assert!(c.with_overrides(&["attitude_estimator.rhoo=0.05".into()]).is_err());
+        assert!(c.with_overrides(&["attitude_estimator.rho=7".into()]).is_err());
+        assert!(c.with_overrides(&["attitude_estimator.rho".into()]).is_err());
+    }
+
+    #[test]
+    fn nonsense_values_are_refused() {
+        let c = StackConfig::defaults();
+        let mut bad = c.clone();
+        bad.vehicle.mass = f64::NAN;
+        assert!(bad.check().unwrap_err().to_string().contains("vehicle.mass"));
+    }
+}
