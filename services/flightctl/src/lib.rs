@@ -1,7 +1,18 @@
 //! `flightctl`: the launcher and tools of the flight stack, and the in-process harness.
 
 pub mod harness;
+pub mod launcher;
+pub mod monitor;
 pub mod trace;
 
 pub use harness::{fly, RunSpec, Stack, TickOut};
 pub use trace::{Metrics, Trace};
+
+/// Loads a plant truth profile by name (`course`, `mismatch`) or path.
+pub fn load_profile(v: &str) -> anyhow::Result<plant::Profile> {
+    match v {
+        "course" => plant::parse_toml(plant::profile::COURSE, "course"),
+        "mismatch" => plant::parse_toml(plant::profile::MISMATCH, "mismatch"),
+        path => plant::Profile::load(std::path::Path::new(path)),
+    }
+}

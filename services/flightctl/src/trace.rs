@@ -61,11 +61,15 @@ impl Trace {
         self.motor.push(o.pwm);
     }
 
-    /// The ground-truth stream as raw bytes (the message layout), for bit-exact comparison.
+    /// The ground-truth trajectory as raw bytes (the message layout, with the transport fields
+    /// `instance_id` and `seq` zeroed), for bit-exact comparison of runs.
     pub fn truth_bytes(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(self.truth.len() * std::mem::size_of::<Truth>());
         for t in &self.truth {
-            out.extend_from_slice(as_bytes(t));
+            let mut t = *t;
+            t.header.instance_id = 0;
+            t.header.seq = 0;
+            out.extend_from_slice(as_bytes(&t));
         }
         out
     }

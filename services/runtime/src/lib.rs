@@ -1,0 +1,597 @@
+//! The stage runtime every process of the pipeline is built on.
+//!
+//! * a **pipeline domain**: the pipeline name becomes iceoryx2's `global.prefix`, so two
+//!   pipelines on one machine never see each other ([`domain_config`], [`sweep_shm`]);
+//! * **services from the topic table only**: [`Runtime::publisher`] / [`Runtime::subscriber`]
+//!   take a [`Message`] type and open its topic with the table's QoS, plus an event service of
+//!   the same name to wake consumers; a stale binary gets an error naming the topic and both
+//!   layout versions;
+//! * a **WaitSet loop** ([`Runtime::run`]) that sleeps until an input's event arrives, consumes
+//!   the events and hands control to the stage, which drains its inputs fully;
+//! * the **lockstep join** ([`Pending`]): a stage with several inputs steps tick `k` only once
+//!   every input the rate table says is due at `k` has arrived;
+//! * **heartbeat and lifecycle** events on the lifecycle topic, **clean shutdown** on
+//!   SIGINT/SIGTERM (the WaitSet returns a termination request), dead-node cleanup at start,
+//!   `tracing` logs.
+
+use anyhow::{anyhow, Context, Result};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::messaging_pattern::MessagingPattern as _Mp;
+use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
+use iceoryx2_bb_container::string::String as _;
+use ipc_types::*;
+use std::cell::Cell;
+use std::collections::VecDeque;
+use std::time::Duration;
+
+pub use iceoryx2;
+
+/// How time advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Default)]
+pub enum Clock {
+    /// The plant waits for the command derived from each tick: reproducible bit for bit.
+    #[default]
+    Lockstep,
+    /// The plant is paced by the wall clock and uses commands as they arrive.
+    Realtime,
+}
+
+/// Arguments every process of a pipeline takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CommonArgs {
+    /// Pipeline name: the iceoryx2 domain (letters, digits and '-').
+    #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+    pub pipeline: String,
+    /// Clock mode.
+    #[arg(long, env = "QUAD_CLOCK", value_enum, default_value_t = Clock::Lockstep)]
+    pub clock: Clock,
+    /// Instance id of this process (unique per start; set by the supervisor).
+    #[arg(long, env = "QUAD_INSTANCE", default_value_t = 0)]
+    pub instance: u64,
+}
+
+/// Checks a pipeline name: letters, digits and '-' only, so that `<name>_` prefixes never
+/// overlap between pipelines.
+pub fn check_pipeline_name(name: &str) -> Result<()> {
+    if name.is_empty() || name.len() > 40 || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') {
+        anyhow::bail!("pipeline name `{name}` must be 1–40 letters, digits or '-'");
+    }
+    Ok(())
+}
+
+/// The iceoryx2 prefix of a pipeline.
+pub fn prefix_of(pipeline: &str) -> String {
+    format!("{pipeline}_")
+}
+
+/// iceoryx2 configuration of a pipeline's domain.
+pub fn domain_config(pipeline: &str) -> Result<Config> {
+    check_pipeline_name(pipeline)?;
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix_of(pipeline).as_bytes())
+        .map_err(|e| anyhow!("invalid pipeline prefix for `{pipeline}`: {e:?}"))?;
+    Ok(config)
+}
+
+/// Removes every shared-memory and service file a pipeline left behind (after a crash or at the
+/// end of a run). Returns the number of files removed.
+pub fn sweep_shm(pipeline: &str) -> usize {
+    let prefix = prefix_of(pipeline);
+    let mut removed = 0;
+    let mut visit = |dir: &std::path::Path| {
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            let Ok(rd) = std::fs::read_dir(&d) else { continue };
+            for e in rd.flatten() {
+                let p = e.path();
+                let name = e.file_name().to_string_lossy().into_owned();
+                if p.is_dir() && !name.starts_with(&prefix) {
+                    stack.push(p);
+                } else if name.starts_with(&prefix) {
+                    let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                    removed += r.is_ok() as usize;
+                }
+            }
+        }
+    };
+    visit(std::path::Path::new("/dev/shm"));
+    visit(std::path::Path::new("/tmp/iceoryx2"));
+    removed
+}
+
+/// Files a pipeline has in /dev/shm (for leak checks).
+pub fn shm_files(pipeline: &str) -> Vec<String> {
+    let prefix = prefix_of(pipeline);
+    std::fs::read_dir("/dev/shm")
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(&prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Installs the `tracing` subscriber (RUST_LOG, default `info`), writing to stderr.
+pub fn init_logging() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+/// The output side of a topic: a publisher and the notifier that wakes its consumers.
+pub struct Output<T: Message> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    instance: u64,
+    seq: u64,
+}
+
+impl<T: Message> Output<T> {
+    /// Stamps the header (instance, sequence), sends, and wakes the consumers.
+    pub fn publish(&mut self, mut msg: T) -> Result<()> {
+        self.seq += 1;
+        let h = msg.header_mut();
+        h.instance_id = self.instance;
+        h.seq = self.seq;
+        self.publisher
+            .send_copy(msg)
+            .map_err(|e| anyhow!("{}: send failed: {e:?}", T::TOPIC.name))?;
+        self.notifier
+            .notify()
+            .map_err(|e| anyhow!("{}: notify failed: {e:?}", T::TOPIC.name))?;
+        Ok(())
+    }
+    pub fn sent(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// Something the WaitSet can wake on.
+pub trait Wake {
+    fn listener(&self) -> &Listener<ipc::Service>;
+}
+
+/// The input side of a topic: a subscriber and the listener of its events.
+pub struct Input<T: Message> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    received: Cell<u64>,
+    /// Sequence gaps seen (samples overwritten before they were read), per publisher instance.
+    lost: Cell<u64>,
+    last_seq: Cell<Option<(u64, u64)>>,
+}
+
+impl<T: Message> Input<T> {
+    /// The next sample, if any (never blocks).
+    pub fn take(&self) -> Result<Option<T>> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => {
+                let m = *s.payload();
+                self.received.set(self.received.get() + 1);
+                let h = m.header();
+                if let Some((inst, seq)) = self.last_seq.get() {
+                    if inst == h.instance_id && h.seq > seq + 1 {
+                        self.lost.set(self.lost.get() + h.seq - seq - 1);
+                    }
+                }
+                self.last_seq.set(Some((h.instance_id, h.seq)));
+                Ok(Some(m))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(anyhow!("{}: receive failed: {e:?}", T::TOPIC.name)),
+        }
+    }
+    /// Drains every waiting sample into `q`.
+    pub fn drain_into(&self, q: &mut Pending<T>) -> Result<usize> {
+        let mut n = 0;
+        while let Some(m) = self.take()? {
+            q.push(m);
+            n += 1;
+        }
+        Ok(n)
+    }
+    pub fn received(&self) -> u64 {
+        self.received.get()
+    }
+    /// Samples lost to overwriting (sequence gaps of one publisher instance).
+    pub fn lost(&self) -> u64 {
+        self.lost.get()
+    }
+}
+
+impl<T: Message> Wake for Input<T> {
+    fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+}
+
+/// Samples of one input waiting to be joined with others by tick.
+pub struct Pending<T: Message> {
+    q: VecDeque<T>,
+}
+
+impl<T: Message> Default for Pending<T> {
+    fn default() -> Self {
+        Pending { q: VecDeque::new() }
+    }
+}
+
+impl<T: Message> Pending<T> {
+    pub fn push(&mut self, m: T) {
+        self.q.push_back(m);
+    }
+    pub fn front_tick(&self) -> Option<u64> {
+        self.q.front().map(|m| m.header().tick)
+    }
+    pub fn pop(&mut self) -> Option<T> {
+        self.q.pop_front()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.q.is_empty()
+    }
+    /// Drops samples older than `tick`.
+    pub fn drop_before(&mut self, tick: u64) {
+        while self.front_tick().is_some_and(|t| t < tick) {
+            self.q.pop_front();
+        }
+    }
+    /// For a secondary input at tick `tick` of the primary:
+    /// `Ready(Some)` — the sample of that tick; `Ready(None)` — not due (or, in real time, not
+    /// there: use none); `Wait` — due in lockstep but not arrived yet.
+    pub fn join(&mut self, tick: u64, clock: Clock) -> Join<T> {
+        let due = T::TOPIC.due(tick);
+        match clock {
+            Clock::Lockstep => {
+                self.drop_before(tick);
+                match self.front_tick() {
+                    Some(t) if t == tick => Join::Ready(self.pop()),
+                    _ if !due => Join::Ready(None),
+                    _ => Join::Wait,
+                }
+            }
+            Clock::Realtime => {
+                // the newest sample not after `tick`
+                let mut best = None;
+                while self.front_tick().is_some_and(|t| t <= tick) {
+                    best = self.pop();
+                }
+                Join::Ready(best)
+            }
+        }
+    }
+}
+
+pub enum Join<T> {
+    Ready(Option<T>),
+    Wait,
+}
+
+/// What the stage's body asks of the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Next {
+    Continue,
+    Stop,
+}
+
+/// One process of the pipeline.
+pub struct Runtime {
+    pub stage: Stage,
+    pub pipeline: String,
+    pub clock: Clock,
+    pub instance: u64,
+    pub config: Config,
+    pub node: Node<ipc::Service>,
+    lifecycle: Option<Output<StageStatus>>,
+    steps: u64,
+    rejected: u64,
+    last_tick: u64,
+    last_beat: Option<u64>,
+}
+
+impl Runtime {
+    /// Creates the node in the pipeline's domain (cleaning dead nodes first).
+    pub fn new(stage: Stage, args: &CommonArgs) -> Result<Runtime> {
+        let config = domain_config(&args.pipeline)?;
+        let instance = if args.instance != 0 {
+            args.instance
+        } else {
+            (std::process::id() as u64) << 16 | stage as u64
+        };
+        let name = format!("{}-{}", stage.name(), instance);
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(&name).map_err(|e| anyhow!("node name {name}: {e:?}"))?)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow!("cannot create node {name} in pipeline `{}`: {e:?}", args.pipeline))?;
+        let _ = node.try_cleanup_dead_nodes();
+        let mut rt = Runtime {
+            stage,
+            pipeline: args.pipeline.clone(),
+            clock: args.clock,
+            instance,
+            config,
+            node,
+            lifecycle: None,
+            steps: 0,
+            rejected: 0,
+            last_tick: 0,
+            last_beat: None,
+        };
+        rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
+        Ok(rt)
+    }
+
+    fn open_pubsub<T: Message>(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>> {
+        let spec = T::TOPIC;
+        let name: ServiceName = spec.name.try_into().map_err(|e| anyhow!("service name {}: {e:?}", spec.name))?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.max_buffer)
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .max_nodes(spec.max_nodes)
+            .open_or_create()
+            .map_err(|e| {
+                use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError as E;
+                use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as O;
+                match e {
+                    E::PublishSubscribeOpenError(O::IncompatibleTypes) => {
+                        let theirs = existing_type_name(&self.config, spec.name)
+                            .unwrap_or_else(|| "an unknown type".into());
+                        anyhow!(
+                            "topic {}: message version mismatch: this binary was built with {} but the \
+                             running pipeline `{}` uses {theirs}; rebuild this stage against the same ipc-types",
+                            spec.name,
+                            T::versioned_name(),
+                            self.pipeline
+                        )
+                    }
+                    e => anyhow!("topic {}: cannot open: {e:?}", spec.name),
+                }
+            })
+    }
+
+    fn open_event(&self, topic: &TopicSpec) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+        let name: ServiceName = topic.name.try_into().map_err(|e| anyhow!("service name {}: {e:?}", topic.name))?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(topic.max_publishers + 2)
+            .max_listeners(topic.max_subscribers + 2)
+            .max_nodes(topic.max_nodes + 4)
+            .open_or_create()
+            .map_err(|e| anyhow!("event {}: cannot open: {e:?}", topic.name))
+    }
+
+    /// Opens `T`'s topic for writing.
+    pub fn publisher<T: Message>(&self) -> Result<Output<T>> {
+        let svc = self.open_pubsub::<T>()?;
+        let publisher = svc
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow!("{}: cannot create publisher: {e:?}", T::TOPIC.name))?;
+        let notifier = self
+            .open_event(T::TOPIC)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("{}: cannot create notifier: {e:?}", T::TOPIC.name))?;
+        Ok(Output { publisher, notifier, instance: self.instance, seq: 0 })
+    }
+
+    /// Opens `T`'s topic for reading with a buffer of `buffer` samples (observers need more than
+    /// [`OBSERVER_WINDOW`]); `history` asks for that many past samples on connection.
+    pub fn subscriber<T: Message>(&self, buffer: usize, history: usize) -> Result<Input<T>> {
+        let svc = self.open_pubsub::<T>()?;
+        let subscriber = svc
+            .subscriber_builder()
+            .buffer_size(buffer.min(T::TOPIC.max_buffer))
+            .history_request(history.min(T::TOPIC.history))
+            .create()
+            .map_err(|e| anyhow!("{}: cannot create subscriber: {e:?}", T::TOPIC.name))?;
+        let listener = self
+            .open_event(T::TOPIC)?
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow!("{}: cannot create listener: {e:?}", T::TOPIC.name))?;
+        Ok(Input { subscriber, listener, received: Cell::new(0), lost: Cell::new(0), last_seq: Cell::new(None) })
+    }
+
+    /// Publishes a lifecycle event of this instance.
+    pub fn lifecycle(&mut self, event: u64, status: i64, text: &str) {
+        let mut m = StageStatus {
+            header: Header::at(self.last_tick),
+            stage: self.stage as u64,
+            event,
+            pid: std::process::id() as u64,
+            status,
+            steps: self.steps,
+            rejected: self.rejected,
+            layout_version: LAYOUT_VERSION,
+            ..Default::default()
+        };
+        m.set_text(text);
+        if let Some(l) = self.lifecycle.as_mut() {
+            if let Err(e) = l.publish(m) {
+                tracing::warn!("lifecycle publish failed: {e}");
+            }
+        }
+    }
+
+    /// Records that the stage stepped on `tick` (heartbeat every [`HEARTBEAT_TICKS`]).
+    pub fn stepped(&mut self, tick: u64) {
+        self.steps += 1;
+        self.last_tick = tick;
+        if self.last_beat.is_none_or(|b| tick >= b + HEARTBEAT_TICKS) {
+            self.last_beat = Some(tick);
+            self.lifecycle(lifecycle::HEARTBEAT, 0, "");
+        }
+    }
+
+    /// Counts a rejected input; logs once per burst.
+    pub fn rejected(&mut self, topic: &str, why: &Invalid) {
+        self.rejected += 1;
+        if self.rejected.is_power_of_two() {
+            tracing::warn!("{}: rejected input on {topic}: {why} ({} so far)", self.stage.name(), self.rejected);
+            self.lifecycle(lifecycle::REJECTED_INPUT, 0, &format!("{topic}: {}", why.field));
+        }
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// The WaitSet loop: sleeps until one of `inputs` is notified (or `timeout` passes), consumes
+    /// the events, then calls `body`, which must drain its inputs fully. Ends on SIGINT/SIGTERM
+    /// or when `body` returns [`Next::Stop`].
+    pub fn run(
+        &mut self,
+        inputs: &[&dyn Wake],
+        timeout: Duration,
+        mut body: impl FnMut(&mut Runtime) -> Result<Next>,
+    ) -> Result<()> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow!("waitset: {e:?}"))?;
+        let mut guards = Vec::new();
+        for i in inputs {
+            guards.push(waitset.attach_notification(i.listener()).map_err(|e| anyhow!("waitset attach: {e:?}"))?);
+        }
+        self.lifecycle(lifecycle::START, 0, &std::env::current_exe().map(|p| p.display().to_string()).unwrap_or_default());
+        tracing::info!("{} started (instance {}, pipeline {}, {:?})", self.stage.name(), self.instance, self.pipeline, self.clock);
+        // inputs may already hold samples (history, or sent before we attached)
+        if body(self)? == Next::Stop {
+            return self.finish(0);
+        }
+        loop {
+            let r = waitset
+                .wait_and_process_once_with_timeout(
+                    |_id| {
+                        for i in inputs {
+                            let _ = i.listener().try_wait(|_| {});
+                        }
+                        CallbackProgression::Continue
+                    },
+                    timeout,
+                )
+                .map_err(|e| anyhow!("waitset: {e:?}"))?;
+            match r {
+                WaitSetRunResult::TerminationRequest => {
+                    tracing::info!("{}: termination requested", self.stage.name());
+                    return self.finish(0);
+                }
+                _ => {
+                    if body(self)? == Next::Stop {
+                        return self.finish(0);
+                    }
+                }
+            }
+        }
+    }
+
+    fn finish(&mut self, status: i64) -> Result<()> {
+        self.lifecycle(lifecycle::EXIT, status, "");
+        tracing::info!("{} exits after {} steps ({} inputs rejected)", self.stage.name(), self.steps, self.rejected);
+        Ok(())
+    }
+}
+
+use iceoryx2::waitset::WaitSetRunResult;
+
+/// The payload type name of an existing publish-subscribe service, if there is one.
+pub fn existing_type_name(config: &Config, service: &str) -> Option<String> {
+    let mut found = None;
+    let _ = ipc::Service::list(config, |details| {
+        if details.static_details.name().as_str() == service {
+            if let MessagingPattern::PublishSubscribe(ps) = details.static_details.messaging_pattern() {
+                found = Some(ps.message_type_details().payload.type_name().as_str().to_string());
+                return CallbackProgression::Stop;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    found
+}
+
+#[allow(unused)]
+fn _assert_traits() {
+    let _ = core::marker::PhantomData::<_Mp>;
+}
+
+/// Context for errors: the stage and pipeline.
+pub trait StageContext<T> {
+    fn stage_ctx(self, rt: &Runtime) -> Result<T>;
+}
+impl<T> StageContext<T> for Result<T> {
+    fn stage_ctx(self, rt: &Runtime) -> Result<T> {
+        self.with_context(|| format!("{} in pipeline {}", rt.stage.name(), rt.pipeline))
+    }
+}
+
+/// SIGINT/SIGTERM flag for loops that do not sleep in a WaitSet (the real-time plant, the
+/// launcher).
+pub mod signals {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    static TERM: AtomicBool = AtomicBool::new(false);
+
+    extern "C" fn on_signal(_: libc::c_int) {
+        TERM.store(true, Ordering::SeqCst);
+    }
+
+    /// Installs handlers for SIGINT and SIGTERM that set the flag.
+    pub fn install() {
+        unsafe {
+            libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+            libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+        }
+    }
+
+    pub fn terminated() -> bool {
+        TERM.load(Ordering::SeqCst)
+    }
+
+    pub fn request() {
+        TERM.store(true, Ordering::SeqCst);
+    }
+}
+
+/// Absolute monotonic sleeps for pacing a clock master.
+pub mod pacing {
+    /// Monotonic now in ns.
+    pub fn now_ns() -> u64 {
+        let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+        ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+    }
+
+    /// Sleeps until the monotonic time `deadline_ns` (absolute, so it does not drift).
+    pub fn sleep_until(deadline_ns: u64) {
+        let ts = libc::timespec {
+            tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+            tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+        };
+        loop {
+            let r = unsafe {
+                libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
+            };
+            if r != libc::EINTR || super::signals::terminated() {
+                break;
+            }
+        }
+    }
+}

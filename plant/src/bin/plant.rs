@@ -1,0 +1,222 @@
+//! The plant process: publishes tick k's sensors and ground truth, then, in lockstep, integrates
+//! only once the motor command derived from tick k has arrived (and no observer is more than
+//! OBSERVER_WINDOW ticks behind); in real time it is paced by absolute sleeps and uses commands
+//! as they arrive, counting late ones.
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use ipc_types::*;
+use plant::{Frame, Plant, PlantOptions, Profile, Rig};
+use runtime::{Clock, CommonArgs, Next, Output, Runtime};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(name = "plant", about = "The physics plant of the quadrotor flight stack")]
+struct Cli {
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Seed of every random process (noise, bias).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Truth profile: `course`, `mismatch` or a TOML file.
+    #[arg(long, default_value = "course")]
+    vehicle: String,
+    /// Turn every noise source off.
+    #[arg(long)]
+    no_noise: bool,
+    /// free | stand | pendulum
+    #[arg(long, default_value = "free")]
+    rig: Rig,
+    /// End the run after this many ticks at the latest.
+    #[arg(long, default_value_t = 500 * 600)]
+    max_ticks: u64,
+    /// Number of observers (monitor, recorder) the plant must not outrun in lockstep.
+    #[arg(long, default_value_t = 0)]
+    observers: usize,
+}
+
+/// Loads a truth profile by name or path.
+fn load_profile(v: &str) -> Result<Profile> {
+    match v {
+        "course" => plant::parse_toml(plant::profile::COURSE, "course"),
+        "mismatch" => plant::parse_toml(plant::profile::MISMATCH, "mismatch"),
+        path => Profile::load(&PathBuf::from(path)),
+    }
+}
+
+struct Outs {
+    imu: Output<RawImu>,
+    range: Output<Range>,
+    flow: Output<Flow>,
+    truth: Output<Truth>,
+    tacho: Output<Tachometer>,
+}
+
+impl Outs {
+    fn publish(&mut self, f: &Frame, last: bool) -> Result<()> {
+        if let Some(r) = f.range {
+            self.range.publish(r)?;
+        }
+        if let Some(fl) = f.flow {
+            self.flow.publish(fl)?;
+        }
+        if let Some(t) = f.tacho {
+            self.tacho.publish(t)?;
+        }
+        let mut truth = f.truth;
+        if last {
+            truth.events |= truth_events::END;
+        }
+        self.truth.publish(truth)?;
+        // the IMU last: it starts the chain, and every secondary of this tick is already out
+        self.imu.publish(f.imu)
+    }
+}
+
+fn main() {
+    runtime::init_logging();
+    let cli = Cli::parse();
+    if let Err(e) = run(&cli) {
+        eprintln!("plant: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: &Cli) -> Result<()> {
+    let profile = load_profile(&cli.vehicle).with_context(|| format!("truth profile `{}`", cli.vehicle))?;
+    let mut plant = Plant::new(profile, PlantOptions { seed: cli.seed, noise: !cli.no_noise, rig: cli.rig });
+    let mut rt = Runtime::new(Stage::Plant, &cli.common)?;
+    let mut outs = Outs {
+        imu: rt.publisher()?,
+        range: rt.publisher()?,
+        flow: rt.publisher()?,
+        truth: rt.publisher()?,
+        tacho: rt.publisher()?,
+    };
+    let motor = rt.subscriber::<MotorPwm>(64, 0)?;
+    let acks = rt.subscriber::<ObserverAck>(256, 0)?;
+    match cli.common.clock {
+        Clock::Lockstep => lockstep(&mut rt, &mut plant, &mut outs, &motor, &acks, cli),
+        Clock::Realtime => realtime(&mut rt, &mut plant, &mut outs, &motor, &acks, cli),
+    }
+}
+
+fn done(plant: &Plant, cmd: Option<&MotorPwm>, max_ticks: u64) -> bool {
+    plant.ended() || cmd.is_some_and(|c| c.flags & motor_flags::MISSION_DONE != 0) || plant.tick() + 1 >= max_ticks
+}
+
+fn lockstep(
+    rt: &mut Runtime,
+    plant: &mut Plant,
+    outs: &mut Outs,
+    motor: &runtime::Input<MotorPwm>,
+    acks: &runtime::Input<ObserverAck>,
+    cli: &Cli,
+) -> Result<()> {
+    let mut observed: HashMap<u64, u64> = HashMap::new();
+    let mut published = false;
+    let mut finished = false;
+    let mut pending: Option<MotorPwm> = None;
+    let observers_ok = |observed: &HashMap<u64, u64>, tick: u64| {
+        tick < OBSERVER_WINDOW
+            || (observed.len() >= cli.observers && observed.values().all(|a| a + OBSERVER_WINDOW >= tick))
+    };
+    rt.run(&[motor, acks], Duration::from_millis(200), |rt| {
+        while let Some(a) = acks.take()? {
+            let e = observed.entry(a.header.instance_id).or_insert(0);
+            *e = (*e).max(a.header.tick);
+        }
+        if finished {
+            // wait (bounded by the supervisor) until every observer has the last sample
+            let last = plant.tick();
+            return Ok(if observed.len() >= cli.observers && observed.values().all(|a| *a >= last) {
+                Next::Stop
+            } else {
+                Next::Continue
+            });
+        }
+        if !published {
+            outs.publish(plant.frame(), false)?;
+            published = true;
+        }
+        while let Some(m) = motor.take()? {
+            if m.header.tick == plant.tick() {
+                pending = Some(m);
+            }
+        }
+        if let Some(cmd) = pending {
+            let next = plant.tick() + 1;
+            if !observers_ok(&observed, next) {
+                return Ok(Next::Continue);
+            }
+            pending = None;
+            if done(plant, Some(&cmd), cli.max_ticks) {
+                outs.truth.publish(Truth { events: plant.frame().truth.events | truth_events::END, ..plant.frame().truth })?;
+                finished = true;
+                return Ok(if cli.observers == 0 { Next::Stop } else { Next::Continue });
+            }
+            plant.step(&cmd.pwm);
+            rt.stepped(plant.tick());
+            let last = plant.ended();
+            outs.publish(plant.frame(), last)?;
+            if last {
+                finished = true;
+                return Ok(if cli.observers == 0 { Next::Stop } else { Next::Continue });
+            }
+        }
+        Ok(Next::Continue)
+    })?;
+    tracing::info!("plant: lockstep run ended at tick {} ({:.3} s sim)", plant.tick(), plant.tick() as f64 * TICK_S);
+    Ok(())
+}
+
+fn realtime(
+    rt: &mut Runtime,
+    plant: &mut Plant,
+    outs: &mut Outs,
+    motor: &runtime::Input<MotorPwm>,
+    _acks: &runtime::Input<ObserverAck>,
+    cli: &Cli,
+) -> Result<()> {
+    runtime::signals::install();
+    rt.lifecycle(lifecycle::START, 0, "realtime");
+    let t0 = runtime::pacing::now_ns() + 1_000_000;
+    let mut cmd = MotorPwm::default();
+    let (mut late, mut missed) = (0u64, 0u64);
+    outs.publish(plant.frame(), false)?;
+    loop {
+        let k = plant.tick();
+        runtime::pacing::sleep_until(t0 + (k + 1) * TICK_NS);
+        if runtime::signals::terminated() {
+            break;
+        }
+        let mut fresh = false;
+        while let Some(m) = motor.take()? {
+            if m.header.tick == k {
+                fresh = true;
+            } else if m.header.tick + 1 == k {
+                late += 1;
+            }
+            cmd = m;
+        }
+        if !fresh {
+            missed += 1;
+        }
+        if done(plant, Some(&cmd), cli.max_ticks) {
+            break;
+        }
+        plant.step(&cmd.pwm);
+        rt.stepped(plant.tick());
+        let last = plant.ended();
+        outs.publish(plant.frame(), last)?;
+        if last {
+            break;
+        }
+    }
+    let text = format!("late={late} missed={missed}");
+    rt.lifecycle(lifecycle::EXIT, 0, &text);
+    tracing::info!("plant: real-time run ended at tick {}: {text}", plant.tick());
+    Ok(())
+}

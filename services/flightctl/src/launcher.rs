@@ -1,0 +1,328 @@
+//! `flightctl run`: starts every stage and the plant in the pipeline's domain, watches them,
+//! collects the run through the monitor, writes the run folder and cleans up (also on Ctrl-C).
+
+use crate::monitor;
+use crate::trace::Metrics;
+use anyhow::{anyhow, bail, Context, Result};
+use ipc_types::*;
+use quad_config::StackConfig;
+use runtime::{Clock, CommonArgs};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::{Duration, Instant};
+
+/// The stages of the stack, in pipeline order.
+pub const STACK: [Stage; 5] = [Stage::Sensors, Stage::Attitude, Stage::Heightflow, Stage::Controller, Stage::Mixer];
+
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub pipeline: String,
+    pub clock: Clock,
+    pub seed: u64,
+    pub vehicle: String,
+    pub noise: bool,
+    /// Hover time, s.
+    pub duration: f64,
+    pub out: PathBuf,
+    pub config_dir: PathBuf,
+    pub sets: Vec<String>,
+    /// Folder of the `plant` and `quad-stage` binaries.
+    pub bin_dir: PathBuf,
+    pub quiet: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Summary {
+    pub pipeline: String,
+    pub clock: String,
+    pub seed: u64,
+    pub vehicle: String,
+    pub noise: bool,
+    pub hover_duration_requested_s: f64,
+    pub git_revision: String,
+    pub layout_version: u64,
+    pub started_unix_s: f64,
+    pub wall_s: f64,
+    pub sim_s: f64,
+    /// Sim seconds per wall second.
+    pub speed: f64,
+    pub samples_lost: u64,
+    pub completed: bool,
+    pub metrics: Metrics,
+    pub lifecycle_events: usize,
+    pub config: StackConfig,
+}
+
+/// Folder of the running executable (where cargo puts all our binaries).
+pub fn bin_dir() -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+pub fn git_revision() -> String {
+    Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// `YYYYMMDD-HHMMSS` (UTC) of a Unix time.
+pub fn stamp(unix: u64) -> String {
+    let days = (unix / 86400) as i64;
+    let secs = unix % 86400;
+    // civil-from-days (H. Hinnant)
+    let z = days + 719468;
+    let era = z.div_euclid(146097);
+    let doe = z - era * 146097;
+    let yoe = (doe - doe / 1460 + doe / 36524 - doe / 146096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + (m <= 2) as i64;
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", secs / 3600, secs / 60 % 60, secs % 60)
+}
+
+struct Proc {
+    name: String,
+    child: Child,
+    done: Option<std::process::ExitStatus>,
+}
+
+impl Proc {
+    fn poll(&mut self) -> Option<std::process::ExitStatus> {
+        if self.done.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                self.done = Some(s);
+            }
+        }
+        self.done
+    }
+    fn terminate(&mut self) {
+        if self.poll().is_none() {
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        }
+    }
+    fn kill(&mut self) {
+        if self.poll().is_none() {
+            let _ = self.child.kill();
+        }
+        if self.done.is_none() {
+            self.done = self.child.wait().ok();
+        }
+    }
+}
+
+fn spawn(opts: &RunOptions, name: &str, program: &Path, args: &[String], instance: u64) -> Result<Proc> {
+    let mut cmd = Command::new(program);
+    cmd.args(args)
+        .env("QUAD_PIPELINE", &opts.pipeline)
+        .env("QUAD_CLOCK", match opts.clock { Clock::Lockstep => "lockstep", Clock::Realtime => "realtime" })
+        .env("QUAD_CONFIG", &opts.config_dir)
+        .env("QUAD_INSTANCE", instance.to_string());
+    if opts.quiet {
+        cmd.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()));
+    }
+    let child = cmd.spawn().with_context(|| format!("cannot start {} ({})", name, program.display()))?;
+    Ok(Proc { name: name.to_string(), child, done: None })
+}
+
+/// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
+pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
+    runtime::check_pipeline_name(&opts.pipeline)?;
+    let cfg = StackConfig::load_dir(&opts.config_dir)?.with_overrides(&opts.sets)?;
+    let mut sets = opts.sets.clone();
+    sets.push(format!("mission.hover_s={}", opts.duration));
+    let cfg = cfg.with_overrides(&[format!("mission.hover_s={}", opts.duration)])?;
+    for b in ["plant", "quad-stage"] {
+        if !opts.bin_dir.join(b).exists() {
+            bail!("binary {} not found in {} (run `cargo build --release`)", b, opts.bin_dir.display());
+        }
+    }
+    // stale files of a crashed run of the same pipeline
+    runtime::sweep_shm(&opts.pipeline);
+    runtime::signals::install();
+    let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let wall0 = Instant::now();
+
+    let common = CommonArgs { pipeline: opts.pipeline.clone(), clock: opts.clock, instance: 0 };
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let mon = {
+        let common = common.clone();
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let r = monitor::run(&common, ready_tx, &stop);
+            if r.as_ref().is_ok_and(|o| !o.ended) && !stop.load(Ordering::SeqCst) {
+                runtime::signals::request(); // the monitor's WaitSet saw SIGINT/SIGTERM
+            }
+            r
+        })
+    };
+    ready_rx.recv_timeout(Duration::from_secs(10)).map_err(|_| anyhow!("monitor did not start"))?;
+
+    // subscribe to lifecycle events before any stage starts, so no START is missed
+    let sup = runtime::Runtime::new(Stage::Supervisor, &common)?;
+    let life = sup.subscriber::<StageStatus>(64, 0)?;
+    let mut procs: Vec<Proc> = Vec::new();
+    let result = (|| -> Result<bool> {
+        let stage_bin = opts.bin_dir.join("quad-stage");
+        let mut set_args = vec![];
+        for s in &sets {
+            set_args.push("--set".to_string());
+            set_args.push(s.clone());
+        }
+        for (i, st) in STACK.iter().enumerate() {
+            let mut args = vec![st.name().to_string()];
+            args.extend(set_args.iter().cloned());
+            procs.push(spawn(opts, st.name(), &stage_bin, &args, 100 + i as u64)?);
+        }
+        wait_started(&life, &mut procs)?;
+        let max_ticks = ((opts.duration + 60.0) / TICK_S) as u64;
+        let mut args = vec![
+            "--seed".into(),
+            opts.seed.to_string(),
+            "--vehicle".into(),
+            opts.vehicle.clone(),
+            "--max-ticks".into(),
+            max_ticks.to_string(),
+            "--observers".into(),
+            "1".into(),
+        ];
+        if !opts.noise {
+            args.push("--no-noise".into());
+        }
+        procs.push(spawn(opts, "plant", &opts.bin_dir.join("plant"), &args, 1)?);
+        // watch: the plant ends the run; any stage dying ends it too
+        loop {
+            if runtime::signals::terminated() {
+                return Ok(false);
+            }
+            for p in procs.iter_mut() {
+                if let Some(s) = p.poll() {
+                    if p.name == "plant" {
+                        if !s.success() {
+                            bail!("the plant exited with {s}");
+                        }
+                        return Ok(true);
+                    }
+                    bail!("stage {} exited with {s}", p.name);
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    })();
+
+    // give the monitor the last samples, then stop everything
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while !mon.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    stop.store(true, Ordering::SeqCst);
+    for p in procs.iter_mut() {
+        p.terminate();
+    }
+    let deadline = Instant::now() + Duration::from_secs(3);
+    for p in procs.iter_mut() {
+        while p.poll().is_none() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        p.kill();
+    }
+    let observed = mon.join().map_err(|_| anyhow!("monitor panicked"))??;
+    drop(life);
+    drop(sup);
+    runtime::sweep_shm(&opts.pipeline);
+    let completed = result?;
+    let wall = wall0.elapsed().as_secs_f64();
+
+    // the run folder
+    let dir = opts.out.join(format!("run-{}-seed{}", stamp(started.as_secs()), opts.seed));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let trace = &observed.trace;
+    let metrics = trace.metrics();
+    let sim_s = metrics.sim_time_s;
+    let summary = Summary {
+        pipeline: opts.pipeline.clone(),
+        clock: format!("{:?}", opts.clock).to_lowercase(),
+        seed: opts.seed,
+        vehicle: opts.vehicle.clone(),
+        noise: opts.noise,
+        hover_duration_requested_s: opts.duration,
+        git_revision: git_revision(),
+        layout_version: LAYOUT_VERSION,
+        started_unix_s: started.as_secs_f64(),
+        wall_s: wall,
+        sim_s,
+        speed: if wall > 0.0 { sim_s / wall } else { 0.0 },
+        samples_lost: observed.lost,
+        completed,
+        metrics,
+        lifecycle_events: observed.lifecycle.len(),
+        config: cfg,
+    };
+    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    std::fs::write(dir.join("truth.bin"), trace.truth_bytes())?;
+    std::fs::copy(opts.config_dir.join("vehicle.toml"), dir.join("vehicle.toml")).ok();
+    std::fs::copy(opts.config_dir.join("gains.toml"), dir.join("gains.toml")).ok();
+    if !completed {
+        bail!("run interrupted; partial results in {}", dir.display());
+    }
+    Ok((dir, summary))
+}
+
+/// Waits until every stage announced START on the lifecycle topic.
+fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc]) -> Result<()> {
+    let mut started = std::collections::HashSet::new();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while started.len() < STACK.len() {
+        while let Some(m) = life.take()? {
+            if m.event == lifecycle::START {
+                started.insert(m.stage);
+            }
+        }
+        for p in procs.iter_mut() {
+            if let Some(s) = p.poll() {
+                bail!("stage {} exited at start with {s}", p.name);
+            }
+        }
+        if Instant::now() > deadline {
+            bail!("stages did not start within 20 s ({} of {})", started.len(), STACK.len());
+        }
+        if runtime::signals::terminated() {
+            bail!("interrupted");
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ok(())
+}
+
+/// Prints the short human summary.
+pub fn print_summary(dir: &Path, s: &Summary) {
+    let m = &s.metrics;
+    println!("run folder   {}", dir.display());
+    println!(
+        "mission      {} (hover {:.1} s of {:.1} s requested, airborne {:.1} s){}{}",
+        if m.landed { "landed" } else { "did not land" },
+        m.hover_s,
+        s.hover_duration_requested_s,
+        m.airborne_s,
+        if m.collision { format!(", COLLISION at {:.2} m/s", m.impact_speed) } else { String::new() },
+        if m.crash { format!(", CRASH at {:.2} m/s", m.impact_speed) } else { String::new() },
+    );
+    println!("drift        max {:.3} m from start, {:.3} m at end of hover; max tilt {:.1} deg", m.max_horizontal_m, m.final_horizontal_m, m.max_tilt_deg);
+    println!(
+        "RMS error    roll {:.2} deg, pitch {:.2} deg, yaw {:.2} deg, height {:.1} mm, vz {:.3} m/s, vxy {:.3} m/s, position {:.3} m",
+        m.rms_roll_deg, m.rms_pitch_deg, m.rms_yaw_deg, m.rms_height_m * 1e3, m.rms_vz_m_s, m.rms_vxy_m_s, m.rms_position_m
+    );
+    println!("speed        {:.1} s sim in {:.1} s wall ({:.0}x real time, {}), {} samples lost", s.sim_s, s.wall_s, s.speed, s.clock, s.samples_lost);
+}

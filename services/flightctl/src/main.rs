@@ -1,0 +1,125 @@
+//! `flightctl`: launch and inspect the flight stack.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use flightctl::launcher::{self, RunOptions};
+use flightctl::{fly, RunSpec};
+use plant::{PlantOptions, Rig};
+use quad_config::StackConfig;
+use runtime::Clock;
+use std::path::PathBuf;
+
+#[derive(Debug, Parser)]
+#[command(name = "flightctl", about = "Launch, fly and inspect the quadrotor flight stack", version)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, clap::Args, Clone)]
+struct MissionArgs {
+    /// Hover time before landing, s.
+    #[arg(long, default_value_t = 30.0)]
+    duration: f64,
+    /// Seed of the plant's noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Plant truth profile: `course`, `mismatch` or a TOML file (never read by the stack).
+    #[arg(long, default_value = "course")]
+    vehicle: String,
+    /// Turn every noise source off.
+    #[arg(long)]
+    no_noise: bool,
+    /// Folder with the stack's vehicle.toml and gains.toml.
+    #[arg(long, env = "QUAD_CONFIG")]
+    config: Option<PathBuf>,
+    /// Override a configuration value, e.g. `--set attitude_estimator.rho=0.02`.
+    #[arg(long = "set")]
+    sets: Vec<String>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Fly the default mission in the multi-process pipeline and write a run folder.
+    Run {
+        #[command(flatten)]
+        mission: MissionArgs,
+        /// Where the run folder goes.
+        #[arg(long, default_value = "recordings")]
+        out: PathBuf,
+        /// Pipeline name (the iceoryx2 domain).
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+        /// Pace by the wall clock instead of lockstep.
+        #[arg(long)]
+        realtime: bool,
+        /// Print less.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Fly the same mission in the in-process harness (same stage code, one process).
+    Sim {
+        #[command(flatten)]
+        mission: MissionArgs,
+        /// Write the truth stream here (raw Truth messages).
+        #[arg(long)]
+        truth_out: Option<PathBuf>,
+    },
+}
+
+fn main() {
+    runtime::init_logging();
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("flightctl: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn config_dir(m: &MissionArgs) -> PathBuf {
+    m.config.clone().unwrap_or_else(StackConfig::default_dir)
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Run { mission, out, pipeline, realtime, quiet } => {
+            let opts = RunOptions {
+                pipeline,
+                clock: if realtime { Clock::Realtime } else { Clock::Lockstep },
+                seed: mission.seed,
+                vehicle: mission.vehicle.clone(),
+                noise: !mission.no_noise,
+                duration: mission.duration,
+                out,
+                config_dir: config_dir(&mission),
+                sets: mission.sets.clone(),
+                bin_dir: launcher::bin_dir(),
+                quiet,
+            };
+            let (dir, summary) = launcher::run(&opts)?;
+            launcher::print_summary(&dir, &summary);
+            Ok(())
+        }
+        Cmd::Sim { mission, truth_out } => {
+            let mut sets = mission.sets.clone();
+            sets.push(format!("mission.hover_s={}", mission.duration));
+            let config = StackConfig::load_dir(&config_dir(&mission))?.with_overrides(&sets)?;
+            let spec = RunSpec {
+                profile: flightctl::load_profile(&mission.vehicle)?,
+                options: PlantOptions { seed: mission.seed, noise: !mission.no_noise, rig: Rig::Free },
+                config,
+                max_ticks: ((mission.duration + 60.0) / ipc_types::TICK_S) as u64,
+            };
+            let t0 = std::time::Instant::now();
+            let trace = fly(&spec, |_, _| {});
+            let wall = t0.elapsed().as_secs_f64();
+            let m = trace.metrics();
+            if let Some(p) = truth_out {
+                std::fs::write(&p, trace.truth_bytes())?;
+            }
+            println!("{}", serde_json::to_string_pretty(&m)?);
+            println!("speed {:.0}x real time ({:.1} s sim in {:.2} s)", m.sim_time_s / wall, m.sim_time_s, wall);
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,93 @@
+//! The monitor: an observer of a running pipeline that collects the topics needed for the run's
+//! summary (truth, estimates, setpoints, commands, lifecycle) and acknowledges each tick, so that
+//! in lockstep the plant never outruns it (zero loss).
+
+use crate::trace::Trace;
+use anyhow::Result;
+use ipc_types::*;
+use runtime::{CommonArgs, Next, Runtime};
+use std::sync::mpsc;
+use std::time::Duration;
+
+/// What the monitor saw.
+#[derive(Debug, Default)]
+pub struct Observed {
+    pub trace: Trace,
+    pub lifecycle: Vec<StageStatus>,
+    /// Samples lost per topic (sequence gaps).
+    pub lost: u64,
+    /// The plant published its last sample (END).
+    pub ended: bool,
+}
+
+/// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.
+/// Sends `()` on `ready` once every subscriber exists.
+pub fn run(args: &CommonArgs, ready: mpsc::Sender<()>, stop: &std::sync::atomic::AtomicBool) -> Result<Observed> {
+    let mut rt = Runtime::new(Stage::Monitor, args)?;
+    let buf = 2 * OBSERVER_WINDOW as usize + 8;
+    let truth = rt.subscriber::<Truth>(buf, 0)?;
+    let att = rt.subscriber::<AttitudeEst>(buf, 0)?;
+    let height = rt.subscriber::<HeightEst>(buf, 0)?;
+    let sp = rt.subscriber::<Setpoint>(buf, 0)?;
+    let cmd = rt.subscriber::<AttitudeCmd>(buf, 0)?;
+    let motor = rt.subscriber::<MotorPwm>(buf, 0)?;
+    let life = rt.subscriber::<StageStatus>(buf, 0)?;
+    let mut ack = rt.publisher::<ObserverAck>()?;
+    let _ = ready.send(());
+    let mut obs = Observed::default();
+    let mut last_ack = None;
+    rt.run(&[&truth, &att, &height, &sp, &cmd, &motor, &life], Duration::from_millis(50), |rt| {
+        // stage outputs of a tick are published before the plant's next tick: drain them first
+        while let Some(m) = att.take()? {
+            obs.trace.attitude.push(m);
+        }
+        while let Some(m) = height.take()? {
+            obs.trace.height.push(m);
+        }
+        while let Some(m) = sp.take()? {
+            obs.trace.setpoint.push(m);
+        }
+        while let Some(m) = cmd.take()? {
+            obs.trace.attitude_cmd.push(m);
+        }
+        while let Some(m) = motor.take()? {
+            obs.trace.motor.push(m);
+        }
+        while let Some(m) = life.take()? {
+            obs.lifecycle.push(m);
+        }
+        while let Some(m) = truth.take()? {
+            if m.events & truth_events::END != 0 {
+                obs.ended = true;
+            }
+            // the END sample repeats the last tick when the mission ends by landing
+            if obs.trace.truth.last().is_none_or(|t: &Truth| t.header.tick < m.header.tick) {
+                obs.trace.truth.push(m);
+            }
+        }
+        if let Some(t) = obs.trace.truth.last().map(|t| t.header.tick) {
+            if last_ack != Some(t) {
+                ack.publish(ObserverAck { header: Header::at(t), lost: 0 })?;
+                last_ack = Some(t);
+                rt.stepped(t);
+            }
+        }
+        obs.lost = truth.lost() + att.lost() + height.lost() + sp.lost() + cmd.lost() + motor.lost();
+        Ok(if obs.ended || stop.load(std::sync::atomic::Ordering::SeqCst) { Next::Stop } else { Next::Continue })
+    })?;
+    // the stage outputs of the last tick may still be in flight
+    std::thread::sleep(Duration::from_millis(20));
+    while let Some(m) = att.take()? {
+        obs.trace.attitude.push(m);
+    }
+    while let Some(m) = sp.take()? {
+        obs.trace.setpoint.push(m);
+    }
+    while let Some(m) = motor.take()? {
+        obs.trace.motor.push(m);
+    }
+    while let Some(m) = life.take()? {
+        obs.lifecycle.push(m);
+    }
+    Ok(obs)
+}

@@ -1,0 +1,135 @@
+//! `quad-stage STAGE`: the process of one stage of the stack. Each shell is the stage's pure
+//! library plus the shared runtime: open inputs and outputs from the topic table, loop in the
+//! WaitSet, join inputs by tick, step, publish.
+
+use anyhow::Result;
+use clap::Parser;
+use ipc_types::*;
+use quad_config::StackConfig;
+use runtime::{CommonArgs, Join, Next, Pending, Runtime};
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(name = "quad-stage", about = "Runs one stage of the quadrotor flight stack")]
+struct Cli {
+    /// sensors | attitude | heightflow | controller | mixer
+    stage: String,
+    #[command(flatten)]
+    common: CommonArgs,
+    /// Folder with vehicle.toml and gains.toml.
+    #[arg(long, env = "QUAD_CONFIG")]
+    config: Option<PathBuf>,
+    /// Override a configuration value, e.g. `--set attitude_estimator.rho=0.02`.
+    #[arg(long = "set")]
+    sets: Vec<String>,
+}
+
+/// Wake at least this often when no input arrives (heartbeat, shutdown checks).
+const IDLE: Duration = Duration::from_millis(100);
+const BUF: usize = 16;
+
+fn main() {
+    runtime::init_logging();
+    let cli = Cli::parse();
+    if let Err(e) = run(&cli) {
+        eprintln!("quad-stage {}: error: {e:#}", cli.stage);
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: &Cli) -> Result<()> {
+    let dir = cli.config.clone().unwrap_or_else(StackConfig::default_dir);
+    let cfg = StackConfig::load_dir(&dir)?.with_overrides(&cli.sets)?;
+    let stage = Stage::from_name(&cli.stage)
+        .filter(|s| matches!(s, Stage::Sensors | Stage::Attitude | Stage::Heightflow | Stage::Controller | Stage::Mixer))
+        .ok_or_else(|| anyhow::anyhow!("unknown stage `{}` (sensors, attitude, heightflow, controller, mixer)", cli.stage))?;
+    let mut rt = Runtime::new(stage, &cli.common)?;
+    match stage {
+        Stage::Sensors => sensors_shell(&mut rt, &cfg),
+        Stage::Attitude => attitude_shell(&mut rt, &cfg),
+        Stage::Heightflow => heightflow_shell(&mut rt, &cfg),
+        Stage::Controller => controller_shell(&mut rt, &cfg),
+        Stage::Mixer => mixer_shell(&mut rt, &cfg),
+        _ => unreachable!(),
+    }
+}
+
+/// A stage with one input and one output: step on every sample.
+fn single<I: Message, O: Message>(rt: &mut Runtime, mut step: impl FnMut(&I) -> O) -> Result<()> {
+    let input = rt.subscriber::<I>(BUF, 0)?;
+    let mut output = rt.publisher::<O>()?;
+    rt.run(&[&input], IDLE, |rt| {
+        while let Some(m) = input.take()? {
+            let o = step(&m);
+            output.publish(o)?;
+            rt.stepped(m.header().tick);
+        }
+        Ok(Next::Continue)
+    })
+}
+
+fn sensors_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
+    let mut f = sensors::Frontend::new(cfg);
+    single::<RawImu, ImuCal>(rt, |m| f.step(m))
+}
+
+fn attitude_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
+    let mut e = attitude::Estimator::new(cfg);
+    single::<ImuCal, AttitudeEst>(rt, |m| e.step(m))
+}
+
+fn mixer_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
+    let mut m = mixer::Mixer::new(cfg);
+    single::<ThrustMoments, MotorPwm>(rt, |c| m.step(c))
+}
+
+fn heightflow_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
+    let mut est = heightflow::Estimator::new(cfg);
+    let att_in = rt.subscriber::<AttitudeEst>(BUF, 0)?;
+    let range_in = rt.subscriber::<Range>(BUF, 0)?;
+    let flow_in = rt.subscriber::<Flow>(BUF, 0)?;
+    let mut out = rt.publisher::<HeightEst>()?;
+    let (mut att, mut range, mut flow) = (Pending::default(), Pending::default(), Pending::default());
+    rt.run(&[&att_in, &range_in, &flow_in], IDLE, |rt| {
+        att_in.drain_into(&mut att)?;
+        range_in.drain_into(&mut range)?;
+        flow_in.drain_into(&mut flow)?;
+        while let Some(k) = att.front_tick() {
+            let (Join::Ready(r), Join::Ready(f)) = (range.join(k, rt.clock), flow.join(k, rt.clock)) else {
+                break; // lockstep: a due sample has not arrived yet
+            };
+            let a = att.pop().unwrap();
+            if let Some(o) = est.step(&a, r.as_ref(), f.as_ref()) {
+                out.publish(o)?;
+            }
+            rt.stepped(k);
+        }
+        Ok(Next::Continue)
+    })
+}
+
+fn controller_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
+    let mut ctl = controller::Controller::new(cfg);
+    let att_in = rt.subscriber::<AttitudeEst>(BUF, 0)?;
+    let height_in = rt.subscriber::<HeightEst>(BUF, 0)?;
+    let mut sp_out = rt.publisher::<Setpoint>()?;
+    let mut cmd_out = rt.publisher::<AttitudeCmd>()?;
+    let mut tm_out = rt.publisher::<ThrustMoments>()?;
+    let (mut att, mut height) = (Pending::default(), Pending::default());
+    rt.run(&[&att_in, &height_in], IDLE, |rt| {
+        att_in.drain_into(&mut att)?;
+        height_in.drain_into(&mut height)?;
+        while let Some(k) = att.front_tick() {
+            let Join::Ready(h) = height.join(k, rt.clock) else { break };
+            let a = att.pop().unwrap();
+            let o = ctl.step(&a, h.as_ref());
+            sp_out.publish(o.setpoint)?;
+            cmd_out.publish(o.attitude_cmd)?;
+            // the mixer's input last, so that everything else of this tick is out first
+            tm_out.publish(o.thrust_moments)?;
+            rt.stepped(k);
+        }
+        Ok(Next::Continue)
+    })
+}
