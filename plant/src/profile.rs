@@ -36,6 +36,7 @@ pub struct Motor {
     pub tau_up: f64,
     pub tau_down: f64,
     pub high_throttle_thrust_loss: f64,
+    pub speed_noise: f64,
     pub battery_full_v: f64,
     pub battery_empty_v: f64,
     pub battery_drain_s: f64,

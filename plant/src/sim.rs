@@ -93,7 +93,7 @@ pub struct Plant {
     beta: f64,
     beta_dot: f64,
     omega: [f64; 4],
-    rotor_angle: [f64; 4],
+    mean_rotor_angle: f64,
     on_ground: bool,
     ended: bool,
     events: u64,
@@ -176,7 +176,7 @@ impl Plant {
             beta: 0.0,
             beta_dot: 0.0,
             omega: [0.0; 4],
-            rotor_angle: [0.0; 4],
+            mean_rotor_angle: 0.0,
             on_ground: opts.rig == Rig::Free,
             ended: false,
             events: 0,
@@ -332,6 +332,13 @@ impl Plant {
             let p = if p.is_finite() { p.clamp(0.0, 255.0) } else { 0.0 };
             self.profile.omega_from_pwm(p) * sag
         });
+        let cmd = if self.opts.noise {
+            // rotor-speed jitter (ESC and motor variation): the world itself is seeded
+            let sn = self.profile.motor.speed_noise;
+            cmd.map(|c| c * (1.0 + sn * gauss(&mut self.rng)))
+        } else {
+            cmd
+        };
         let h = ipc_types::TICK_S / SUBSTEPS as f64;
         for sub in 0..SUBSTEPS {
             let om0 = self.omega;
@@ -342,10 +349,8 @@ impl Plant {
                 Rig::Stand => {}
                 Rig::Pendulum => self.substep_pendulum(&om0, &om_mid, &om1, h),
             }
-            for i in 0..4 {
-                self.rotor_angle[i] =
-                    (self.rotor_angle[i] + 0.5 * (om0[i] + om1[i]) * h) % std::f64::consts::TAU;
-            }
+            let mean_speed = (0..4).map(|i| 0.5 * (om0[i] + om1[i])).sum::<f64>() / 4.0;
+            self.mean_rotor_angle = (self.mean_rotor_angle + mean_speed * h) % std::f64::consts::TAU;
             self.omega = om1;
             if om1.iter().any(|o| *o > 0.0) {
                 self.motor_time += h;
@@ -514,8 +519,11 @@ impl Plant {
             for i in 0..3 {
                 let vib2 = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
                 let broadband = ((1.0 - imu.vibration_tonal_share) * vib2).sqrt() * s_mean;
+                // one tone per rotor, amplitude ∝ Ω_r², at the rotors' mean angle with fixed
+                // phase offsets: the tonal variance is then the same in every run (independent
+                // rotor phases would make it depend on how the rotors happened to align)
                 let tone: f64 = (0..4)
-                    .map(|r| s[r] * (self.rotor_angle[r] + PHASE[r] + i as f64).sin())
+                    .map(|r| s[r] * (self.mean_rotor_angle + PHASE[r] + i as f64).sin())
                     .sum::<f64>()
                     * self.tone_amp[i];
                 gyro[i] += self.gyro_bias[i]

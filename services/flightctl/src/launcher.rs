@@ -122,7 +122,7 @@ impl Proc {
     }
 }
 
-fn spawn(opts: &RunOptions, name: &str, program: &Path, args: &[String], instance: u64) -> Result<Proc> {
+fn spawn(opts: &PipelineSpec, name: &str, program: &Path, args: &[String], instance: u64) -> Result<Proc> {
     let mut cmd = Command::new(program);
     cmd.args(args)
         .env("QUAD_PIPELINE", &opts.pipeline)
@@ -136,25 +136,28 @@ fn spawn(opts: &RunOptions, name: &str, program: &Path, args: &[String], instanc
     Ok(Proc { name: name.to_string(), child, done: None })
 }
 
-/// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
-pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
-    runtime::check_pipeline_name(&opts.pipeline)?;
-    let cfg = StackConfig::load_dir(&opts.config_dir)?.with_overrides(&opts.sets)?;
-    let mut sets = opts.sets.clone();
-    sets.push(format!("mission.hover_s={}", opts.duration));
-    let cfg = cfg.with_overrides(&[format!("mission.hover_s={}", opts.duration)])?;
-    for b in ["plant", "quad-stage"] {
-        if !opts.bin_dir.join(b).exists() {
-            bail!("binary {} not found in {} (run `cargo build --release`)", b, opts.bin_dir.display());
-        }
-    }
-    // stale files of a crashed run of the same pipeline
-    runtime::sweep_shm(&opts.pipeline);
-    runtime::signals::install();
-    let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    let wall0 = Instant::now();
+/// A pipeline to fly: the stage processes and the plant's arguments.
+#[derive(Debug, Clone)]
+pub struct PipelineSpec {
+    pub pipeline: String,
+    pub clock: Clock,
+    pub config_dir: PathBuf,
+    pub bin_dir: PathBuf,
+    /// (name, program, args) of each stage process.
+    pub stages: Vec<(Stage, PathBuf, Vec<String>)>,
+    pub plant_args: Vec<String>,
+    pub quiet: bool,
+}
 
-    let common = CommonArgs { pipeline: opts.pipeline.clone(), clock: opts.clock, instance: 0 };
+/// Starts the monitor, the stages (waiting for each one's START) and the plant; waits for the
+/// plant to end the run; stops everything and sweeps the domain's shared memory. Returns what
+/// the monitor saw and whether the run completed (false on Ctrl-C).
+pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
+    runtime::check_pipeline_name(&spec.pipeline)?;
+    // stale files of a crashed run of the same pipeline
+    runtime::sweep_shm(&spec.pipeline);
+    runtime::signals::install();
+    let common = CommonArgs { pipeline: spec.pipeline.clone(), clock: spec.clock, instance: 0 };
     let stop = Arc::new(AtomicBool::new(false));
     let (ready_tx, ready_rx) = mpsc::channel();
     let mon = {
@@ -169,39 +172,16 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         })
     };
     ready_rx.recv_timeout(Duration::from_secs(10)).map_err(|_| anyhow!("monitor did not start"))?;
-
     // subscribe to lifecycle events before any stage starts, so no START is missed
     let sup = runtime::Runtime::new(Stage::Supervisor, &common)?;
     let life = sup.subscriber::<StageStatus>(64, 0)?;
     let mut procs: Vec<Proc> = Vec::new();
     let result = (|| -> Result<bool> {
-        let stage_bin = opts.bin_dir.join("quad-stage");
-        let mut set_args = vec![];
-        for s in &sets {
-            set_args.push("--set".to_string());
-            set_args.push(s.clone());
+        for (i, (st, program, args)) in spec.stages.iter().enumerate() {
+            procs.push(spawn(spec, st.name(), program, args, 100 + i as u64)?);
         }
-        for (i, st) in STACK.iter().enumerate() {
-            let mut args = vec![st.name().to_string()];
-            args.extend(set_args.iter().cloned());
-            procs.push(spawn(opts, st.name(), &stage_bin, &args, 100 + i as u64)?);
-        }
-        wait_started(&life, &mut procs)?;
-        let max_ticks = ((opts.duration + 60.0) / TICK_S) as u64;
-        let mut args = vec![
-            "--seed".into(),
-            opts.seed.to_string(),
-            "--vehicle".into(),
-            opts.vehicle.clone(),
-            "--max-ticks".into(),
-            max_ticks.to_string(),
-            "--observers".into(),
-            "1".into(),
-        ];
-        if !opts.noise {
-            args.push("--no-noise".into());
-        }
-        procs.push(spawn(opts, "plant", &opts.bin_dir.join("plant"), &args, 1)?);
+        wait_started(&life, &mut procs, spec.stages.len())?;
+        procs.push(spawn(spec, "plant", &spec.bin_dir.join("plant"), &spec.plant_args, 1)?);
         // watch: the plant ends the run; any stage dying ends it too
         loop {
             if runtime::signals::terminated() {
@@ -215,13 +195,16 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
                         }
                         return Ok(true);
                     }
+                    if s.success() {
+                        // stages exit cleanly only on a termination request (Ctrl-C reached them first)
+                        return Ok(false);
+                    }
                     bail!("stage {} exited with {s}", p.name);
                 }
             }
             std::thread::sleep(Duration::from_millis(5));
         }
     })();
-
     // give the monitor the last samples, then stop everything
     let deadline = Instant::now() + Duration::from_secs(3);
     while !mon.is_finished() && Instant::now() < deadline {
@@ -241,8 +224,59 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     let observed = mon.join().map_err(|_| anyhow!("monitor panicked"))??;
     drop(life);
     drop(sup);
-    runtime::sweep_shm(&opts.pipeline);
-    let completed = result?;
+    runtime::sweep_shm(&spec.pipeline);
+    Ok((observed, result?))
+}
+
+/// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
+pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
+    let hover = format!("mission.hover_s={}", opts.duration);
+    let cfg = StackConfig::load_dir(&opts.config_dir)?.with_overrides(&opts.sets)?.with_overrides(&[hover.clone()])?;
+    for b in ["plant", "quad-stage"] {
+        if !opts.bin_dir.join(b).exists() {
+            bail!("binary {} not found in {} (run `cargo build --release`)", b, opts.bin_dir.display());
+        }
+    }
+    let mut set_args = vec![];
+    for s in opts.sets.iter().chain(std::iter::once(&hover)) {
+        set_args.push("--set".to_string());
+        set_args.push(s.clone());
+    }
+    let stage_bin = opts.bin_dir.join("quad-stage");
+    let stages = STACK
+        .iter()
+        .map(|st| {
+            let mut args = vec![st.name().to_string()];
+            args.extend(set_args.iter().cloned());
+            (*st, stage_bin.clone(), args)
+        })
+        .collect();
+    let max_ticks = ((opts.duration + 60.0) / TICK_S) as u64;
+    let mut plant_args = vec![
+        "--seed".into(),
+        opts.seed.to_string(),
+        "--vehicle".into(),
+        opts.vehicle.clone(),
+        "--max-ticks".into(),
+        max_ticks.to_string(),
+        "--observers".into(),
+        "1".into(),
+    ];
+    if !opts.noise {
+        plant_args.push("--no-noise".into());
+    }
+    let spec = PipelineSpec {
+        pipeline: opts.pipeline.clone(),
+        clock: opts.clock,
+        config_dir: opts.config_dir.clone(),
+        bin_dir: opts.bin_dir.clone(),
+        stages,
+        plant_args,
+        quiet: opts.quiet,
+    };
+    let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let wall0 = Instant::now();
+    let (observed, completed) = fly_pipeline(&spec)?;
     let wall = wall0.elapsed().as_secs_f64();
 
     // the run folder
@@ -281,10 +315,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
 }
 
 /// Waits until every stage announced START on the lifecycle topic.
-fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc]) -> Result<()> {
+fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc], n: usize) -> Result<()> {
     let mut started = std::collections::HashSet::new();
     let deadline = Instant::now() + Duration::from_secs(20);
-    while started.len() < STACK.len() {
+    while started.len() < n {
         while let Some(m) = life.take()? {
             if m.event == lifecycle::START {
                 started.insert(m.stage);
@@ -296,7 +330,7 @@ fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc]) -> Resul
             }
         }
         if Instant::now() > deadline {
-            bail!("stages did not start within 20 s ({} of {})", started.len(), STACK.len());
+            bail!("stages did not start within 20 s ({} of {n})", started.len());
         }
         if runtime::signals::terminated() {
             bail!("interrupted");

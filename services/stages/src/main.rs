@@ -23,6 +23,9 @@ struct Cli {
     /// Override a configuration value, e.g. `--set attitude_estimator.rho=0.02`.
     #[arg(long = "set")]
     sets: Vec<String>,
+    /// For the `constant` test stage: the PWM it answers every tick with.
+    #[arg(long, default_value_t = 137.0)]
+    pwm: f64,
 }
 
 /// Wake at least this often when no input arrives (heartbeat, shutdown checks).
@@ -41,6 +44,12 @@ fn main() {
 fn run(cli: &Cli) -> Result<()> {
     let dir = cli.config.clone().unwrap_or_else(StackConfig::default_dir);
     let cfg = StackConfig::load_dir(&dir)?.with_overrides(&cli.sets)?;
+    if cli.stage == "constant" {
+        // test stage: answers every raw IMU tick with a constant command, as the mixer would
+        let mut rt = Runtime::new(Stage::Mixer, &cli.common)?;
+        let pwm = cli.pwm;
+        return single::<RawImu, MotorPwm>(&mut rt, |m| MotorPwm { header: m.header, pwm: [pwm; 4], ..Default::default() });
+    }
     let stage = Stage::from_name(&cli.stage)
         .filter(|s| matches!(s, Stage::Sensors | Stage::Attitude | Stage::Heightflow | Stage::Controller | Stage::Mixer))
         .ok_or_else(|| anyhow::anyhow!("unknown stage `{}` (sensors, attitude, heightflow, controller, mixer)", cli.stage))?;

@@ -1,0 +1,59 @@
+//! End to end: the whole stack as separate processes, lockstep, noise on, 60 s hover for a fixed
+//! list of seeds; and the in-process harness is bit-identical to the multi-process run.
+
+use integration_tests::*;
+
+fn hover(seed: u64, duration: &str) -> (std::path::PathBuf, serde_json::Value) {
+    let tag = format!("hover{seed}");
+    let out = scratch(&tag);
+    let name = pipeline(&tag);
+    flightctl(&[
+        "run", "--duration", duration, "--seed", &seed.to_string(), "--pipeline", &name, "--out",
+        out.to_str().unwrap(), "--quiet",
+    ]);
+    assert_no_shm(&name);
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    (dir, s)
+}
+
+fn check_hover(seed: u64) {
+    let (_, s) = hover(seed, "60");
+    let m = &s["metrics"];
+    let f = |k: &str| m[k].as_f64().unwrap();
+    assert_eq!(m["collision"], false, "seed {seed}: {m}");
+    assert_eq!(m["crash"], false, "seed {seed}: {m}");
+    assert_eq!(m["landed"], true, "seed {seed}: {m}");
+    assert!(f("hover_s") >= 59.99, "seed {seed}: hovered {}", f("hover_s"));
+    assert!(f("max_horizontal_m") < 0.5, "seed {seed}: drifted {} m", f("max_horizontal_m"));
+    assert!(f("rms_height_m") <= 0.02, "seed {seed}: height RMS {}", f("rms_height_m"));
+    assert!(f("rms_roll_deg") <= 1.0 && f("rms_pitch_deg") <= 1.0, "seed {seed}: {m}");
+    assert_eq!(s["samples_lost"], 0);
+}
+
+#[test]
+fn hover_60s_seed_1() {
+    check_hover(1);
+}
+
+#[test]
+fn hover_60s_seed_2() {
+    check_hover(2);
+}
+
+#[test]
+fn hover_60s_seed_3() {
+    check_hover(3);
+}
+
+#[test]
+fn harness_is_bit_identical_to_multi_process() {
+    let (dir, s) = hover(7, "5");
+    assert_eq!(s["completed"], true);
+    let mp = std::fs::read(dir.join("truth.bin")).unwrap();
+    let h = dir.join("harness-truth.bin");
+    flightctl(&["sim", "--duration", "5", "--seed", "7", "--truth-out", h.to_str().unwrap()]);
+    let hp = std::fs::read(&h).unwrap();
+    assert_eq!(mp.len(), hp.len(), "same number of ticks");
+    assert!(mp == hp, "harness and multi-process trajectories differ");
+}
