@@ -13,7 +13,9 @@
 
 use iceoryx2::prelude::*;
 
+pub mod schema;
 pub mod topics;
+pub use schema::{Field, FieldKind, Schema};
 pub use topics::*;
 
 /// Base tick rate of the pipeline (the control loop), in Hz.
@@ -30,6 +32,7 @@ pub const fn tick_time_ns(tick: u64) -> u64 {
     tick * TICK_NS
 }
 
+schema_struct! {
 /// Header carried by every message: the tick and sim time of the plant sample it derives from,
 /// the instance that published it, and that instance's sequence number on this topic.
 #[repr(C)]
@@ -40,6 +43,7 @@ pub struct Header {
     pub sim_time_ns: u64,
     pub instance_id: u64,
     pub seq: u64,
+}
 }
 
 impl Header {
@@ -54,7 +58,7 @@ impl Header {
 }
 
 /// A message that travels on exactly one topic of the table.
-pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Default + Send + 'static {
+pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Default + Send + schema::Schema + 'static {
     /// The topic this type travels on.
     const TOPIC: &'static TopicSpec;
     fn header(&self) -> &Header;
@@ -116,6 +120,7 @@ macro_rules! message {
 // Plant → stack
 // ---------------------------------------------------------------------------------------------
 
+schema_struct! {
 /// Raw IMU sample in sensor units and sensor axes: gyro in deg/s, accelerometer in g.
 /// Sampled at 1 kHz inside the plant, delivered at the base rate as the mean of the two samples.
 #[repr(C)]
@@ -125,6 +130,7 @@ pub struct RawImu {
     pub header: Header,
     pub gyro_dps: [f64; 3],
     pub accel_g: [f64; 3],
+}
 }
 message!(RawImu, RAW_IMU, |m| {
     check_all("gyro_dps", &m.gyro_dps, 1.0e5)?;
@@ -140,6 +146,7 @@ pub mod range_status {
     pub const OUT_OF_RANGE: u64 = 2;
 }
 
+schema_struct! {
 /// Time-of-flight range along body −z, in metres.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -150,8 +157,10 @@ pub struct Range {
     /// One of [`range_status`].
     pub status: u64,
 }
+}
 message!(Range, RANGE, |m| { check("distance_m", m.distance_m, 100.0) });
 
+schema_struct! {
 /// Optical flow over one window: integer counts, delivered also in rad/s.
 /// Convention: σ1 = ω_y − v_bx/Δ, σ2 = −ω_x − v_by/Δ.
 #[repr(C)]
@@ -164,6 +173,7 @@ pub struct Flow {
     pub counts: [i64; 2],
     /// 1 when the surface is close enough for the sensor to track (quality), else 0.
     pub valid: u64,
+}
 }
 message!(Flow, FLOW, |m| {
     check_all("flow_rad_s", &m.flow_rad_s, 1.0e3)?;
@@ -180,6 +190,7 @@ pub mod truth_events {
     pub const END: u64 = 16;
 }
 
+schema_struct! {
 /// Ground truth of the plant. Never read by the stack; for recording and scoring only.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -206,8 +217,10 @@ pub struct Truth {
     /// Bits of [`truth_events`] raised at this sample (collision, crash, ...).
     pub events: u64,
 }
+}
 message!(Truth, TRUTH, |_m| { Ok(()) });
 
+schema_struct! {
 /// Rotor tachometer of the motor-stand rig.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -215,6 +228,7 @@ message!(Truth, TRUTH, |_m| { Ok(()) });
 pub struct Tachometer {
     pub header: Header,
     pub rotor_speed: [f64; 4],
+}
 }
 message!(Tachometer, TACHOMETER, |m| {
     check_all("rotor_speed", &m.rotor_speed, 1.0e5)
@@ -232,6 +246,7 @@ pub mod cal_state {
     pub const VALID: u64 = 1;
 }
 
+schema_struct! {
 /// Calibrated IMU in SI units and body axes, with the frontend's calibration state.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -256,12 +271,14 @@ pub struct ImuCal {
     /// One of [`cal_state`].
     pub cal_state: u64,
 }
+}
 message!(ImuCal, IMU, |m| {
     check_all("gyro", &m.gyro, 1.0e3)?;
     check_all("accel", &m.accel, 1.0e4)?;
     check_all("gyro_bias", &m.gyro_bias, 10.0)
 });
 
+schema_struct! {
 /// Attitude estimate with the filter's full state.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -281,11 +298,13 @@ pub struct AttitudeEst {
     /// 1 once the sensor frontend's calibration was valid.
     pub valid: u64,
 }
+}
 message!(AttitudeEst, ATTITUDE, |m| {
     check_all("euler", &m.euler, 1.0e4)?;
     check_all("rates", &m.rates, 1.0e3)
 });
 
+schema_struct! {
 /// Height, vertical and horizontal velocity, dead-reckoned position.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -312,6 +331,7 @@ pub struct HeightEst {
     /// 1 once a valid range measurement was fused.
     pub height_valid: u64,
 }
+}
 message!(HeightEst, HEIGHT, |m| {
     check("height", m.height, 1.0e3)?;
     check("vz", m.vz, 1.0e3)?;
@@ -330,6 +350,7 @@ pub mod phase {
     pub const NAMES: [&str; 6] = ["wait_cal", "spin_up", "take_off", "hover", "land", "landed"];
 }
 
+schema_struct! {
 /// The commander's setpoint and state.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -351,12 +372,14 @@ pub struct Setpoint {
     pub override_att: u64,
     pub armed: u64,
 }
+}
 message!(Setpoint, SETPOINT, |m| {
     check("height", m.height, 1.0e3)?;
     check_all("position", &m.position, 1.0e4)?;
     check("yaw", m.yaw, 1.0e4)
 });
 
+schema_struct! {
 /// Output of the outer loops: desired attitude and total thrust.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -372,11 +395,13 @@ pub struct AttitudeCmd {
     /// Total thrust, N.
     pub thrust: f64,
 }
+}
 message!(AttitudeCmd, ATTITUDE_CMD, |m| {
     check_all("euler", &m.euler, 1.0e3)?;
     check("thrust", m.thrust, 1.0e3)
 });
 
+schema_struct! {
 /// Total thrust and body moments for the mixer.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -389,6 +414,7 @@ pub struct ThrustMoments {
     pub moments: [f64; 3],
     pub armed: u64,
     pub phase: u64,
+}
 }
 message!(ThrustMoments, THRUST_MOMENTS, |m| {
     check("thrust", m.thrust, 100.0)?;
@@ -410,6 +436,7 @@ pub mod motor_flags {
     pub const MISSION_DONE: u64 = 32;
 }
 
+schema_struct! {
 /// PWM per motor, 0..255 (≤ 0 stops the rotor).
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -422,6 +449,7 @@ pub struct MotorPwm {
     pub flags: u64,
     /// PWM values clamped to 0..255 since start.
     pub clamped: u64,
+}
 }
 message!(MotorPwm, MOTOR_PWM, |m| {
     check_all("pwm", &m.pwm, 1.0e4)?;
@@ -443,6 +471,7 @@ pub mod lifecycle {
     pub const NAMES: [&str; 6] = ["start", "heartbeat", "exit", "restart", "swap", "rejected_input"];
 }
 
+schema_struct! {
 /// Lifecycle event / heartbeat of a stage instance.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -462,6 +491,7 @@ pub struct StageStatus {
     /// Free text (NUL padded), e.g. the binary path or the rejection reason.
     pub text: [u64; 8],
 }
+}
 message!(StageStatus, STAGE_STATUS, |_m| { Ok(()) });
 
 impl StageStatus {
@@ -480,6 +510,7 @@ impl StageStatus {
     }
 }
 
+schema_struct! {
 /// Acknowledgement of an observer (monitor, recorder): every sample up to `header.tick` consumed.
 /// In lockstep the plant never runs more than [`OBSERVER_WINDOW`] ticks ahead of it.
 #[repr(C)]
@@ -488,6 +519,7 @@ impl StageStatus {
 pub struct ObserverAck {
     pub header: Header,
     pub lost: u64,
+}
 }
 message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 

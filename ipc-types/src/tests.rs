@@ -1,4 +1,5 @@
 use super::*;
+use crate::schema::{self, Schema};
 use core::mem::{align_of, size_of};
 
 /// Sizes are part of the contract: a change here must come with a new `.vN` in the type name.
@@ -90,4 +91,33 @@ fn stage_status_text_round_trip() {
     assert_eq!(s.text(), "target/release/quad-stage");
     assert_eq!(Stage::from_name("mixer"), Some(Stage::Mixer));
     assert_eq!(Stage::Heightflow.name(), "heightflow");
+}
+
+#[test]
+fn schemas_cover_every_byte_and_name_fields() {
+    fn check<T: Message + Schema>() {
+        let words: usize = T::FIELDS.iter().map(|f| f.kind.words()).sum();
+        assert_eq!(words * 8, size_of::<T>(), "{} schema covers its layout", T::ROS_NAME);
+        assert_eq!(schema::flat_fields::<T>().len(), words);
+    }
+    check::<RawImu>();
+    check::<Range>();
+    check::<Flow>();
+    check::<Truth>();
+    check::<Tachometer>();
+    check::<ImuCal>();
+    check::<AttitudeEst>();
+    check::<HeightEst>();
+    check::<Setpoint>();
+    check::<AttitudeCmd>();
+    check::<ThrustMoments>();
+    check::<MotorPwm>();
+    check::<StageStatus>();
+    check::<ObserverAck>();
+    let text = schema::ros2msg::<RawImu>();
+    assert!(text.starts_with("quad_msgs/Header header\nfloat64[3] gyro_dps\nfloat64[3] accel_g\n"), "{text}");
+    assert!(text.contains("MSG: quad_msgs/Header\nuint64 tick\nuint64 sim_time_ns\n"), "{text}");
+    assert_eq!(RawImu::ROS_NAME, "quad_msgs/msg/RawImu");
+    let flat = schema::flat_fields::<RawImu>();
+    assert_eq!(flat[4].0, "gyro_dps.0");
 }

@@ -7,8 +7,15 @@ use crate::*;
 pub struct TopicSpec {
     /// iceoryx2 service name (inside the pipeline's `global.prefix` domain).
     pub name: &'static str,
-    /// Versioned type name of the payload (see [`Message::type_name`]).
+    /// Versioned type name of the payload (see [`Message::versioned_name`]).
     pub type_name: fn() -> &'static str,
+    /// ros2msg type name and schema text of the payload (for MCAP).
+    pub ros_name: &'static str,
+    pub ros2msg: fn() -> String,
+    /// Flattened fields (dotted name, kind, word index) of the payload.
+    pub flat_fields: fn() -> Vec<(String, crate::schema::FieldKind, usize)>,
+    /// Size of the payload in bytes.
+    pub size: usize,
     /// Published on ticks `k` with `k % divider == 0`; 0 means event-driven (no fixed rate).
     pub divider: u64,
     /// Stage that writes it (index into [`STAGES`]).
@@ -86,15 +93,14 @@ impl Stage {
     }
 }
 
-const fn topic(
-    name: &'static str,
-    type_name: fn() -> &'static str,
-    divider: u64,
-    writer: Stage,
-) -> TopicSpec {
+const fn topic<T: Message>(name: &'static str, divider: u64, writer: Stage) -> TopicSpec {
     TopicSpec {
         name,
-        type_name,
+        type_name: T::versioned_name,
+        ros_name: T::ROS_NAME,
+        ros2msg: crate::schema::ros2msg::<T>,
+        flat_fields: crate::schema::flat_fields::<T>,
+        size: core::mem::size_of::<T>(),
         divider,
         writer,
         history: 1,
@@ -105,31 +111,31 @@ const fn topic(
     }
 }
 
-pub static RAW_IMU: TopicSpec = topic("quad/raw_imu", RawImu::versioned_name, 1, Stage::Plant);
-pub static RANGE: TopicSpec = topic("quad/range", Range::versioned_name, 10, Stage::Plant);
-pub static FLOW: TopicSpec = topic("quad/flow", Flow::versioned_name, 5, Stage::Plant);
-pub static TRUTH: TopicSpec = topic("quad/truth", Truth::versioned_name, 1, Stage::Plant);
+pub static RAW_IMU: TopicSpec = topic::<RawImu>("quad/raw_imu", 1, Stage::Plant);
+pub static RANGE: TopicSpec = topic::<Range>("quad/range", 10, Stage::Plant);
+pub static FLOW: TopicSpec = topic::<Flow>("quad/flow", 5, Stage::Plant);
+pub static TRUTH: TopicSpec = topic::<Truth>("quad/truth", 1, Stage::Plant);
 /// Only on the motor-stand rig.
 pub static TACHOMETER: TopicSpec =
-    topic("quad/rig/tachometer", Tachometer::versioned_name, 1, Stage::Plant);
-pub static IMU: TopicSpec = topic("quad/imu", ImuCal::versioned_name, 1, Stage::Sensors);
+    topic::<Tachometer>("quad/rig/tachometer", 1, Stage::Plant);
+pub static IMU: TopicSpec = topic::<ImuCal>("quad/imu", 1, Stage::Sensors);
 pub static ATTITUDE: TopicSpec =
-    topic("quad/attitude", AttitudeEst::versioned_name, 1, Stage::Attitude);
+    topic::<AttitudeEst>("quad/attitude", 1, Stage::Attitude);
 /// Published on every tick on which range or flow was sampled.
-pub static HEIGHT: TopicSpec = topic("quad/height", HeightEst::versioned_name, 5, Stage::Heightflow);
-pub static SETPOINT: TopicSpec = topic("quad/setpoint", Setpoint::versioned_name, 1, Stage::Controller);
+pub static HEIGHT: TopicSpec = topic::<HeightEst>("quad/height", 5, Stage::Heightflow);
+pub static SETPOINT: TopicSpec = topic::<Setpoint>("quad/setpoint", 1, Stage::Controller);
 pub static ATTITUDE_CMD: TopicSpec =
-    topic("quad/attitude_cmd", AttitudeCmd::versioned_name, 1, Stage::Controller);
+    topic::<AttitudeCmd>("quad/attitude_cmd", 1, Stage::Controller);
 pub static THRUST_MOMENTS: TopicSpec =
-    topic("quad/thrust_moments", ThrustMoments::versioned_name, 1, Stage::Controller);
-pub static MOTOR_PWM: TopicSpec = topic("quad/motor_pwm", MotorPwm::versioned_name, 1, Stage::Mixer);
+    topic::<ThrustMoments>("quad/thrust_moments", 1, Stage::Controller);
+pub static MOTOR_PWM: TopicSpec = topic::<MotorPwm>("quad/motor_pwm", 1, Stage::Mixer);
 pub static STAGE_STATUS: TopicSpec = TopicSpec {
     max_publishers: 12,
     max_nodes: 24,
-    ..topic("quad/lifecycle", StageStatus::versioned_name, 0, Stage::Supervisor)
+    ..topic::<StageStatus>("quad/lifecycle", 0, Stage::Supervisor)
 };
 pub static OBSERVER_ACK: TopicSpec =
-    topic("quad/observer_ack", ObserverAck::versioned_name, 0, Stage::Monitor);
+    topic::<ObserverAck>("quad/observer_ack", 0, Stage::Monitor);
 
 /// Every topic, in pipeline order.
 pub static TOPICS: [&TopicSpec; 14] = [

@@ -32,6 +32,10 @@ pub struct RunOptions {
     /// Folder of the `plant` and `quad-stage` binaries.
     pub bin_dir: PathBuf,
     pub quiet: bool,
+    /// Record MCAP + Rerun with the recorder process.
+    pub record: bool,
+    /// Stream live to a Rerun viewer at this gRPC URL (or `spawn`).
+    pub viewer: Option<String>,
 }
 
 #[derive(Debug, Serialize)]
@@ -53,6 +57,8 @@ pub struct Summary {
     pub completed: bool,
     pub metrics: Metrics,
     pub lifecycle_events: usize,
+    /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording.
+    pub recorder: Option<serde_json::Value>,
     pub config: StackConfig,
 }
 
@@ -96,6 +102,8 @@ struct Proc {
     name: String,
     child: Child,
     done: Option<std::process::ExitStatus>,
+    /// An observer (recorder) ends by itself after the plant's last sample.
+    observer: bool,
 }
 
 impl Proc {
@@ -133,7 +141,7 @@ fn spawn(opts: &PipelineSpec, name: &str, program: &Path, args: &[String], insta
         cmd.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()));
     }
     let child = cmd.spawn().with_context(|| format!("cannot start {} ({})", name, program.display()))?;
-    Ok(Proc { name: name.to_string(), child, done: None })
+    Ok(Proc { name: name.to_string(), child, done: None, observer: name == Stage::Recorder.name() })
 }
 
 /// A pipeline to fly: the stage processes and the plant's arguments.
@@ -143,8 +151,10 @@ pub struct PipelineSpec {
     pub clock: Clock,
     pub config_dir: PathBuf,
     pub bin_dir: PathBuf,
-    /// (name, program, args) of each stage process.
+    /// (stage, program, args) of each process started before the plant (stages, recorder).
     pub stages: Vec<(Stage, PathBuf, Vec<String>)>,
+    /// Observers the plant must not outrun (the monitor counts as one).
+    pub observers: usize,
     pub plant_args: Vec<String>,
     pub quiet: bool,
 }
@@ -195,6 +205,9 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                         }
                         return Ok(true);
                     }
+                    if s.success() && p.observer {
+                        continue;
+                    }
                     if s.success() {
                         // stages exit cleanly only on a termination request (Ctrl-C reached them first)
                         return Ok(false);
@@ -211,13 +224,30 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         std::thread::sleep(Duration::from_millis(5));
     }
     stop.store(true, Ordering::SeqCst);
-    for p in procs.iter_mut() {
+    for p in procs.iter_mut().filter(|p| !p.observer) {
         p.terminate();
     }
     let deadline = Instant::now() + Duration::from_secs(3);
-    for p in procs.iter_mut() {
+    for p in procs.iter_mut().filter(|p| !p.observer) {
         while p.poll().is_none() && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(5));
+        }
+        p.kill();
+    }
+    // observers finish their files: ask them to stop, give them time
+    for p in procs.iter_mut().filter(|p| p.observer) {
+        if !matches!(result, Ok(true)) {
+            p.terminate();
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(60);
+    for p in procs.iter_mut().filter(|p| p.observer) {
+        while p.poll().is_none() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if p.poll().is_none() {
+            p.terminate();
+            std::thread::sleep(Duration::from_secs(2));
         }
         p.kill();
     }
@@ -251,6 +281,34 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
             (*st, stage_bin.clone(), args)
         })
         .collect();
+    let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let dir = opts.out.join(format!("run-{}-seed{}", stamp(started.as_secs()), opts.seed));
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut stages: Vec<(Stage, PathBuf, Vec<String>)> = stages;
+    if opts.record {
+        let rec_bin = opts.bin_dir.join("recorder");
+        if !rec_bin.exists() {
+            bail!("binary recorder not found in {} (run `cargo build --release`)", opts.bin_dir.display());
+        }
+        let mut args: Vec<String> = vec!["record".into(), "--out".into(), dir.display().to_string()];
+        for (k, v) in [
+            ("seed", opts.seed.to_string()),
+            ("vehicle", opts.vehicle.clone()),
+            ("noise", opts.noise.to_string()),
+            ("clock", format!("{:?}", opts.clock).to_lowercase()),
+            ("git_revision", git_revision()),
+            ("pipeline", opts.pipeline.clone()),
+            ("overrides", opts.sets.join(" ")),
+        ] {
+            args.push("--meta".into());
+            args.push(format!("{k}={v}"));
+        }
+        if let Some(v) = &opts.viewer {
+            args.push("--viewer".into());
+            args.push(v.clone());
+        }
+        stages.push((Stage::Recorder, rec_bin, args));
+    }
     let max_ticks = ((opts.duration + 60.0) / TICK_S) as u64;
     let mut plant_args = vec![
         "--seed".into(),
@@ -260,7 +318,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         "--max-ticks".into(),
         max_ticks.to_string(),
         "--observers".into(),
-        "1".into(),
+        (1 + opts.record as usize).to_string(),
     ];
     if !opts.noise {
         plant_args.push("--no-noise".into());
@@ -271,17 +329,21 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         config_dir: opts.config_dir.clone(),
         bin_dir: opts.bin_dir.clone(),
         stages,
+        observers: 1 + opts.record as usize,
         plant_args,
         quiet: opts.quiet,
     };
-    let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
     let wall0 = Instant::now();
     let (observed, completed) = fly_pipeline(&spec)?;
     let wall = wall0.elapsed().as_secs_f64();
 
-    // the run folder
-    let dir = opts.out.join(format!("run-{}-seed{}", stamp(started.as_secs()), opts.seed));
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let recorder: Option<serde_json::Value> = std::fs::read_to_string(dir.join("recorder.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    if opts.record && recorder.is_none() {
+        tracing::warn!("the recorder wrote no report");
+    }
+    let rec_lost = recorder.as_ref().and_then(|r| r["lost_total"].as_u64()).unwrap_or(0);
     let trace = &observed.trace;
     let metrics = trace.metrics();
     let sim_s = metrics.sim_time_s;
@@ -298,10 +360,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         wall_s: wall,
         sim_s,
         speed: if wall > 0.0 { sim_s / wall } else { 0.0 },
-        samples_lost: observed.lost,
+        samples_lost: observed.lost + rec_lost,
         completed,
         metrics,
         lifecycle_events: observed.lifecycle.len(),
+        recorder,
         config: cfg,
     };
     std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;

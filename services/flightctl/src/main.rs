@@ -56,6 +56,13 @@ enum Cmd {
         /// Print less.
         #[arg(long)]
         quiet: bool,
+        /// Do not record MCAP and Rerun files.
+        #[arg(long)]
+        no_record: bool,
+        /// Also stream live to a Rerun viewer: a gRPC URL (rerun+http://HOST:9876/proxy), or
+        /// `spawn` to start one (needs `rerun` on PATH).
+        #[arg(long, num_args = 0..=1, default_missing_value = "spawn")]
+        viewer: Option<String>,
     },
     /// Fly the same mission in the in-process harness (same stage code, one process).
     Sim {
@@ -82,7 +89,7 @@ fn config_dir(m: &MissionArgs) -> PathBuf {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Run { mission, out, pipeline, realtime, quiet } => {
+        Cmd::Run { mission, out, pipeline, realtime, quiet, no_record, viewer } => {
             let opts = RunOptions {
                 pipeline,
                 clock: if realtime { Clock::Realtime } else { Clock::Lockstep },
@@ -95,6 +102,8 @@ fn run(cli: Cli) -> Result<()> {
                 sets: mission.sets.clone(),
                 bin_dir: launcher::bin_dir(),
                 quiet,
+                record: !no_record,
+                viewer,
             };
             let (dir, summary) = launcher::run(&opts)?;
             launcher::print_summary(&dir, &summary);

@@ -36,7 +36,8 @@ pub fn run(args: &CommonArgs, ready: mpsc::Sender<()>, stop: &std::sync::atomic:
     let _ = ready.send(());
     let mut obs = Observed::default();
     let mut last_ack = None;
-    rt.run(&[&truth, &att, &height, &sp, &cmd, &motor, &life], Duration::from_millis(50), |rt| {
+    // wake on truth only: every stage output of tick k is published before the truth of k + 1
+    rt.run(&[&truth, &life], Duration::from_millis(50), |rt| {
         // stage outputs of a tick are published before the plant's next tick: drain them first
         while let Some(m) = att.take()? {
             obs.trace.attitude.push(m);

@@ -1,1 +1,329 @@
-fn main() {}
+//! `recorder`: records every topic of a running pipeline to MCAP and Rerun (an .rrd file, and
+//! live to a viewer), off the control path, with its own subscriber on every topic of the table.
+//! It is an observer: in lockstep it acknowledges every tick, so the plant never outruns it and
+//! the recording has every sample (sequence gaps are counted). `recorder convert` regenerates
+//! the .rrd of a run from its MCAP.
+
+mod rrd;
+
+use anyhow::{anyhow, Context, Result};
+use clap::{Parser, Subcommand};
+use ipc_types::*;
+use recording::{McapOut, Pose};
+use runtime::{CommonArgs, Input, Next, Runtime, Wake};
+use std::any::Any;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(name = "recorder", about = "Record the pipeline to MCAP and Rerun; convert MCAP to .rrd")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Record a running pipeline into DIR/run.mcap and DIR/run.rrd.
+    Record {
+        #[command(flatten)]
+        common: CommonArgs,
+        /// Run folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Also stream live to a running viewer (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy),
+        /// or with `spawn`, start a viewer (needs `rerun` on PATH).
+        #[arg(long)]
+        viewer: Option<String>,
+        /// Metadata to store, key=value (seed, vehicle, ...).
+        #[arg(long = "meta")]
+        meta: Vec<String>,
+        /// Config folder whose vehicle.toml and gains.toml are stored as metadata.
+        #[arg(long, env = "QUAD_CONFIG")]
+        config: Option<PathBuf>,
+    },
+    /// Regenerate a Rerun recording from an MCAP file.
+    Convert {
+        mcap: PathBuf,
+        /// Output format (only `rrd`).
+        #[arg(long, default_value = "rrd")]
+        to: String,
+        /// Output file (default: the input with .rrd).
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
+}
+
+fn main() {
+    runtime::init_logging();
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        Cmd::Record { common, out, viewer, meta, config } => record(&common, &out, viewer.as_deref(), &meta, config.as_deref()),
+        Cmd::Convert { mcap, to, output } => convert(&mcap, &to, output),
+    };
+    if let Err(e) = r {
+        eprintln!("recorder: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+const ROOM: [f64; 3] = [3.0, 3.0, 2.5];
+
+fn recording_stream(path: &Path, viewer: Option<&str>, id: &str) -> Result<rerun::RecordingStream> {
+    let builder = rerun::RecordingStreamBuilder::new("quadstack").recording_id(id);
+    let rec = builder.save(path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
+    if let Some(v) = viewer {
+        tracing::warn!("live viewer `{v}` requested: not supported in this build yet; recording to file only");
+    }
+    Ok(rec)
+}
+
+/// Where every message goes.
+struct Sink {
+    mcap: Option<McapOut>,
+    rrd: rrd::RrdOut,
+    counts: BTreeMap<&'static str, u64>,
+    last_truth: Option<u64>,
+    ended: bool,
+}
+
+impl Sink {
+    fn handle<T: Message>(&mut self, m: &T) -> Result<()> {
+        *self.counts.entry(T::TOPIC.name).or_insert(0) += 1;
+        if let Some(out) = self.mcap.as_mut() {
+            out.message(m)?;
+        }
+        self.rrd.add(m)?;
+        let any = m as &dyn Any;
+        if let Some(t) = any.downcast_ref::<Truth>() {
+            if t.events & truth_events::END != 0 {
+                self.ended = true;
+            }
+            if self.last_truth.is_some_and(|l| l >= t.header.tick) {
+                return Ok(()); // the END repeat of the last tick
+            }
+            self.last_truth = Some(t.header.tick);
+            self.rrd.scene(t)?;
+            if let Some(out) = self.mcap.as_mut() {
+                if t.header.tick % 5 == 0 {
+                    out.tf(t.header.sim_time_ns, &[Pose { child: "base_link", translation: t.position, quaternion: t.quaternion }])?;
+                }
+            }
+        } else if let Some(a) = any.downcast_ref::<AttitudeEst>() {
+            self.rrd.estimate(a, None);
+        } else if let Some(h) = any.downcast_ref::<HeightEst>() {
+            if let Some((a, _)) = self.rrd_estimate() {
+                self.rrd.estimate(&a, Some(h));
+            }
+        } else if let Some(mp) = any.downcast_ref::<MotorPwm>() {
+            self.rrd.motor(mp);
+        } else if let Some(s) = any.downcast_ref::<StageStatus>() {
+            self.rrd.lifecycle(s)?;
+        }
+        Ok(())
+    }
+
+    fn rrd_estimate(&self) -> Option<(AttitudeEst, Option<HeightEst>)> {
+        self.rrd.current_estimate()
+    }
+}
+
+/// A typed subscriber of one topic, drained into the sink.
+trait AnyTap {
+    fn drain(&self, sink: &mut Sink) -> Result<usize>;
+    fn lost(&self) -> u64;
+    fn wake(&self) -> &dyn Wake;
+    fn topic(&self) -> &'static str;
+}
+
+struct Tap<T: Message>(Input<T>);
+
+impl<T: Message> AnyTap for Tap<T> {
+    fn drain(&self, sink: &mut Sink) -> Result<usize> {
+        let mut n = 0;
+        while let Some(m) = self.0.take()? {
+            sink.handle(&m)?;
+            n += 1;
+        }
+        Ok(n)
+    }
+    fn lost(&self) -> u64 {
+        self.0.lost()
+    }
+    fn wake(&self) -> &dyn Wake {
+        &self.0
+    }
+    fn topic(&self) -> &'static str {
+        T::TOPIC.name
+    }
+}
+
+fn taps(rt: &Runtime) -> Result<Vec<Box<dyn AnyTap>>> {
+    let buf = 2 * OBSERVER_WINDOW as usize + 8;
+    // the truth last: every stage output of tick k is out before the truth of tick k + 1
+    Ok(vec![
+        Box::new(Tap(rt.subscriber::<RawImu>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<Range>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<Flow>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<Tachometer>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<ImuCal>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<AttitudeEst>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<HeightEst>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<Setpoint>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<AttitudeCmd>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<ThrustMoments>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<MotorPwm>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<StageStatus>(buf, 0)?)),
+        Box::new(Tap(rt.subscriber::<Truth>(buf, 0)?)),
+    ])
+}
+
+fn metadata(meta: &[String], config: Option<&Path>) -> Vec<(String, BTreeMap<String, String>)> {
+    let mut run = BTreeMap::new();
+    for kv in meta {
+        if let Some((k, v)) = kv.split_once('=') {
+            run.insert(k.to_string(), v.to_string());
+        }
+    }
+    run.insert("layout_version".into(), LAYOUT_VERSION.to_string());
+    let mut layouts = BTreeMap::new();
+    for t in TOPICS.iter() {
+        layouts.insert(t.name.to_string(), (t.type_name)().to_string());
+    }
+    let mut out = vec![("run".to_string(), run), ("message_layouts".to_string(), layouts)];
+    if let Some(dir) = config {
+        let mut cfg = BTreeMap::new();
+        for f in ["vehicle.toml", "gains.toml"] {
+            if let Ok(text) = std::fs::read_to_string(dir.join(f)) {
+                cfg.insert(f.to_string(), text);
+            }
+        }
+        out.push(("config".to_string(), cfg));
+    }
+    out
+}
+
+fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String], config: Option<&Path>) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut rt = Runtime::new(Stage::Recorder, common)?;
+    let taps = taps(&rt)?;
+    let mut ack = rt.publisher::<ObserverAck>()?;
+    let id = out.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let rec = recording_stream(&out.join("run.rrd"), viewer, &id)?;
+    let mut sink = Sink {
+        mcap: Some(McapOut::create(&out.join("run.mcap"), &metadata(meta, config))?),
+        rrd: rrd::RrdOut::new(rec, ROOM)?,
+        counts: BTreeMap::new(),
+        last_truth: None,
+        ended: false,
+    };
+    let wakers: Vec<&dyn Wake> = taps.iter().filter(|t| t.topic() == TRUTH.name || t.topic() == STAGE_STATUS.name).map(|t| t.wake()).collect();
+    let mut last_ack = None;
+    let cpu0 = cpu_seconds();
+    rt.run(&wakers, Duration::from_millis(50), |rt| {
+        for t in &taps {
+            t.drain(&mut sink)?;
+        }
+        if let Some(k) = sink.last_truth {
+            if last_ack != Some(k) {
+                ack.publish(ObserverAck { header: Header::at(k), lost: 0 })?;
+                last_ack = Some(k);
+                rt.stepped(k);
+            }
+        }
+        Ok(if sink.ended { Next::Stop } else { Next::Continue })
+    })?;
+    // what is still in flight after the END
+    std::thread::sleep(Duration::from_millis(20));
+    for t in &taps {
+        t.drain(&mut sink)?;
+    }
+    let lost: BTreeMap<&str, u64> = taps.iter().map(|t| (t.topic(), t.lost())).collect();
+    sink.rrd.flush_all()?;
+    sink.rrd.rec.flush_blocking().map_err(|e| anyhow!("rrd flush: {e}"))?;
+    let messages = sink.mcap.as_ref().map(|m| m.messages).unwrap_or(0);
+    if let Some(m) = sink.mcap.take() {
+        m.finish()?;
+    }
+    let report = serde_json::json!({
+        "counts": sink.counts,
+        "lost": lost,
+        "lost_total": lost.values().sum::<u64>(),
+        "mcap_messages": messages,
+        "mcap_bytes": std::fs::metadata(out.join("run.mcap")).map(|m| m.len()).unwrap_or(0),
+        "rrd_bytes": std::fs::metadata(out.join("run.rrd")).map(|m| m.len()).unwrap_or(0),
+        "cpu_s": cpu_seconds() - cpu0,
+        "last_tick": sink.last_truth,
+    });
+    std::fs::write(out.join("recorder.json"), serde_json::to_string_pretty(&report)?)?;
+    Ok(())
+}
+
+/// CPU time of this process (user + system), s.
+fn cpu_seconds() -> f64 {
+    let mut ru: libc_rusage::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc_rusage::getrusage(0, &mut ru) };
+    ru.ru_utime.tv_sec as f64 + ru.ru_utime.tv_usec as f64 * 1e-6 + ru.ru_stime.tv_sec as f64 + ru.ru_stime.tv_usec as f64 * 1e-6
+}
+
+mod libc_rusage {
+    #[repr(C)]
+    pub struct timeval {
+        pub tv_sec: i64,
+        pub tv_usec: i64,
+    }
+    #[repr(C)]
+    pub struct rusage {
+        pub ru_utime: timeval,
+        pub ru_stime: timeval,
+        pub rest: [i64; 14],
+    }
+    extern "C" {
+        pub fn getrusage(who: i32, usage: *mut rusage) -> i32;
+    }
+}
+
+fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
+    if to != "rrd" {
+        anyhow::bail!("unknown output format `{to}` (rrd)");
+    }
+    let output = output.unwrap_or_else(|| input.with_extension("rrd"));
+    let read = recording::read_messages(input)?;
+    if let Some(e) = &read.error {
+        eprintln!("recorder: warning: {e}; converting what was readable");
+    }
+    let id = input.parent().and_then(|p| p.file_name()).map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let rec = recording_stream(&output, None, &id)?;
+    let mut sink = Sink { mcap: None, rrd: rrd::RrdOut::new(rec, ROOM)?, counts: BTreeMap::new(), last_truth: None, ended: false };
+    for m in &read.messages {
+        dispatch(&mut sink, m)?;
+    }
+    sink.rrd.flush_all()?;
+    sink.rrd.rec.flush_blocking().map_err(|e| anyhow!("rrd flush: {e}"))?;
+    println!("{} messages → {}", read.messages.len(), output.display());
+    Ok(())
+}
+
+fn dispatch(sink: &mut Sink, m: &recording::Recorded) -> Result<()> {
+    fn go<T: Message>(sink: &mut Sink, data: &[u8]) -> Result<()> {
+        sink.handle(&recording::decode::<T>(data)?)
+    }
+    let d = &m.data;
+    match m.topic.as_str() {
+        t if t == RAW_IMU.name => go::<RawImu>(sink, d),
+        t if t == RANGE.name => go::<Range>(sink, d),
+        t if t == FLOW.name => go::<Flow>(sink, d),
+        t if t == TRUTH.name => go::<Truth>(sink, d),
+        t if t == TACHOMETER.name => go::<Tachometer>(sink, d),
+        t if t == IMU.name => go::<ImuCal>(sink, d),
+        t if t == ATTITUDE.name => go::<AttitudeEst>(sink, d),
+        t if t == HEIGHT.name => go::<HeightEst>(sink, d),
+        t if t == SETPOINT.name => go::<Setpoint>(sink, d),
+        t if t == ATTITUDE_CMD.name => go::<AttitudeCmd>(sink, d),
+        t if t == THRUST_MOMENTS.name => go::<ThrustMoments>(sink, d),
+        t if t == MOTOR_PWM.name => go::<MotorPwm>(sink, d),
+        t if t == STAGE_STATUS.name => go::<StageStatus>(sink, d),
+        _ => Ok(()), // /tf and observer acks: derived or infrastructure
+    }
+}

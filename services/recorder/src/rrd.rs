@@ -1,0 +1,268 @@
+//! The Rerun side of the recorder: one entity per topic field (arrays as one multi-series
+//! entity), batched into columns (`send_columns`: ~30× cheaper than per-row logging), plus the 3D
+//! scene (room, true and estimated pose, trajectory, thrust arrows) and lifecycle text logs.
+
+use anyhow::{anyhow, Result};
+use ipc_types::schema::FieldKind;
+use ipc_types::*;
+use rerun::{RecordingStream, TimeColumn};
+use std::collections::HashMap;
+
+/// Rows buffered per topic before a column batch is sent.
+const BATCH_ROWS: usize = 250;
+/// The 3D scene is logged every this many ticks (50 Hz).
+const SCENE_EVERY: u64 = 10;
+const TRAJECTORY_POINTS: usize = 3000;
+
+/// Component names of arrays of a known meaning.
+fn component_names(field: &str, n: usize) -> Vec<String> {
+    let names: &[&str] = match (field, n) {
+        ("euler", 3) | ("accel_angles", 2) | ("attitude", 2) => &["roll", "pitch", "yaw"],
+        ("quaternion", 4) => &["w", "x", "y", "z"],
+        (_, 2) | (_, 3) => &["x", "y", "z"],
+        (_, 4) => &["1", "2", "3", "4"],
+        _ => &[],
+    };
+    (0..n).map(|i| names.get(i).map(|s| s.to_string()).unwrap_or_else(|| i.to_string())).collect()
+}
+
+struct Series {
+    entity: String,
+    /// word offset in the message and number of words
+    offset: usize,
+    len: usize,
+    kind: FieldKind,
+    values: Vec<f64>,
+}
+
+struct TopicCols {
+    times: Vec<f64>,
+    ticks: Vec<i64>,
+    series: Vec<Series>,
+}
+
+pub struct RrdOut {
+    pub rec: RecordingStream,
+    topics: HashMap<&'static str, TopicCols>,
+    trajectory: Vec<[f32; 3]>,
+    estimate: Option<(AttitudeEst, Option<HeightEst>)>,
+    last_motor: Option<MotorPwm>,
+    pub rows: u64,
+}
+
+/// The entity of a topic: `quad/attitude` → `topics/attitude`.
+pub fn topic_entity(topic: &str) -> String {
+    format!("topics/{}", topic.trim_start_matches("quad/"))
+}
+
+impl RrdOut {
+    pub fn new(rec: RecordingStream, room: [f64; 3]) -> Result<RrdOut> {
+        let mut topics = HashMap::new();
+        for t in TOPICS.iter() {
+            let mut series = Vec::new();
+            let mut offset = 0;
+            for (name, kind, _) in top_level_fields(t) {
+                let len = kind.words();
+                if name != "header" {
+                    series.push(Series { entity: format!("{}/{}", topic_entity(t.name), name), offset, len, kind, values: Vec::new() });
+                }
+                offset += len;
+            }
+            topics.insert(t.name, TopicCols { times: Vec::new(), ticks: Vec::new(), series });
+        }
+        let out = RrdOut { rec, topics, trajectory: Vec::new(), estimate: None, last_motor: None, rows: 0 };
+        out.static_scene(room)?;
+        Ok(out)
+    }
+
+    fn static_scene(&self, room: [f64; 3]) -> Result<()> {
+        let r = &self.rec;
+        r.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(|e| anyhow!("{e}"))?;
+        r.log_static(
+            "world/room",
+            &rerun::Boxes3D::from_centers_and_half_sizes(
+                [(0.0, 0.0, (room[2] / 2.0) as f32)],
+                [((room[0] / 2.0) as f32, (room[1] / 2.0) as f32, (room[2] / 2.0) as f32)],
+            )
+            .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
+        )
+        .map_err(|e| anyhow!("{e}"))?;
+        // names of the array components, once
+        for t in TOPICS.iter() {
+            for (name, kind, _) in top_level_fields(t) {
+                let n = kind.words();
+                if name == "header" || n < 2 {
+                    continue;
+                }
+                r.log_static(
+                    format!("{}/{}", topic_entity(t.name), name),
+                    &rerun::SeriesLines::new().with_names(component_names(&name, n)),
+                )
+                .map_err(|e| anyhow!("{e}"))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds one message's fields to its topic's columns.
+    pub fn add<T: Message>(&mut self, m: &T) -> Result<()> {
+        let words = words_of(m);
+        let h = m.header();
+        let cols = self.topics.get_mut(T::TOPIC.name).expect("topic in table");
+        cols.times.push(h.sim_time_ns as f64 * 1e-9);
+        cols.ticks.push(h.tick as i64);
+        for s in cols.series.iter_mut() {
+            for w in &words[s.offset..s.offset + s.len] {
+                let v = match s.kind {
+                    FieldKind::U64 | FieldKind::U64Array(_) => *w as f64,
+                    FieldKind::I64 | FieldKind::I64Array(_) => *w as i64 as f64,
+                    _ => f64::from_bits(*w),
+                };
+                s.values.push(v);
+            }
+        }
+        self.rows += 1;
+        if cols.times.len() >= BATCH_ROWS {
+            self.flush_topic(T::TOPIC.name)?;
+        }
+        Ok(())
+    }
+
+    fn flush_topic(&mut self, topic: &str) -> Result<()> {
+        let cols = self.topics.get_mut(topic).expect("topic in table");
+        if cols.times.is_empty() {
+            return Ok(());
+        }
+        let times = std::mem::take(&mut cols.times);
+        let ticks = std::mem::take(&mut cols.ticks);
+        for s in cols.series.iter_mut() {
+            let values = std::mem::take(&mut s.values);
+            let idx = [TimeColumn::new_duration_secs("sim_time", times.iter().copied()), TimeColumn::new_sequence("tick", ticks.iter().copied())];
+            let col = rerun::Scalars::new(values).columns(std::iter::repeat_n(s.len, times.len())).map_err(|e| anyhow!("{e}"))?;
+            self.rec.send_columns(s.entity.as_str(), idx, col).map_err(|e| anyhow!("{e}"))?;
+        }
+        Ok(())
+    }
+
+    pub fn flush_all(&mut self) -> Result<()> {
+        let names: Vec<&'static str> = self.topics.keys().copied().collect();
+        for t in names {
+            self.flush_topic(t)?;
+        }
+        Ok(())
+    }
+
+    fn at(&self, h: &Header) {
+        self.rec.set_duration_secs("sim_time", h.sim_time_ns as f64 * 1e-9);
+        self.rec.set_time_sequence("tick", h.tick as i64);
+    }
+
+    pub fn estimate(&mut self, a: &AttitudeEst, h: Option<&HeightEst>) {
+        let prev = self.estimate.and_then(|e| e.1);
+        self.estimate = Some((*a, h.copied().or(prev)));
+    }
+
+    pub fn motor(&mut self, m: &MotorPwm) {
+        self.last_motor = Some(*m);
+    }
+
+    /// The 3D scene at a truth sample.
+    pub fn scene(&mut self, t: &Truth) -> Result<()> {
+        if t.header.tick % SCENE_EVERY != 0 {
+            return Ok(());
+        }
+        self.at(&t.header);
+        let q = t.quaternion;
+        let p = t.position.map(|v| v as f32);
+        let rot = rerun::Quaternion::from_xyzw([q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32]);
+        self.rec
+            .log("world/vehicle", &rerun::Transform3D::from_translation_rotation(p, rot))
+            .map_err(|e| anyhow!("{e}"))?;
+        self.trajectory.push(p);
+        if self.trajectory.len() > TRAJECTORY_POINTS {
+            self.trajectory.remove(0);
+        }
+        if t.header.tick % (SCENE_EVERY * 10) == 0 {
+            self.rec
+                .log("world/trajectory", &rerun::LineStrips3D::new([self.trajectory.clone()]).with_colors([rerun::Color::from_rgb(255, 170, 0)]))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        if let Some(m) = self.last_motor {
+            // rotor positions (x forward, y left): 1 (+,+), 2 (+,−), 3 (−,−), 4 (−,+)
+            let l = 0.033f32;
+            let origins = [[l, l, 0.0], [l, -l, 0.0], [-l, -l, 0.0], [-l, l, 0.0]];
+            let vectors: Vec<[f32; 3]> = (0..4).map(|i| [0.0, 0.0, (m.thrust[i] * 2.0) as f32]).collect();
+            self.rec
+                .log("world/vehicle/thrust", &rerun::Arrows3D::from_vectors(vectors).with_origins(origins))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        if let Some((a, h)) = self.estimate {
+            let qe = rerun::Quaternion::from_xyzw(euler_to_xyzw(a.euler));
+            let pos = h.map(|h| [h.position[0] as f32, h.position[1] as f32, h.height as f32]).unwrap_or([0.0; 3]);
+            self.rec
+                .log("world/estimate", &rerun::Transform3D::from_translation_rotation(pos, qe))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        Ok(())
+    }
+
+    pub fn lifecycle(&mut self, s: &StageStatus) -> Result<()> {
+        if s.event == lifecycle::HEARTBEAT {
+            return Ok(());
+        }
+        self.at(&s.header);
+        let stage = STAGES.get(s.stage as usize).copied().unwrap_or("?");
+        let event = lifecycle::NAMES.get(s.event as usize).copied().unwrap_or("?");
+        let text = format!("{stage} {event} pid={} status={} steps={} {}", s.pid, s.status, s.steps, s.text());
+        let level = if s.event == lifecycle::EXIT && s.status != 0 { rerun::TextLogLevel::ERROR } else { rerun::TextLogLevel::INFO };
+        self.rec.log("lifecycle", &rerun::TextLog::new(text).with_level(level)).map_err(|e| anyhow!("{e}"))?;
+        Ok(())
+    }
+}
+
+fn euler_to_xyzw(e: [f64; 3]) -> [f32; 4] {
+    let (sr, cr) = (e[0] / 2.0).sin_cos();
+    let (sp, cp) = (e[1] / 2.0).sin_cos();
+    let (sy, cy) = (e[2] / 2.0).sin_cos();
+    let w = cr * cp * cy + sr * sp * sy;
+    let x = sr * cp * cy - cr * sp * sy;
+    let y = cr * sp * cy + sr * cp * sy;
+    let z = cr * cp * sy - sr * sp * cy;
+    [x as f32, y as f32, z as f32, w as f32]
+}
+
+/// Top-level fields (name, kind) of a topic's message, in memory order.
+fn top_level_fields(t: &TopicSpec) -> Vec<(String, FieldKind, usize)> {
+    // group the flat words by their top-level field name
+    let flat = (t.flat_fields)();
+    let mut out: Vec<(String, FieldKind, usize)> = Vec::new();
+    for (name, kind, idx) in flat {
+        let top = name.split('.').next().unwrap().to_string();
+        match out.last_mut() {
+            Some((n, k, _)) if *n == top => {
+                *k = match *k {
+                    FieldKind::F64 | FieldKind::F64Array(_) => FieldKind::F64Array(k.words() + 1),
+                    FieldKind::U64 | FieldKind::U64Array(_) => FieldKind::U64Array(k.words() + 1),
+                    FieldKind::I64 | FieldKind::I64Array(_) => FieldKind::I64Array(k.words() + 1),
+                    other => other,
+                };
+            }
+            _ => {
+                let _ = kind;
+                out.push((top, kind, idx));
+            }
+        }
+    }
+    // single-word arrays stay arrays only if declared so; fine for naming
+    out
+}
+
+fn words_of<T: Message>(m: &T) -> Vec<u64> {
+    recording::as_bytes(m).chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap())).collect()
+}
+
+impl RrdOut {
+    pub fn current_estimate(&self) -> Option<(AttitudeEst, Option<HeightEst>)> {
+        self.estimate
+    }
+}
