@@ -6,6 +6,8 @@
 
 * Every `--expect-entity` must exist with at least MIN_ROWS rows (default 1); with LO:HI every
   scalar value (`Scalars:scalars`) of that entity must be finite and within [LO, HI].
+  `PATH[NAME]` / `PATH[INDEX]` restricts the range check to one series of a multi-value Scalars
+  entity (NAME from its `SeriesLines:names`), e.g. `/topics/attitude/euler[roll]:1000:-0.5:0.5`.
   Examples: `/topics/attitude/euler/roll:1000:-0.5:0.5`, `/world/vehicle:100`, `/world/room`.
 * Every `--expect-timeline NAME[:KIND]` (KIND: sequence | duration | timestamp) must exist in the
   recording with that kind, and every expected entity with temporal data must carry it.
@@ -15,7 +17,7 @@
   chunks are still counted.
 
 stdout: one JSON object `{entity: {rows, min, max, ...}}` for all entities (min/max are null for
-entities without scalars). Human-readable notes and failures go to stderr.
+entities without scalars; `series` lists per-series count/min/max for multi-value entities). Human-readable notes and failures go to stderr.
 Exit code: 0 ok, 1 check failed, 2 bad usage / unreadable input.
 """
 
@@ -69,6 +71,11 @@ class EntitySpec:
     min_rows: int = 1
     lo: float | None = None
     hi: float | None = None
+    series: str | None = None  # PATH[NAME] / PATH[INDEX]: one series of a multi-value Scalars entity
+
+    @property
+    def label(self) -> str:
+        return self.path + (f"[{self.series}]" if self.series is not None else "")
 
 
 def normalize_entity(path: str) -> str:
@@ -76,10 +83,17 @@ def normalize_entity(path: str) -> str:
 
 
 def parse_entity_spec(text: str) -> EntitySpec:
+    series = None
+    head, sep, rest = text.partition("[")
+    if sep:
+        series, sep2, rest = rest.partition("]")
+        if not sep2 or not series or (rest and not rest.startswith(":")):
+            raise argparse.ArgumentTypeError(f"expected PATH[SERIES][:MIN_ROWS[:LO:HI]], got {text!r}")
+        text = head + rest
     parts = text.split(":")
     if not parts[0] or len(parts) not in (1, 2, 4):
         raise argparse.ArgumentTypeError(f"expected PATH[:MIN_ROWS[:LO:HI]], got {text!r}")
-    spec = EntitySpec(normalize_entity(parts[0]))
+    spec = EntitySpec(normalize_entity(parts[0]), series=series)
     try:
         if len(parts) >= 2 and parts[1] != "":
             spec.min_rows = int(parts[1])
@@ -141,11 +155,42 @@ class EntityStats:
     nonfinite: int = 0
     vmin: float = math.inf
     vmax: float = -math.inf
+    series: dict = field(default_factory=dict)  # instance index -> [count, nonfinite, min, max]
+    series_names: list = field(default_factory=list)  # from SeriesLines:names / SeriesPoints:names
+
+    def add_series(self, pos: np.ndarray, vals: np.ndarray) -> None:
+        for i in np.unique(pos):
+            v = vals[pos == i]
+            f = v[np.isfinite(v)]
+            s = self.series.setdefault(int(i), [0, 0, math.inf, -math.inf])
+            s[0] += int(v.size)
+            s[1] += int(v.size - f.size)
+            if f.size:
+                s[2], s[3] = min(s[2], float(f.min())), max(s[3], float(f.max()))
+
+    def series_index(self, sel: str) -> int | None:
+        if sel in self.series_names:
+            return self.series_names.index(sel)
+        if sel.lstrip("-").isdigit():
+            return int(sel)
+        return None
+
+    def series_json(self) -> list:
+        if len(self.series) <= 1 and not self.series_names:
+            return []
+        out = []
+        for i in sorted(self.series):
+            c, nf, lo, hi = self.series[i]
+            out.append({"index": i, "name": self.series_names[i] if i < len(self.series_names) else None,
+                        "count": c, "nonfinite": nf,
+                        "min": lo if math.isfinite(lo) else None, "max": hi if math.isfinite(hi) else None})
+        return out
 
     def to_json(self) -> dict:
         has = self.scalar_count > 0
         return {
             "rows": self.rows,
+            "temporal_rows": self.rows - self.static_rows,
             "min": (self.vmin if math.isfinite(self.vmin) else None) if has else None,
             "max": (self.vmax if math.isfinite(self.vmax) else None) if has else None,
             "scalars": self.scalar_count,
@@ -155,6 +200,7 @@ class EntityStats:
             "archetypes": sorted(self.archetypes),
             "components": sorted(self.components),
             "timelines": {k: self.timelines[k] for k in sorted(self.timelines)},
+            "series": self.series_json(),
         }
 
 
@@ -162,13 +208,26 @@ def field_meta(f: pa.Field) -> dict:
     return {k.decode(): v.decode() for k, v in (f.metadata or {}).items()}
 
 
-def scalar_values(col: pa.Array) -> np.ndarray:
-    """Flattens a `list<double>` (one list per row) into the non-null values."""
-    arr = col
-    while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
-        arr = arr.flatten()
-    arr = arr.drop_null()
-    return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)
+def scalar_values(col: pa.Array) -> tuple[np.ndarray, np.ndarray | None]:
+    """Flattens `Scalars:scalars` (a `list<double>` per row, one item per series) into
+    (values, position of each value in its row's list, i.e. the series index)."""
+    import pyarrow.compute as pc
+
+    pos = None
+    if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+        flat = col.flatten()
+        parents = pc.list_parent_indices(col).to_numpy(zero_copy_only=False)
+        offsets = col.offsets.to_numpy(zero_copy_only=False)
+        if len(parents) == len(flat):
+            pos = np.arange(len(flat)) + offsets[0] - offsets[parents]
+        arr = flat
+    else:
+        arr = col
+    vals = np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)  # nulls -> NaN
+    if arr.null_count:
+        keep = ~np.asarray(arr.is_null().to_numpy(zero_copy_only=False))
+        vals, pos = vals[keep], (pos[keep] if pos is not None else None)
+    return vals, pos
 
 
 def scan(path: Path) -> tuple[dict[str, EntityStats], dict]:
@@ -218,8 +277,15 @@ def scan(path: Path) -> tuple[dict[str, EntityStats], dict]:
             st.components.add(meta.get("rerun:component", f.name))
             if meta.get("rerun:archetype"):
                 st.archetypes.add(meta["rerun:archetype"].removeprefix("rerun.archetypes."))
+            if meta.get("rerun:component", "").endswith(":names") and meta.get("rerun:archetype", "").startswith(
+                    "rerun.archetypes.Series"):
+                names = [n for n in (col.to_pylist() or []) if n]
+                if names:
+                    st.series_names = [str(x) for x in names[-1]]
             if meta.get("rerun:component_type") == SCALAR_COMPONENT_TYPE:
-                vals = scalar_values(col)
+                vals, pos = scalar_values(col)
+                if pos is not None:
+                    st.add_series(pos, vals)
                 finite = vals[np.isfinite(vals)]
                 st.scalar_count += int(vals.size)
                 st.nonfinite += int(vals.size - finite.size)
@@ -242,7 +308,7 @@ def run_verify(path: Path, allow_truncated: bool) -> tuple[bool, str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("rrd", type=Path)
-    ap.add_argument("--expect-entity", action="append", default=[], type=parse_entity_spec, metavar="PATH[:MIN_ROWS[:LO:HI]]")
+    ap.add_argument("--expect-entity", action="append", default=[], type=parse_entity_spec, metavar="PATH[[SERIES]][:MIN_ROWS[:LO:HI]]")
     ap.add_argument("--expect-timeline", action="append", default=[], type=parse_timeline_spec, metavar="NAME[:KIND]")
     ap.add_argument("--verify", action="store_true", help="also run `rerun rrd verify`")
     ap.add_argument("--allow-truncated", action="store_true", help="accept a file without footer (killed recorder)")
@@ -272,19 +338,34 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.expect_entity:
         st = entities.get(spec.path)
         if st is None:
-            close = [e for e in entities if e.startswith(spec.path) or spec.path.startswith(e)]
-            failures.append(f"{spec.path}: entity missing" + (f" (related: {', '.join(sorted(close)[:5])})" if close else ""))
+            hint = ""
+            parent, _, leaf = spec.path.rpartition("/")
+            if spec.series is None and parent in entities and leaf in entities[parent].series_names:
+                hint = f" (it is a series of {parent}: use {parent}[{leaf}])"
+            else:
+                close = [e for e in entities if e.startswith(spec.path) or spec.path.startswith(e)]
+                if close:
+                    hint = f" (related: {', '.join(sorted(close)[:5])})"
+            failures.append(f"{spec.label}: entity missing{hint}")
             continue
         if st.rows < spec.min_rows:
-            failures.append(f"{spec.path}: {st.rows} rows < expected {spec.min_rows}")
+            failures.append(f"{spec.label}: {st.rows} rows < expected {spec.min_rows}")
+        count, nonfinite, vmin, vmax = st.scalar_count, st.nonfinite, st.vmin, st.vmax
+        if spec.series is not None:
+            idx = st.series_index(spec.series)
+            if idx is None or idx not in st.series:
+                failures.append(f"{spec.label}: no series {spec.series!r} (names: {st.series_names or 'none'}, "
+                                f"indices: {sorted(st.series) or 'none'})")
+                continue
+            count, nonfinite, vmin, vmax = st.series[idx]
         if spec.lo is not None:
-            if st.scalar_count == 0:
-                failures.append(f"{spec.path}: range [{spec.lo}, {spec.hi}] given but the entity has no scalar values (components: {', '.join(sorted(st.components))})")
+            if count == 0:
+                failures.append(f"{spec.label}: range [{spec.lo}, {spec.hi}] given but the entity has no scalar values (components: {', '.join(sorted(st.components))})")
             else:
-                if st.nonfinite:
-                    failures.append(f"{spec.path}: {st.nonfinite} non-finite scalar values")
-                if st.vmin < spec.lo or st.vmax > spec.hi:
-                    failures.append(f"{spec.path}: scalar values span [{st.vmin:.6g}, {st.vmax:.6g}], outside [{spec.lo:g}, {spec.hi:g}]")
+                if nonfinite:
+                    failures.append(f"{spec.label}: {nonfinite} non-finite scalar values")
+                if vmin < spec.lo or vmax > spec.hi:
+                    failures.append(f"{spec.label}: scalar values span [{vmin:.6g}, {vmax:.6g}], outside [{spec.lo:g}, {spec.hi:g}]")
 
     for name, kind in args.expect_timeline:
         seen = {e: st.timelines[name] for e, st in entities.items() if name in st.timelines}

@@ -116,12 +116,13 @@ fn lockstep(
     cli: &Cli,
 ) -> Result<()> {
     let mut observed: HashMap<u64, u64> = HashMap::new();
+    let mut required = cli.observers;
+    let mut blocked_since: Option<std::time::Instant> = None;
     let mut published = false;
     let mut finished = false;
     let mut pending: Option<MotorPwm> = None;
-    let observers_ok = |observed: &HashMap<u64, u64>, tick: u64| {
-        tick < OBSERVER_WINDOW
-            || (observed.len() >= cli.observers && observed.values().all(|a| a + OBSERVER_WINDOW >= tick))
+    let observers_ok = |observed: &HashMap<u64, u64>, required: usize, tick: u64| {
+        tick < OBSERVER_WINDOW || (observed.len() >= required && observed.values().all(|a| a + OBSERVER_WINDOW >= tick))
     };
     rt.run(&[motor, acks], Duration::from_millis(200), |rt| {
         while let Some(a) = acks.take()? {
@@ -131,7 +132,7 @@ fn lockstep(
         if finished {
             // wait (bounded by the supervisor) until every observer has the last sample
             let last = plant.tick();
-            return Ok(if observed.len() >= cli.observers && observed.values().all(|a| *a >= last) {
+            return Ok(if observed.len() >= required && observed.values().all(|a| *a >= last) {
                 Next::Stop
             } else {
                 Next::Continue
@@ -148,9 +149,19 @@ fn lockstep(
         }
         if let Some(cmd) = pending {
             let next = plant.tick() + 1;
-            if !observers_ok(&observed, next) {
+            if !observers_ok(&observed, required, next) {
+                // an observer that stops acknowledging for 2 s is gone (killed): fly on without it
+                let since = *blocked_since.get_or_insert_with(std::time::Instant::now);
+                if since.elapsed() > Duration::from_secs(2) {
+                    let before = observed.len();
+                    observed.retain(|_, a| *a + OBSERVER_WINDOW >= next);
+                    required = required.saturating_sub(before - observed.len()).min(observed.len());
+                    tracing::warn!("plant: an observer stopped acknowledging at tick {next}; continuing without it");
+                    blocked_since = None;
+                }
                 return Ok(Next::Continue);
             }
+            blocked_since = None;
             pending = None;
             if done(plant, Some(&cmd), cli.max_ticks) {
                 outs.truth.publish(Truth { events: plant.frame().truth.events | truth_events::END, ..plant.frame().truth })?;

@@ -104,6 +104,7 @@ struct Proc {
     done: Option<std::process::ExitStatus>,
     /// An observer (recorder) ends by itself after the plant's last sample.
     observer: bool,
+    reported: bool,
 }
 
 impl Proc {
@@ -141,7 +142,7 @@ fn spawn(opts: &PipelineSpec, name: &str, program: &Path, args: &[String], insta
         cmd.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()));
     }
     let child = cmd.spawn().with_context(|| format!("cannot start {} ({})", name, program.display()))?;
-    Ok(Proc { name: name.to_string(), child, done: None, observer: name == Stage::Recorder.name() })
+    Ok(Proc { name: name.to_string(), child, done: None, observer: name == Stage::Recorder.name(), reported: false })
 }
 
 /// A pipeline to fly: the stage processes and the plant's arguments.
@@ -205,7 +206,12 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                         }
                         return Ok(true);
                     }
-                    if s.success() && p.observer {
+                    if p.observer {
+                        if !s.success() && !p.reported {
+                            // the run goes on; its recording ends here (loss shows in the summary)
+                            tracing::warn!("{} exited with {s}; the flight goes on", p.name);
+                            p.reported = true;
+                        }
                         continue;
                     }
                     if s.success() {
@@ -284,13 +290,18 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
     let dir = opts.out.join(format!("run-{}-seed{}", stamp(started.as_secs()), opts.seed));
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    // the effective configuration (files + overrides): what the stack flies on, and what the
+    // recorder stores, so a replay re-runs a stage with exactly it
+    std::fs::write(dir.join("vehicle.toml"), toml::to_string(&cfg.vehicle)?)?;
+    std::fs::write(dir.join("gains.toml"), toml::to_string(&cfg.gains)?)?;
     let mut stages: Vec<(Stage, PathBuf, Vec<String>)> = stages;
     if opts.record {
         let rec_bin = opts.bin_dir.join("recorder");
         if !rec_bin.exists() {
             bail!("binary recorder not found in {} (run `cargo build --release`)", opts.bin_dir.display());
         }
-        let mut args: Vec<String> = vec!["record".into(), "--out".into(), dir.display().to_string()];
+        let mut args: Vec<String> =
+            vec!["record".into(), "--out".into(), dir.display().to_string(), "--config".into(), dir.display().to_string()];
         for (k, v) in [
             ("seed", opts.seed.to_string()),
             ("vehicle", opts.vehicle.clone()),
@@ -369,8 +380,6 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     };
     std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
     std::fs::write(dir.join("truth.bin"), trace.truth_bytes())?;
-    std::fs::copy(opts.config_dir.join("vehicle.toml"), dir.join("vehicle.toml")).ok();
-    std::fs::copy(opts.config_dir.join("gains.toml"), dir.join("gains.toml")).ok();
     if !completed {
         bail!("run interrupted; partial results in {}", dir.display());
     }

@@ -3,6 +3,7 @@
 pub mod harness;
 pub mod launcher;
 pub mod monitor;
+pub mod replay;
 pub mod trace;
 
 pub use harness::{fly, RunSpec, Stack, TickOut};

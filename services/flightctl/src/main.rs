@@ -64,6 +64,31 @@ enum Cmd {
         #[arg(long, num_args = 0..=1, default_missing_value = "spawn")]
         viewer: Option<String>,
     },
+    /// Replay a recorded run: re-publish it over iceoryx2, or with --stage re-run one stage on
+    /// its recorded inputs and compare with its recorded outputs (first divergence reported).
+    Replay {
+        mcap: PathBuf,
+        /// Re-run this stage (sensors, attitude, heightflow, controller, mixer) instead.
+        #[arg(long)]
+        stage: Option<String>,
+        /// Override a configuration value of the recorded config (with --stage).
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// Publish at recorded speed instead of as fast as possible.
+        #[arg(long)]
+        realtime: bool,
+        /// Pipeline to publish into.
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+    },
+    /// Convert a recording: `convert RUN.mcap --to rrd` regenerates the Rerun file.
+    Convert {
+        mcap: PathBuf,
+        #[arg(long, default_value = "rrd")]
+        to: String,
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
     /// Fly the same mission in the in-process harness (same stage code, one process).
     Sim {
         #[command(flatten)]
@@ -107,6 +132,40 @@ fn run(cli: Cli) -> Result<()> {
             };
             let (dir, summary) = launcher::run(&opts)?;
             launcher::print_summary(&dir, &summary);
+            Ok(())
+        }
+        Cmd::Replay { mcap, stage, sets, realtime, pipeline } => {
+            if let Some(st) = stage {
+                let stage = ipc_types::Stage::from_name(&st).ok_or_else(|| anyhow::anyhow!("unknown stage `{st}`"))?;
+                let r = flightctl::replay::replay_stage(&mcap, stage, &sets)?;
+                match r.divergence {
+                    None => {
+                        println!("{}: {} outputs re-computed, bit-identical to the recording", st, r.compared);
+                        Ok(())
+                    }
+                    Some(d) => {
+                        println!("{}: first divergence after {} identical outputs: {d}", st, r.compared - 1);
+                        std::process::exit(2);
+                    }
+                }
+            } else {
+                let args = runtime::CommonArgs { pipeline, clock: Clock::Lockstep, instance: 0 };
+                let n = flightctl::replay::republish(&mcap, &args, realtime)?;
+                println!("replayed {n} messages");
+                Ok(())
+            }
+        }
+        Cmd::Convert { mcap, to, output } => {
+            let rec = launcher::bin_dir().join("recorder");
+            let mut cmd = std::process::Command::new(&rec);
+            cmd.arg("convert").arg(&mcap).arg("--to").arg(&to);
+            if let Some(o) = output {
+                cmd.arg("--output").arg(o);
+            }
+            let st = cmd.status().map_err(|e| anyhow::anyhow!("cannot run {}: {e}", rec.display()))?;
+            if !st.success() {
+                std::process::exit(st.code().unwrap_or(1));
+            }
             Ok(())
         }
         Cmd::Sim { mission, truth_out } => {

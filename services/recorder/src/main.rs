@@ -70,13 +70,61 @@ fn main() {
 
 const ROOM: [f64; 3] = [3.0, 3.0, 2.5];
 
+/// The default layout shipped with every recording: attitude (estimate, desired, truth),
+/// height, velocities, motor commands, the 3D view and the lifecycle log.
+fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, Grid, Horizontal, Spatial3DView, TextLogView, TimePanel, TimeSeriesView, Vertical};
+    let series = |name: &str, contents: &[&str]| TimeSeriesView::new(name).with_origin("/topics").with_contents(contents.iter().map(|c| format!("+ {c}"))).into();
+    Blueprint::new(Horizontal::new([
+        Grid::new([
+            series("roll / pitch: estimate, desired, truth", &["/topics/attitude/euler/**", "/topics/attitude_cmd/euler/**", "/topics/truth/euler/**"]),
+            series("height: estimate, setpoint, truth", &["/topics/height/height", "/topics/setpoint/height", "/topics/truth/position/**"]),
+            series("velocity: flow estimate, truth", &["/topics/height/v_body/**", "/topics/height/vz", "/topics/truth/velocity/**"]),
+            series("motor PWM", &["/topics/motor_pwm/pwm/**"]),
+        ])
+        .with_grid_columns(2)
+        .into(),
+        Vertical::new([Spatial3DView::new("room").with_origin("/world").into(), TextLogView::new("lifecycle").with_origin("/lifecycle").into()])
+            .with_row_shares([3.0, 1.0])
+            .into(),
+    ])
+    .with_column_shares([3.0, 2.0]))
+    .with_auto_views(false)
+    .with_time_panel(TimePanel::new().with_timeline("sim_time"))
+}
+
+/// An .rrd file sink, plus a live viewer when asked: a gRPC URL, or `spawn` to start one.
 fn recording_stream(path: &Path, viewer: Option<&str>, id: &str) -> Result<rerun::RecordingStream> {
-    let builder = rerun::RecordingStreamBuilder::new("quadstack").recording_id(id);
-    let rec = builder.save(path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?;
+    use rerun::sink::{FileSink, GrpcSink, LogSink};
+    let builder = rerun::RecordingStreamBuilder::new("quadstack")
+        .recording_id(id)
+        .send_properties(true)
+        .recording_name(id)
+        .with_blueprint(blueprint());
+    let mut sinks: Vec<Box<dyn LogSink>> =
+        vec![Box::new(FileSink::new(path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?)];
     if let Some(v) = viewer {
-        tracing::warn!("live viewer `{v}` requested: not supported in this build yet; recording to file only");
+        let url = if v == "spawn" {
+            let info = rerun::spawn(&rerun::SpawnOptions::default()).map_err(|e| anyhow!("cannot spawn a viewer (is `rerun` on PATH?): {e}"))?;
+            format!("rerun+http://127.0.0.1:{}/proxy", info.port)
+        } else {
+            v.to_string()
+        };
+        let uri: rerun::external::re_uri::ProxyUri = url.parse().map_err(|e| anyhow!("viewer URL `{url}`: {e}"))?;
+        sinks.push(Box::new(GrpcSink::new(uri)));
+        tracing::info!("streaming live to {url}");
     }
+    let rec = builder.set_sinks(sinks).map_err(|e| anyhow!("rerun: {e}"))?;
+    rec.set_log_time_enabled(false);
     Ok(rec)
+}
+
+/// Flushes and closes the Rerun stream (the file footer is written when the stream drops).
+fn close(rrd: rrd::RrdOut) {
+    if let Err(e) = rrd.rec.flush_blocking() {
+        tracing::warn!("rerun flush: {e} (the file is complete; a live viewer may have missed data)");
+    }
+    drop(rrd);
 }
 
 /// Where every message goes.
@@ -241,7 +289,6 @@ fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String]
     }
     let lost: BTreeMap<&str, u64> = taps.iter().map(|t| (t.topic(), t.lost())).collect();
     sink.rrd.flush_all()?;
-    sink.rrd.rec.flush_blocking().map_err(|e| anyhow!("rrd flush: {e}"))?;
     let messages = sink.mcap.as_ref().map(|m| m.messages).unwrap_or(0);
     if let Some(m) = sink.mcap.take() {
         m.finish()?;
@@ -252,10 +299,11 @@ fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String]
         "lost_total": lost.values().sum::<u64>(),
         "mcap_messages": messages,
         "mcap_bytes": std::fs::metadata(out.join("run.mcap")).map(|m| m.len()).unwrap_or(0),
-        "rrd_bytes": std::fs::metadata(out.join("run.rrd")).map(|m| m.len()).unwrap_or(0),
+
         "cpu_s": cpu_seconds() - cpu0,
         "last_tick": sink.last_truth,
     });
+    close(sink.rrd);
     std::fs::write(out.join("recorder.json"), serde_json::to_string_pretty(&report)?)?;
     Ok(())
 }
@@ -300,7 +348,7 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
         dispatch(&mut sink, m)?;
     }
     sink.rrd.flush_all()?;
-    sink.rrd.rec.flush_blocking().map_err(|e| anyhow!("rrd flush: {e}"))?;
+    close(sink.rrd);
     println!("{} messages → {}", read.messages.len(), output.display());
     Ok(())
 }

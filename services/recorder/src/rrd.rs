@@ -63,7 +63,8 @@ impl RrdOut {
             let mut offset = 0;
             for (name, kind, _) in top_level_fields(t) {
                 let len = kind.words();
-                if name != "header" {
+                // the header is the timeline; packed text is not a number to plot
+                if name != "header" && name != "text" {
                     series.push(Series { entity: format!("{}/{}", topic_entity(t.name), name), offset, len, kind, values: Vec::new() });
                 }
                 offset += len;
@@ -87,11 +88,23 @@ impl RrdOut {
             .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
         )
         .map_err(|e| anyhow!("{e}"))?;
+        // body axes (x red, y green, z blue) under the true and the estimated pose
+        for (e, alpha) in [("world/vehicle/axes", 255u8), ("world/estimate/axes", 120u8)] {
+            r.log_static(
+                e,
+                &rerun::Arrows3D::from_vectors([[0.08f32, 0.0, 0.0], [0.0, 0.08, 0.0], [0.0, 0.0, 0.08]]).with_colors([
+                    rerun::Color::from_unmultiplied_rgba(230, 40, 40, alpha),
+                    rerun::Color::from_unmultiplied_rgba(40, 200, 40, alpha),
+                    rerun::Color::from_unmultiplied_rgba(40, 80, 230, alpha),
+                ]),
+            )
+            .map_err(|e| anyhow!("{e}"))?;
+        }
         // names of the array components, once
         for t in TOPICS.iter() {
             for (name, kind, _) in top_level_fields(t) {
                 let n = kind.words();
-                if name == "header" || n < 2 {
+                if name == "header" || name == "text" || n < 2 {
                     continue;
                 }
                 r.log_static(

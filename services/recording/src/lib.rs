@@ -121,6 +121,9 @@ pub fn tf_message(time_ns: u64, poses: &[Pose]) -> Vec<u8> {
 pub struct McapOut {
     writer: mcap::Writer<BufWriter<std::fs::File>>,
     channels: HashMap<&'static str, u16>,
+    /// Last log time per channel: log times never go backwards on a channel, even when several
+    /// publishers (lifecycle) interleave; the sender's stamp stays in `publish_time`.
+    last_log: HashMap<u16, u64>,
     tf: u16,
     seq: u32,
     bytes_since_flush: usize,
@@ -158,12 +161,14 @@ impl McapOut {
                 .write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: m.clone() })
                 .map_err(|e| anyhow!("mcap metadata: {e}"))?;
         }
-        Ok(McapOut { writer, channels, tf, seq: 0, bytes_since_flush: 0, messages: 0 })
+        Ok(McapOut { writer, channels, last_log: HashMap::new(), tf, seq: 0, bytes_since_flush: 0, messages: 0 })
     }
 
     fn write(&mut self, channel: u16, time_ns: u64, data: &[u8]) -> Result<()> {
         self.seq = self.seq.wrapping_add(1);
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.seq, log_time: time_ns, publish_time: time_ns };
+        let last = self.last_log.entry(channel).or_insert(0);
+        *last = (*last).max(time_ns);
+        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.seq, log_time: *last, publish_time: time_ns };
         self.writer.write_to_known_channel(&header, data).map_err(|e| anyhow!("mcap write: {e}"))?;
         self.messages += 1;
         self.bytes_since_flush += data.len() + 32;

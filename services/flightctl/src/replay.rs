@@ -1,0 +1,215 @@
+//! Replay of recorded runs: re-publish an MCAP over iceoryx2, or re-run one stage on its recorded
+//! inputs and compare its outputs with the recorded ones field by field.
+
+use anyhow::{anyhow, bail, Result};
+use ipc_types::*;
+use quad_config::StackConfig;
+use recording::{decode, read_messages, Recorded};
+use runtime::{CommonArgs, Output, Runtime};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Messages of one topic, in recorded order.
+pub fn topic<T: Message>(msgs: &[Recorded]) -> Result<Vec<T>> {
+    msgs.iter().filter(|m| m.topic == T::TOPIC.name).map(|m| decode::<T>(&m.data)).collect()
+}
+
+/// The stack configuration stored in the recording's metadata.
+pub fn recorded_config(meta: &[(String, std::collections::BTreeMap<String, String>)]) -> Result<StackConfig> {
+    let cfg = meta
+        .iter()
+        .find(|(n, _)| n == "config")
+        .ok_or_else(|| anyhow!("the recording has no `config` metadata"))?;
+    let v = cfg.1.get("vehicle.toml").ok_or_else(|| anyhow!("no vehicle.toml in the recording"))?;
+    let g = cfg.1.get("gains.toml").ok_or_else(|| anyhow!("no gains.toml in the recording"))?;
+    let c = StackConfig {
+        vehicle: quad_config::parse_toml(v, "recorded vehicle.toml")?,
+        gains: quad_config::parse_toml(g, "recorded gains.toml")?,
+    };
+    c.check()?;
+    Ok(c)
+}
+
+/// The first difference between a re-computed and a recorded message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Divergence {
+    pub topic: &'static str,
+    pub tick: u64,
+    pub field: String,
+    pub recorded: f64,
+    pub replayed: f64,
+}
+
+impl std::fmt::Display for Divergence {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} diverges at tick {} ({:.3} s): field `{}` recorded {} replayed {}",
+            self.topic,
+            self.tick,
+            self.tick as f64 * TICK_S,
+            self.field,
+            self.recorded,
+            self.replayed
+        )
+    }
+}
+
+/// Compares two messages word by word, ignoring the transport fields of the header.
+pub fn first_difference<T: Message>(recorded: &T, replayed: &T) -> Option<Divergence> {
+    let a = recording::as_bytes(recorded);
+    let b = recording::as_bytes(replayed);
+    let fields = (T::TOPIC.flat_fields)();
+    for (name, kind, i) in fields {
+        if name == "header.instance_id" || name == "header.seq" {
+            continue;
+        }
+        let wa = u64::from_le_bytes(a[i * 8..i * 8 + 8].try_into().unwrap());
+        let wb = u64::from_le_bytes(b[i * 8..i * 8 + 8].try_into().unwrap());
+        if wa != wb {
+            let val = |w: u64| match kind {
+                schema::FieldKind::U64 => w as f64,
+                schema::FieldKind::I64 => w as i64 as f64,
+                _ => f64::from_bits(w),
+            };
+            return Some(Divergence { topic: T::TOPIC.name, tick: recorded.header().tick, field: name, recorded: val(wa), replayed: val(wb) });
+        }
+    }
+    None
+}
+
+/// Result of re-running a stage.
+#[derive(Debug)]
+pub struct StageReplay {
+    pub stage: Stage,
+    pub compared: usize,
+    pub divergence: Option<Divergence>,
+}
+
+fn compare<T: Message>(recorded: &[T], replayed: &[T]) -> (usize, Option<Divergence>) {
+    let by_tick: HashMap<u64, &T> = recorded.iter().map(|m| (m.header().tick, m)).collect();
+    let mut n = 0;
+    for r in replayed {
+        if let Some(rec) = by_tick.get(&r.header().tick) {
+            n += 1;
+            if let Some(d) = first_difference(*rec, r) {
+                return (n, Some(d));
+            }
+        }
+    }
+    (n, None)
+}
+
+/// Re-runs `stage` on its recorded inputs with `cfg` and compares with its recorded outputs.
+pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageReplay> {
+    let read = read_messages(path)?;
+    if let Some(e) = &read.error {
+        bail!("{e}");
+    }
+    let cfg = recorded_config(&read.metadata)?.with_overrides(sets)?;
+    let m = &read.messages;
+    let (compared, divergence) = match stage {
+        Stage::Sensors => {
+            let mut s = sensors::Frontend::new(&cfg);
+            let out: Vec<ImuCal> = topic::<RawImu>(m)?.iter().map(|x| s.step(x)).collect();
+            compare(&topic::<ImuCal>(m)?, &out)
+        }
+        Stage::Attitude => {
+            let mut s = attitude::Estimator::new(&cfg);
+            let out: Vec<AttitudeEst> = topic::<ImuCal>(m)?.iter().map(|x| s.step(x)).collect();
+            compare(&topic::<AttitudeEst>(m)?, &out)
+        }
+        Stage::Heightflow => {
+            let mut s = heightflow::Estimator::new(&cfg);
+            let range: HashMap<u64, Range> = topic::<Range>(m)?.into_iter().map(|r| (r.header.tick, r)).collect();
+            let flow: HashMap<u64, Flow> = topic::<Flow>(m)?.into_iter().map(|r| (r.header.tick, r)).collect();
+            let out: Vec<HeightEst> = topic::<AttitudeEst>(m)?
+                .iter()
+                .filter_map(|a| s.step(a, range.get(&a.header.tick), flow.get(&a.header.tick)))
+                .collect();
+            compare(&topic::<HeightEst>(m)?, &out)
+        }
+        Stage::Controller => {
+            let mut s = controller::Controller::new(&cfg);
+            let height: HashMap<u64, HeightEst> = topic::<HeightEst>(m)?.into_iter().map(|r| (r.header.tick, r)).collect();
+            let out: Vec<ThrustMoments> =
+                topic::<AttitudeEst>(m)?.iter().map(|a| s.step(a, height.get(&a.header.tick)).thrust_moments).collect();
+            compare(&topic::<ThrustMoments>(m)?, &out)
+        }
+        Stage::Mixer => {
+            let mut s = mixer::Mixer::new(&cfg);
+            let out: Vec<MotorPwm> = topic::<ThrustMoments>(m)?.iter().map(|x| s.step(x)).collect();
+            compare(&topic::<MotorPwm>(m)?, &out)
+        }
+        other => bail!("`{}` is not a stage of the stack (sensors, attitude, heightflow, controller, mixer)", other.name()),
+    };
+    if compared == 0 {
+        bail!("the recording has no outputs of `{}` to compare", stage.name());
+    }
+    Ok(StageReplay { stage, compared, divergence })
+}
+
+/// Re-publishes every recorded topic over iceoryx2 in recorded order, as fast as possible or
+/// at recorded speed. Returns the number of messages published.
+pub fn republish(path: &Path, args: &CommonArgs, realtime: bool) -> Result<u64> {
+    let read = read_messages(path)?;
+    if let Some(e) = &read.error {
+        eprintln!("flightctl: warning: {e}; replaying what was readable");
+    }
+    let rt = Runtime::new(Stage::Plant, args)?;
+    struct Outs {
+        raw: Output<RawImu>,
+        range: Output<Range>,
+        flow: Output<Flow>,
+        truth: Output<Truth>,
+        imu: Output<ImuCal>,
+        att: Output<AttitudeEst>,
+        height: Output<HeightEst>,
+        sp: Output<Setpoint>,
+        cmd: Output<AttitudeCmd>,
+        tm: Output<ThrustMoments>,
+        motor: Output<MotorPwm>,
+    }
+    let mut o = Outs {
+        raw: rt.publisher()?,
+        range: rt.publisher()?,
+        flow: rt.publisher()?,
+        truth: rt.publisher()?,
+        imu: rt.publisher()?,
+        att: rt.publisher()?,
+        height: rt.publisher()?,
+        sp: rt.publisher()?,
+        cmd: rt.publisher()?,
+        tm: rt.publisher()?,
+        motor: rt.publisher()?,
+    };
+    runtime::signals::install();
+    let t0 = runtime::pacing::now_ns();
+    let first = read.messages.first().map(|m| m.log_time).unwrap_or(0);
+    let mut n = 0;
+    for m in &read.messages {
+        if runtime::signals::terminated() {
+            break;
+        }
+        if realtime {
+            runtime::pacing::sleep_until(t0 + (m.log_time - first));
+        }
+        let d = &m.data;
+        match m.topic.as_str() {
+            t if t == RAW_IMU.name => o.raw.publish(decode(d)?)?,
+            t if t == RANGE.name => o.range.publish(decode(d)?)?,
+            t if t == FLOW.name => o.flow.publish(decode(d)?)?,
+            t if t == TRUTH.name => o.truth.publish(decode(d)?)?,
+            t if t == IMU.name => o.imu.publish(decode(d)?)?,
+            t if t == ATTITUDE.name => o.att.publish(decode(d)?)?,
+            t if t == HEIGHT.name => o.height.publish(decode(d)?)?,
+            t if t == SETPOINT.name => o.sp.publish(decode(d)?)?,
+            t if t == ATTITUDE_CMD.name => o.cmd.publish(decode(d)?)?,
+            t if t == THRUST_MOMENTS.name => o.tm.publish(decode(d)?)?,
+            t if t == MOTOR_PWM.name => o.motor.publish(decode(d)?)?,
+            _ => continue,
+        }
+        n += 1;
+    }
+    Ok(n)
+}
