@@ -318,7 +318,8 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
             args.push("--viewer".into());
             args.push(v.clone());
         }
-        stages.push((Stage::Recorder, rec_bin, args));
+        // first, so that it sees as much of the start-up as it can
+        stages.insert(0, (Stage::Recorder, rec_bin, args));
     }
     let max_ticks = ((opts.duration + 60.0) / TICK_S) as u64;
     let mut plant_args = vec![
