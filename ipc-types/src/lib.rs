@@ -58,7 +58,9 @@ impl Header {
 }
 
 /// A message that travels on exactly one topic of the table.
-pub trait Message: ZeroCopySend + Copy + core::fmt::Debug + Default + Send + schema::Schema + 'static {
+pub trait Message:
+    ZeroCopySend + Copy + core::fmt::Debug + Default + Send + schema::Schema + 'static
+{
     /// The topic this type travels on.
     const TOPIC: &'static TopicSpec;
     fn header(&self) -> &Header;
@@ -158,7 +160,9 @@ pub struct Range {
     pub status: u64,
 }
 }
-message!(Range, RANGE, |m| { check("distance_m", m.distance_m, 100.0) });
+message!(Range, RANGE, |m| {
+    check("distance_m", m.distance_m, 100.0)
+});
 
 schema_struct! {
 /// Optical flow over one window: integer counts, delivered also in rad/s.
@@ -468,7 +472,14 @@ pub mod lifecycle {
     pub const RESTART: u64 = 3;
     pub const SWAP: u64 = 4;
     pub const REJECTED_INPUT: u64 = 5;
-    pub const NAMES: [&str; 6] = ["start", "heartbeat", "exit", "restart", "swap", "rejected_input"];
+    pub const NAMES: [&str; 6] = [
+        "start",
+        "heartbeat",
+        "exit",
+        "restart",
+        "swap",
+        "rejected_input",
+    ];
 }
 
 schema_struct! {

@@ -101,7 +101,8 @@ macro_rules! schema_struct {
     };
 }
 
-const SEPARATOR: &str = "================================================================================";
+const SEPARATOR: &str =
+    "================================================================================";
 
 /// The ros2msg schema text of a message, with its nested dependencies after `====` lines.
 pub fn ros2msg<T: Schema>() -> String {
@@ -126,7 +127,11 @@ pub fn ros2msg<T: Schema>() -> String {
     text
 }
 
-fn write_fields(fields: &'static [Field], text: &mut String, deps: &mut Vec<(&'static str, &'static [Field])>) {
+fn write_fields(
+    fields: &'static [Field],
+    text: &mut String,
+    deps: &mut Vec<(&'static str, &'static [Field])>,
+) {
     for f in fields {
         text.push_str(&format!("{} {}\n", f.kind.ros_type(), f.name));
         if let FieldKind::Nested(n, sub) = f.kind {
@@ -147,7 +152,11 @@ pub fn flat_fields<T: Schema>() -> Vec<(String, FieldKind, usize)> {
 
 fn flatten(fields: &'static [Field], prefix: &str, out: &mut Vec<(String, FieldKind, usize)>) {
     for f in fields {
-        let name = if prefix.is_empty() { f.name.to_string() } else { format!("{prefix}.{}", f.name) };
+        let name = if prefix.is_empty() {
+            f.name.to_string()
+        } else {
+            format!("{prefix}.{}", f.name)
+        };
         match f.kind {
             FieldKind::F64 | FieldKind::U64 | FieldKind::I64 => {
                 let i = out.len();

@@ -17,7 +17,11 @@ fn sizes_and_alignment_are_fixed() {
         (HeightEst::versioned_name(), size_of::<HeightEst>(), 152),
         (Setpoint::versioned_name(), size_of::<Setpoint>(), 120),
         (AttitudeCmd::versioned_name(), size_of::<AttitudeCmd>(), 112),
-        (ThrustMoments::versioned_name(), size_of::<ThrustMoments>(), 80),
+        (
+            ThrustMoments::versioned_name(),
+            size_of::<ThrustMoments>(),
+            80,
+        ),
         (MotorPwm::versioned_name(), size_of::<MotorPwm>(), 112),
         (StageStatus::versioned_name(), size_of::<StageStatus>(), 152),
         (ObserverAck::versioned_name(), size_of::<ObserverAck>(), 40),
@@ -97,7 +101,12 @@ fn stage_status_text_round_trip() {
 fn schemas_cover_every_byte_and_name_fields() {
     fn check<T: Message + Schema>() {
         let words: usize = T::FIELDS.iter().map(|f| f.kind.words()).sum();
-        assert_eq!(words * 8, size_of::<T>(), "{} schema covers its layout", T::ROS_NAME);
+        assert_eq!(
+            words * 8,
+            size_of::<T>(),
+            "{} schema covers its layout",
+            T::ROS_NAME
+        );
         assert_eq!(schema::flat_fields::<T>().len(), words);
     }
     check::<RawImu>();
@@ -115,8 +124,14 @@ fn schemas_cover_every_byte_and_name_fields() {
     check::<StageStatus>();
     check::<ObserverAck>();
     let text = schema::ros2msg::<RawImu>();
-    assert!(text.starts_with("quad_msgs/Header header\nfloat64[3] gyro_dps\nfloat64[3] accel_g\n"), "{text}");
-    assert!(text.contains("MSG: quad_msgs/Header\nuint64 tick\nuint64 sim_time_ns\n"), "{text}");
+    assert!(
+        text.starts_with("quad_msgs/Header header\nfloat64[3] gyro_dps\nfloat64[3] accel_g\n"),
+        "{text}"
+    );
+    assert!(
+        text.contains("MSG: quad_msgs/Header\nuint64 tick\nuint64 sim_time_ns\n"),
+        "{text}"
+    );
     assert_eq!(RawImu::ROS_NAME, "quad_msgs/msg/RawImu");
     let flat = schema::flat_fields::<RawImu>();
     assert_eq!(flat[4].0, "gyro_dps.0");

@@ -116,11 +116,9 @@ pub static RANGE: TopicSpec = topic::<Range>("quad/range", 10, Stage::Plant);
 pub static FLOW: TopicSpec = topic::<Flow>("quad/flow", 5, Stage::Plant);
 pub static TRUTH: TopicSpec = topic::<Truth>("quad/truth", 1, Stage::Plant);
 /// Only on the motor-stand rig.
-pub static TACHOMETER: TopicSpec =
-    topic::<Tachometer>("quad/rig/tachometer", 1, Stage::Plant);
+pub static TACHOMETER: TopicSpec = topic::<Tachometer>("quad/rig/tachometer", 1, Stage::Plant);
 pub static IMU: TopicSpec = topic::<ImuCal>("quad/imu", 1, Stage::Sensors);
-pub static ATTITUDE: TopicSpec =
-    topic::<AttitudeEst>("quad/attitude", 1, Stage::Attitude);
+pub static ATTITUDE: TopicSpec = topic::<AttitudeEst>("quad/attitude", 1, Stage::Attitude);
 /// Published on every tick on which range or flow was sampled.
 pub static HEIGHT: TopicSpec = topic::<HeightEst>("quad/height", 5, Stage::Heightflow);
 pub static SETPOINT: TopicSpec = topic::<Setpoint>("quad/setpoint", 1, Stage::Controller);
@@ -134,8 +132,7 @@ pub static STAGE_STATUS: TopicSpec = TopicSpec {
     max_nodes: 24,
     ..topic::<StageStatus>("quad/lifecycle", 0, Stage::Supervisor)
 };
-pub static OBSERVER_ACK: TopicSpec =
-    topic::<ObserverAck>("quad/observer_ack", 0, Stage::Monitor);
+pub static OBSERVER_ACK: TopicSpec = topic::<ObserverAck>("quad/observer_ack", 0, Stage::Monitor);
 
 /// Every topic, in pipeline order.
 pub static TOPICS: [&TopicSpec; 14] = [

@@ -139,7 +139,8 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> a
 impl Profile {
     pub fn load(path: &Path) -> anyhow::Result<Profile> {
         let p: Profile = load_toml(path)?;
-        p.check().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        p.check()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         Ok(p)
     }
 
@@ -174,7 +175,12 @@ impl Profile {
                 return Err(format!("key `room.size[{i}]` too small: {s}"));
             }
         }
-        if self.imu.gyro_sigma_hover.iter().any(|s| *s < self.imu.gyro_sigma_off) {
+        if self
+            .imu
+            .gyro_sigma_hover
+            .iter()
+            .any(|s| *s < self.imu.gyro_sigma_off)
+        {
             return Err("key `imu.gyro_sigma_hover` must not be below gyro_sigma_off".into());
         }
         Ok(())

@@ -219,7 +219,13 @@ impl Plant {
     }
 
     /// Puts the vehicle in flight at a given state (tests and scripted experiments).
-    pub fn place(&mut self, position: [f64; 3], velocity: [f64; 3], euler: [f64; 3], omega: [f64; 4]) {
+    pub fn place(
+        &mut self,
+        position: [f64; 3],
+        velocity: [f64; 3],
+        euler: [f64; 3],
+        omega: [f64; 4],
+    ) {
         self.body = Body {
             p: v3(position),
             v: v3(velocity),
@@ -269,7 +275,11 @@ impl Plant {
 
     /// Rotor thrusts, body force and body torque for a state and rotor speeds.
     fn forces(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
-        let h = if self.opts.rig == Rig::Free { b.p.z } else { 10.0 };
+        let h = if self.opts.rig == Rig::Free {
+            b.p.z
+        } else {
+            10.0
+        };
         let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], h));
         let l = self.profile.body.arm_length;
         let k = self.profile.body.yaw_torque_ratio;
@@ -312,7 +322,11 @@ impl Plant {
     fn omega_at(&self, start: &[f64; 4], cmd: &[f64; 4], t: f64) -> [f64; 4] {
         let m = &self.profile.motor;
         std::array::from_fn(|i| {
-            let tau = if cmd[i] >= start[i] { m.tau_up } else { m.tau_down };
+            let tau = if cmd[i] >= start[i] {
+                m.tau_up
+            } else {
+                m.tau_down
+            };
             cmd[i] + (start[i] - cmd[i]) * (-t / tau).exp()
         })
     }
@@ -329,7 +343,11 @@ impl Plant {
             if !(0.0..=255.0).contains(&p) || !p.is_finite() {
                 self.clamped_pwm += 1;
             }
-            let p = if p.is_finite() { p.clamp(0.0, 255.0) } else { 0.0 };
+            let p = if p.is_finite() {
+                p.clamp(0.0, 255.0)
+            } else {
+                0.0
+            };
             self.profile.omega_from_pwm(p) * sag
         });
         let cmd = if self.opts.noise {
@@ -350,7 +368,8 @@ impl Plant {
                 Rig::Pendulum => self.substep_pendulum(&om0, &om_mid, &om1, h),
             }
             let mean_speed = (0..4).map(|i| 0.5 * (om0[i] + om1[i])).sum::<f64>() / 4.0;
-            self.mean_rotor_angle = (self.mean_rotor_angle + mean_speed * h) % std::f64::consts::TAU;
+            self.mean_rotor_angle =
+                (self.mean_rotor_angle + mean_speed * h) % std::f64::consts::TAU;
             self.omega = om1;
             if om1.iter().any(|o| *o > 0.0) {
                 self.motor_time += h;
@@ -452,7 +471,8 @@ impl Plant {
         let l = self.profile.rig.pendulum_arm;
         let m = self.profile.body.mass;
         let total: f64 = t.iter().sum();
-        (l * total - m * GRAVITY * l * beta.sin()
+        (l * total
+            - m * GRAVITY * l * beta.sin()
             - tau.x
             - self.profile.rig.pendulum_damping * beta_dot)
             / self.pendulum_inertia()
@@ -471,7 +491,9 @@ impl Plant {
         self.beta_dot = d0 + (a1 + 2.0 * a2 + 2.0 * a3 + a4) * h / 6.0;
         // hard stops at ±90°
         if self.beta.abs() > std::f64::consts::FRAC_PI_2 {
-            self.beta = self.beta.clamp(-std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2);
+            self.beta = self
+                .beta
+                .clamp(-std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2);
             self.beta_dot = 0.0;
         }
         self.body.q = self.pendulum_attitude();
@@ -509,12 +531,18 @@ impl Plant {
             // Gauss–Markov bias walk
             let decay = (-dt / imu.gyro_bias_tau).exp();
             for i in 0..3 {
-                self.gyro_bias[i] =
-                    self.gyro_bias[i] * decay + imu.gyro_bias_walk * dt.sqrt() * gauss(&mut self.rng);
+                self.gyro_bias[i] = self.gyro_bias[i] * decay
+                    + imu.gyro_bias_walk * dt.sqrt() * gauss(&mut self.rng);
             }
-            let s: [f64; 4] = std::array::from_fn(|i| (self.omega[i] / imu.hover_rotor_speed).powi(2));
+            let s: [f64; 4] =
+                std::array::from_fn(|i| (self.omega[i] / imu.hover_rotor_speed).powi(2));
             let s_mean = s.iter().sum::<f64>() / 4.0;
-            const PHASE: [f64; 4] = [0.0, 1.5707963267948966, 1.5707963267948966, 3.141592653589793];
+            const PHASE: [f64; 4] = [
+                0.0,
+                1.5707963267948966,
+                1.5707963267948966,
+                3.141592653589793,
+            ];
             let root2 = std::f64::consts::SQRT_2;
             for i in 0..3 {
                 let vib2 = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
@@ -527,11 +555,17 @@ impl Plant {
                     .sum::<f64>()
                     * self.tone_amp[i];
                 gyro[i] += self.gyro_bias[i]
-                    + root2 * (imu.gyro_sigma_off * gauss(&mut self.rng) + broadband * gauss(&mut self.rng))
+                    + root2
+                        * (imu.gyro_sigma_off * gauss(&mut self.rng)
+                            + broadband * gauss(&mut self.rng))
                     + tone;
-                let avib = (imu.accel_sigma_hover[i].powi(2) - imu.accel_sigma_off.powi(2)).max(0.0).sqrt();
+                let avib = (imu.accel_sigma_hover[i].powi(2) - imu.accel_sigma_off.powi(2))
+                    .max(0.0)
+                    .sqrt();
                 acc[i] += imu.accel_bias[i]
-                    + root2 * (imu.accel_sigma_off * gauss(&mut self.rng) + avib * s_mean * gauss(&mut self.rng));
+                    + root2
+                        * (imu.accel_sigma_off * gauss(&mut self.rng)
+                            + avib * s_mean * gauss(&mut self.rng));
             }
         }
         let g = self.imu_rot * gyro;
@@ -557,7 +591,11 @@ impl Plant {
     fn true_flow(&self) -> ([f64; 2], bool) {
         let up = self.body.q.transform_vector(&Vector3::z()).z;
         let fl = &self.profile.flow;
-        let height = if self.opts.rig == Rig::Free { self.body.p.z } else { 1.0 };
+        let height = if self.opts.rig == Rig::Free {
+            self.body.p.z
+        } else {
+            1.0
+        };
         if height < fl.min_height || up < 0.3 {
             return ([0.0; 2], false);
         }
@@ -620,14 +658,24 @@ impl Plant {
     fn range_sample(&mut self, header: Header) -> Range {
         let rs = self.profile.range.clone();
         let up = self.body.q.transform_vector(&Vector3::z()).z;
-        let height = if self.opts.rig == Rig::Free { self.body.p.z } else { 1.0 };
+        let height = if self.opts.rig == Rig::Free {
+            self.body.p.z
+        } else {
+            1.0
+        };
         let d = if up > 0.1 { height / up } else { f64::INFINITY };
         let sigma = if d <= rs.near_m {
             rs.sigma_near
         } else {
-            rs.sigma_near + (rs.sigma_far - rs.sigma_near) * ((d - rs.near_m) / (rs.max_m - rs.near_m)).min(1.0)
+            rs.sigma_near
+                + (rs.sigma_far - rs.sigma_near)
+                    * ((d - rs.near_m) / (rs.max_m - rs.near_m)).min(1.0)
         };
-        let noise = if self.opts.noise { sigma * gauss(&mut self.rng) } else { 0.0 };
+        let noise = if self.opts.noise {
+            sigma * gauss(&mut self.rng)
+        } else {
+            0.0
+        };
         let (distance_m, status) = if d < rs.min_m {
             (rs.min_m, range_status::TOO_LOW)
         } else if d > rs.max_m {

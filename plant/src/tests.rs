@@ -5,7 +5,14 @@ use crate::*;
 use ipc_types::*;
 
 fn plant(noise: bool, rig: Rig) -> Plant {
-    Plant::new(Profile::course(), PlantOptions { seed: 7, noise, rig })
+    Plant::new(
+        Profile::course(),
+        PlantOptions {
+            seed: 7,
+            noise,
+            rig,
+        },
+    )
 }
 
 fn run(p: &mut Plant, pwm: [f64; 4], ticks: usize) -> Vec<Frame> {
@@ -84,7 +91,11 @@ fn motor_step_has_configured_time_constant() {
     let expect = 1.0 - (-(ticks as f64 * TICK_S) / tau).exp();
     assert!((frac - expect).abs() < 1e-9, "{frac} vs {expect}");
     // the tachometer reads the rotor speed
-    assert!((f.last().unwrap().tacho.unwrap().rotor_speed[2] - f.last().unwrap().truth.rotor_speed[2]).abs() < 1e-9);
+    assert!(
+        (f.last().unwrap().tacho.unwrap().rotor_speed[2] - f.last().unwrap().truth.rotor_speed[2])
+            .abs()
+            < 1e-9
+    );
 }
 
 #[test]
@@ -93,12 +104,23 @@ fn rests_on_floor_then_lifts_off() {
     let om = p.hover_omega();
     let pw = p.true_pwm_for(om * 0.8);
     let f = run(&mut p, [pw; 4], 500);
-    if let Some(bad) = f.iter().find(|fr| !(fr.truth.on_ground == 1 && fr.truth.position[2] == 0.0)) { panic!("{:?}", bad.truth); }
+    if let Some(bad) = f
+        .iter()
+        .find(|fr| !(fr.truth.on_ground == 1 && fr.truth.position[2] == 0.0))
+    {
+        panic!("{:?}", bad.truth);
+    }
     let pw = p.true_pwm_for(om * 1.1);
     let f = run(&mut p, [pw; 4], 500);
-    assert!(f.iter().any(|fr| fr.truth.events & truth_events::LIFTOFF != 0));
+    assert!(f
+        .iter()
+        .any(|fr| fr.truth.events & truth_events::LIFTOFF != 0));
     let last = f.last().unwrap().truth;
-    assert!(last.on_ground == 0 && last.position[2] > 0.2, "{:?}", last.position);
+    assert!(
+        last.on_ground == 0 && last.position[2] > 0.2,
+        "{:?}",
+        last.position
+    );
     // on the floor the accelerometer reads +1 g up
     let mut p = plant(false, Rig::Free);
     let fr = run(&mut p, [0.0; 4], 2);
@@ -112,8 +134,15 @@ fn wall_collision_ends_run_with_impact_speed() {
     p.place([1.3, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0; 3], [om; 4]);
     let pw = p.true_pwm_for(om);
     let f = run(&mut p, [pw; 4], 200);
-    let hit = f.iter().find(|fr| fr.truth.events & truth_events::COLLISION != 0).expect("collision");
-    assert!((hit.truth.impact_speed - 1.0).abs() < 0.05, "{}", hit.truth.impact_speed);
+    let hit = f
+        .iter()
+        .find(|fr| fr.truth.events & truth_events::COLLISION != 0)
+        .expect("collision");
+    assert!(
+        (hit.truth.impact_speed - 1.0).abs() < 0.05,
+        "{}",
+        hit.truth.impact_speed
+    );
     assert!(hit.truth.events & truth_events::END != 0);
     assert!(p.ended());
     // the wall is at 1.5 m minus the collision radius
@@ -125,8 +154,14 @@ fn hard_touchdown_is_a_crash() {
     let mut p = plant(false, Rig::Free);
     p.place([0.0, 0.0, 0.5], [0.0; 3], [0.0; 3], [0.0; 4]);
     let f = run(&mut p, [0.0; 4], 300);
-    let t = f.iter().find(|fr| fr.truth.events & truth_events::TOUCHDOWN != 0).unwrap();
-    assert!(t.truth.events & truth_events::CRASH != 0, "3 m/s touchdown must crash");
+    let t = f
+        .iter()
+        .find(|fr| fr.truth.events & truth_events::TOUCHDOWN != 0)
+        .unwrap();
+    assert!(
+        t.truth.events & truth_events::CRASH != 0,
+        "3 m/s touchdown must crash"
+    );
     assert!((t.truth.impact_speed - (2.0 * GRAVITY * 0.5f64).sqrt()).abs() < 0.02);
 }
 
@@ -135,9 +170,15 @@ fn gyro_sigma_motors_off_and_at_hover() {
     let mut p = plant(true, Rig::Stand);
     let f = run(&mut p, [0.0; 4], 5000);
     for ax in 0..3 {
-        let x: Vec<f64> = f.iter().map(|fr| fr.imu.gyro_dps[ax].to_radians()).collect();
+        let x: Vec<f64> = f
+            .iter()
+            .map(|fr| fr.imu.gyro_dps[ax].to_radians())
+            .collect();
         let s = std_dev(&x);
-        assert!((s - 0.0010).abs() < 0.0001, "axis {ax} motors off sigma {s}");
+        assert!(
+            (s - 0.0010).abs() < 0.0001,
+            "axis {ax} motors off sigma {s}"
+        );
     }
     let om = p.hover_omega();
     let pwm = p.true_pwm_for(om);
@@ -145,9 +186,16 @@ fn gyro_sigma_motors_off_and_at_hover() {
     let f = run(&mut p, [pwm; 4], 10000);
     let want = [0.0235, 0.0235, 0.0054];
     for ax in 0..3 {
-        let x: Vec<f64> = f.iter().map(|fr| fr.imu.gyro_dps[ax].to_radians()).collect();
+        let x: Vec<f64> = f
+            .iter()
+            .map(|fr| fr.imu.gyro_dps[ax].to_radians())
+            .collect();
         let s = std_dev(&x);
-        assert!((s - want[ax]).abs() / want[ax] < 0.08, "axis {ax} hover sigma {s}, want {}", want[ax]);
+        assert!(
+            (s - want[ax]).abs() / want[ax] < 0.08,
+            "axis {ax} hover sigma {s}, want {}",
+            want[ax]
+        );
     }
 }
 
@@ -157,7 +205,14 @@ fn accelerometer_at_rest_reads_9_8196() {
     let f = run(&mut p, [0.0; 4], 5000);
     let mag: f64 = f
         .iter()
-        .map(|fr| fr.imu.accel_g.iter().map(|a| (a * G0).powi(2)).sum::<f64>().sqrt())
+        .map(|fr| {
+            fr.imu
+                .accel_g
+                .iter()
+                .map(|a| (a * G0).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
         .sum::<f64>()
         / f.len() as f64;
     assert!((mag - 9.8196).abs() < 0.002, "{mag}");
@@ -167,7 +222,12 @@ fn accelerometer_at_rest_reads_9_8196() {
 fn noise_off_gives_exact_truth() {
     let mut p = plant(false, Rig::Free);
     let om = p.hover_omega();
-    p.place([0.2, -0.1, 0.8], [0.1, 0.05, 0.0], [0.05, -0.03, 0.2], [om; 4]);
+    p.place(
+        [0.2, -0.1, 0.8],
+        [0.1, 0.05, 0.0],
+        [0.05, -0.03, 0.2],
+        [om; 4],
+    );
     let pw = p.true_pwm_for(om);
     let f = run(&mut p, [pw; 4], 10);
     for fr in &f {
@@ -177,7 +237,11 @@ fn noise_off_gives_exact_truth() {
         }
         if let Some(r) = fr.range {
             let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                fr.truth.quaternion[0], fr.truth.quaternion[1], fr.truth.quaternion[2], fr.truth.quaternion[3]));
+                fr.truth.quaternion[0],
+                fr.truth.quaternion[1],
+                fr.truth.quaternion[2],
+                fr.truth.quaternion[3],
+            ));
             let up = q.transform_vector(&nalgebra::Vector3::z()).z;
             assert!((r.distance_m - fr.truth.position[2] / up).abs() < 1e-12);
         }
@@ -196,7 +260,12 @@ fn flow_counts_track_translation() {
     p.place([0.0, 0.0, 0.5], [0.2, 0.0, 0.0], [0.0; 3], [om; 4]);
     let pw = p.true_pwm_for(om);
     let f = run(&mut p, [pw; 4], 100);
-    let flows: Vec<f64> = f.iter().filter_map(|fr| fr.flow).skip(1).map(|fl| fl.flow_rad_s[0]).collect();
+    let flows: Vec<f64> = f
+        .iter()
+        .filter_map(|fr| fr.flow)
+        .skip(1)
+        .map(|fl| fl.flow_rad_s[0])
+        .collect();
     let mean = flows.iter().sum::<f64>() / flows.len() as f64;
     // σ1 = −v/Δ = −0.4 rad/s, quantised to counts of 0.244 rad/s per window, residue carried
     assert!((mean + 0.4).abs() < 0.02, "{mean}");
@@ -213,8 +282,17 @@ fn pendulum_balances_thrust_against_gravity() {
     let beta = (t / (prof.body.mass * GRAVITY)).asin();
     let a = f.last().unwrap().imu.accel_g;
     let a_z = a[2] * G0;
-    assert!((a_z - GRAVITY * beta.sin()).abs() < 1e-4, "{a_z} vs {}", GRAVITY * beta.sin());
-    assert!((a[1] * G0 - GRAVITY * beta.cos()).abs() < 1e-4, "a_y {} vs {}", a[1] * G0, GRAVITY * beta.cos());
+    assert!(
+        (a_z - GRAVITY * beta.sin()).abs() < 1e-4,
+        "{a_z} vs {}",
+        GRAVITY * beta.sin()
+    );
+    assert!(
+        (a[1] * G0 - GRAVITY * beta.cos()).abs() < 1e-4,
+        "a_y {} vs {}",
+        a[1] * G0,
+        GRAVITY * beta.cos()
+    );
     // the write-up's reduction: T = m·a_z
     assert!((prof.body.mass * a_z - t).abs() / t < 1e-3);
 }
@@ -222,13 +300,33 @@ fn pendulum_balances_thrust_against_gravity() {
 #[test]
 fn same_seed_same_stream_other_seed_differs() {
     let go = |seed| {
-        let mut p = Plant::new(Profile::course(), PlantOptions { seed, noise: true, rig: Rig::Free });
-        run(&mut p, [150.0; 4], 300).iter().map(|f| f.truth.position[2]).collect::<Vec<_>>()
+        let mut p = Plant::new(
+            Profile::course(),
+            PlantOptions {
+                seed,
+                noise: true,
+                rig: Rig::Free,
+            },
+        );
+        run(&mut p, [150.0; 4], 300)
+            .iter()
+            .map(|f| f.truth.position[2])
+            .collect::<Vec<_>>()
     };
     assert_eq!(go(3), go(3));
     let imu = |seed| {
-        let mut p = Plant::new(Profile::course(), PlantOptions { seed, noise: true, rig: Rig::Free });
-        run(&mut p, [0.0; 4], 10).iter().map(|f| f.imu.gyro_dps[0]).collect::<Vec<_>>()
+        let mut p = Plant::new(
+            Profile::course(),
+            PlantOptions {
+                seed,
+                noise: true,
+                rig: Rig::Free,
+            },
+        );
+        run(&mut p, [0.0; 4], 10)
+            .iter()
+            .map(|f| f.imu.gyro_dps[0])
+            .collect::<Vec<_>>()
     };
     assert_ne!(imu(3), imu(4));
 }
@@ -236,9 +334,13 @@ fn same_seed_same_stream_other_seed_differs() {
 #[test]
 fn malformed_profile_names_file_and_key() {
     let bad = Profile::course_text().replace("mass = 0.032", "mas = 0.032");
-    let e = parse_toml::<Profile>(&bad, "my.toml").unwrap_err().to_string();
+    let e = parse_toml::<Profile>(&bad, "my.toml")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("my.toml") && e.contains("mas"), "{e}");
     let missing = Profile::course_text().replace("kappa = 3.8493e-8", "");
-    let e = parse_toml::<Profile>(&missing, "my.toml").unwrap_err().to_string();
+    let e = parse_toml::<Profile>(&missing, "my.toml")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("kappa"), "{e}");
 }

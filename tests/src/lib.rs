@@ -9,7 +9,11 @@ use std::process::Command;
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test exe");
     // target/<profile>/deps/<test> → target/<profile>
-    let dir = exe.parent().and_then(Path::parent).expect("target dir").to_path_buf();
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target dir")
+        .to_path_buf();
     for b in ["flightctl", "plant", "quad-stage"] {
         assert!(
             dir.join(b).exists(),
@@ -21,7 +25,10 @@ pub fn bin_dir() -> PathBuf {
 }
 
 pub fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// A pipeline name unique to this test and process.
@@ -31,7 +38,9 @@ pub fn pipeline(tag: &str) -> String {
 
 /// A fresh scratch folder under the target dir.
 pub fn scratch(tag: &str) -> PathBuf {
-    let d = bin_dir().join("test-scratch").join(format!("{tag}-{}", std::process::id()));
+    let d = bin_dir()
+        .join("test-scratch")
+        .join(format!("{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -45,7 +54,11 @@ pub fn flightctl(args: &[&str]) -> String {
         .env("QUAD_CONFIG", repo_root().join("config"))
         .output()
         .expect("flightctl runs");
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(out.status.success(), "flightctl {args:?} failed:\n{text}");
     text
 }
@@ -69,5 +82,8 @@ pub fn summary(dir: &Path) -> serde_json::Value {
 /// Asserts that a pipeline left no shared memory behind.
 pub fn assert_no_shm(pipeline: &str) {
     let left = runtime::shm_files(pipeline);
-    assert!(left.is_empty(), "pipeline {pipeline} left /dev/shm files: {left:?}");
+    assert!(
+        left.is_empty(),
+        "pipeline {pipeline} left /dev/shm files: {left:?}"
+    );
 }

@@ -8,8 +8,16 @@ fn hover(seed: u64, duration: &str) -> (std::path::PathBuf, serde_json::Value) {
     let out = scratch(&tag);
     let name = pipeline(&tag);
     flightctl(&[
-        "run", "--duration", duration, "--seed", &seed.to_string(), "--pipeline", &name, "--out",
-        out.to_str().unwrap(), "--quiet",
+        "run",
+        "--duration",
+        duration,
+        "--seed",
+        &seed.to_string(),
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
     ]);
     assert_no_shm(&name);
     let dir = run_dir(&out);
@@ -24,10 +32,25 @@ fn check_hover(seed: u64) {
     assert_eq!(m["collision"], false, "seed {seed}: {m}");
     assert_eq!(m["crash"], false, "seed {seed}: {m}");
     assert_eq!(m["landed"], true, "seed {seed}: {m}");
-    assert!(f("hover_s") >= 59.99, "seed {seed}: hovered {}", f("hover_s"));
-    assert!(f("max_horizontal_m") < 0.5, "seed {seed}: drifted {} m", f("max_horizontal_m"));
-    assert!(f("rms_height_m") <= 0.02, "seed {seed}: height RMS {}", f("rms_height_m"));
-    assert!(f("rms_roll_deg") <= 1.0 && f("rms_pitch_deg") <= 1.0, "seed {seed}: {m}");
+    assert!(
+        f("hover_s") >= 59.99,
+        "seed {seed}: hovered {}",
+        f("hover_s")
+    );
+    assert!(
+        f("max_horizontal_m") < 0.5,
+        "seed {seed}: drifted {} m",
+        f("max_horizontal_m")
+    );
+    assert!(
+        f("rms_height_m") <= 0.02,
+        "seed {seed}: height RMS {}",
+        f("rms_height_m")
+    );
+    assert!(
+        f("rms_roll_deg") <= 1.0 && f("rms_pitch_deg") <= 1.0,
+        "seed {seed}: {m}"
+    );
     assert_eq!(s["samples_lost"], 0);
 }
 
@@ -52,7 +75,15 @@ fn harness_is_bit_identical_to_multi_process() {
     assert_eq!(s["completed"], true);
     let mp = std::fs::read(dir.join("truth.bin")).unwrap();
     let h = dir.join("harness-truth.bin");
-    flightctl(&["sim", "--duration", "5", "--seed", "7", "--truth-out", h.to_str().unwrap()]);
+    flightctl(&[
+        "sim",
+        "--duration",
+        "5",
+        "--seed",
+        "7",
+        "--truth-out",
+        h.to_str().unwrap(),
+    ]);
     let hp = std::fs::read(&h).unwrap();
     assert_eq!(mp.len(), hp.len(), "same number of ticks");
     assert!(mp == hp, "harness and multi-process trajectories differ");

@@ -27,7 +27,17 @@ fn launch_script_flies_and_cleans_up() {
     let name = pipeline("launch");
     let st = Command::new("bash")
         .arg(repo_root().join("scripts/launch.sh"))
-        .args(["--duration", "3", "--seed", "5", "--pipeline", &name, "--out", out.to_str().unwrap(), "--quiet"])
+        .args([
+            "--duration",
+            "3",
+            "--seed",
+            "5",
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
         .env("QUAD_SKIP_BUILD", "1")
         .status()
         .unwrap();
@@ -45,7 +55,15 @@ fn ctrl_c_leaves_nothing_behind() {
     let name = pipeline("ctrlc");
     let mut child = Command::new("bash")
         .arg(repo_root().join("scripts/launch.sh"))
-        .args(["--duration", "600", "--pipeline", &name, "--out", out.to_str().unwrap(), "--quiet"])
+        .args([
+            "--duration",
+            "600",
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
         .env("QUAD_SKIP_BUILD", "1")
         .process_group(0)
         .spawn()
@@ -64,6 +82,10 @@ fn ctrl_c_leaves_nothing_behind() {
     while !pids_of_pipeline(&name).is_empty() && t0.elapsed() < Duration::from_secs(5) {
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert!(pids_of_pipeline(&name).is_empty(), "processes left: {:?}", pids_of_pipeline(&name));
+    assert!(
+        pids_of_pipeline(&name).is_empty(),
+        "processes left: {:?}",
+        pids_of_pipeline(&name)
+    );
     assert_no_shm(&name);
 }

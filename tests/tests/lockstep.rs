@@ -15,9 +15,22 @@ fn constant_run(tag: &str, seed: u64) -> Vec<u8> {
         config_dir: repo_root().join("config"),
         bin_dir: bins.clone(),
         // 137.5 PWM: a little above hover, so the vehicle lifts off and climbs
-        stages: vec![(Stage::Mixer, bins.join("quad-stage"), vec!["constant".into(), "--pwm".into(), "140".into()])],
+        stages: vec![(
+            Stage::Mixer,
+            bins.join("quad-stage"),
+            vec!["constant".into(), "--pwm".into(), "140".into()],
+        )],
         observers: 1,
-        plant_args: ["--seed", &seed.to_string(), "--max-ticks", "1000", "--observers", "1"].map(String::from).to_vec(),
+        plant_args: [
+            "--seed",
+            &seed.to_string(),
+            "--max-ticks",
+            "1000",
+            "--observers",
+            "1",
+        ]
+        .map(String::from)
+        .to_vec(),
         quiet: true,
     };
     let (obs, completed) = fly_pipeline(&spec).expect("pipeline flies");

@@ -18,8 +18,17 @@ fn python() -> PathBuf {
             .arg("--print-venv")
             .output()
             .expect("setup-python runs");
-        assert!(out.status.success(), "setup-python failed:\n{}", String::from_utf8_lossy(&out.stderr));
-        let venv = String::from_utf8_lossy(&out.stdout).lines().last().expect("venv path").trim().to_string();
+        assert!(
+            out.status.success(),
+            "setup-python failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let venv = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .last()
+            .expect("venv path")
+            .trim()
+            .to_string();
         PathBuf::from(venv).join("bin/python")
     })
     .clone()
@@ -32,7 +41,11 @@ fn check(script: &str, args: &[&str]) -> serde_json::Value {
         .output()
         .expect("checker runs");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{script} {args:?} failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{script} {args:?} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_str(&stdout).unwrap_or(serde_json::Value::Null)
 }
 
@@ -42,7 +55,18 @@ fn recorded_run() -> &'static (PathBuf, serde_json::Value) {
     RUN.get_or_init(|| {
         let out = scratch("recording");
         let name = pipeline("recording");
-        flightctl(&["run", "--duration", "60", "--seed", "4", "--pipeline", &name, "--out", out.to_str().unwrap(), "--quiet"]);
+        flightctl(&[
+            "run",
+            "--duration",
+            "60",
+            "--seed",
+            "4",
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
         assert_no_shm(&name);
         let dir = run_dir(&out);
         let s = summary(&dir);
@@ -59,17 +83,31 @@ fn zero_loss_in_a_60s_lockstep_run_with_everything_recorded() {
     // sequence number (one publisher instance per topic in this run)
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
     assert!(read.error.is_none());
-    for t in TOPICS.iter().filter(|t| t.divider > 0 && t.name != TACHOMETER.name) {
+    for t in TOPICS
+        .iter()
+        .filter(|t| t.divider > 0 && t.name != TACHOMETER.name)
+    {
         let msgs: Vec<_> = read.messages.iter().filter(|m| m.topic == t.name).collect();
         assert!(!msgs.is_empty(), "{} recorded", t.name);
         let last = msgs.last().unwrap();
         let seq = u64::from_le_bytes(last.data[4 + 24..4 + 32].try_into().unwrap());
         // the plant's END repeats its last truth sample
         let extra = (t.name == TRUTH.name) as u64;
-        assert_eq!(msgs.len() as u64, seq, "{}: {} recorded, {} published", t.name, msgs.len(), seq);
+        assert_eq!(
+            msgs.len() as u64,
+            seq,
+            "{}: {} recorded, {} published",
+            t.name,
+            msgs.len(),
+            seq
+        );
         let _ = extra;
     }
-    let truth = read.messages.iter().filter(|m| m.topic == TRUTH.name).count();
+    let truth = read
+        .messages
+        .iter()
+        .filter(|m| m.topic == TRUTH.name)
+        .count();
     assert!(truth as f64 * TICK_S > 60.0);
 }
 
@@ -78,14 +116,26 @@ fn mcap_decodes_with_the_official_reader_and_converts_in_rerun() {
     let (dir, _) = recorded_run();
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
-    let mut args: Vec<String> = vec![dir.join("run.mcap").display().to_string(), "--rerun-convert".into(), "--strict-cdr".into()];
+    let mut args: Vec<String> = vec![
+        dir.join("run.mcap").display().to_string(),
+        "--rerun-convert".into(),
+        "--strict-cdr".into(),
+    ];
     for (topic, n) in rec["counts"].as_object().unwrap() {
         args.push("--expect-count".into());
         args.push(format!("{topic}={n}"));
     }
     let a: Vec<&str> = args.iter().map(String::as_str).collect();
     let j = check("check_mcap.py", &a);
-    assert!(j["quad/attitude"]["fields"].as_array().unwrap().iter().any(|f| f == "euler"), "{}", j["quad/attitude"]);
+    assert!(
+        j["quad/attitude"]["fields"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f == "euler"),
+        "{}",
+        j["quad/attitude"]
+    );
     assert!(j["/tf"]["count"].as_u64().unwrap() > 1000);
 }
 
@@ -127,7 +177,9 @@ fn rrd_verifies_and_holds_the_expected_entities() {
         ],
     );
     // the true height reaches the take-off height
-    let zmax = j["/topics/truth/position"]["series"][2]["max"].as_f64().unwrap();
+    let zmax = j["/topics/truth/position"]["series"][2]["max"]
+        .as_f64()
+        .unwrap();
     assert!((zmax - 0.5).abs() < 0.1, "{zmax}");
 }
 
@@ -135,49 +187,104 @@ fn rrd_verifies_and_holds_the_expected_entities() {
 fn the_viewer_renders_the_default_layout() {
     let (dir, _) = recorded_run();
     let shot = dir.join("shot.png");
-    check("check_screenshot.py", &[shot.to_str().unwrap(), "--from-rrd", dir.join("run.rrd").to_str().unwrap()]);
+    check(
+        "check_screenshot.py",
+        &[
+            shot.to_str().unwrap(),
+            "--from-rrd",
+            dir.join("run.rrd").to_str().unwrap(),
+        ],
+    );
 }
 
 #[test]
 fn replaying_the_attitude_estimator_is_bit_identical_and_a_new_rho_diverges() {
     let (dir, _) = recorded_run();
     let mcap = dir.join("run.mcap");
-    for stage in [Stage::Sensors, Stage::Attitude, Stage::Heightflow, Stage::Controller, Stage::Mixer] {
+    for stage in [
+        Stage::Sensors,
+        Stage::Attitude,
+        Stage::Heightflow,
+        Stage::Controller,
+        Stage::Mixer,
+    ] {
         let r = flightctl::replay::replay_stage(&mcap, stage, &[]).unwrap();
-        assert!(r.divergence.is_none(), "{:?}: {}", stage, r.divergence.unwrap());
+        assert!(
+            r.divergence.is_none(),
+            "{:?}: {}",
+            stage,
+            r.divergence.unwrap()
+        );
         assert!(r.compared > 1000);
     }
-    let r = flightctl::replay::replay_stage(&mcap, Stage::Attitude, &["attitude_estimator.rho=0.02".into()]).unwrap();
+    let r = flightctl::replay::replay_stage(
+        &mcap,
+        Stage::Attitude,
+        &["attitude_estimator.rho=0.02".into()],
+    )
+    .unwrap();
     let d = r.divergence.expect("another rho diverges");
     assert_eq!(d.topic, "quad/attitude");
     // and the CLI reports it (exit code 2) naming tick, field and values
     let out = Command::new(bin_dir().join("flightctl"))
-        .args(["replay", mcap.to_str().unwrap(), "--stage", "attitude", "--set", "attitude_estimator.rho=0.02"])
+        .args([
+            "replay",
+            mcap.to_str().unwrap(),
+            "--stage",
+            "attitude",
+            "--set",
+            "attitude_estimator.rho=0.02",
+        ])
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("diverges at tick") && text.contains("recorded") && text.contains("replayed"), "{text}");
+    assert!(
+        text.contains("diverges at tick") && text.contains("recorded") && text.contains("replayed"),
+        "{text}"
+    );
 }
 
 #[test]
 fn convert_regenerates_a_valid_rrd() {
     let (dir, _) = recorded_run();
     let out = dir.join("converted.rrd");
-    flightctl(&["convert", dir.join("run.mcap").to_str().unwrap(), "--to", "rrd", "--output", out.to_str().unwrap()]);
-    check("check_rrd.py", &[out.to_str().unwrap(), "--verify", "--expect-entity", "/topics/attitude/euler[pitch]:5000", "--expect-entity", "/world/vehicle:500"]);
+    flightctl(&[
+        "convert",
+        dir.join("run.mcap").to_str().unwrap(),
+        "--to",
+        "rrd",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    check(
+        "check_rrd.py",
+        &[
+            out.to_str().unwrap(),
+            "--verify",
+            "--expect-entity",
+            "/topics/attitude/euler[pitch]:5000",
+            "--expect-entity",
+            "/world/vehicle:500",
+        ],
+    );
 }
 
 fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
     for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(env) = std::fs::read(e.path().join("environ")) else { continue };
+        let Ok(env) = std::fs::read(e.path().join("environ")) else {
+            continue;
+        };
         let needle = format!("QUAD_PIPELINE={pipeline}");
         if !env.split(|b| *b == 0).any(|kv| kv == needle.as_bytes()) {
             continue;
         }
         let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
         let argv0 = cmd.split(|b| *b == 0).next().unwrap_or(&[]);
-        if Path::new(&*String::from_utf8_lossy(argv0)).file_name().is_some_and(|n| n == exe) {
+        if Path::new(&*String::from_utf8_lossy(argv0))
+            .file_name()
+            .is_some_and(|n| n == exe)
+        {
             return e.file_name().to_string_lossy().parse().ok();
         }
     }
@@ -189,7 +296,17 @@ fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
     let out = scratch("kill-recorder");
     let name = pipeline("killrec");
     let mut child = Command::new(bin_dir().join("flightctl"))
-        .args(["run", "--realtime", "--duration", "4", "--pipeline", &name, "--out", out.to_str().unwrap(), "--quiet"])
+        .args([
+            "run",
+            "--realtime",
+            "--duration",
+            "4",
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
         .env("RUST_LOG", "error")
         .env("QUAD_CONFIG", repo_root().join("config"))
         .spawn()
@@ -214,10 +331,36 @@ fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
     let sim = s["sim_s"].as_f64().unwrap();
     let _ = (wall, sim, killed_at);
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
-    let last = read.messages.iter().filter(|m| m.topic == TRUTH.name).map(|m| m.log_time).max().unwrap();
+    let last = read
+        .messages
+        .iter()
+        .filter(|m| m.topic == TRUTH.name)
+        .map(|m| m.log_time)
+        .max()
+        .unwrap();
     // the recorder ran ~4 s of real time: all but the last second must be there
-    assert!(last as f64 * 1e-9 >= 2.5, "readable up to {:.2} s", last as f64 * 1e-9);
-    let j = check("check_mcap.py", &[dir.join("run.mcap").to_str().unwrap(), "--allow-truncated"]);
-    assert!(j["quad/truth"]["count"].as_u64().unwrap() > 1000, "{}", j["quad/truth"]);
-    check("check_rrd.py", &[dir.join("run.rrd").to_str().unwrap(), "--allow-truncated", "--verify", "--expect-entity", "/topics/truth/position:500"]);
+    assert!(
+        last as f64 * 1e-9 >= 2.5,
+        "readable up to {:.2} s",
+        last as f64 * 1e-9
+    );
+    let j = check(
+        "check_mcap.py",
+        &[dir.join("run.mcap").to_str().unwrap(), "--allow-truncated"],
+    );
+    assert!(
+        j["quad/truth"]["count"].as_u64().unwrap() > 1000,
+        "{}",
+        j["quad/truth"]
+    );
+    check(
+        "check_rrd.py",
+        &[
+            dir.join("run.rrd").to_str().unwrap(),
+            "--allow-truncated",
+            "--verify",
+            "--expect-entity",
+            "/topics/truth/position:500",
+        ],
+    );
 }

@@ -13,7 +13,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 #[derive(Debug, Parser)]
-#[command(name = "plant", about = "The physics plant of the quadrotor flight stack")]
+#[command(
+    name = "plant",
+    about = "The physics plant of the quadrotor flight stack"
+)]
 struct Cli {
     #[command(flatten)]
     common: CommonArgs,
@@ -85,8 +88,16 @@ fn main() {
 }
 
 fn run(cli: &Cli) -> Result<()> {
-    let profile = load_profile(&cli.vehicle).with_context(|| format!("truth profile `{}`", cli.vehicle))?;
-    let mut plant = Plant::new(profile, PlantOptions { seed: cli.seed, noise: !cli.no_noise, rig: cli.rig });
+    let profile =
+        load_profile(&cli.vehicle).with_context(|| format!("truth profile `{}`", cli.vehicle))?;
+    let mut plant = Plant::new(
+        profile,
+        PlantOptions {
+            seed: cli.seed,
+            noise: !cli.no_noise,
+            rig: cli.rig,
+        },
+    );
     let mut rt = Runtime::new(Stage::Plant, &cli.common)?;
     let mut outs = Outs {
         imu: rt.publisher()?,
@@ -104,7 +115,9 @@ fn run(cli: &Cli) -> Result<()> {
 }
 
 fn done(plant: &Plant, cmd: Option<&MotorPwm>, max_ticks: u64) -> bool {
-    plant.ended() || cmd.is_some_and(|c| c.flags & motor_flags::MISSION_DONE != 0) || plant.tick() + 1 >= max_ticks
+    plant.ended()
+        || cmd.is_some_and(|c| c.flags & motor_flags::MISSION_DONE != 0)
+        || plant.tick() + 1 >= max_ticks
 }
 
 fn lockstep(
@@ -122,7 +135,9 @@ fn lockstep(
     let mut finished = false;
     let mut pending: Option<MotorPwm> = None;
     let observers_ok = |observed: &HashMap<u64, u64>, required: usize, tick: u64| {
-        tick < OBSERVER_WINDOW || (observed.len() >= required && observed.values().all(|a| a + OBSERVER_WINDOW >= tick))
+        tick < OBSERVER_WINDOW
+            || (observed.len() >= required
+                && observed.values().all(|a| a + OBSERVER_WINDOW >= tick))
     };
     rt.run(&[motor, acks], Duration::from_millis(200), |rt| {
         while let Some(a) = acks.take()? {
@@ -179,7 +194,11 @@ fn lockstep(
         }
         Ok(Next::Continue)
     })?;
-    tracing::info!("plant: lockstep run ended at tick {} ({:.3} s sim)", plant.tick(), plant.tick() as f64 * TICK_S);
+    tracing::info!(
+        "plant: lockstep run ended at tick {} ({:.3} s sim)",
+        plant.tick(),
+        plant.tick() as f64 * TICK_S
+    );
     Ok(())
 }
 
@@ -228,6 +247,9 @@ fn realtime(
     }
     let text = format!("late={late} missed={missed}");
     rt.lifecycle(lifecycle::EXIT, 0, &text);
-    tracing::info!("plant: real-time run ended at tick {}: {text}", plant.tick());
+    tracing::info!(
+        "plant: real-time run ended at tick {}: {text}",
+        plant.tick()
+    );
     Ok(())
 }

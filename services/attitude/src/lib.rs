@@ -117,7 +117,12 @@ mod tests {
             o = e.step(&imu(k, [0.0; 3], a));
         }
         let expect = th * (1.0 - (1.0 - rho).powi(n as i32));
-        assert!((o.euler[1] - expect).abs() < 1e-12, "{} vs {}", o.euler[1], expect);
+        assert!(
+            (o.euler[1] - expect).abs() < 1e-12,
+            "{} vs {}",
+            o.euler[1],
+            expect
+        );
         assert!(o.euler[0].abs() < 1e-12);
         // a constant gyro bias gives a bounded steady-state error b·dt(1 − ρ)/ρ, not drift
         let b = 0.01;

@@ -213,8 +213,22 @@ impl StackConfig {
             ("vehicle.pwm_slope", v.pwm_slope),
             ("vehicle.kappa", v.kappa),
             ("vehicle.gravity", v.gravity),
-            ("gains.attitude_control.tau_rate", g.attitude_control.tau_rate.iter().cloned().fold(f64::INFINITY, f64::min)),
-            ("gains.attitude_control.tau_angle", g.attitude_control.tau_angle.iter().cloned().fold(f64::INFINITY, f64::min)),
+            (
+                "gains.attitude_control.tau_rate",
+                g.attitude_control
+                    .tau_rate
+                    .iter()
+                    .cloned()
+                    .fold(f64::INFINITY, f64::min),
+            ),
+            (
+                "gains.attitude_control.tau_angle",
+                g.attitude_control
+                    .tau_angle
+                    .iter()
+                    .cloned()
+                    .fold(f64::INFINITY, f64::min),
+            ),
             ("gains.hover.tau_velocity", g.hover.tau_velocity),
             ("gains.hover.tau_position", g.hover.tau_position),
             ("gains.hover.height_omega_n", g.hover.height_omega_n),
@@ -230,7 +244,10 @@ impl StackConfig {
         for (k, x) in [
             ("gains.attitude_estimator.rho", g.attitude_estimator.rho),
             ("gains.height_flow.height_mix", g.height_flow.height_mix),
-            ("gains.height_flow.flow_smoothing", g.height_flow.flow_smoothing),
+            (
+                "gains.height_flow.flow_smoothing",
+                g.height_flow.flow_smoothing,
+            ),
         ] {
             if !(0.0..=1.0).contains(&x) {
                 anyhow::bail!("key `{k}` must lie in 0..1, got {x}");
@@ -264,7 +281,9 @@ impl StackConfig {
                 }
                 &mut gains
             };
-            let (last, path) = parts.split_last().ok_or_else(|| anyhow::anyhow!("empty key in `{s}`"))?;
+            let (last, path) = parts
+                .split_last()
+                .ok_or_else(|| anyhow::anyhow!("empty key in `{s}`"))?;
             let mut t = table;
             for p in path {
                 t = t
@@ -278,8 +297,12 @@ impl StackConfig {
             t.insert(last.to_string(), value);
         }
         let cfg = StackConfig {
-            vehicle: vehicle.try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("override: {}", e.message()))?,
-            gains: gains.try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("override: {}", e.message()))?,
+            vehicle: vehicle
+                .try_into()
+                .map_err(|e: toml::de::Error| anyhow::anyhow!("override: {}", e.message()))?,
+            gains: gains
+                .try_into()
+                .map_err(|e: toml::de::Error| anyhow::anyhow!("override: {}", e.message()))?,
         };
         cfg.check()?;
         Ok(cfg)
@@ -310,26 +333,40 @@ mod tests {
     #[test]
     fn errors_name_file_and_key() {
         let bad = DEFAULT_GAINS.replace("rho = 0.01", "rhoo = 0.01");
-        let e = parse_toml::<Gains>(&bad, "config/gains.toml").unwrap_err().to_string();
+        let e = parse_toml::<Gains>(&bad, "config/gains.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("config/gains.toml") && e.contains("rhoo"), "{e}");
         let missing = DEFAULT_VEHICLE.replace("kappa = ", "# kappa = ");
-        let e = parse_toml::<Vehicle>(&missing, "v.toml").unwrap_err().to_string();
+        let e = parse_toml::<Vehicle>(&missing, "v.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("v.toml") && e.contains("kappa"), "{e}");
         let wrong = DEFAULT_VEHICLE.replace("mass = 0.032", "mass = \"heavy\"");
-        let e = parse_toml::<Vehicle>(&wrong, "v.toml").unwrap_err().to_string();
+        let e = parse_toml::<Vehicle>(&wrong, "v.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line"), "{e}");
     }
 
     #[test]
     fn overrides_apply_and_reject_unknown_keys() {
         let c = StackConfig::defaults();
-        let d = c.with_overrides(&["attitude_estimator.rho=0.05".into()]).unwrap();
+        let d = c
+            .with_overrides(&["attitude_estimator.rho=0.05".into()])
+            .unwrap();
         assert_eq!(d.gains.attitude_estimator.rho, 0.05);
         let d = c.with_overrides(&["vehicle.mass=0.04".into()]).unwrap();
         assert_eq!(d.vehicle.mass, 0.04);
-        assert!(c.with_overrides(&["attitude_estimator.rhoo=0.05".into()]).is_err());
-        assert!(c.with_overrides(&["attitude_estimator.rho=7".into()]).is_err());
-        assert!(c.with_overrides(&["attitude_estimator.rho".into()]).is_err());
+        assert!(c
+            .with_overrides(&["attitude_estimator.rhoo=0.05".into()])
+            .is_err());
+        assert!(c
+            .with_overrides(&["attitude_estimator.rho=7".into()])
+            .is_err());
+        assert!(c
+            .with_overrides(&["attitude_estimator.rho".into()])
+            .is_err());
     }
 
     #[test]
@@ -337,6 +374,10 @@ mod tests {
         let c = StackConfig::defaults();
         let mut bad = c.clone();
         bad.vehicle.mass = f64::NAN;
-        assert!(bad.check().unwrap_err().to_string().contains("vehicle.mass"));
+        assert!(bad
+            .check()
+            .unwrap_err()
+            .to_string()
+            .contains("vehicle.mass"));
     }
 }

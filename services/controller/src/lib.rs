@@ -33,7 +33,12 @@ fn wrap(a: f64) -> f64 {
 
 impl Controller {
     pub fn new(cfg: &StackConfig) -> Controller {
-        Controller { cfg: cfg.clone(), sp: Setpoint::default(), height: None, hover_tick: None }
+        Controller {
+            cfg: cfg.clone(),
+            sp: Setpoint::default(),
+            height: None,
+            hover_tick: None,
+        }
     }
 
     /// A fresh instance that continues from the last published setpoint and height estimate.
@@ -69,7 +74,9 @@ impl Controller {
         let hv = self.cfg.gains.hover.clone();
         let v = self.cfg.vehicle.clone();
         let g = v.gravity;
-        let h = self.height.filter(|h| self.secs(tick, h.header.tick) <= HEIGHT_STALE_S);
+        let h = self
+            .height
+            .filter(|h| self.secs(tick, h.header.tick) <= HEIGHT_STALE_S);
         let h_est = h.map(|h| h.height).unwrap_or(0.0);
 
         // ---- commander
@@ -91,7 +98,14 @@ impl Controller {
         let (h_des, hdot_des) = match p {
             phase::TAKE_OFF => {
                 let r = (t_phase / m.takeoff_s).min(1.0);
-                (m.takeoff_height * r, if r < 1.0 { m.takeoff_height / m.takeoff_s } else { 0.0 })
+                (
+                    m.takeoff_height * r,
+                    if r < 1.0 {
+                        m.takeoff_height / m.takeoff_s
+                    } else {
+                        0.0
+                    },
+                )
             }
             phase::HOVER => (m.takeoff_height, 0.0),
             phase::LAND => {
@@ -101,7 +115,10 @@ impl Controller {
             _ => (0.0, 0.0),
         };
         self.sp.height = h_des;
-        self.sp.armed = matches!(p, phase::SPIN_UP | phase::TAKE_OFF | phase::HOVER | phase::LAND) as u64;
+        self.sp.armed = matches!(
+            p,
+            phase::SPIN_UP | phase::TAKE_OFF | phase::HOVER | phase::LAND
+        ) as u64;
         let flying = matches!(p, phase::TAKE_OFF | phase::HOVER | phase::LAND);
 
         // scripted attitude steps (experiments)
@@ -124,14 +141,23 @@ impl Controller {
                 let e = h_des - he.height;
                 let wn = hv.height_omega_n;
                 if he.height > 0.1 && hv.height_ki > 0.0 {
-                    self.sp.alt_integral = (self.sp.alt_integral + hv.height_ki * e * TICK_S).clamp(-2.0, 2.0);
+                    self.sp.alt_integral =
+                        (self.sp.alt_integral + hv.height_ki * e * TICK_S).clamp(-2.0, 2.0);
                 }
-                acc[2] = wn * wn * e + 2.0 * hv.height_zeta * wn * (hdot_des - he.vz) + self.sp.alt_integral;
+                acc[2] = wn * wn * e
+                    + 2.0 * hv.height_zeta * wn * (hdot_des - he.vz)
+                    + self.sp.alt_integral;
                 if he.height > 0.08 {
                     let (s, c) = yaw.sin_cos();
-                    let mut a = [-he.v_body[0] / hv.tau_velocity, -he.v_body[1] / hv.tau_velocity];
+                    let mut a = [
+                        -he.v_body[0] / hv.tau_velocity,
+                        -he.v_body[1] / hv.tau_velocity,
+                    ];
                     if hv.position_hold {
-                        let ew = [he.position[0] - self.sp.position[0], he.position[1] - self.sp.position[1]];
+                        let ew = [
+                            he.position[0] - self.sp.position[0],
+                            he.position[1] - self.sp.position[1],
+                        ];
                         let eb = [c * ew[0] + s * ew[1], -s * ew[0] + c * ew[1]];
                         for i in 0..2 {
                             a[i] -= eb[i] / (hv.tau_velocity * hv.tau_position);
@@ -156,7 +182,11 @@ impl Controller {
             euler_des[1] = self.sp.attitude[1];
         }
         let tilt_cos = (roll.cos() * pitch.cos()).max(0.7);
-        let thrust = if flying { v.mass * (g + acc[2]) / tilt_cos } else { 0.0 };
+        let thrust = if flying {
+            v.mass * (g + acc[2]) / tilt_cos
+        } else {
+            0.0
+        };
 
         // ---- cascaded attitude loop
         let ac = &self.cfg.gains.attitude_control;
@@ -164,13 +194,21 @@ impl Controller {
         let mut rates_des = [0.0; 3];
         let mut alpha = [0.0; 3];
         for i in 0..3 {
-            let err = if i == 2 { wrap(euler_des[i] - att.euler[i]) } else { euler_des[i] - att.euler[i] };
+            let err = if i == 2 {
+                wrap(euler_des[i] - att.euler[i])
+            } else {
+                euler_des[i] - att.euler[i]
+            };
             rates_des[i] = err / ac.tau_angle[i];
             alpha[i] = (rates_des[i] - w[i]) / ac.tau_rate[i];
         }
         let j = v.inertia;
         let jw = [j[0] * w[0], j[1] * w[1], j[2] * w[2]];
-        let cross = [w[1] * jw[2] - w[2] * jw[1], w[2] * jw[0] - w[0] * jw[2], w[0] * jw[1] - w[1] * jw[0]];
+        let cross = [
+            w[1] * jw[2] - w[2] * jw[1],
+            w[2] * jw[0] - w[0] * jw[2],
+            w[0] * jw[1] - w[1] * jw[0],
+        ];
         let moments = if flying {
             std::array::from_fn(|i| j[i] * alpha[i] + cross[i])
         } else {
@@ -181,8 +219,20 @@ impl Controller {
         self.sp.header = hdr;
         Output {
             setpoint: self.sp,
-            attitude_cmd: AttitudeCmd { header: hdr, euler: euler_des, rates: rates_des, accel: acc, thrust },
-            thrust_moments: ThrustMoments { header: hdr, thrust, moments, armed: self.sp.armed, phase: p },
+            attitude_cmd: AttitudeCmd {
+                header: hdr,
+                euler: euler_des,
+                rates: rates_des,
+                accel: acc,
+                thrust,
+            },
+            thrust_moments: ThrustMoments {
+                header: hdr,
+                thrust,
+                moments,
+                armed: self.sp.armed,
+                phase: p,
+            },
         }
     }
 }
@@ -192,13 +242,24 @@ mod tests {
     use super::*;
 
     fn att(tick: u64, euler: [f64; 3], rates: [f64; 3]) -> AttitudeEst {
-        AttitudeEst { header: Header::at(tick), euler, rates, valid: 1, ..Default::default() }
+        AttitudeEst {
+            header: Header::at(tick),
+            euler,
+            rates,
+            valid: 1,
+            ..Default::default()
+        }
     }
 
     fn hover_ctrl() -> (Controller, StackConfig) {
         let cfg = StackConfig::defaults();
         let mut c = Controller::new(&cfg);
-        let h = HeightEst { header: Header::at(0), height: 0.5, height_valid: 1, ..Default::default() };
+        let h = HeightEst {
+            header: Header::at(0),
+            height: 0.5,
+            height_valid: 1,
+            ..Default::default()
+        };
         c.step(&att(0, [0.0; 3], [0.0; 3]), Some(&h));
         (c, cfg)
     }
@@ -211,16 +272,27 @@ mod tests {
         not_valid.valid = 0;
         let o = c.step(&not_valid, None);
         assert_eq!(o.setpoint.phase, phase::WAIT_CAL);
-        assert_eq!(o.thrust_moments.armed, 0, "no arming before the bias is valid");
+        assert_eq!(
+            o.thrust_moments.armed, 0,
+            "no arming before the bias is valid"
+        );
         let mut phases = vec![];
         for k in 1..(40 * 500) {
-            let h = HeightEst { header: Header::at(k), height: 0.5, height_valid: 1, ..Default::default() };
+            let h = HeightEst {
+                header: Header::at(k),
+                height: 0.5,
+                height_valid: 1,
+                ..Default::default()
+            };
             let o = c.step(&att(k, [0.0; 3], [0.0; 3]), HEIGHT.due(k).then_some(&h));
             if phases.last() != Some(&o.setpoint.phase) {
                 phases.push(o.setpoint.phase);
             }
         }
-        assert_eq!(phases, vec![phase::SPIN_UP, phase::TAKE_OFF, phase::HOVER, phase::LAND]);
+        assert_eq!(
+            phases,
+            vec![phase::SPIN_UP, phase::TAKE_OFF, phase::HOVER, phase::LAND]
+        );
     }
 
     #[test]
@@ -229,7 +301,13 @@ mod tests {
         // jump to hover: h_des 0.5, estimate 0.4 rising at 0.1 m/s, level
         c.sp.phase = phase::HOVER;
         c.sp.phase_tick = 1;
-        let h = HeightEst { header: Header::at(5), height: 0.4, vz: 0.1, height_valid: 1, ..Default::default() };
+        let h = HeightEst {
+            header: Header::at(5),
+            height: 0.4,
+            vz: 0.1,
+            height_valid: 1,
+            ..Default::default()
+        };
         c.cfg.gains.hover.height_ki = 0.0;
         let o = c.step(&att(5, [0.0; 3], [0.0; 3]), Some(&h));
         let hv = &cfg.gains.hover;
@@ -247,7 +325,13 @@ mod tests {
         c.sp.phase = phase::HOVER;
         c.cfg.gains.hover.position_hold = false;
         // drifting +x and +y: pitch back (negative) and roll towards +x rotation (positive φ → −y)
-        let h = HeightEst { header: Header::at(5), height: 0.5, v_body: [0.3, 0.2], height_valid: 1, ..Default::default() };
+        let h = HeightEst {
+            header: Header::at(5),
+            height: 0.5,
+            v_body: [0.3, 0.2],
+            height_valid: 1,
+            ..Default::default()
+        };
         let o = c.step(&att(5, [0.0; 3], [0.0; 3]), Some(&h));
         let g = 9.81;
         assert!((o.attitude_cmd.euler[1] - (-0.3 / g)).abs() < 1e-12);
@@ -258,7 +342,12 @@ mod tests {
     fn cascade_gives_j_alpha_plus_gyroscopic() {
         let (mut c, cfg) = hover_ctrl();
         c.sp.phase = phase::HOVER;
-        let h = HeightEst { header: Header::at(5), height: 0.5, height_valid: 1, ..Default::default() };
+        let h = HeightEst {
+            header: Header::at(5),
+            height: 0.5,
+            height_valid: 1,
+            ..Default::default()
+        };
         let w = [0.1, -0.2, 0.05];
         let o = c.step(&att(5, [0.05, 0.0, 0.0], w), Some(&h));
         let ac = &cfg.gains.attitude_control;
@@ -275,7 +364,12 @@ mod tests {
         c.sp.phase = phase::HOVER;
         c.sp.alt_integral = 0.0;
         c.cfg.gains.hover.height_ki = 0.0;
-        let h = HeightEst { header: Header::at(5), height: 0.2, height_valid: 1, ..Default::default() };
+        let h = HeightEst {
+            header: Header::at(5),
+            height: 0.2,
+            height_valid: 1,
+            ..Default::default()
+        };
         c.step(&att(5, [0.0; 3], [0.0; 3]), Some(&h));
         // 200 ms later with no new estimate: no altitude correction, no tilt
         let o = c.step(&att(105, [0.0; 3], [0.0; 3]), None);

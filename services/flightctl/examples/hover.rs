@@ -11,7 +11,11 @@ fn main() {
     config.gains.mission.hover_s = hover;
     let spec = RunSpec {
         profile: Profile::course(),
-        options: PlantOptions { seed, noise: true, rig: Rig::Free },
+        options: PlantOptions {
+            seed,
+            noise: true,
+            rig: Rig::Free,
+        },
         config,
         max_ticks: ((hover + 20.0) * 500.0) as u64,
     };

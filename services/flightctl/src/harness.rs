@@ -41,10 +41,18 @@ impl Stack {
     pub fn step(&mut self, f: &Frame) -> TickOut {
         let imu = self.sensors.step(&f.imu);
         let attitude = self.attitude.step(&imu);
-        let height = self.heightflow.step(&attitude, f.range.as_ref(), f.flow.as_ref());
+        let height = self
+            .heightflow
+            .step(&attitude, f.range.as_ref(), f.flow.as_ref());
         let control = self.controller.step(&attitude, height.as_ref());
         let pwm = self.mixer.step(&control.thrust_moments);
-        TickOut { imu, attitude, height, control, pwm }
+        TickOut {
+            imu,
+            attitude,
+            height,
+            control,
+            pwm,
+        }
     }
 }
 
@@ -67,7 +75,10 @@ pub fn fly(spec: &RunSpec, mut on_tick: impl FnMut(&Frame, &TickOut)) -> Trace {
         let out = stack.step(&frame);
         on_tick(&frame, &out);
         trace.push_tick(&frame, &out);
-        if plant.ended() || out.pwm.flags & motor_flags::MISSION_DONE != 0 || plant.tick() + 1 >= spec.max_ticks {
+        if plant.ended()
+            || out.pwm.flags & motor_flags::MISSION_DONE != 0
+            || plant.tick() + 1 >= spec.max_ticks
+        {
             break;
         }
         plant.step(&out.pwm.pwm);

@@ -15,7 +15,13 @@ use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 /// The stages of the stack, in pipeline order.
-pub const STACK: [Stage; 5] = [Stage::Sensors, Stage::Attitude, Stage::Heightflow, Stage::Controller, Stage::Mixer];
+pub const STACK: [Stage; 5] = [
+    Stage::Sensors,
+    Stage::Attitude,
+    Stage::Heightflow,
+    Stage::Controller,
+    Stage::Mixer,
+];
 
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -95,7 +101,12 @@ pub fn stamp(unix: u64) -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + (m <= 2) as i64;
-    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", secs / 3600, secs / 60 % 60, secs % 60)
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
 }
 
 struct Proc {
@@ -131,18 +142,41 @@ impl Proc {
     }
 }
 
-fn spawn(opts: &PipelineSpec, name: &str, program: &Path, args: &[String], instance: u64) -> Result<Proc> {
+fn spawn(
+    opts: &PipelineSpec,
+    name: &str,
+    program: &Path,
+    args: &[String],
+    instance: u64,
+) -> Result<Proc> {
     let mut cmd = Command::new(program);
     cmd.args(args)
         .env("QUAD_PIPELINE", &opts.pipeline)
-        .env("QUAD_CLOCK", match opts.clock { Clock::Lockstep => "lockstep", Clock::Realtime => "realtime" })
+        .env(
+            "QUAD_CLOCK",
+            match opts.clock {
+                Clock::Lockstep => "lockstep",
+                Clock::Realtime => "realtime",
+            },
+        )
         .env("QUAD_CONFIG", &opts.config_dir)
         .env("QUAD_INSTANCE", instance.to_string());
     if opts.quiet {
-        cmd.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()));
+        cmd.env(
+            "RUST_LOG",
+            std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
+        );
     }
-    let child = cmd.spawn().with_context(|| format!("cannot start {} ({})", name, program.display()))?;
-    Ok(Proc { name: name.to_string(), child, done: None, observer: name == Stage::Recorder.name(), reported: false })
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {} ({})", name, program.display()))?;
+    Ok(Proc {
+        name: name.to_string(),
+        child,
+        done: None,
+        observer: name == Stage::Recorder.name(),
+        reported: false,
+    })
 }
 
 /// A pipeline to fly: the stage processes and the plant's arguments.
@@ -168,7 +202,11 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     // stale files of a crashed run of the same pipeline
     runtime::sweep_shm(&spec.pipeline);
     runtime::signals::install();
-    let common = CommonArgs { pipeline: spec.pipeline.clone(), clock: spec.clock, instance: 0 };
+    let common = CommonArgs {
+        pipeline: spec.pipeline.clone(),
+        clock: spec.clock,
+        instance: 0,
+    };
     let stop = Arc::new(AtomicBool::new(false));
     let (ready_tx, ready_rx) = mpsc::channel();
     let mon = {
@@ -182,7 +220,9 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             r
         })
     };
-    ready_rx.recv_timeout(Duration::from_secs(10)).map_err(|_| anyhow!("monitor did not start"))?;
+    ready_rx
+        .recv_timeout(Duration::from_secs(10))
+        .map_err(|_| anyhow!("monitor did not start"))?;
     // subscribe to lifecycle events before any stage starts, so no START is missed
     let sup = runtime::Runtime::new(Stage::Supervisor, &common)?;
     let life = sup.subscriber::<StageStatus>(64, 0)?;
@@ -192,7 +232,13 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             procs.push(spawn(spec, st.name(), program, args, 100 + i as u64)?);
         }
         wait_started(&life, &mut procs, spec.stages.len())?;
-        procs.push(spawn(spec, "plant", &spec.bin_dir.join("plant"), &spec.plant_args, 1)?);
+        procs.push(spawn(
+            spec,
+            "plant",
+            &spec.bin_dir.join("plant"),
+            &spec.plant_args,
+            1,
+        )?);
         // watch: the plant ends the run; any stage dying ends it too
         loop {
             if runtime::signals::terminated() {
@@ -267,10 +313,16 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
 /// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     let hover = format!("mission.hover_s={}", opts.duration);
-    let cfg = StackConfig::load_dir(&opts.config_dir)?.with_overrides(&opts.sets)?.with_overrides(&[hover.clone()])?;
+    let cfg = StackConfig::load_dir(&opts.config_dir)?
+        .with_overrides(&opts.sets)?
+        .with_overrides(&[hover.clone()])?;
     for b in ["plant", "quad-stage"] {
         if !opts.bin_dir.join(b).exists() {
-            bail!("binary {} not found in {} (run `cargo build --release`)", b, opts.bin_dir.display());
+            bail!(
+                "binary {} not found in {} (run `cargo build --release`)",
+                b,
+                opts.bin_dir.display()
+            );
         }
     }
     let mut set_args = vec![];
@@ -287,8 +339,14 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
             (*st, stage_bin.clone(), args)
         })
         .collect();
-    let started = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    let dir = opts.out.join(format!("run-{}-seed{}", stamp(started.as_secs()), opts.seed));
+    let started = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    let dir = opts.out.join(format!(
+        "run-{}-seed{}",
+        stamp(started.as_secs()),
+        opts.seed
+    ));
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     // the effective configuration (files + overrides): what the stack flies on, and what the
     // recorder stores, so a replay re-runs a stage with exactly it
@@ -298,10 +356,18 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     if opts.record {
         let rec_bin = opts.bin_dir.join("recorder");
         if !rec_bin.exists() {
-            bail!("binary recorder not found in {} (run `cargo build --release`)", opts.bin_dir.display());
+            bail!(
+                "binary recorder not found in {} (run `cargo build --release`)",
+                opts.bin_dir.display()
+            );
         }
-        let mut args: Vec<String> =
-            vec!["record".into(), "--out".into(), dir.display().to_string(), "--config".into(), dir.display().to_string()];
+        let mut args: Vec<String> = vec![
+            "record".into(),
+            "--out".into(),
+            dir.display().to_string(),
+            "--config".into(),
+            dir.display().to_string(),
+        ];
         for (k, v) in [
             ("seed", opts.seed.to_string()),
             ("vehicle", opts.vehicle.clone()),
@@ -355,7 +421,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     if opts.record && recorder.is_none() {
         tracing::warn!("the recorder wrote no report");
     }
-    let rec_lost = recorder.as_ref().and_then(|r| r["lost_total"].as_u64()).unwrap_or(0);
+    let rec_lost = recorder
+        .as_ref()
+        .and_then(|r| r["lost_total"].as_u64())
+        .unwrap_or(0);
     let trace = &observed.trace;
     let metrics = trace.metrics();
     let sim_s = metrics.sim_time_s;
@@ -379,7 +448,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         recorder,
         config: cfg,
     };
-    std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
     std::fs::write(dir.join("truth.bin"), trace.truth_bytes())?;
     if !completed {
         bail!("run interrupted; partial results in {}", dir.display());
@@ -403,7 +475,10 @@ fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc], n: usize
             }
         }
         if Instant::now() > deadline {
-            bail!("stages did not start within 20 s ({} of {n})", started.len());
+            bail!(
+                "stages did not start within 20 s ({} of {n})",
+                started.len()
+            );
         }
         if runtime::signals::terminated() {
             bail!("interrupted");
@@ -423,13 +498,27 @@ pub fn print_summary(dir: &Path, s: &Summary) {
         m.hover_s,
         s.hover_duration_requested_s,
         m.airborne_s,
-        if m.collision { format!(", COLLISION at {:.2} m/s", m.impact_speed) } else { String::new() },
-        if m.crash { format!(", CRASH at {:.2} m/s", m.impact_speed) } else { String::new() },
+        if m.collision {
+            format!(", COLLISION at {:.2} m/s", m.impact_speed)
+        } else {
+            String::new()
+        },
+        if m.crash {
+            format!(", CRASH at {:.2} m/s", m.impact_speed)
+        } else {
+            String::new()
+        },
     );
-    println!("drift        max {:.3} m from start, {:.3} m at end of hover; max tilt {:.1} deg", m.max_horizontal_m, m.final_horizontal_m, m.max_tilt_deg);
+    println!(
+        "drift        max {:.3} m from start, {:.3} m at end of hover; max tilt {:.1} deg",
+        m.max_horizontal_m, m.final_horizontal_m, m.max_tilt_deg
+    );
     println!(
         "RMS error    roll {:.2} deg, pitch {:.2} deg, yaw {:.2} deg, height {:.1} mm, vz {:.3} m/s, vxy {:.3} m/s, position {:.3} m",
         m.rms_roll_deg, m.rms_pitch_deg, m.rms_yaw_deg, m.rms_height_m * 1e3, m.rms_vz_m_s, m.rms_vxy_m_s, m.rms_position_m
     );
-    println!("speed        {:.1} s sim in {:.1} s wall ({:.0}x real time, {}), {} samples lost", s.sim_s, s.wall_s, s.speed, s.clock, s.samples_lost);
+    println!(
+        "speed        {:.1} s sim in {:.1} s wall ({:.0}x real time, {}), {} samples lost",
+        s.sim_s, s.wall_s, s.speed, s.clock, s.samples_lost
+    );
 }

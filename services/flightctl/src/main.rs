@@ -10,7 +10,11 @@ use runtime::Clock;
 use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
-#[command(name = "flightctl", about = "Launch, fly and inspect the quadrotor flight stack", version)]
+#[command(
+    name = "flightctl",
+    about = "Launch, fly and inspect the quadrotor flight stack",
+    version
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -114,10 +118,22 @@ fn config_dir(m: &MissionArgs) -> PathBuf {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Run { mission, out, pipeline, realtime, quiet, no_record, viewer } => {
+        Cmd::Run {
+            mission,
+            out,
+            pipeline,
+            realtime,
+            quiet,
+            no_record,
+            viewer,
+        } => {
             let opts = RunOptions {
                 pipeline,
-                clock: if realtime { Clock::Realtime } else { Clock::Lockstep },
+                clock: if realtime {
+                    Clock::Realtime
+                } else {
+                    Clock::Lockstep
+                },
                 seed: mission.seed,
                 vehicle: mission.vehicle.clone(),
                 noise: !mission.no_noise,
@@ -134,22 +150,40 @@ fn run(cli: Cli) -> Result<()> {
             launcher::print_summary(&dir, &summary);
             Ok(())
         }
-        Cmd::Replay { mcap, stage, sets, realtime, pipeline } => {
+        Cmd::Replay {
+            mcap,
+            stage,
+            sets,
+            realtime,
+            pipeline,
+        } => {
             if let Some(st) = stage {
-                let stage = ipc_types::Stage::from_name(&st).ok_or_else(|| anyhow::anyhow!("unknown stage `{st}`"))?;
+                let stage = ipc_types::Stage::from_name(&st)
+                    .ok_or_else(|| anyhow::anyhow!("unknown stage `{st}`"))?;
                 let r = flightctl::replay::replay_stage(&mcap, stage, &sets)?;
                 match r.divergence {
                     None => {
-                        println!("{}: {} outputs re-computed, bit-identical to the recording", st, r.compared);
+                        println!(
+                            "{}: {} outputs re-computed, bit-identical to the recording",
+                            st, r.compared
+                        );
                         Ok(())
                     }
                     Some(d) => {
-                        println!("{}: first divergence after {} identical outputs: {d}", st, r.compared - 1);
+                        println!(
+                            "{}: first divergence after {} identical outputs: {d}",
+                            st,
+                            r.compared - 1
+                        );
                         std::process::exit(2);
                     }
                 }
             } else {
-                let args = runtime::CommonArgs { pipeline, clock: Clock::Lockstep, instance: 0 };
+                let args = runtime::CommonArgs {
+                    pipeline,
+                    clock: Clock::Lockstep,
+                    instance: 0,
+                };
                 let n = flightctl::replay::republish(&mcap, &args, realtime)?;
                 println!("replayed {n} messages");
                 Ok(())
@@ -162,7 +196,9 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(o) = output {
                 cmd.arg("--output").arg(o);
             }
-            let st = cmd.status().map_err(|e| anyhow::anyhow!("cannot run {}: {e}", rec.display()))?;
+            let st = cmd
+                .status()
+                .map_err(|e| anyhow::anyhow!("cannot run {}: {e}", rec.display()))?;
             if !st.success() {
                 std::process::exit(st.code().unwrap_or(1));
             }
@@ -174,7 +210,11 @@ fn run(cli: Cli) -> Result<()> {
             let config = StackConfig::load_dir(&config_dir(&mission))?.with_overrides(&sets)?;
             let spec = RunSpec {
                 profile: flightctl::load_profile(&mission.vehicle)?,
-                options: PlantOptions { seed: mission.seed, noise: !mission.no_noise, rig: Rig::Free },
+                options: PlantOptions {
+                    seed: mission.seed,
+                    noise: !mission.no_noise,
+                    rig: Rig::Free,
+                },
                 config,
                 max_ticks: ((mission.duration + 60.0) / ipc_types::TICK_S) as u64,
             };
@@ -186,7 +226,12 @@ fn run(cli: Cli) -> Result<()> {
                 std::fs::write(&p, trace.truth_bytes())?;
             }
             println!("{}", serde_json::to_string_pretty(&m)?);
-            println!("speed {:.0}x real time ({:.1} s sim in {:.2} s)", m.sim_time_s / wall, m.sim_time_s, wall);
+            println!(
+                "speed {:.0}x real time ({:.1} s sim in {:.2} s)",
+                m.sim_time_s / wall,
+                m.sim_time_s,
+                wall
+            );
             Ok(())
         }
     }

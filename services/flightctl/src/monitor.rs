@@ -22,7 +22,11 @@ pub struct Observed {
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.
 /// Sends `()` on `ready` once every subscriber exists.
-pub fn run(args: &CommonArgs, ready: mpsc::Sender<()>, stop: &std::sync::atomic::AtomicBool) -> Result<Observed> {
+pub fn run(
+    args: &CommonArgs,
+    ready: mpsc::Sender<()>,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<Observed> {
     let mut rt = Runtime::new(Stage::Monitor, args)?;
     let buf = 2 * OBSERVER_WINDOW as usize + 8;
     let truth = rt.subscriber::<Truth>(buf, 0)?;
@@ -62,19 +66,34 @@ pub fn run(args: &CommonArgs, ready: mpsc::Sender<()>, stop: &std::sync::atomic:
                 obs.ended = true;
             }
             // the END sample repeats the last tick when the mission ends by landing
-            if obs.trace.truth.last().is_none_or(|t: &Truth| t.header.tick < m.header.tick) {
+            if obs
+                .trace
+                .truth
+                .last()
+                .is_none_or(|t: &Truth| t.header.tick < m.header.tick)
+            {
                 obs.trace.truth.push(m);
             }
         }
         if let Some(t) = obs.trace.truth.last().map(|t| t.header.tick) {
             if last_ack != Some(t) {
-                ack.publish(ObserverAck { header: Header::at(t), lost: 0 })?;
+                ack.publish(ObserverAck {
+                    header: Header::at(t),
+                    lost: 0,
+                })?;
                 last_ack = Some(t);
                 rt.stepped(t);
             }
         }
-        obs.lost = truth.lost() + att.lost() + height.lost() + sp.lost() + cmd.lost() + motor.lost();
-        Ok(if obs.ended || stop.load(std::sync::atomic::Ordering::SeqCst) { Next::Stop } else { Next::Continue })
+        obs.lost =
+            truth.lost() + att.lost() + height.lost() + sp.lost() + cmd.lost() + motor.lost();
+        Ok(
+            if obs.ended || stop.load(std::sync::atomic::Ordering::SeqCst) {
+                Next::Stop
+            } else {
+                Next::Continue
+            },
+        )
     })?;
     // the stage outputs of the last tick may still be in flight
     std::thread::sleep(Duration::from_millis(20));

@@ -11,17 +11,28 @@ use std::path::Path;
 
 /// Messages of one topic, in recorded order.
 pub fn topic<T: Message>(msgs: &[Recorded]) -> Result<Vec<T>> {
-    msgs.iter().filter(|m| m.topic == T::TOPIC.name).map(|m| decode::<T>(&m.data)).collect()
+    msgs.iter()
+        .filter(|m| m.topic == T::TOPIC.name)
+        .map(|m| decode::<T>(&m.data))
+        .collect()
 }
 
 /// The stack configuration stored in the recording's metadata.
-pub fn recorded_config(meta: &[(String, std::collections::BTreeMap<String, String>)]) -> Result<StackConfig> {
+pub fn recorded_config(
+    meta: &[(String, std::collections::BTreeMap<String, String>)],
+) -> Result<StackConfig> {
     let cfg = meta
         .iter()
         .find(|(n, _)| n == "config")
         .ok_or_else(|| anyhow!("the recording has no `config` metadata"))?;
-    let v = cfg.1.get("vehicle.toml").ok_or_else(|| anyhow!("no vehicle.toml in the recording"))?;
-    let g = cfg.1.get("gains.toml").ok_or_else(|| anyhow!("no gains.toml in the recording"))?;
+    let v = cfg
+        .1
+        .get("vehicle.toml")
+        .ok_or_else(|| anyhow!("no vehicle.toml in the recording"))?;
+    let g = cfg
+        .1
+        .get("gains.toml")
+        .ok_or_else(|| anyhow!("no gains.toml in the recording"))?;
     let c = StackConfig {
         vehicle: quad_config::parse_toml(v, "recorded vehicle.toml")?,
         gains: quad_config::parse_toml(g, "recorded gains.toml")?,
@@ -72,7 +83,13 @@ pub fn first_difference<T: Message>(recorded: &T, replayed: &T) -> Option<Diverg
                 schema::FieldKind::I64 => w as i64 as f64,
                 _ => f64::from_bits(w),
             };
-            return Some(Divergence { topic: T::TOPIC.name, tick: recorded.header().tick, field: name, recorded: val(wa), replayed: val(wb) });
+            return Some(Divergence {
+                topic: T::TOPIC.name,
+                tick: recorded.header().tick,
+                field: name,
+                recorded: val(wa),
+                replayed: val(wb),
+            });
         }
     }
     None
@@ -121,8 +138,14 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
         }
         Stage::Heightflow => {
             let mut s = heightflow::Estimator::new(&cfg);
-            let range: HashMap<u64, Range> = topic::<Range>(m)?.into_iter().map(|r| (r.header.tick, r)).collect();
-            let flow: HashMap<u64, Flow> = topic::<Flow>(m)?.into_iter().map(|r| (r.header.tick, r)).collect();
+            let range: HashMap<u64, Range> = topic::<Range>(m)?
+                .into_iter()
+                .map(|r| (r.header.tick, r))
+                .collect();
+            let flow: HashMap<u64, Flow> = topic::<Flow>(m)?
+                .into_iter()
+                .map(|r| (r.header.tick, r))
+                .collect();
             let out: Vec<HeightEst> = topic::<AttitudeEst>(m)?
                 .iter()
                 .filter_map(|a| s.step(a, range.get(&a.header.tick), flow.get(&a.header.tick)))
@@ -131,22 +154,40 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
         }
         Stage::Controller => {
             let mut s = controller::Controller::new(&cfg);
-            let height: HashMap<u64, HeightEst> = topic::<HeightEst>(m)?.into_iter().map(|r| (r.header.tick, r)).collect();
-            let out: Vec<ThrustMoments> =
-                topic::<AttitudeEst>(m)?.iter().map(|a| s.step(a, height.get(&a.header.tick)).thrust_moments).collect();
+            let height: HashMap<u64, HeightEst> = topic::<HeightEst>(m)?
+                .into_iter()
+                .map(|r| (r.header.tick, r))
+                .collect();
+            let out: Vec<ThrustMoments> = topic::<AttitudeEst>(m)?
+                .iter()
+                .map(|a| s.step(a, height.get(&a.header.tick)).thrust_moments)
+                .collect();
             compare(&topic::<ThrustMoments>(m)?, &out)
         }
         Stage::Mixer => {
             let mut s = mixer::Mixer::new(&cfg);
-            let out: Vec<MotorPwm> = topic::<ThrustMoments>(m)?.iter().map(|x| s.step(x)).collect();
+            let out: Vec<MotorPwm> = topic::<ThrustMoments>(m)?
+                .iter()
+                .map(|x| s.step(x))
+                .collect();
             compare(&topic::<MotorPwm>(m)?, &out)
         }
-        other => bail!("`{}` is not a stage of the stack (sensors, attitude, heightflow, controller, mixer)", other.name()),
+        other => bail!(
+            "`{}` is not a stage of the stack (sensors, attitude, heightflow, controller, mixer)",
+            other.name()
+        ),
     };
     if compared == 0 {
-        bail!("the recording has no outputs of `{}` to compare", stage.name());
+        bail!(
+            "the recording has no outputs of `{}` to compare",
+            stage.name()
+        );
     }
-    Ok(StageReplay { stage, compared, divergence })
+    Ok(StageReplay {
+        stage,
+        compared,
+        divergence,
+    })
 }
 
 /// Re-publishes every recorded topic over iceoryx2 in recorded order, as fast as possible or

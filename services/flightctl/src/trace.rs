@@ -75,8 +75,15 @@ impl Trace {
     }
 
     pub fn metrics(&self) -> Metrics {
-        let mut m = Metrics { ticks: self.truth.len() as u64, ..Default::default() };
-        m.sim_time_s = self.truth.last().map(|t| t.header.sim_time_ns as f64 * 1e-9).unwrap_or(0.0);
+        let mut m = Metrics {
+            ticks: self.truth.len() as u64,
+            ..Default::default()
+        };
+        m.sim_time_s = self
+            .truth
+            .last()
+            .map(|t| t.header.sim_time_ns as f64 * 1e-9)
+            .unwrap_or(0.0);
         let start = self.truth.first().map(|t| t.position).unwrap_or_default();
         let mut sq = [0.0f64; 8];
         let mut n = 0usize;
@@ -104,13 +111,19 @@ impl Trace {
             if t.on_ground == 0 && takeoff.is_none() {
                 takeoff = Some(t.header.tick);
             }
-            let dxy = ((t.position[0] - start[0]).powi(2) + (t.position[1] - start[1]).powi(2)).sqrt();
+            let dxy =
+                ((t.position[0] - start[0]).powi(2) + (t.position[1] - start[1]).powi(2)).sqrt();
             m.max_horizontal_m = m.max_horizontal_m.max(dxy);
             if t.on_ground == 0 {
-                let tilt = (t.euler[0].cos() * t.euler[1].cos()).clamp(-1.0, 1.0).acos().to_degrees();
+                let tilt = (t.euler[0].cos() * t.euler[1].cos())
+                    .clamp(-1.0, 1.0)
+                    .acos()
+                    .to_degrees();
                 m.max_tilt_deg = m.max_tilt_deg.max(tilt);
             }
-            let (Some(a), Some(sp)) = (self.attitude.get(i), self.setpoint.get(i)) else { continue };
+            let (Some(a), Some(sp)) = (self.attitude.get(i), self.setpoint.get(i)) else {
+                continue;
+            };
             if sp.phase == phase::LANDED {
                 m.landed = true;
             }
@@ -119,7 +132,9 @@ impl Trace {
             }
             m.final_horizontal_m = dxy;
             n += 1;
-            let wrap = |x: f64| (x + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+            let wrap = |x: f64| {
+                (x + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+            };
             sq[0] += (a.euler[0] - t.euler[0]).powi(2);
             sq[1] += (a.euler[1] - t.euler[1]).powi(2);
             sq[2] += wrap(a.euler[2] - t.euler[2]).powi(2);
@@ -128,7 +143,10 @@ impl Trace {
                 sq[3] += (h.height - t.position[2]).powi(2);
                 sq[4] += (h.vz - t.velocity[2]).powi(2);
                 let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                    t.quaternion[0], t.quaternion[1], t.quaternion[2], t.quaternion[3],
+                    t.quaternion[0],
+                    t.quaternion[1],
+                    t.quaternion[2],
+                    t.quaternion[3],
                 ));
                 let vb = q.inverse_transform_vector(&nalgebra::Vector3::from(t.velocity));
                 sq[5] += (h.v_body[0] - vb.x).powi(2) + (h.v_body[1] - vb.y).powi(2);
@@ -138,7 +156,9 @@ impl Trace {
         }
         let hover_ticks = n as f64;
         m.hover_s = hover_ticks * TICK_S;
-        m.airborne_s = takeoff.map(|t0| (end_tick - t0) as f64 * TICK_S).unwrap_or(0.0);
+        m.airborne_s = takeoff
+            .map(|t0| (end_tick - t0) as f64 * TICK_S)
+            .unwrap_or(0.0);
         let rms = |s: f64| if n > 0 { (s / hover_ticks).sqrt() } else { 0.0 };
         m.rms_roll_deg = rms(sq[0]).to_degrees();
         m.rms_pitch_deg = rms(sq[1]).to_degrees();

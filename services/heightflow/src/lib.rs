@@ -54,7 +54,12 @@ impl Estimator {
 
     /// One tick: `att` is this tick's attitude; `range`/`flow` are given on ticks they were due
     /// (and arrived). Returns the estimate on ticks where [`HEIGHT`] is due.
-    pub fn step(&mut self, att: &AttitudeEst, range: Option<&Range>, flow: Option<&Flow>) -> Option<HeightEst> {
+    pub fn step(
+        &mut self,
+        att: &AttitudeEst,
+        range: Option<&Range>,
+        flow: Option<&Flow>,
+    ) -> Option<HeightEst> {
         let tick = att.header.tick;
         let dt = match self.last_tick {
             Some(t) if tick > t => (tick - t) as f64 * TICK_S,
@@ -84,14 +89,19 @@ impl Estimator {
                 && tilt_cos >= c.min_tilt_cos
                 && fresh(c.max_age_s, tick, r.header.tick);
             if ok {
-                let h_meas = if c.tilt_correction { r.distance_m * tilt_cos } else { r.distance_m };
+                let h_meas = if c.tilt_correction {
+                    r.distance_m * tilt_cos
+                } else {
+                    r.distance_m
+                };
                 if o.height_valid == 0 {
                     o.height = h_meas;
                     o.vz = 0.0;
                     o.height_valid = 1;
                 } else {
                     let w = c.height_mix;
-                    let gap = (r.header.tick.saturating_sub(o.last_range_tick)).max(1) as f64 * TICK_S;
+                    let gap =
+                        (r.header.tick.saturating_sub(o.last_range_tick)).max(1) as f64 * TICK_S;
                     let vz_meas = (h_meas - o.h_meas) / gap;
                     o.height = (1.0 - w) * o.height + w * h_meas;
                     o.vz = (1.0 - w) * o.vz + w * vz_meas;
@@ -122,7 +132,10 @@ impl Estimator {
             self.gyro_n = 0;
             if ok {
                 let delta = o.height / tilt_cos;
-                let meas = [(wy - f.flow_rad_s[0]) * delta, (-wx - f.flow_rad_s[1]) * delta];
+                let meas = [
+                    (wy - f.flow_rad_s[0]) * delta,
+                    (-wx - f.flow_rad_s[1]) * delta,
+                ];
                 let a = c.flow_smoothing;
                 for i in 0..2 {
                     o.v_body[i] = a * o.v_body[i] + (1.0 - a) * meas[i];
@@ -148,17 +161,40 @@ mod tests {
     use super::*;
 
     fn att(tick: u64, euler: [f64; 3], rates: [f64; 3]) -> AttitudeEst {
-        AttitudeEst { header: Header::at(tick), euler, rates, valid: 1, ..Default::default() }
+        AttitudeEst {
+            header: Header::at(tick),
+            euler,
+            rates,
+            valid: 1,
+            ..Default::default()
+        }
     }
     fn range(tick: u64, d: f64) -> Range {
-        Range { header: Header::at(tick), distance_m: d, status: range_status::VALID }
+        Range {
+            header: Header::at(tick),
+            distance_m: d,
+            status: range_status::VALID,
+        }
     }
     fn flow(tick: u64, s: [f64; 2]) -> Flow {
-        Flow { header: Header::at(tick), flow_rad_s: s, window_s: 0.01, counts: [0; 2], valid: 1 }
+        Flow {
+            header: Header::at(tick),
+            flow_rad_s: s,
+            window_s: 0.01,
+            counts: [0; 2],
+            valid: 1,
+        }
     }
 
     /// Runs `ticks` ticks of a constant situation, feeding range and flow when due.
-    fn run(e: &mut Estimator, ticks: u64, euler: [f64; 3], rates: [f64; 3], d: f64, s: [f64; 2]) -> HeightEst {
+    fn run(
+        e: &mut Estimator,
+        ticks: u64,
+        euler: [f64; 3],
+        rates: [f64; 3],
+        d: f64,
+        s: [f64; 2],
+    ) -> HeightEst {
         let mut last = None;
         for k in 0..ticks {
             let r = RANGE.due(k).then(|| range(k, d));
@@ -183,7 +219,14 @@ mod tests {
         // without the correction the slant range is taken as height
         let mut c2 = cfg.clone();
         c2.gains.height_flow.tilt_correction = false;
-        let o = run(&mut Estimator::new(&c2), 500, [r, p, 0.0], [0.0; 3], d, [0.0; 2]);
+        let o = run(
+            &mut Estimator::new(&c2),
+            500,
+            [r, p, 0.0],
+            [0.0; 3],
+            d,
+            [0.0; 2],
+        );
         assert!((o.height - d).abs() < 1e-9);
     }
 
@@ -192,12 +235,30 @@ mod tests {
         // rotating at ω_y = 0.5 rad/s, still: the sensor sees σ1 = ω_y, σ2 = −ω_x
         let cfg = StackConfig::defaults();
         let w = [-0.3, 0.5, 0.0];
-        let o = run(&mut Estimator::new(&cfg), 500, [0.0; 3], w, 0.5, [w[1], -w[0]]);
-        assert!(o.v_body[0].abs() < 1e-12 && o.v_body[1].abs() < 1e-12, "{:?}", o.v_body);
+        let o = run(
+            &mut Estimator::new(&cfg),
+            500,
+            [0.0; 3],
+            w,
+            0.5,
+            [w[1], -w[0]],
+        );
+        assert!(
+            o.v_body[0].abs() < 1e-12 && o.v_body[1].abs() < 1e-12,
+            "{:?}",
+            o.v_body
+        );
         // without gyro compensation the rotation reads as velocity
         let mut c2 = cfg.clone();
         c2.gains.height_flow.gyro_compensation = false;
-        let o = run(&mut Estimator::new(&c2), 500, [0.0; 3], w, 0.5, [w[1], -w[0]]);
+        let o = run(
+            &mut Estimator::new(&c2),
+            500,
+            [0.0; 3],
+            w,
+            0.5,
+            [w[1], -w[0]],
+        );
         assert!((o.v_body[0] + 0.25).abs() < 1e-6, "{:?}", o.v_body);
     }
 
@@ -205,8 +266,19 @@ mod tests {
     fn translation_is_height_scaled() {
         // v_bx = 0.2 m/s at 0.5 m: σ1 = −v/Δ = −0.4 rad/s
         let cfg = StackConfig::defaults();
-        let o = run(&mut Estimator::new(&cfg), 1000, [0.0; 3], [0.0; 3], 0.5, [-0.4, 0.2]);
-        assert!((o.v_body[0] - 0.2).abs() < 1e-9 && (o.v_body[1] + 0.1).abs() < 1e-9, "{:?}", o.v_body);
+        let o = run(
+            &mut Estimator::new(&cfg),
+            1000,
+            [0.0; 3],
+            [0.0; 3],
+            0.5,
+            [-0.4, 0.2],
+        );
+        assert!(
+            (o.v_body[0] - 0.2).abs() < 1e-9 && (o.v_body[1] + 0.1).abs() < 1e-9,
+            "{:?}",
+            o.v_body
+        );
         // dead-reckoned over 2 s, with the smoothing's lag
         assert!((o.position[0] - 0.4).abs() < 0.02, "{:?}", o.position);
     }
@@ -219,7 +291,12 @@ mod tests {
         let before = *e.state();
         let k = 100;
         // NaN, too low, out of range, stale
-        for r in [range(k, f64::NAN), range(k, 0.01), range(k, 9.0), range(k - 50, 0.7)] {
+        for r in [
+            range(k, f64::NAN),
+            range(k, 0.01),
+            range(k, 9.0),
+            range(k - 50, 0.7),
+        ] {
             e.step(&att(k, [0.0; 3], [0.0; 3]), Some(&r), None);
         }
         let mut bad = range(k, 0.7);

@@ -38,7 +38,9 @@ impl Mixer {
     pub fn new(cfg: &StackConfig) -> Mixer {
         let v = &cfg.vehicle;
         let a = allocation(v.arm_length, v.yaw_torque_ratio);
-        let m = a.try_inverse().expect("allocation is invertible for l, k > 0");
+        let m = a
+            .try_inverse()
+            .expect("allocation is invertible for l, k > 0");
         let omega = |pwm: f64| ((pwm - v.pwm_offset) / v.pwm_slope).max(0.0);
         Mixer {
             allocation: a,
@@ -93,7 +95,10 @@ impl Mixer {
             saturated = true;
         }
         let f = diff.add_scalar(c);
-        (std::array::from_fn(|i| f[i].clamp(self.f_min, self.f_max)), saturated)
+        (
+            std::array::from_fn(|i| f[i].clamp(self.f_min, self.f_max)),
+            saturated,
+        )
     }
 
     pub fn pwm_for_thrust(&self, f: f64) -> f64 {
@@ -101,7 +106,10 @@ impl Mixer {
     }
 
     pub fn step(&mut self, cmd: &ThrustMoments) -> MotorPwm {
-        let mut out = MotorPwm { header: cmd.header, ..Default::default() };
+        let mut out = MotorPwm {
+            header: cmd.header,
+            ..Default::default()
+        };
         if cmd.phase == phase::LANDED {
             out.flags |= motor_flags::MISSION_DONE;
         }
@@ -139,7 +147,12 @@ mod tests {
         assert!((i - Matrix4::identity()).abs().max() < 1e-12);
         let (l, k) = (cfg.vehicle.arm_length, cfg.vehicle.yaw_torque_ratio);
         // f_i = ¼ (F ± n1/l ± n2/l ± n3/k), sign rows 1:(+,−,+) 2:(−,−,−) 3:(−,+,+) 4:(+,+,−)
-        let rows = [[1.0, -1.0, 1.0], [-1.0, -1.0, -1.0], [-1.0, 1.0, 1.0], [1.0, 1.0, -1.0]];
+        let rows = [
+            [1.0, -1.0, 1.0],
+            [-1.0, -1.0, -1.0],
+            [-1.0, 1.0, 1.0],
+            [1.0, 1.0, -1.0],
+        ];
         for (r, s) in rows.iter().enumerate() {
             assert!((m.mixer[(r, 0)] - 0.25).abs() < 1e-12);
             assert!((m.mixer[(r, 1)] - 0.25 * s[0] / l).abs() < 1e-9);
@@ -161,9 +174,14 @@ mod tests {
         let (f, sat) = m.desaturate(thrust, n);
         assert!(sat);
         let out = m.allocation * Vector4::from(f);
-        assert!((out[1] - n[0]).abs() < 1e-12 && (out[2] - n[1]).abs() < 1e-12, "{out:?}");
+        assert!(
+            (out[1] - n[0]).abs() < 1e-12 && (out[2] - n[1]).abs() < 1e-12,
+            "{out:?}"
+        );
         assert!(out[0] < thrust && out[3].abs() < n[2].abs());
-        assert!(f.iter().all(|x| *x >= m.f_min - 1e-15 && *x <= m.f_max + 1e-15));
+        assert!(f
+            .iter()
+            .all(|x| *x >= m.f_min - 1e-15 && *x <= m.f_max + 1e-15));
         // unsaturated: exact
         let (f, sat) = m.desaturate(0.3, [1e-5, 1e-5, 1e-6]);
         assert!(!sat);
@@ -175,13 +193,21 @@ mod tests {
     fn thrust_to_pwm_through_identified_map_and_arming() {
         let cfg = StackConfig::defaults();
         let mut m = Mixer::new(&cfg);
-        let mut cmd = ThrustMoments { thrust: 0.032 * 9.81, armed: 0, ..Default::default() };
+        let mut cmd = ThrustMoments {
+            thrust: 0.032 * 9.81,
+            armed: 0,
+            ..Default::default()
+        };
         assert_eq!(m.step(&cmd).pwm, [0.0; 4], "motors stay off until armed");
         cmd.armed = 1;
         let o = m.step(&cmd);
         let omega = (0.032 * 9.81 / 4.0 / cfg.vehicle.kappa).sqrt();
         let pwm = cfg.vehicle.pwm_offset + cfg.vehicle.pwm_slope * omega;
-        assert!(o.pwm.iter().all(|p| (p - pwm).abs() < 1e-9), "{:?} vs {pwm}", o.pwm);
+        assert!(
+            o.pwm.iter().all(|p| (p - pwm).abs() < 1e-9),
+            "{:?} vs {pwm}",
+            o.pwm
+        );
         assert!(o.flags & motor_flags::ARMED != 0);
         // NaN command: motors off, not NaN
         cmd.thrust = f64::NAN;

@@ -17,7 +17,10 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 #[derive(Debug, Parser)]
-#[command(name = "recorder", about = "Record the pipeline to MCAP and Rerun; convert MCAP to .rrd")]
+#[command(
+    name = "recorder",
+    about = "Record the pipeline to MCAP and Rerun; convert MCAP to .rrd"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -59,7 +62,13 @@ fn main() {
     runtime::init_logging();
     let cli = Cli::parse();
     let r = match cli.cmd {
-        Cmd::Record { common, out, viewer, meta, config } => record(&common, &out, viewer.as_deref(), &meta, config.as_deref()),
+        Cmd::Record {
+            common,
+            out,
+            viewer,
+            meta,
+            config,
+        } => record(&common, &out, viewer.as_deref(), &meta, config.as_deref()),
         Cmd::Convert { mcap, to, output } => convert(&mcap, &to, output),
     };
     if let Err(e) = r {
@@ -73,22 +82,58 @@ const ROOM: [f64; 3] = [3.0, 3.0, 2.5];
 /// The default layout shipped with every recording: attitude (estimate, desired, truth),
 /// height, velocities, motor commands, the 3D view and the lifecycle log.
 fn blueprint() -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::{Blueprint, Grid, Horizontal, Spatial3DView, TextLogView, TimePanel, TimeSeriesView, Vertical};
-    let series = |name: &str, contents: &[&str]| TimeSeriesView::new(name).with_origin("/topics").with_contents(contents.iter().map(|c| format!("+ {c}"))).into();
-    Blueprint::new(Horizontal::new([
-        Grid::new([
-            series("roll / pitch: estimate, desired, truth", &["/topics/attitude/euler/**", "/topics/attitude_cmd/euler/**", "/topics/truth/euler/**"]),
-            series("height: estimate, setpoint, truth", &["/topics/height/height", "/topics/setpoint/height", "/topics/truth/position/**"]),
-            series("velocity: flow estimate, truth", &["/topics/height/v_body/**", "/topics/height/vz", "/topics/truth/velocity/**"]),
-            series("motor PWM", &["/topics/motor_pwm/pwm/**"]),
-        ])
-        .with_grid_columns(2)
-        .into(),
-        Vertical::new([Spatial3DView::new("room").with_origin("/world").into(), TextLogView::new("lifecycle").with_origin("/lifecycle").into()])
+    use rerun::blueprint::{
+        Blueprint, Grid, Horizontal, Spatial3DView, TextLogView, TimePanel, TimeSeriesView,
+        Vertical,
+    };
+    let series = |name: &str, contents: &[&str]| {
+        TimeSeriesView::new(name)
+            .with_origin("/topics")
+            .with_contents(contents.iter().map(|c| format!("+ {c}")))
+            .into()
+    };
+    Blueprint::new(
+        Horizontal::new([
+            Grid::new([
+                series(
+                    "roll / pitch: estimate, desired, truth",
+                    &[
+                        "/topics/attitude/euler/**",
+                        "/topics/attitude_cmd/euler/**",
+                        "/topics/truth/euler/**",
+                    ],
+                ),
+                series(
+                    "height: estimate, setpoint, truth",
+                    &[
+                        "/topics/height/height",
+                        "/topics/setpoint/height",
+                        "/topics/truth/position/**",
+                    ],
+                ),
+                series(
+                    "velocity: flow estimate, truth",
+                    &[
+                        "/topics/height/v_body/**",
+                        "/topics/height/vz",
+                        "/topics/truth/velocity/**",
+                    ],
+                ),
+                series("motor PWM", &["/topics/motor_pwm/pwm/**"]),
+            ])
+            .with_grid_columns(2)
+            .into(),
+            Vertical::new([
+                Spatial3DView::new("room").with_origin("/world").into(),
+                TextLogView::new("lifecycle")
+                    .with_origin("/lifecycle")
+                    .into(),
+            ])
             .with_row_shares([3.0, 1.0])
             .into(),
-    ])
-    .with_column_shares([3.0, 2.0]))
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
     .with_auto_views(false)
     .with_time_panel(TimePanel::new().with_timeline("sim_time"))
 }
@@ -102,19 +147,26 @@ fn recording_stream(path: &Path, viewer: Option<&str>, id: &str) -> Result<rerun
         .recording_name(id)
         .with_blueprint(blueprint());
     let mut sinks: Vec<Box<dyn LogSink>> =
-        vec![Box::new(FileSink::new(path).map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?)];
+        vec![Box::new(FileSink::new(path).map_err(|e| {
+            anyhow!("cannot create {}: {e}", path.display())
+        })?)];
     if let Some(v) = viewer {
         let url = if v == "spawn" {
-            let info = rerun::spawn(&rerun::SpawnOptions::default()).map_err(|e| anyhow!("cannot spawn a viewer (is `rerun` on PATH?): {e}"))?;
+            let info = rerun::spawn(&rerun::SpawnOptions::default())
+                .map_err(|e| anyhow!("cannot spawn a viewer (is `rerun` on PATH?): {e}"))?;
             format!("rerun+http://127.0.0.1:{}/proxy", info.port)
         } else {
             v.to_string()
         };
-        let uri: rerun::external::re_uri::ProxyUri = url.parse().map_err(|e| anyhow!("viewer URL `{url}`: {e}"))?;
+        let uri: rerun::external::re_uri::ProxyUri = url
+            .parse()
+            .map_err(|e| anyhow!("viewer URL `{url}`: {e}"))?;
         sinks.push(Box::new(GrpcSink::new(uri)));
         tracing::info!("streaming live to {url}");
     }
-    let rec = builder.set_sinks(sinks).map_err(|e| anyhow!("rerun: {e}"))?;
+    let rec = builder
+        .set_sinks(sinks)
+        .map_err(|e| anyhow!("rerun: {e}"))?;
     rec.set_log_time_enabled(false);
     Ok(rec)
 }
@@ -122,7 +174,9 @@ fn recording_stream(path: &Path, viewer: Option<&str>, id: &str) -> Result<rerun
 /// Flushes and closes the Rerun stream (the file footer is written when the stream drops).
 fn close(rrd: rrd::RrdOut) {
     if let Err(e) = rrd.rec.flush_blocking() {
-        tracing::warn!("rerun flush: {e} (the file is complete; a live viewer may have missed data)");
+        tracing::warn!(
+            "rerun flush: {e} (the file is complete; a live viewer may have missed data)"
+        );
     }
     drop(rrd);
 }
@@ -155,7 +209,14 @@ impl Sink {
             self.rrd.scene(t)?;
             if let Some(out) = self.mcap.as_mut() {
                 if t.header.tick % 5 == 0 {
-                    out.tf(t.header.sim_time_ns, &[Pose { child: "base_link", translation: t.position, quaternion: t.quaternion }])?;
+                    out.tf(
+                        t.header.sim_time_ns,
+                        &[Pose {
+                            child: "base_link",
+                            translation: t.position,
+                            quaternion: t.quaternion,
+                        }],
+                    )?;
                 }
             }
         } else if let Some(a) = any.downcast_ref::<AttitudeEst>() {
@@ -239,7 +300,10 @@ fn metadata(meta: &[String], config: Option<&Path>) -> Vec<(String, BTreeMap<Str
     for t in TOPICS.iter() {
         layouts.insert(t.name.to_string(), (t.type_name)().to_string());
     }
-    let mut out = vec![("run".to_string(), run), ("message_layouts".to_string(), layouts)];
+    let mut out = vec![
+        ("run".to_string(), run),
+        ("message_layouts".to_string(), layouts),
+    ];
     if let Some(dir) = config {
         let mut cfg = BTreeMap::new();
         for f in ["vehicle.toml", "gains.toml"] {
@@ -252,21 +316,37 @@ fn metadata(meta: &[String], config: Option<&Path>) -> Vec<(String, BTreeMap<Str
     out
 }
 
-fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String], config: Option<&Path>) -> Result<()> {
+fn record(
+    common: &CommonArgs,
+    out: &Path,
+    viewer: Option<&str>,
+    meta: &[String],
+    config: Option<&Path>,
+) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut rt = Runtime::new(Stage::Recorder, common)?;
     let taps = taps(&rt)?;
     let mut ack = rt.publisher::<ObserverAck>()?;
-    let id = out.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let id = out
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
     let rec = recording_stream(&out.join("run.rrd"), viewer, &id)?;
     let mut sink = Sink {
-        mcap: Some(McapOut::create(&out.join("run.mcap"), &metadata(meta, config))?),
+        mcap: Some(McapOut::create(
+            &out.join("run.mcap"),
+            &metadata(meta, config),
+        )?),
         rrd: rrd::RrdOut::new(rec, ROOM)?,
         counts: BTreeMap::new(),
         last_truth: None,
         ended: false,
     };
-    let wakers: Vec<&dyn Wake> = taps.iter().filter(|t| t.topic() == TRUTH.name || t.topic() == STAGE_STATUS.name).map(|t| t.wake()).collect();
+    let wakers: Vec<&dyn Wake> = taps
+        .iter()
+        .filter(|t| t.topic() == TRUTH.name || t.topic() == STAGE_STATUS.name)
+        .map(|t| t.wake())
+        .collect();
     let mut last_ack = None;
     let cpu0 = cpu_seconds();
     rt.run(&wakers, Duration::from_millis(50), |rt| {
@@ -275,12 +355,19 @@ fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String]
         }
         if let Some(k) = sink.last_truth {
             if last_ack != Some(k) {
-                ack.publish(ObserverAck { header: Header::at(k), lost: 0 })?;
+                ack.publish(ObserverAck {
+                    header: Header::at(k),
+                    lost: 0,
+                })?;
                 last_ack = Some(k);
                 rt.stepped(k);
             }
         }
-        Ok(if sink.ended { Next::Stop } else { Next::Continue })
+        Ok(if sink.ended {
+            Next::Stop
+        } else {
+            Next::Continue
+        })
     })?;
     // what is still in flight after the END
     std::thread::sleep(Duration::from_millis(20));
@@ -304,7 +391,10 @@ fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String]
         "last_tick": sink.last_truth,
     });
     close(sink.rrd);
-    std::fs::write(out.join("recorder.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(
+        out.join("recorder.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
     Ok(())
 }
 
@@ -312,7 +402,10 @@ fn record(common: &CommonArgs, out: &Path, viewer: Option<&str>, meta: &[String]
 fn cpu_seconds() -> f64 {
     let mut ru: libc_rusage::rusage = unsafe { std::mem::zeroed() };
     unsafe { libc_rusage::getrusage(0, &mut ru) };
-    ru.ru_utime.tv_sec as f64 + ru.ru_utime.tv_usec as f64 * 1e-6 + ru.ru_stime.tv_sec as f64 + ru.ru_stime.tv_usec as f64 * 1e-6
+    ru.ru_utime.tv_sec as f64
+        + ru.ru_utime.tv_usec as f64 * 1e-6
+        + ru.ru_stime.tv_sec as f64
+        + ru.ru_stime.tv_usec as f64 * 1e-6
 }
 
 mod libc_rusage {
@@ -341,9 +434,19 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
     if let Some(e) = &read.error {
         eprintln!("recorder: warning: {e}; converting what was readable");
     }
-    let id = input.parent().and_then(|p| p.file_name()).map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+    let id = input
+        .parent()
+        .and_then(|p| p.file_name())
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
     let rec = recording_stream(&output, None, &id)?;
-    let mut sink = Sink { mcap: None, rrd: rrd::RrdOut::new(rec, ROOM)?, counts: BTreeMap::new(), last_truth: None, ended: false };
+    let mut sink = Sink {
+        mcap: None,
+        rrd: rrd::RrdOut::new(rec, ROOM)?,
+        counts: BTreeMap::new(),
+        last_truth: None,
+        ended: false,
+    };
     for m in &read.messages {
         dispatch(&mut sink, m)?;
     }

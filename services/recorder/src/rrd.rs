@@ -23,7 +23,14 @@ fn component_names(field: &str, n: usize) -> Vec<String> {
         (_, 4) => &["1", "2", "3", "4"],
         _ => &[],
     };
-    (0..n).map(|i| names.get(i).map(|s| s.to_string()).unwrap_or_else(|| i.to_string())).collect()
+    (0..n)
+        .map(|i| {
+            names
+                .get(i)
+                .map(|s| s.to_string())
+                .unwrap_or_else(|| i.to_string())
+        })
+        .collect()
 }
 
 struct Series {
@@ -65,34 +72,67 @@ impl RrdOut {
                 let len = kind.words();
                 // the header is the timeline; packed text is not a number to plot
                 if name != "header" && name != "text" {
-                    series.push(Series { entity: format!("{}/{}", topic_entity(t.name), name), offset, len, kind, values: Vec::new() });
+                    series.push(Series {
+                        entity: format!("{}/{}", topic_entity(t.name), name),
+                        offset,
+                        len,
+                        kind,
+                        values: Vec::new(),
+                    });
                 }
                 offset += len;
             }
-            topics.insert(t.name, TopicCols { times: Vec::new(), ticks: Vec::new(), series });
+            topics.insert(
+                t.name,
+                TopicCols {
+                    times: Vec::new(),
+                    ticks: Vec::new(),
+                    series,
+                },
+            );
         }
-        let out = RrdOut { rec, topics, trajectory: Vec::new(), estimate: None, last_motor: None, rows: 0 };
+        let out = RrdOut {
+            rec,
+            topics,
+            trajectory: Vec::new(),
+            estimate: None,
+            last_motor: None,
+            rows: 0,
+        };
         out.static_scene(room)?;
         Ok(out)
     }
 
     fn static_scene(&self, room: [f64; 3]) -> Result<()> {
         let r = &self.rec;
-        r.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()).map_err(|e| anyhow!("{e}"))?;
+        r.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
+            .map_err(|e| anyhow!("{e}"))?;
         r.log_static(
             "world/room",
             &rerun::Boxes3D::from_centers_and_half_sizes(
                 [(0.0, 0.0, (room[2] / 2.0) as f32)],
-                [((room[0] / 2.0) as f32, (room[1] / 2.0) as f32, (room[2] / 2.0) as f32)],
+                [(
+                    (room[0] / 2.0) as f32,
+                    (room[1] / 2.0) as f32,
+                    (room[2] / 2.0) as f32,
+                )],
             )
             .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
         )
         .map_err(|e| anyhow!("{e}"))?;
         // body axes (x red, y green, z blue) under the true and the estimated pose
-        for (e, alpha) in [("world/vehicle/axes", 255u8), ("world/estimate/axes", 120u8)] {
+        for (e, alpha) in [
+            ("world/vehicle/axes", 255u8),
+            ("world/estimate/axes", 120u8),
+        ] {
             r.log_static(
                 e,
-                &rerun::Arrows3D::from_vectors([[0.08f32, 0.0, 0.0], [0.0, 0.08, 0.0], [0.0, 0.0, 0.08]]).with_colors([
+                &rerun::Arrows3D::from_vectors([
+                    [0.08f32, 0.0, 0.0],
+                    [0.0, 0.08, 0.0],
+                    [0.0, 0.0, 0.08],
+                ])
+                .with_colors([
                     rerun::Color::from_unmultiplied_rgba(230, 40, 40, alpha),
                     rerun::Color::from_unmultiplied_rgba(40, 200, 40, alpha),
                     rerun::Color::from_unmultiplied_rgba(40, 80, 230, alpha),
@@ -150,9 +190,16 @@ impl RrdOut {
         let ticks = std::mem::take(&mut cols.ticks);
         for s in cols.series.iter_mut() {
             let values = std::mem::take(&mut s.values);
-            let idx = [TimeColumn::new_duration_secs("sim_time", times.iter().copied()), TimeColumn::new_sequence("tick", ticks.iter().copied())];
-            let col = rerun::Scalars::new(values).columns(std::iter::repeat_n(s.len, times.len())).map_err(|e| anyhow!("{e}"))?;
-            self.rec.send_columns(s.entity.as_str(), idx, col).map_err(|e| anyhow!("{e}"))?;
+            let idx = [
+                TimeColumn::new_duration_secs("sim_time", times.iter().copied()),
+                TimeColumn::new_sequence("tick", ticks.iter().copied()),
+            ];
+            let col = rerun::Scalars::new(values)
+                .columns(std::iter::repeat_n(s.len, times.len()))
+                .map_err(|e| anyhow!("{e}"))?;
+            self.rec
+                .send_columns(s.entity.as_str(), idx, col)
+                .map_err(|e| anyhow!("{e}"))?;
         }
         Ok(())
     }
@@ -166,7 +213,8 @@ impl RrdOut {
     }
 
     fn at(&self, h: &Header) {
-        self.rec.set_duration_secs("sim_time", h.sim_time_ns as f64 * 1e-9);
+        self.rec
+            .set_duration_secs("sim_time", h.sim_time_ns as f64 * 1e-9);
         self.rec.set_time_sequence("tick", h.tick as i64);
     }
 
@@ -187,9 +235,13 @@ impl RrdOut {
         self.at(&t.header);
         let q = t.quaternion;
         let p = t.position.map(|v| v as f32);
-        let rot = rerun::Quaternion::from_xyzw([q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32]);
+        let rot =
+            rerun::Quaternion::from_xyzw([q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32]);
         self.rec
-            .log("world/vehicle", &rerun::Transform3D::from_translation_rotation(p, rot))
+            .log(
+                "world/vehicle",
+                &rerun::Transform3D::from_translation_rotation(p, rot),
+            )
             .map_err(|e| anyhow!("{e}"))?;
         self.trajectory.push(p);
         if self.trajectory.len() > TRAJECTORY_POINTS {
@@ -197,23 +249,37 @@ impl RrdOut {
         }
         if t.header.tick % (SCENE_EVERY * 10) == 0 {
             self.rec
-                .log("world/trajectory", &rerun::LineStrips3D::new([self.trajectory.clone()]).with_colors([rerun::Color::from_rgb(255, 170, 0)]))
+                .log(
+                    "world/trajectory",
+                    &rerun::LineStrips3D::new([self.trajectory.clone()])
+                        .with_colors([rerun::Color::from_rgb(255, 170, 0)]),
+                )
                 .map_err(|e| anyhow!("{e}"))?;
         }
         if let Some(m) = self.last_motor {
             // rotor positions (x forward, y left): 1 (+,+), 2 (+,−), 3 (−,−), 4 (−,+)
             let l = 0.033f32;
             let origins = [[l, l, 0.0], [l, -l, 0.0], [-l, -l, 0.0], [-l, l, 0.0]];
-            let vectors: Vec<[f32; 3]> = (0..4).map(|i| [0.0, 0.0, (m.thrust[i] * 2.0) as f32]).collect();
+            let vectors: Vec<[f32; 3]> = (0..4)
+                .map(|i| [0.0, 0.0, (m.thrust[i] * 2.0) as f32])
+                .collect();
             self.rec
-                .log("world/vehicle/thrust", &rerun::Arrows3D::from_vectors(vectors).with_origins(origins))
+                .log(
+                    "world/vehicle/thrust",
+                    &rerun::Arrows3D::from_vectors(vectors).with_origins(origins),
+                )
                 .map_err(|e| anyhow!("{e}"))?;
         }
         if let Some((a, h)) = self.estimate {
             let qe = rerun::Quaternion::from_xyzw(euler_to_xyzw(a.euler));
-            let pos = h.map(|h| [h.position[0] as f32, h.position[1] as f32, h.height as f32]).unwrap_or([0.0; 3]);
+            let pos = h
+                .map(|h| [h.position[0] as f32, h.position[1] as f32, h.height as f32])
+                .unwrap_or([0.0; 3]);
             self.rec
-                .log("world/estimate", &rerun::Transform3D::from_translation_rotation(pos, qe))
+                .log(
+                    "world/estimate",
+                    &rerun::Transform3D::from_translation_rotation(pos, qe),
+                )
                 .map_err(|e| anyhow!("{e}"))?;
         }
         Ok(())
@@ -225,10 +291,25 @@ impl RrdOut {
         }
         self.at(&s.header);
         let stage = STAGES.get(s.stage as usize).copied().unwrap_or("?");
-        let event = lifecycle::NAMES.get(s.event as usize).copied().unwrap_or("?");
-        let text = format!("{stage} {event} pid={} status={} steps={} {}", s.pid, s.status, s.steps, s.text());
-        let level = if s.event == lifecycle::EXIT && s.status != 0 { rerun::TextLogLevel::ERROR } else { rerun::TextLogLevel::INFO };
-        self.rec.log("lifecycle", &rerun::TextLog::new(text).with_level(level)).map_err(|e| anyhow!("{e}"))?;
+        let event = lifecycle::NAMES
+            .get(s.event as usize)
+            .copied()
+            .unwrap_or("?");
+        let text = format!(
+            "{stage} {event} pid={} status={} steps={} {}",
+            s.pid,
+            s.status,
+            s.steps,
+            s.text()
+        );
+        let level = if s.event == lifecycle::EXIT && s.status != 0 {
+            rerun::TextLogLevel::ERROR
+        } else {
+            rerun::TextLogLevel::INFO
+        };
+        self.rec
+            .log("lifecycle", &rerun::TextLog::new(text).with_level(level))
+            .map_err(|e| anyhow!("{e}"))?;
         Ok(())
     }
 }
@@ -271,7 +352,10 @@ fn top_level_fields(t: &TopicSpec) -> Vec<(String, FieldKind, usize)> {
 }
 
 fn words_of<T: Message>(m: &T) -> Vec<u64> {
-    recording::as_bytes(m).chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap())).collect()
+    recording::as_bytes(m)
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
 }
 
 impl RrdOut {

@@ -63,7 +63,9 @@ pub struct Cdr {
 
 impl Cdr {
     pub fn new() -> Cdr {
-        Cdr { buf: CDR_HEADER.to_vec() }
+        Cdr {
+            buf: CDR_HEADER.to_vec(),
+        }
     }
     fn align(&mut self, n: usize) {
         while (self.buf.len() - 4) % n != 0 {
@@ -135,7 +137,8 @@ pub const CHUNK_BYTES: usize = 128 * 1024;
 
 impl McapOut {
     pub fn create(path: &Path, metadata: &[(String, BTreeMap<String, String>)]) -> Result<McapOut> {
-        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("cannot create {}", path.display()))?;
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(CHUNK_BYTES as u64))
@@ -151,30 +154,56 @@ impl McapOut {
             let mut meta = BTreeMap::new();
             meta.insert("type_name".to_string(), (t.type_name)().to_string());
             meta.insert("rate_hz".to_string(), format!("{}", t.rate_hz()));
-            let ch = writer.add_channel(schema, t.name, "cdr", &meta).map_err(|e| anyhow!("mcap channel: {e}"))?;
+            let ch = writer
+                .add_channel(schema, t.name, "cdr", &meta)
+                .map_err(|e| anyhow!("mcap channel: {e}"))?;
             channels.insert(t.name, ch);
         }
-        let tf_schema = writer.add_schema(TF_SCHEMA_NAME, "ros2msg", TF_SCHEMA.as_bytes()).map_err(|e| anyhow!("{e}"))?;
-        let tf = writer.add_channel(tf_schema, TF_TOPIC, "cdr", &BTreeMap::new()).map_err(|e| anyhow!("{e}"))?;
+        let tf_schema = writer
+            .add_schema(TF_SCHEMA_NAME, "ros2msg", TF_SCHEMA.as_bytes())
+            .map_err(|e| anyhow!("{e}"))?;
+        let tf = writer
+            .add_channel(tf_schema, TF_TOPIC, "cdr", &BTreeMap::new())
+            .map_err(|e| anyhow!("{e}"))?;
         for (name, m) in metadata {
             writer
-                .write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: m.clone() })
+                .write_metadata(&mcap::records::Metadata {
+                    name: name.clone(),
+                    metadata: m.clone(),
+                })
                 .map_err(|e| anyhow!("mcap metadata: {e}"))?;
         }
-        Ok(McapOut { writer, channels, last_log: HashMap::new(), tf, seq: 0, bytes_since_flush: 0, messages: 0 })
+        Ok(McapOut {
+            writer,
+            channels,
+            last_log: HashMap::new(),
+            tf,
+            seq: 0,
+            bytes_since_flush: 0,
+            messages: 0,
+        })
     }
 
     fn write(&mut self, channel: u16, time_ns: u64, data: &[u8]) -> Result<()> {
         self.seq = self.seq.wrapping_add(1);
         let last = self.last_log.entry(channel).or_insert(0);
         *last = (*last).max(time_ns);
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.seq, log_time: *last, publish_time: time_ns };
-        self.writer.write_to_known_channel(&header, data).map_err(|e| anyhow!("mcap write: {e}"))?;
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.seq,
+            log_time: *last,
+            publish_time: time_ns,
+        };
+        self.writer
+            .write_to_known_channel(&header, data)
+            .map_err(|e| anyhow!("mcap write: {e}"))?;
         self.messages += 1;
         self.bytes_since_flush += data.len() + 32;
         if self.bytes_since_flush >= CHUNK_BYTES {
             // finish the chunk and push it to the file: crash tolerance
-            self.writer.flush().map_err(|e| anyhow!("mcap flush: {e}"))?;
+            self.writer
+                .flush()
+                .map_err(|e| anyhow!("mcap flush: {e}"))?;
             self.bytes_since_flush = 0;
         }
         Ok(())
@@ -182,7 +211,10 @@ impl McapOut {
 
     /// Writes one message of the table.
     pub fn message<T: Message>(&mut self, m: &T) -> Result<()> {
-        let ch = *self.channels.get(T::TOPIC.name).ok_or_else(|| anyhow!("no channel {}", T::TOPIC.name))?;
+        let ch = *self
+            .channels
+            .get(T::TOPIC.name)
+            .ok_or_else(|| anyhow!("no channel {}", T::TOPIC.name))?;
         let mut data = Vec::with_capacity(4 + std::mem::size_of::<T>());
         data.extend_from_slice(&CDR_HEADER);
         data.extend_from_slice(as_bytes(m));
@@ -197,7 +229,9 @@ impl McapOut {
     }
 
     pub fn finish(mut self) -> Result<()> {
-        self.writer.finish().map_err(|e| anyhow!("mcap finish: {e}"))?;
+        self.writer
+            .finish()
+            .map_err(|e| anyhow!("mcap finish: {e}"))?;
         let mut w = self.writer.into_inner();
         w.flush()?;
         Ok(())
@@ -215,16 +249,29 @@ pub fn as_bytes<T: Message>(m: &T) -> &[u8] {
 pub fn decode<T: Message>(data: &[u8]) -> Result<T> {
     let want = 4 + std::mem::size_of::<T>();
     if data.len() != want {
-        bail!("{}: message of {} bytes, expected {want} for {}", T::TOPIC.name, data.len(), T::versioned_name());
+        bail!(
+            "{}: message of {} bytes, expected {want} for {}",
+            T::TOPIC.name,
+            data.len(),
+            T::versioned_name()
+        );
     }
     if data[..4] != CDR_HEADER {
-        bail!("{}: not a little-endian CDR body (header {:02x?})", T::TOPIC.name, &data[..4]);
+        bail!(
+            "{}: not a little-endian CDR body (header {:02x?})",
+            T::TOPIC.name,
+            &data[..4]
+        );
     }
     let mut m = T::default();
     // SAFETY: T is plain data of exactly this many bytes (see `as_bytes`); every bit pattern of
     // u64/i64/f64 words is a valid value.
     unsafe {
-        std::ptr::copy_nonoverlapping(data[4..].as_ptr(), (&mut m as *mut T) as *mut u8, std::mem::size_of::<T>());
+        std::ptr::copy_nonoverlapping(
+            data[4..].as_ptr(),
+            (&mut m as *mut T) as *mut u8,
+            std::mem::size_of::<T>(),
+        );
     }
     Ok(m)
 }
@@ -256,12 +303,17 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
     }
     let mut out = ReadResult::default();
     let mut channels: HashMap<u16, String> = HashMap::new();
-    let mut reader = mcap::read::LinearReader::new(&buf).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let mut reader =
+        mcap::read::LinearReader::new(&buf).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     for rec in &mut reader {
         let rec = match rec {
             Ok(r) => r,
             Err(e) => {
-                out.error = Some(format!("{} after {} messages: {e}", path.display(), out.messages.len()));
+                out.error = Some(format!(
+                    "{} after {} messages: {e}",
+                    path.display(),
+                    out.messages.len()
+                ));
                 break;
             }
         };
@@ -271,8 +323,15 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
                 channels.insert(c.id, c.topic.to_string());
             }
             Record::Message { header, data } => {
-                let topic = channels.get(&header.channel_id).cloned().unwrap_or_default();
-                out.messages.push(Recorded { topic, log_time: header.log_time, data: data.into_owned() });
+                let topic = channels
+                    .get(&header.channel_id)
+                    .cloned()
+                    .unwrap_or_default();
+                out.messages.push(Recorded {
+                    topic,
+                    log_time: header.log_time,
+                    data: data.into_owned(),
+                });
             }
             Record::Chunk { header, data } => match mcap::read::ChunkReader::new(header, &data) {
                 Ok(cr) => {
@@ -282,19 +341,32 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
                                 channels.insert(c.id, c.topic.to_string());
                             }
                             Ok(Record::Message { header, data }) => {
-                                let topic = channels.get(&header.channel_id).cloned().unwrap_or_default();
-                                out.messages.push(Recorded { topic, log_time: header.log_time, data: data.into_owned() });
+                                let topic = channels
+                                    .get(&header.channel_id)
+                                    .cloned()
+                                    .unwrap_or_default();
+                                out.messages.push(Recorded {
+                                    topic,
+                                    log_time: header.log_time,
+                                    data: data.into_owned(),
+                                });
                             }
                             Ok(_) => {}
                             Err(e) => {
-                                out.error = Some(format!("corrupt chunk after {} messages: {e}", out.messages.len()));
+                                out.error = Some(format!(
+                                    "corrupt chunk after {} messages: {e}",
+                                    out.messages.len()
+                                ));
                                 return Ok(out);
                             }
                         }
                     }
                 }
                 Err(e) => {
-                    out.error = Some(format!("corrupt chunk after {} messages: {e}", out.messages.len()));
+                    out.error = Some(format!(
+                        "corrupt chunk after {} messages: {e}",
+                        out.messages.len()
+                    ));
                     return Ok(out);
                 }
             },
@@ -314,17 +386,37 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("rec-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("a.mcap");
-        let mut out = McapOut::create(&path, &[("run".into(), BTreeMap::from([("seed".into(), "3".into())]))]).unwrap();
+        let mut out = McapOut::create(
+            &path,
+            &[("run".into(), BTreeMap::from([("seed".into(), "3".into())]))],
+        )
+        .unwrap();
         for k in 0..3000u64 {
-            let mut m = RawImu { header: Header::at(k), ..Default::default() };
+            let mut m = RawImu {
+                header: Header::at(k),
+                ..Default::default()
+            };
             m.gyro_dps = [k as f64, 1.0, 2.0];
             out.message(&m).unwrap();
-            out.tf(tick_time_ns(k), &[Pose { child: "base_link", translation: [0.0; 3], quaternion: [1.0, 0.0, 0.0, 0.0] }]).unwrap();
+            out.tf(
+                tick_time_ns(k),
+                &[Pose {
+                    child: "base_link",
+                    translation: [0.0; 3],
+                    quaternion: [1.0, 0.0, 0.0, 0.0],
+                }],
+            )
+            .unwrap();
         }
         out.finish().unwrap();
         let r = read_messages(&path).unwrap();
         assert!(r.error.is_none(), "{:?}", r.error);
-        let imu: Vec<RawImu> = r.messages.iter().filter(|m| m.topic == "quad/raw_imu").map(|m| decode::<RawImu>(&m.data).unwrap()).collect();
+        let imu: Vec<RawImu> = r
+            .messages
+            .iter()
+            .filter(|m| m.topic == "quad/raw_imu")
+            .map(|m| decode::<RawImu>(&m.data).unwrap())
+            .collect();
         assert_eq!(imu.len(), 3000);
         assert_eq!(imu[1234].gyro_dps[0], 1234.0);
         assert_eq!(r.metadata[0].1["seed"], "3");
@@ -334,11 +426,18 @@ mod tests {
         std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
         let r = read_messages(&cut).unwrap();
         assert!(r.error.is_some());
-        let n = r.messages.iter().filter(|m| m.topic == "quad/raw_imu").count();
+        let n = r
+            .messages
+            .iter()
+            .filter(|m| m.topic == "quad/raw_imu")
+            .count();
         assert!(n > 1000 && n < 3000, "{n}");
         // not an MCAP file
         std::fs::write(&cut, b"hello world, not mcap").unwrap();
-        assert!(read_messages(&cut).unwrap_err().to_string().contains("not an MCAP file"));
+        assert!(read_messages(&cut)
+            .unwrap_err()
+            .to_string()
+            .contains("not an MCAP file"));
         // wrong size for the type
         assert!(decode::<Truth>(&r.messages[0].data).is_err());
         std::fs::remove_dir_all(&dir).ok();
@@ -346,10 +445,20 @@ mod tests {
 
     #[test]
     fn tf_cdr_layout() {
-        let b = tf_message(1_500_000_000, &[Pose { child: "a", translation: [1.0, 2.0, 3.0], quaternion: [1.0, 0.0, 0.0, 0.0] }]);
+        let b = tf_message(
+            1_500_000_000,
+            &[Pose {
+                child: "a",
+                translation: [1.0, 2.0, 3.0],
+                quaternion: [1.0, 0.0, 0.0, 0.0],
+            }],
+        );
         assert_eq!(&b[..4], &CDR_HEADER);
         assert_eq!(u32::from_le_bytes(b[4..8].try_into().unwrap()), 1); // sequence length
         assert_eq!(i32::from_le_bytes(b[8..12].try_into().unwrap()), 1); // sec
-        assert_eq!(u32::from_le_bytes(b[12..16].try_into().unwrap()), 500_000_000);
+        assert_eq!(
+            u32::from_le_bytes(b[12..16].try_into().unwrap()),
+            500_000_000
+        );
     }
 }

@@ -57,7 +57,10 @@ pub struct CommonArgs {
 /// Checks a pipeline name: letters, digits and '-' only, so that `<name>_` prefixes never
 /// overlap between pipelines.
 pub fn check_pipeline_name(name: &str) -> Result<()> {
-    if name.is_empty() || name.len() > 40 || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') {
+    if name.is_empty()
+        || name.len() > 40
+        || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
+    {
         anyhow::bail!("pipeline name `{name}` must be 1–40 letters, digits or '-'");
     }
     Ok(())
@@ -85,14 +88,20 @@ pub fn sweep_shm(pipeline: &str) -> usize {
     let mut visit = |dir: &std::path::Path| {
         let mut stack = vec![dir.to_path_buf()];
         while let Some(d) = stack.pop() {
-            let Ok(rd) = std::fs::read_dir(&d) else { continue };
+            let Ok(rd) = std::fs::read_dir(&d) else {
+                continue;
+            };
             for e in rd.flatten() {
                 let p = e.path();
                 let name = e.file_name().to_string_lossy().into_owned();
                 if p.is_dir() && !name.starts_with(&prefix) {
                     stack.push(p);
                 } else if name.starts_with(&prefix) {
-                    let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                    let r = if p.is_dir() {
+                        std::fs::remove_dir_all(&p)
+                    } else {
+                        std::fs::remove_file(&p)
+                    };
                     removed += r.is_ok() as usize;
                 }
             }
@@ -313,7 +322,12 @@ impl Runtime {
             .config(&config)
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<ipc::Service>()
-            .map_err(|e| anyhow!("cannot create node {name} in pipeline `{}`: {e:?}", args.pipeline))?;
+            .map_err(|e| {
+                anyhow!(
+                    "cannot create node {name} in pipeline `{}`: {e:?}",
+                    args.pipeline
+                )
+            })?;
         let _ = node.try_cleanup_dead_nodes();
         let mut rt = Runtime {
             stage,
@@ -334,9 +348,13 @@ impl Runtime {
 
     fn open_pubsub<T: Message>(
         &self,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>> {
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>>
+    {
         let spec = T::TOPIC;
-        let name: ServiceName = spec.name.try_into().map_err(|e| anyhow!("service name {}: {e:?}", spec.name))?;
+        let name: ServiceName = spec
+            .name
+            .try_into()
+            .map_err(|e| anyhow!("service name {}: {e:?}", spec.name))?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
@@ -366,8 +384,14 @@ impl Runtime {
             })
     }
 
-    fn open_event(&self, topic: &TopicSpec) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
-        let name: ServiceName = topic.name.try_into().map_err(|e| anyhow!("service name {}: {e:?}", topic.name))?;
+    fn open_event(
+        &self,
+        topic: &TopicSpec,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+        let name: ServiceName = topic
+            .name
+            .try_into()
+            .map_err(|e| anyhow!("service name {}: {e:?}", topic.name))?;
         self.node
             .service_builder(&name)
             .event()
@@ -390,7 +414,12 @@ impl Runtime {
             .notifier_builder()
             .create()
             .map_err(|e| anyhow!("{}: cannot create notifier: {e:?}", T::TOPIC.name))?;
-        Ok(Output { publisher, notifier, instance: self.instance, seq: 0 })
+        Ok(Output {
+            publisher,
+            notifier,
+            instance: self.instance,
+            seq: 0,
+        })
     }
 
     /// Opens `T`'s topic for reading with a buffer of `buffer` samples (observers need more than
@@ -408,7 +437,13 @@ impl Runtime {
             .listener_builder()
             .create()
             .map_err(|e| anyhow!("{}: cannot create listener: {e:?}", T::TOPIC.name))?;
-        Ok(Input { subscriber, listener, received: Cell::new(0), lost: Cell::new(0), last_seq: Cell::new(None) })
+        Ok(Input {
+            subscriber,
+            listener,
+            received: Cell::new(0),
+            lost: Cell::new(0),
+            last_seq: Cell::new(None),
+        })
     }
 
     /// Publishes a lifecycle event of this instance.
@@ -446,8 +481,16 @@ impl Runtime {
     pub fn rejected(&mut self, topic: &str, why: &Invalid) {
         self.rejected += 1;
         if self.rejected.is_power_of_two() {
-            tracing::warn!("{}: rejected input on {topic}: {why} ({} so far)", self.stage.name(), self.rejected);
-            self.lifecycle(lifecycle::REJECTED_INPUT, 0, &format!("{topic}: {}", why.field));
+            tracing::warn!(
+                "{}: rejected input on {topic}: {why} ({} so far)",
+                self.stage.name(),
+                self.rejected
+            );
+            self.lifecycle(
+                lifecycle::REJECTED_INPUT,
+                0,
+                &format!("{topic}: {}", why.field),
+            );
         }
     }
 
@@ -470,10 +513,26 @@ impl Runtime {
             .map_err(|e| anyhow!("waitset: {e:?}"))?;
         let mut guards = Vec::new();
         for i in inputs {
-            guards.push(waitset.attach_notification(i.listener()).map_err(|e| anyhow!("waitset attach: {e:?}"))?);
+            guards.push(
+                waitset
+                    .attach_notification(i.listener())
+                    .map_err(|e| anyhow!("waitset attach: {e:?}"))?,
+            );
         }
-        self.lifecycle(lifecycle::START, 0, &std::env::current_exe().map(|p| p.display().to_string()).unwrap_or_default());
-        tracing::info!("{} started (instance {}, pipeline {}, {:?})", self.stage.name(), self.instance, self.pipeline, self.clock);
+        self.lifecycle(
+            lifecycle::START,
+            0,
+            &std::env::current_exe()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+        );
+        tracing::info!(
+            "{} started (instance {}, pipeline {}, {:?})",
+            self.stage.name(),
+            self.instance,
+            self.pipeline,
+            self.clock
+        );
         // inputs may already hold samples (history, or sent before we attached)
         if body(self)? == Next::Stop {
             return self.finish(0);
@@ -506,7 +565,12 @@ impl Runtime {
 
     fn finish(&mut self, status: i64) -> Result<()> {
         self.lifecycle(lifecycle::EXIT, status, "");
-        tracing::info!("{} exits after {} steps ({} inputs rejected)", self.stage.name(), self.steps, self.rejected);
+        tracing::info!(
+            "{} exits after {} steps ({} inputs rejected)",
+            self.stage.name(),
+            self.steps,
+            self.rejected
+        );
         Ok(())
     }
 }
@@ -518,8 +582,16 @@ pub fn existing_type_name(config: &Config, service: &str) -> Option<String> {
     let mut found = None;
     let _ = ipc::Service::list(config, |details| {
         if details.static_details.name().as_str() == service {
-            if let MessagingPattern::PublishSubscribe(ps) = details.static_details.messaging_pattern() {
-                found = Some(ps.message_type_details().payload.type_name().as_str().to_string());
+            if let MessagingPattern::PublishSubscribe(ps) =
+                details.static_details.messaging_pattern()
+            {
+                found = Some(
+                    ps.message_type_details()
+                        .payload
+                        .type_name()
+                        .as_str()
+                        .to_string(),
+                );
                 return CallbackProgression::Stop;
             }
         }
@@ -574,7 +646,10 @@ pub mod signals {
 pub mod pacing {
     /// Monotonic now in ns.
     pub fn now_ns() -> u64 {
-        let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
         unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
         ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
     }
@@ -587,7 +662,12 @@ pub mod pacing {
         };
         loop {
             let r = unsafe {
-                libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
+                libc::clock_nanosleep(
+                    libc::CLOCK_MONOTONIC,
+                    libc::TIMER_ABSTIME,
+                    &ts,
+                    std::ptr::null_mut(),
+                )
             };
             if r != libc::EINTR || super::signals::terminated() {
                 break;

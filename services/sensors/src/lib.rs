@@ -77,7 +77,8 @@ impl Frontend {
         let moving = gyro.iter().any(|w| w.abs() > c.max_gyro_abs)
             || (mag - self.gravity).abs() > c.accel_tolerance
             || (self.state.win_count > 0
-                && (mag.max(self.state.win_acc_max) - mag.min(self.state.win_acc_min)) > c.max_accel_change);
+                && (mag.max(self.state.win_acc_max) - mag.min(self.state.win_acc_min))
+                    > c.max_accel_change);
         if moving {
             self.restart_window();
             return;
@@ -129,7 +130,11 @@ mod tests {
         for i in 0..3 {
             assert!((out.gyro_bias[i] - bias[i]).abs() < 1e-12);
         }
-        let o = f.step(&raw(600, [bias[0] + 0.5, bias[1], bias[2]], [0.0, 0.0, 9.8]));
+        let o = f.step(&raw(
+            600,
+            [bias[0] + 0.5, bias[1], bias[2]],
+            [0.0, 0.0, 9.8],
+        ));
         assert!((o.gyro[0] - 0.5).abs() < 1e-12 && o.gyro[1].abs() < 1e-12);
         assert!((o.accel[2] - 9.8).abs() < 1e-12);
     }

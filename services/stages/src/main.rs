@@ -11,7 +11,10 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 #[derive(Debug, Parser)]
-#[command(name = "quad-stage", about = "Runs one stage of the quadrotor flight stack")]
+#[command(
+    name = "quad-stage",
+    about = "Runs one stage of the quadrotor flight stack"
+)]
 struct Cli {
     /// sensors | attitude | heightflow | controller | mixer
     stage: String,
@@ -48,11 +51,29 @@ fn run(cli: &Cli) -> Result<()> {
         // test stage: answers every raw IMU tick with a constant command, as the mixer would
         let mut rt = Runtime::new(Stage::Mixer, &cli.common)?;
         let pwm = cli.pwm;
-        return single::<RawImu, MotorPwm>(&mut rt, |m| MotorPwm { header: m.header, pwm: [pwm; 4], ..Default::default() });
+        return single::<RawImu, MotorPwm>(&mut rt, |m| MotorPwm {
+            header: m.header,
+            pwm: [pwm; 4],
+            ..Default::default()
+        });
     }
     let stage = Stage::from_name(&cli.stage)
-        .filter(|s| matches!(s, Stage::Sensors | Stage::Attitude | Stage::Heightflow | Stage::Controller | Stage::Mixer))
-        .ok_or_else(|| anyhow::anyhow!("unknown stage `{}` (sensors, attitude, heightflow, controller, mixer)", cli.stage))?;
+        .filter(|s| {
+            matches!(
+                s,
+                Stage::Sensors
+                    | Stage::Attitude
+                    | Stage::Heightflow
+                    | Stage::Controller
+                    | Stage::Mixer
+            )
+        })
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "unknown stage `{}` (sensors, attitude, heightflow, controller, mixer)",
+                cli.stage
+            )
+        })?;
     let mut rt = Runtime::new(stage, &cli.common)?;
     match stage {
         Stage::Sensors => sensors_shell(&mut rt, &cfg),
@@ -99,13 +120,16 @@ fn heightflow_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
     let range_in = rt.subscriber::<Range>(BUF, 0)?;
     let flow_in = rt.subscriber::<Flow>(BUF, 0)?;
     let mut out = rt.publisher::<HeightEst>()?;
-    let (mut att, mut range, mut flow) = (Pending::default(), Pending::default(), Pending::default());
+    let (mut att, mut range, mut flow) =
+        (Pending::default(), Pending::default(), Pending::default());
     rt.run(&[&att_in, &range_in, &flow_in], IDLE, |rt| {
         att_in.drain_into(&mut att)?;
         range_in.drain_into(&mut range)?;
         flow_in.drain_into(&mut flow)?;
         while let Some(k) = att.front_tick() {
-            let (Join::Ready(r), Join::Ready(f)) = (range.join(k, rt.clock), flow.join(k, rt.clock)) else {
+            let (Join::Ready(r), Join::Ready(f)) =
+                (range.join(k, rt.clock), flow.join(k, rt.clock))
+            else {
                 break; // lockstep: a due sample has not arrived yet
             };
             let a = att.pop().unwrap();
@@ -130,7 +154,9 @@ fn controller_shell(rt: &mut Runtime, cfg: &StackConfig) -> Result<()> {
         att_in.drain_into(&mut att)?;
         height_in.drain_into(&mut height)?;
         while let Some(k) = att.front_tick() {
-            let Join::Ready(h) = height.join(k, rt.clock) else { break };
+            let Join::Ready(h) = height.join(k, rt.clock) else {
+                break;
+            };
             let a = att.pop().unwrap();
             let o = ctl.step(&a, h.as_ref());
             sp_out.publish(o.setpoint)?;
