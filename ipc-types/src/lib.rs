@@ -543,3 +543,86 @@ pub const LAYOUT_VERSION: u64 = 1;
 
 #[cfg(test)]
 mod tests;
+
+// ---------------------------------------------------------------------------------------------
+// Supervisor control (request-response, `CONTROL_SERVICE`)
+// ---------------------------------------------------------------------------------------------
+
+/// Commands of [`ControlRequest::command`].
+pub mod control {
+    pub const STATUS: u64 = 0;
+    pub const RESTART: u64 = 1;
+    pub const STOP: u64 = 2;
+    pub const NAMES: [&str; 3] = ["status", "restart", "stop"];
+}
+
+/// iceoryx2 request-response service of the supervisor.
+pub const CONTROL_SERVICE: &str = "quad/control";
+
+schema_struct! {
+/// A request to the running supervisor.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.ControlRequest.v1")]
+pub struct ControlRequest {
+    pub command: u64,
+    /// Index into [`STAGES`] (restart).
+    pub stage: u64,
+}
+}
+
+schema_struct! {
+/// The supervisor's answer: ok flag and a JSON text (status table or error).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.ControlResponse.v1")]
+pub struct ControlResponse {
+    pub ok: u64,
+    pub len: u64,
+    pub text: [u64; 512],
+}
+}
+
+impl Default for ControlResponse {
+    fn default() -> Self {
+        ControlResponse { ok: 0, len: 0, text: [0; 512] }
+    }
+}
+
+impl ControlResponse {
+    pub fn new(ok: bool, text: &str) -> Self {
+        let mut r = ControlResponse { ok: ok as u64, ..Default::default() };
+        let bytes = text.as_bytes();
+        let n = bytes.len().min(512 * 8);
+        let mut buf = vec![0u8; 512 * 8];
+        buf[..n].copy_from_slice(&bytes[..n]);
+        for (i, w) in r.text.iter_mut().enumerate() {
+            *w = u64::from_le_bytes(buf[i * 8..i * 8 + 8].try_into().unwrap());
+        }
+        r.len = n as u64;
+        r
+    }
+    pub fn text(&self) -> String {
+        let bytes: Vec<u8> = self.text.iter().flat_map(|w| w.to_le_bytes()).collect();
+        String::from_utf8_lossy(&bytes[..(self.len as usize).min(bytes.len())]).into_owned()
+    }
+}
+
+/// The bytes of a message (its fixed `#[repr(C)]` layout, no padding).
+pub fn as_bytes<T: Message>(m: &T) -> &[u8] {
+    // SAFETY: messages are repr(C) structs of 8-byte plain-data words with no padding (checked by
+    // the layout and schema tests), so every byte is initialised.
+    unsafe { core::slice::from_raw_parts((m as *const T) as *const u8, core::mem::size_of::<T>()) }
+}
+
+/// A message from its bytes; `None` when the length is not the message's size.
+pub fn from_bytes<T: Message>(b: &[u8]) -> Option<T> {
+    if b.len() != core::mem::size_of::<T>() {
+        return None;
+    }
+    let mut m = T::default();
+    // SAFETY: T is plain data of exactly this many bytes; every bit pattern of its u64/i64/f64
+    // words is a valid value.
+    unsafe { core::ptr::copy_nonoverlapping(b.as_ptr(), (&mut m as *mut T) as *mut u8, b.len()) };
+    Some(m)
+}

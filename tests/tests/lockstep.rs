@@ -21,6 +21,7 @@ fn constant_run(tag: &str, seed: u64) -> Vec<u8> {
             vec!["constant".into(), "--pwm".into(), "140".into()],
         )],
         observers: 1,
+        work_dir: std::env::temp_dir(),
         plant_args: [
             "--seed",
             &seed.to_string(),

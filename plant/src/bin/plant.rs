@@ -58,6 +58,13 @@ struct Outs {
 }
 
 impl Outs {
+    fn refresh(&self) {
+        self.imu.refresh();
+        self.range.refresh();
+        self.flow.refresh();
+        self.truth.refresh();
+    }
+
     fn publish(&mut self, f: &Frame, last: bool) -> Result<()> {
         if let Some(r) = f.range {
             self.range.publish(r)?;
@@ -157,10 +164,16 @@ fn lockstep(
             outs.publish(plant.frame(), false)?;
             published = true;
         }
+        let mut got = false;
         while let Some(m) = motor.take()? {
+            got = true;
             if m.header.tick == plant.tick() {
                 pending = Some(m);
             }
+        }
+        if !got && pending.is_none() {
+            // waiting: hand history to any restarted consumer
+            outs.refresh();
         }
         if let Some(cmd) = pending {
             let next = plant.tick() + 1;

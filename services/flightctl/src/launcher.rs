@@ -63,6 +63,8 @@ pub struct Summary {
     pub completed: bool,
     pub metrics: Metrics,
     pub lifecycle_events: usize,
+    /// Stage restarts by the supervisor: (stage, tick, reason).
+    pub restarts: Vec<(String, u64, String)>,
     /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording.
     pub recorder: Option<serde_json::Value>,
     pub config: StackConfig,
@@ -111,6 +113,13 @@ pub fn stamp(unix: u64) -> String {
 
 struct Proc {
     name: String,
+    program: PathBuf,
+    instance: u64,
+    /// The stage, program and arguments it was started with (for a restart).
+    stage: Option<(Stage, PathBuf, Vec<String>)>,
+    restart_requested: bool,
+    /// Replaced by a new instance.
+    restarted: bool,
     child: Child,
     done: Option<std::process::ExitStatus>,
     /// An observer (recorder) ends by itself after the plant's last sample.
@@ -172,6 +181,11 @@ fn spawn(
         .with_context(|| format!("cannot start {} ({})", name, program.display()))?;
     Ok(Proc {
         name: name.to_string(),
+        program: program.to_path_buf(),
+        instance,
+        stage: None,
+        restart_requested: false,
+        restarted: false,
         child,
         done: None,
         observer: name == Stage::Recorder.name(),
@@ -190,6 +204,8 @@ pub struct PipelineSpec {
     pub stages: Vec<(Stage, PathBuf, Vec<String>)>,
     /// Observers the plant must not outrun (the monitor counts as one).
     pub observers: usize,
+    /// Where resume files of restarted stages go (the run folder).
+    pub work_dir: PathBuf,
     pub plant_args: Vec<String>,
     pub quiet: bool,
 }
@@ -208,12 +224,14 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         instance: 0,
     };
     let stop = Arc::new(AtomicBool::new(false));
+    let latest = Arc::new(std::sync::Mutex::new(monitor::Latest::default()));
     let (ready_tx, ready_rx) = mpsc::channel();
     let mon = {
         let common = common.clone();
         let stop = stop.clone();
+        let latest = latest.clone();
         std::thread::spawn(move || {
-            let r = monitor::run(&common, ready_tx, &stop);
+            let r = monitor::run(&common, ready_tx, &stop, &latest);
             if r.as_ref().is_ok_and(|o| !o.ended) && !stop.load(Ordering::SeqCst) {
                 runtime::signals::request(); // the monitor's WaitSet saw SIGINT/SIGTERM
             }
@@ -224,27 +242,61 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         .recv_timeout(Duration::from_secs(10))
         .map_err(|_| anyhow!("monitor did not start"))?;
     // subscribe to lifecycle events before any stage starts, so no START is missed
-    let sup = runtime::Runtime::new(Stage::Supervisor, &common)?;
+    let mut sup = runtime::Runtime::new(Stage::Supervisor, &common)?;
     let life = sup.subscriber::<StageStatus>(64, 0)?;
+    let control_server = runtime::control::ControlServer::new(&sup)?;
     let mut procs: Vec<Proc> = Vec::new();
+    let mut restarts: Vec<RestartEvent> = Vec::new();
     let result = (|| -> Result<bool> {
         for (i, (st, program, args)) in spec.stages.iter().enumerate() {
-            procs.push(spawn(spec, st.name(), program, args, 100 + i as u64)?);
+            let mut p = spawn(spec, st.name(), program, args, 100 + i as u64)?;
+            p.stage = Some((*st, program.clone(), args.clone()));
+            procs.push(p);
         }
         wait_started(&life, &mut procs, spec.stages.len())?;
-        procs.push(spawn(
-            spec,
-            "plant",
-            &spec.bin_dir.join("plant"),
-            &spec.plant_args,
-            1,
-        )?);
-        // watch: the plant ends the run; any stage dying ends it too
+        procs.push(spawn(spec, "plant", &spec.bin_dir.join("plant"), &spec.plant_args, 1)?);
+        // watch: the plant ends the run; a stage that dies is restarted by policy
         loop {
             if runtime::signals::terminated() {
                 return Ok(false);
             }
-            for p in procs.iter_mut() {
+            sup.set_tick(latest.lock().unwrap().truth_tick);
+            let mut stop_requested = false;
+            let mut restart_requested: Option<Stage> = None;
+            control_server.serve(|req| match req.command {
+                control::STATUS => ControlResponse::new(true, &status_json(&procs, &latest.lock().unwrap(), &restarts)),
+                control::STOP => {
+                    stop_requested = true;
+                    ControlResponse::new(true, "stopping")
+                }
+                control::RESTART => match Stage::ALL.get(req.stage as usize) {
+                    Some(st)
+                        if procs
+                            .iter()
+                            .any(|p| p.stage.as_ref().is_some_and(|s| s.0 == *st) && !p.restarted && p.done.is_none()) =>
+                    {
+                        restart_requested = Some(*st);
+                        ControlResponse::new(true, &format!("restarting {}", st.name()))
+                    }
+                    _ => ControlResponse::new(false, "no such running stage"),
+                },
+                _ => ControlResponse::new(false, "unknown command"),
+            })?;
+            if stop_requested {
+                runtime::signals::request();
+                return Ok(false);
+            }
+            if let Some(st) = restart_requested {
+                for p in procs.iter_mut().filter(|p| !p.restarted && p.stage.as_ref().is_some_and(|s| s.0 == st)) {
+                    p.restart_requested = true;
+                    p.terminate();
+                }
+            }
+            let mut to_restart = Vec::new();
+            for (i, p) in procs.iter_mut().enumerate() {
+                if p.restarted {
+                    continue;
+                }
                 if let Some(s) = p.poll() {
                     if p.name == "plant" {
                         if !s.success() {
@@ -260,14 +312,41 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                         }
                         continue;
                     }
-                    if s.success() {
-                        // stages exit cleanly only on a termination request (Ctrl-C reached them first)
-                        return Ok(false);
+                    if s.success() && !p.restart_requested {
+                        // a clean exit without our request: Ctrl-C reached the stage first
+                        std::thread::sleep(Duration::from_millis(200));
+                        if runtime::signals::terminated() {
+                            return Ok(false);
+                        }
                     }
-                    bail!("stage {} exited with {s}", p.name);
+                    to_restart.push((i, s));
                 }
             }
-            std::thread::sleep(Duration::from_millis(5));
+            for (i, status) in to_restart {
+                let (st, program, args) = procs[i].stage.clone().expect("a stage process");
+                let now = Instant::now();
+                let recent = restarts.iter().filter(|r| r.stage == st && now.duration_since(r.at) < RESTART_WINDOW).count();
+                sup.lifecycle_of(st, procs[i].child.id() as u64, lifecycle::EXIT, status.code().unwrap_or(-1) as i64, &status.to_string());
+                if recent >= MAX_RESTARTS {
+                    bail!("stage {} exited with {status} and was restarted {recent} times in {:?}: giving up", st.name(), RESTART_WINDOW);
+                }
+                std::thread::sleep(RESTART_BACKOFF * (1 << recent.min(4)) as u32);
+                // state lives in outputs: hand the newest outputs to the new instance
+                save_resume(&spec.work_dir, st, &latest.lock().unwrap())?;
+                let mut args = args.clone();
+                args.push("--resume".into());
+                args.push(spec.work_dir.display().to_string());
+                let instance = 1000 + restarts.len() as u64 + 1;
+                let mut p = spawn(spec, st.name(), &program, &args, instance)?;
+                p.stage = Some((st, program, procs[i].stage.as_ref().unwrap().2.clone()));
+                let pid = p.child.id();
+                procs[i].restarted = true;
+                procs.push(p);
+                sup.lifecycle_of(st, pid as u64, lifecycle::RESTART, 0, &format!("after {status}"));
+                tracing::info!("supervisor: {} exited ({status}); restarted as pid {pid}", st.name());
+                restarts.push(RestartEvent { stage: st, at: now, tick: latest.lock().unwrap().truth_tick, reason: status.to_string(), pid });
+            }
+            std::thread::sleep(Duration::from_millis(2));
         }
     })();
     // give the monitor the last samples, then stop everything
@@ -303,11 +382,61 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         }
         p.kill();
     }
-    let observed = mon.join().map_err(|_| anyhow!("monitor panicked"))??;
+    let mut observed = mon.join().map_err(|_| anyhow!("monitor panicked"))??;
+    observed.restarts = restarts.iter().map(|r| (r.stage.name().to_string(), r.tick, r.reason.clone())).collect();
+    drop(control_server);
     drop(life);
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);
     Ok((observed, result?))
+}
+
+/// Restart policy: at most this many restarts of one stage per window, with doubling backoff.
+pub const MAX_RESTARTS: usize = 5;
+pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
+pub const RESTART_BACKOFF: Duration = Duration::from_millis(20);
+
+struct RestartEvent {
+    stage: Stage,
+    at: Instant,
+    tick: u64,
+    reason: String,
+    pid: u32,
+}
+
+/// Writes the newest outputs a stage resumes from.
+fn save_resume(dir: &Path, st: Stage, l: &monitor::Latest) -> Result<()> {
+    use runtime::resume::save;
+    match st {
+        Stage::Sensors => l.imu.iter().try_for_each(|m| save(dir, st, m)),
+        Stage::Attitude => l.attitude.iter().try_for_each(|m| save(dir, st, m)),
+        Stage::Heightflow => l.height.iter().try_for_each(|m| save(dir, st, m)),
+        Stage::Controller => {
+            l.setpoint.iter().try_for_each(|m| save(dir, st, m))?;
+            l.height.iter().try_for_each(|m| save(dir, st, m))
+        }
+        Stage::Mixer => l.motor.iter().try_for_each(|m| save(dir, st, m)),
+        _ => Ok(()),
+    }
+}
+
+/// `flightctl status --json`: one entry per running process.
+fn status_json(procs: &[Proc], l: &monitor::Latest, restarts: &[RestartEvent]) -> String {
+    let mut rows = Vec::new();
+    for p in procs.iter().filter(|p| !p.restarted) {
+        let stage = Stage::from_name(&p.name);
+        let beat = stage.and_then(|s| l.status.get(&(s as u64)));
+        rows.push(serde_json::json!({
+            "stage": p.name,
+            "pid": p.child.id(),
+            "instance": p.instance,
+            "binary": p.program.display().to_string(),
+            "last_tick": beat.map(|b| b.header.tick),
+            "health": match p.done { None => "running".to_string(), Some(s) => format!("exited ({s})") },
+            "restarts": restarts.iter().filter(|r| Some(r.stage) == stage).count(),
+        }));
+    }
+    serde_json::json!({ "tick": l.truth_tick, "processes": rows, "restarts": restarts.iter().map(|r| serde_json::json!({"stage": r.stage.name(), "tick": r.tick, "reason": r.reason, "pid": r.pid})).collect::<Vec<_>>() }).to_string()
 }
 
 /// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
@@ -408,6 +537,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         bin_dir: opts.bin_dir.clone(),
         stages,
         observers: 1 + opts.record as usize,
+        work_dir: dir.clone(),
         plant_args,
         quiet: opts.quiet,
     };
@@ -445,6 +575,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         completed,
         metrics,
         lifecycle_events: observed.lifecycle.len(),
+        restarts: observed.restarts.clone(),
         recorder,
         config: cfg,
     };

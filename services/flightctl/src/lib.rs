@@ -1,5 +1,6 @@
 //! `flightctl`: the launcher and tools of the flight stack, and the in-process harness.
 
+pub mod bench;
 pub mod harness;
 pub mod launcher;
 pub mod monitor;

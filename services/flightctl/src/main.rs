@@ -93,6 +93,36 @@ enum Cmd {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// Status of every process of a running pipeline (pid, instance, binary, last tick, health).
+    Status {
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+        /// Print the raw JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Restart one stage of a running pipeline; it resumes from its last outputs.
+    Restart {
+        stage: String,
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+    },
+    /// Stop a running pipeline cleanly.
+    Stop {
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+    },
+    /// Measure plant and stack cost, harness and lockstep speed; print a table.
+    Bench {
+        /// Shorter runs (for smoke tests).
+        #[arg(long)]
+        quick: bool,
+        /// Also write the table to this file (e.g. BENCHMARKS.md).
+        #[arg(long)]
+        write: Option<PathBuf>,
+        #[arg(long, env = "QUAD_CONFIG")]
+        config: Option<PathBuf>,
+    },
     /// Fly the same mission in the in-process harness (same stage code, one process).
     Sim {
         #[command(flatten)]
@@ -202,6 +232,48 @@ fn run(cli: Cli) -> Result<()> {
             if !st.success() {
                 std::process::exit(st.code().unwrap_or(1));
             }
+            Ok(())
+        }
+        Cmd::Status { pipeline, json } => {
+            let r = runtime::control::request(&pipeline, ipc_types::ControlRequest { command: ipc_types::control::STATUS, stage: 0 }, std::time::Duration::from_secs(3))?;
+            let text = r.text();
+            if json {
+                println!("{text}");
+            } else {
+                let v: serde_json::Value = serde_json::from_str(&text)?;
+                println!("pipeline {pipeline} at tick {}", v["tick"]);
+                println!("{:<11} {:>8} {:>9} {:>10} {:>9}  {}", "stage", "pid", "instance", "last tick", "restarts", "health");
+                for p in v["processes"].as_array().into_iter().flatten() {
+                    println!(
+                        "{:<11} {:>8} {:>9} {:>10} {:>9}  {}",
+                        p["stage"].as_str().unwrap_or(""),
+                        p["pid"],
+                        p["instance"],
+                        p["last_tick"],
+                        p["restarts"],
+                        p["health"].as_str().unwrap_or("")
+                    );
+                }
+            }
+            Ok(())
+        }
+        Cmd::Restart { stage, pipeline } => {
+            let st = ipc_types::Stage::from_name(&stage).ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}`"))?;
+            let r = runtime::control::request(&pipeline, ipc_types::ControlRequest { command: ipc_types::control::RESTART, stage: st as u64 }, std::time::Duration::from_secs(3))?;
+            println!("{}", r.text());
+            if r.ok == 0 {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
+        Cmd::Stop { pipeline } => {
+            let r = runtime::control::request(&pipeline, ipc_types::ControlRequest { command: ipc_types::control::STOP, stage: 0 }, std::time::Duration::from_secs(3))?;
+            println!("{}", r.text());
+            Ok(())
+        }
+        Cmd::Bench { quick, write, config } => {
+            let dir = config.unwrap_or_else(StackConfig::default_dir);
+            flightctl::bench::run(&dir, quick, write.as_deref())?;
             Ok(())
         }
         Cmd::Sim { mission, truth_out } => {

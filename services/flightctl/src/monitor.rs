@@ -9,6 +9,20 @@ use runtime::{CommonArgs, Next, Runtime};
 use std::sync::mpsc;
 use std::time::Duration;
 
+/// The newest output of every stage and its last heartbeat: what a restarted stage resumes
+/// from, and what `flightctl status` reports.
+#[derive(Debug, Default, Clone)]
+pub struct Latest {
+    pub imu: Option<ImuCal>,
+    pub attitude: Option<AttitudeEst>,
+    pub height: Option<HeightEst>,
+    pub setpoint: Option<Setpoint>,
+    pub motor: Option<MotorPwm>,
+    pub truth_tick: u64,
+    /// Last lifecycle event per stage index.
+    pub status: std::collections::BTreeMap<u64, StageStatus>,
+}
+
 /// What the monitor saw.
 #[derive(Debug, Default)]
 pub struct Observed {
@@ -18,6 +32,8 @@ pub struct Observed {
     pub lost: u64,
     /// The plant published its last sample (END).
     pub ended: bool,
+    /// Restarts done by the supervisor: (stage, tick, reason).
+    pub restarts: Vec<(String, u64, String)>,
 }
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.
@@ -26,6 +42,7 @@ pub fn run(
     args: &CommonArgs,
     ready: mpsc::Sender<()>,
     stop: &std::sync::atomic::AtomicBool,
+    latest: &std::sync::Mutex<Latest>,
 ) -> Result<Observed> {
     let mut rt = Runtime::new(Stage::Monitor, args)?;
     let buf = 2 * OBSERVER_WINDOW as usize + 8;
@@ -35,6 +52,7 @@ pub fn run(
     let sp = rt.subscriber::<Setpoint>(buf, 0)?;
     let cmd = rt.subscriber::<AttitudeCmd>(buf, 0)?;
     let motor = rt.subscriber::<MotorPwm>(buf, 0)?;
+    let imu = rt.subscriber::<ImuCal>(buf, 0)?;
     let life = rt.subscriber::<StageStatus>(buf, 0)?;
     let mut ack = rt.publisher::<ObserverAck>()?;
     let _ = ready.send(());
@@ -58,7 +76,22 @@ pub fn run(
         while let Some(m) = motor.take()? {
             obs.trace.motor.push(m);
         }
+        let mut last_imu = None;
+        while let Some(m) = imu.take()? {
+            last_imu = Some(m);
+        }
+        {
+            let mut l = latest.lock().unwrap();
+            if last_imu.is_some() {
+                l.imu = last_imu;
+            }
+            l.attitude = obs.trace.attitude.last().copied().or(l.attitude);
+            l.height = obs.trace.height.last().copied().or(l.height);
+            l.setpoint = obs.trace.setpoint.last().copied().or(l.setpoint);
+            l.motor = obs.trace.motor.last().copied().or(l.motor);
+        }
         while let Some(m) = life.take()? {
+            latest.lock().unwrap().status.insert(m.stage, m);
             obs.lifecycle.push(m);
         }
         while let Some(m) = truth.take()? {

@@ -89,9 +89,12 @@ impl Trace {
         let mut n = 0usize;
         let mut height = self.height.iter().peekable();
         let mut last_h: Option<&HeightEst> = None;
+        // estimates and setpoints joined by tick (robust to a restarted stage's gap)
+        let att: std::collections::HashMap<u64, &AttitudeEst> = self.attitude.iter().map(|a| (a.header.tick, a)).collect();
+        let sps: std::collections::HashMap<u64, &Setpoint> = self.setpoint.iter().map(|a| (a.header.tick, a)).collect();
         let mut takeoff: Option<u64> = None;
         let mut end_tick = 0;
-        for (i, t) in self.truth.iter().enumerate() {
+        for t in self.truth.iter() {
             while let Some(h) = height.peek() {
                 if h.header.tick <= t.header.tick {
                     last_h = height.next();
@@ -121,7 +124,7 @@ impl Trace {
                     .to_degrees();
                 m.max_tilt_deg = m.max_tilt_deg.max(tilt);
             }
-            let (Some(a), Some(sp)) = (self.attitude.get(i), self.setpoint.get(i)) else {
+            let (Some(a), Some(sp)) = (att.get(&t.header.tick), sps.get(&t.header.tick)) else {
                 continue;
             };
             if sp.phase == phase::LANDED {
@@ -177,9 +180,4 @@ impl Trace {
     }
 }
 
-/// The bytes of a message (its fixed `#[repr(C)]` layout, no padding).
-pub fn as_bytes<T: Message>(m: &T) -> &[u8] {
-    // SAFETY: messages are repr(C) structs of 8-byte plain-data fields with no padding
-    // (checked by ipc-types' layout tests), so every byte is initialised.
-    unsafe { std::slice::from_raw_parts((m as *const T) as *const u8, std::mem::size_of::<T>()) }
-}
+pub use ipc_types::as_bytes;

@@ -238,12 +238,7 @@ impl McapOut {
     }
 }
 
-/// The bytes of a message (its fixed `#[repr(C)]` layout, no padding).
-pub fn as_bytes<T: Message>(m: &T) -> &[u8] {
-    // SAFETY: messages are repr(C) structs of 8-byte plain-data words with no padding (checked by
-    // ipc-types' layout and schema tests), so every byte is initialised.
-    unsafe { std::slice::from_raw_parts((m as *const T) as *const u8, std::mem::size_of::<T>()) }
-}
+pub use ipc_types::as_bytes;
 
 /// Decodes a CDR body written by [`McapOut::message`]; errors name the topic and the problem.
 pub fn decode<T: Message>(data: &[u8]) -> Result<T> {

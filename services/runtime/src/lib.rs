@@ -163,6 +163,15 @@ impl<T: Message> Output<T> {
     pub fn sent(&self) -> u64 {
         self.seq
     }
+    /// Connects new subscribers now and hands them the topic's history (iceoryx2 delivers history
+    /// from the publisher side, on its next send or here): a restarted consumer gets the sample
+    /// its predecessor died on, even while this publisher waits for the pipeline to move.
+    pub fn refresh(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        if let Err(e) = self.publisher.update_connections() {
+            tracing::debug!("{}: update_connections: {e:?}", T::TOPIC.name);
+        }
+    }
 }
 
 /// Something the WaitSet can wake on.
@@ -448,11 +457,17 @@ impl Runtime {
 
     /// Publishes a lifecycle event of this instance.
     pub fn lifecycle(&mut self, event: u64, status: i64, text: &str) {
+        self.lifecycle_of(self.stage, std::process::id() as u64, event, status, text)
+    }
+
+    /// Publishes a lifecycle event about another process (the supervisor reports restarts and
+    /// exits of the stages it watches).
+    pub fn lifecycle_of(&mut self, stage: Stage, pid: u64, event: u64, status: i64, text: &str) {
         let mut m = StageStatus {
             header: Header::at(self.last_tick),
-            stage: self.stage as u64,
+            stage: stage as u64,
             event,
-            pid: std::process::id() as u64,
+            pid,
             status,
             steps: self.steps,
             rejected: self.rejected,
@@ -496,6 +511,11 @@ impl Runtime {
 
     pub fn steps(&self) -> u64 {
         self.steps
+    }
+
+    /// Sets the tick stamped on lifecycle events (the supervisor follows the plant's time).
+    pub fn set_tick(&mut self, tick: u64) {
+        self.last_tick = tick;
     }
 
     /// The WaitSet loop: sleeps until one of `inputs` is notified (or `timeout` passes), consumes
@@ -672,6 +692,100 @@ pub mod pacing {
             if r != libc::EINTR || super::signals::terminated() {
                 break;
             }
+        }
+    }
+}
+
+/// Resume files: the last outputs of a stage, saved by the supervisor when the stage died, read
+/// by the new instance so that it continues where the old one stopped (state lives in outputs).
+pub mod resume {
+    use super::*;
+    use std::path::{Path, PathBuf};
+
+    fn file(dir: &Path, stage: Stage, topic: &TopicSpec) -> PathBuf {
+        dir.join(format!("resume.{}.{}.bin", stage.name(), topic.name.replace('/', "_")))
+    }
+
+    /// Saves `msg` for `stage`: the versioned type name, a newline, the message bytes.
+    pub fn save<T: Message>(dir: &Path, stage: Stage, msg: &T) -> Result<()> {
+        let mut bytes = T::versioned_name().as_bytes().to_vec();
+        bytes.push(b'\n');
+        bytes.extend_from_slice(ipc_types::as_bytes(msg));
+        let path = file(dir, stage, T::TOPIC);
+        std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    /// Loads the saved message of `stage`, if there is one; a file of another layout version or
+    /// size, or with invalid values, is an error naming the file.
+    pub fn load<T: Message>(dir: &Path, stage: Stage) -> Result<Option<T>> {
+        let path = file(dir, stage, T::TOPIC);
+        let Ok(bytes) = std::fs::read(&path) else { return Ok(None) };
+        let nl = bytes.iter().position(|b| *b == b'\n').ok_or_else(|| anyhow!("{}: not a resume file", path.display()))?;
+        let name = String::from_utf8_lossy(&bytes[..nl]);
+        if name != T::versioned_name() {
+            anyhow::bail!("{}: holds {name}, this binary needs {}", path.display(), T::versioned_name());
+        }
+        let m: T = ipc_types::from_bytes(&bytes[nl + 1..])
+            .ok_or_else(|| anyhow!("{}: {} bytes, expected {}", path.display(), bytes.len() - nl - 1, std::mem::size_of::<T>()))?;
+        m.validate().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        Ok(Some(m))
+    }
+}
+
+/// The supervisor's control service (request-response) and its client.
+pub mod control {
+    use super::*;
+    use iceoryx2::port::server::Server;
+
+    type Factory = iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>;
+
+    fn open(node: &Node<ipc::Service>) -> Result<Factory> {
+        let name: ServiceName = CONTROL_SERVICE.try_into().map_err(|e| anyhow!("{e:?}"))?;
+        node.service_builder(&name)
+            .request_response::<ControlRequest, ControlResponse>()
+            .open_or_create()
+            .map_err(|e| anyhow!("{CONTROL_SERVICE}: {e:?}"))
+    }
+
+    pub struct ControlServer {
+        server: Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    }
+
+    impl ControlServer {
+        pub fn new(rt: &Runtime) -> Result<ControlServer> {
+            let server = open(&rt.node)?.server_builder().create().map_err(|e| anyhow!("control server: {e:?}"))?;
+            Ok(ControlServer { server })
+        }
+        /// Answers every waiting request with `handle`.
+        pub fn serve(&self, mut handle: impl FnMut(&ControlRequest) -> ControlResponse) -> Result<()> {
+            while let Some(req) = self.server.receive().map_err(|e| anyhow!("control receive: {e:?}"))? {
+                let resp = handle(req.payload());
+                req.send_copy(resp).map_err(|e| anyhow!("control respond: {e:?}"))?;
+            }
+            Ok(())
+        }
+    }
+
+    /// Sends one request to the supervisor of `pipeline` and waits for its answer.
+    pub fn request(pipeline: &str, req: ControlRequest, timeout: Duration) -> Result<ControlResponse> {
+        let config = domain_config(pipeline)?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow!("{e:?}"))?;
+        let svc = open(&node)?;
+        let client = svc.client_builder().create().map_err(|e| anyhow!("control client: {e:?}"))?;
+        let deadline = std::time::Instant::now() + timeout;
+        let pending = client.send_copy(req).map_err(|e| anyhow!("control send: {e:?}"))?;
+        loop {
+            if let Some(r) = pending.receive().map_err(|e| anyhow!("control receive: {e:?}"))? {
+                return Ok(*r.payload());
+            }
+            if std::time::Instant::now() > deadline {
+                anyhow::bail!("no supervisor answered in pipeline `{pipeline}` (is it running?)");
+            }
+            std::thread::sleep(Duration::from_millis(2));
         }
     }
 }

@@ -1,0 +1,34 @@
+//! Smoke test of the bench command: it runs and reports every row (no timing is asserted).
+
+use integration_tests::*;
+
+#[test]
+fn bench_runs_and_reports_every_row() {
+    let text = flightctl(&["bench", "--quick"]);
+    for row in [
+        "plant step",
+        "stack step",
+        "in-process harness",
+        "lockstep plant + test stage",
+        "lockstep full stack, recorder off",
+        "lockstep full stack, recorder on",
+        "MCAP size",
+        ".rrd size",
+        "recorder CPU",
+    ] {
+        assert!(text.contains(row), "row `{row}` missing:\n{text}");
+    }
+}
+
+#[test]
+fn replay_republishes_a_recording() {
+    let out = scratch("republish");
+    let name = pipeline("republish");
+    flightctl(&["run", "--duration", "1", "--pipeline", &name, "--out", out.to_str().unwrap(), "--quiet"]);
+    let dir = run_dir(&out);
+    let text = flightctl(&["replay", dir.join("run.mcap").to_str().unwrap(), "--pipeline", &name]);
+    assert!(text.contains("replayed "), "{text}");
+    let n: u64 = text.split_whitespace().nth(1).unwrap().parse().unwrap();
+    assert!(n > 1000, "{text}");
+    runtime::sweep_shm(&name);
+}
