@@ -585,13 +585,20 @@ pub struct ControlResponse {
 
 impl Default for ControlResponse {
     fn default() -> Self {
-        ControlResponse { ok: 0, len: 0, text: [0; 512] }
+        ControlResponse {
+            ok: 0,
+            len: 0,
+            text: [0; 512],
+        }
     }
 }
 
 impl ControlResponse {
     pub fn new(ok: bool, text: &str) -> Self {
-        let mut r = ControlResponse { ok: ok as u64, ..Default::default() };
+        let mut r = ControlResponse {
+            ok: ok as u64,
+            ..Default::default()
+        };
         let bytes = text.as_bytes();
         let n = bytes.len().min(512 * 8);
         let mut buf = vec![0u8; 512 * 8];

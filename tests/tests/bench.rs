@@ -24,9 +24,23 @@ fn bench_runs_and_reports_every_row() {
 fn replay_republishes_a_recording() {
     let out = scratch("republish");
     let name = pipeline("republish");
-    flightctl(&["run", "--duration", "1", "--pipeline", &name, "--out", out.to_str().unwrap(), "--quiet"]);
+    flightctl(&[
+        "run",
+        "--duration",
+        "1",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
     let dir = run_dir(&out);
-    let text = flightctl(&["replay", dir.join("run.mcap").to_str().unwrap(), "--pipeline", &name]);
+    let text = flightctl(&[
+        "replay",
+        dir.join("run.mcap").to_str().unwrap(),
+        "--pipeline",
+        &name,
+    ]);
     assert!(text.contains("replayed "), "{text}");
     let n: u64 = text.split_whitespace().nth(1).unwrap().parse().unwrap();
     assert!(n > 1000, "{text}");

@@ -20,19 +20,34 @@ pub struct Row {
 }
 
 fn row(name: &str, value: String, note: &str) -> Row {
-    Row { name: name.into(), value, note: note.into() }
+    Row {
+        name: name.into(),
+        value,
+        note: note.into(),
+    }
 }
 
 /// The machine: CPU model, cores, memory.
 pub fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let mem = std::fs::read_to_string("/proc/meminfo")
         .ok()
-        .and_then(|t| t.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok()))
+        .and_then(|t| {
+            t.lines()
+                .next()
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|k| k.parse::<f64>().ok())
+        })
         .map(|kb| format!("{:.0} GiB", kb / 1048576.0))
         .unwrap_or_default();
     format!("{cpu}, {cores} cores, {mem}")
@@ -44,7 +59,14 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
     let n = if quick { 5_000 } else { 50_000 };
 
     // plant alone, at hover, noise on
-    let mut p = Plant::new(crate::load_profile("course")?, PlantOptions { seed: 1, noise: true, rig: Rig::Free });
+    let mut p = Plant::new(
+        crate::load_profile("course")?,
+        PlantOptions {
+            seed: 1,
+            noise: true,
+            rig: Rig::Free,
+        },
+    );
     let om = p.hover_omega();
     p.place([0.0, 0.0, 1.0], [0.0; 3], [0.0; 3], [om; 4]);
     let pwm = [p.true_pwm_for(om); 4];
@@ -53,7 +75,11 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
         p.step(&pwm);
     }
     let plant_us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
-    rows.push(row("plant step (4 RK4 substeps, sensors)", format!("{plant_us:.2} µs/tick"), "noise on, at hover"));
+    rows.push(row(
+        "plant step (4 RK4 substeps, sensors)",
+        format!("{plant_us:.2} µs/tick"),
+        "noise on, at hover",
+    ));
 
     // the five stages in-process
     let mut stack = Stack::new(&cfg);
@@ -65,13 +91,21 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
         std::hint::black_box(stack.step(&f));
     }
     let stack_us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
-    rows.push(row("stack step (5 stages)", format!("{stack_us:.2} µs/tick"), "sensors→mixer, one tick"));
+    rows.push(row(
+        "stack step (5 stages)",
+        format!("{stack_us:.2} µs/tick"),
+        "sensors→mixer, one tick",
+    ));
 
     // harness: a whole mission
     let hover = if quick { 5.0 } else { 30.0 };
     let spec = RunSpec {
         profile: crate::load_profile("course")?,
-        options: PlantOptions { seed: 1, noise: true, rig: Rig::Free },
+        options: PlantOptions {
+            seed: 1,
+            noise: true,
+            rig: Rig::Free,
+        },
         config: cfg.with_overrides(&[format!("mission.hover_s={hover}")])?,
         max_ticks: u64::MAX,
     };
@@ -79,7 +113,11 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
     let tr = fly(&spec, |_, _| {});
     let wall = t0.elapsed().as_secs_f64();
     let sim = tr.truth.len() as f64 * TICK_S;
-    rows.push(row("in-process harness", format!("{:.0}× real time", sim / wall), &format!("{:.0} ticks/s, one core", tr.truth.len() as f64 / wall)));
+    rows.push(row(
+        "in-process harness",
+        format!("{:.0}× real time", sim / wall),
+        &format!("{:.0} ticks/s, one core", tr.truth.len() as f64 / wall),
+    ));
 
     // lockstep: plant + constant test stage
     let bins = launcher::bin_dir();
@@ -90,10 +128,22 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
         clock: Clock::Lockstep,
         config_dir: config_dir.to_path_buf(),
         bin_dir: bins.clone(),
-        stages: vec![(Stage::Mixer, bins.join("quad-stage"), vec!["constant".into(), "--pwm".into(), "0".into()])],
+        stages: vec![(
+            Stage::Mixer,
+            bins.join("quad-stage"),
+            vec!["constant".into(), "--pwm".into(), "0".into()],
+        )],
         observers: 1,
         work_dir: std::env::temp_dir(),
-        plant_args: ["--max-ticks", &ticks.to_string(), "--observers", "1", "--no-noise"].map(String::from).to_vec(),
+        plant_args: [
+            "--max-ticks",
+            &ticks.to_string(),
+            "--observers",
+            "1",
+            "--no-noise",
+        ]
+        .map(String::from)
+        .to_vec(),
         quiet: true,
     };
     let t0 = Instant::now();
@@ -102,7 +152,10 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
     rows.push(row(
         "lockstep plant + test stage",
         format!("{:.0} ticks/s", obs.trace.truth.len() as f64 / wall),
-        &format!("{:.0}× real time incl. start-up", obs.trace.truth.len() as f64 * TICK_S / wall),
+        &format!(
+            "{:.0}× real time incl. start-up",
+            obs.trace.truth.len() as f64 * TICK_S / wall
+        ),
     ));
 
     // full stack, multi-process, lockstep
@@ -125,21 +178,40 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
         };
         let (_, s) = launcher::run(&opts)?;
         rows.push(row(
-            if record { "lockstep full stack, recorder on" } else { "lockstep full stack, recorder off" },
+            if record {
+                "lockstep full stack, recorder on"
+            } else {
+                "lockstep full stack, recorder off"
+            },
             format!("{:.1}× real time", s.speed),
-            &format!("{:.1} s sim in {:.1} s wall (incl. start-up), {} samples lost", s.sim_s, s.wall_s, s.samples_lost),
+            &format!(
+                "{:.1} s sim in {:.1} s wall (incl. start-up), {} samples lost",
+                s.sim_s, s.wall_s, s.samples_lost
+            ),
         ));
         if record {
             if let Some(r) = &s.recorder {
                 let mcap = r["mcap_bytes"].as_f64().unwrap_or(0.0);
-                rows.push(row("MCAP size", format!("{:.0} kB per sim s", mcap / 1e3 / s.sim_s), ""));
+                rows.push(row(
+                    "MCAP size",
+                    format!("{:.0} kB per sim s", mcap / 1e3 / s.sim_s),
+                    "",
+                ));
                 let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
-                rows.push(row("recorder CPU", format!("{:.0} % of the run's wall time", 100.0 * cpu / s.wall_s), &format!("{cpu:.2} s CPU")));
+                rows.push(row(
+                    "recorder CPU",
+                    format!("{:.0} % of the run's wall time", 100.0 * cpu / s.wall_s),
+                    &format!("{cpu:.2} s CPU"),
+                ));
             }
             if let Ok(rd) = std::fs::read_dir(&scratch) {
                 for e in rd.flatten() {
                     if let Ok(m) = std::fs::metadata(e.path().join("run.rrd")) {
-                        rows.push(row(".rrd size", format!("{:.0} kB per sim s", m.len() as f64 / 1e3 / s.sim_s), ""));
+                        rows.push(row(
+                            ".rrd size",
+                            format!("{:.0} kB per sim s", m.len() as f64 / 1e3 / s.sim_s),
+                            "",
+                        ));
                     }
                 }
             }

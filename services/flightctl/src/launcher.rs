@@ -254,7 +254,13 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             procs.push(p);
         }
         wait_started(&life, &mut procs, spec.stages.len())?;
-        procs.push(spawn(spec, "plant", &spec.bin_dir.join("plant"), &spec.plant_args, 1)?);
+        procs.push(spawn(
+            spec,
+            "plant",
+            &spec.bin_dir.join("plant"),
+            &spec.plant_args,
+            1,
+        )?);
         // watch: the plant ends the run; a stage that dies is restarted by policy
         loop {
             if runtime::signals::terminated() {
@@ -264,16 +270,21 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             let mut stop_requested = false;
             let mut restart_requested: Option<Stage> = None;
             control_server.serve(|req| match req.command {
-                control::STATUS => ControlResponse::new(true, &status_json(&procs, &latest.lock().unwrap(), &restarts)),
+                control::STATUS => ControlResponse::new(
+                    true,
+                    &status_json(&procs, &latest.lock().unwrap(), &restarts),
+                ),
                 control::STOP => {
                     stop_requested = true;
                     ControlResponse::new(true, "stopping")
                 }
                 control::RESTART => match Stage::ALL.get(req.stage as usize) {
                     Some(st)
-                        if procs
-                            .iter()
-                            .any(|p| p.stage.as_ref().is_some_and(|s| s.0 == *st) && !p.restarted && p.done.is_none()) =>
+                        if procs.iter().any(|p| {
+                            p.stage.as_ref().is_some_and(|s| s.0 == *st)
+                                && !p.restarted
+                                && p.done.is_none()
+                        }) =>
                     {
                         restart_requested = Some(*st);
                         ControlResponse::new(true, &format!("restarting {}", st.name()))
@@ -287,7 +298,10 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                 return Ok(false);
             }
             if let Some(st) = restart_requested {
-                for p in procs.iter_mut().filter(|p| !p.restarted && p.stage.as_ref().is_some_and(|s| s.0 == st)) {
+                for p in procs
+                    .iter_mut()
+                    .filter(|p| !p.restarted && p.stage.as_ref().is_some_and(|s| s.0 == st))
+                {
                     p.restart_requested = true;
                     p.terminate();
                 }
@@ -325,8 +339,17 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             for (i, status) in to_restart {
                 let (st, program, args) = procs[i].stage.clone().expect("a stage process");
                 let now = Instant::now();
-                let recent = restarts.iter().filter(|r| r.stage == st && now.duration_since(r.at) < RESTART_WINDOW).count();
-                sup.lifecycle_of(st, procs[i].child.id() as u64, lifecycle::EXIT, status.code().unwrap_or(-1) as i64, &status.to_string());
+                let recent = restarts
+                    .iter()
+                    .filter(|r| r.stage == st && now.duration_since(r.at) < RESTART_WINDOW)
+                    .count();
+                sup.lifecycle_of(
+                    st,
+                    procs[i].child.id() as u64,
+                    lifecycle::EXIT,
+                    status.code().unwrap_or(-1) as i64,
+                    &status.to_string(),
+                );
                 if recent >= MAX_RESTARTS {
                     bail!("stage {} exited with {status} and was restarted {recent} times in {:?}: giving up", st.name(), RESTART_WINDOW);
                 }
@@ -342,9 +365,24 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                 let pid = p.child.id();
                 procs[i].restarted = true;
                 procs.push(p);
-                sup.lifecycle_of(st, pid as u64, lifecycle::RESTART, 0, &format!("after {status}"));
-                tracing::info!("supervisor: {} exited ({status}); restarted as pid {pid}", st.name());
-                restarts.push(RestartEvent { stage: st, at: now, tick: latest.lock().unwrap().truth_tick, reason: status.to_string(), pid });
+                sup.lifecycle_of(
+                    st,
+                    pid as u64,
+                    lifecycle::RESTART,
+                    0,
+                    &format!("after {status}"),
+                );
+                tracing::info!(
+                    "supervisor: {} exited ({status}); restarted as pid {pid}",
+                    st.name()
+                );
+                restarts.push(RestartEvent {
+                    stage: st,
+                    at: now,
+                    tick: latest.lock().unwrap().truth_tick,
+                    reason: status.to_string(),
+                    pid,
+                });
             }
             std::thread::sleep(Duration::from_millis(2));
         }
@@ -383,7 +421,10 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         p.kill();
     }
     let mut observed = mon.join().map_err(|_| anyhow!("monitor panicked"))??;
-    observed.restarts = restarts.iter().map(|r| (r.stage.name().to_string(), r.tick, r.reason.clone())).collect();
+    observed.restarts = restarts
+        .iter()
+        .map(|r| (r.stage.name().to_string(), r.tick, r.reason.clone()))
+        .collect();
     drop(control_server);
     drop(life);
     drop(sup);

@@ -235,14 +235,24 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Status { pipeline, json } => {
-            let r = runtime::control::request(&pipeline, ipc_types::ControlRequest { command: ipc_types::control::STATUS, stage: 0 }, std::time::Duration::from_secs(3))?;
+            let r = runtime::control::request(
+                &pipeline,
+                ipc_types::ControlRequest {
+                    command: ipc_types::control::STATUS,
+                    stage: 0,
+                },
+                std::time::Duration::from_secs(3),
+            )?;
             let text = r.text();
             if json {
                 println!("{text}");
             } else {
                 let v: serde_json::Value = serde_json::from_str(&text)?;
                 println!("pipeline {pipeline} at tick {}", v["tick"]);
-                println!("{:<11} {:>8} {:>9} {:>10} {:>9}  {}", "stage", "pid", "instance", "last tick", "restarts", "health");
+                println!(
+                    "{:<11} {:>8} {:>9} {:>10} {:>9}  {}",
+                    "stage", "pid", "instance", "last tick", "restarts", "health"
+                );
                 for p in v["processes"].as_array().into_iter().flatten() {
                     println!(
                         "{:<11} {:>8} {:>9} {:>10} {:>9}  {}",
@@ -258,8 +268,16 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Restart { stage, pipeline } => {
-            let st = ipc_types::Stage::from_name(&stage).ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}`"))?;
-            let r = runtime::control::request(&pipeline, ipc_types::ControlRequest { command: ipc_types::control::RESTART, stage: st as u64 }, std::time::Duration::from_secs(3))?;
+            let st = ipc_types::Stage::from_name(&stage)
+                .ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}`"))?;
+            let r = runtime::control::request(
+                &pipeline,
+                ipc_types::ControlRequest {
+                    command: ipc_types::control::RESTART,
+                    stage: st as u64,
+                },
+                std::time::Duration::from_secs(3),
+            )?;
             println!("{}", r.text());
             if r.ok == 0 {
                 std::process::exit(1);
@@ -267,11 +285,22 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Stop { pipeline } => {
-            let r = runtime::control::request(&pipeline, ipc_types::ControlRequest { command: ipc_types::control::STOP, stage: 0 }, std::time::Duration::from_secs(3))?;
+            let r = runtime::control::request(
+                &pipeline,
+                ipc_types::ControlRequest {
+                    command: ipc_types::control::STOP,
+                    stage: 0,
+                },
+                std::time::Duration::from_secs(3),
+            )?;
             println!("{}", r.text());
             Ok(())
         }
-        Cmd::Bench { quick, write, config } => {
+        Cmd::Bench {
+            quick,
+            write,
+            config,
+        } => {
             let dir = config.unwrap_or_else(StackConfig::default_dir);
             flightctl::bench::run(&dir, quick, write.as_deref())?;
             Ok(())

@@ -121,7 +121,13 @@ pub fn run(
         if let Some(t) = obs.trace.truth.last() {
             latest.lock().unwrap().truth_tick = t.header.tick;
         }
-        obs.lost = truth.lost() + att.lost() + height.lost() + sp.lost() + cmd.lost() + motor.lost() + imu.lost();
+        obs.lost = truth.lost()
+            + att.lost()
+            + height.lost()
+            + sp.lost()
+            + cmd.lost()
+            + motor.lost()
+            + imu.lost();
         Ok(
             if obs.ended || stop.load(std::sync::atomic::Ordering::SeqCst) {
                 Next::Stop

@@ -90,8 +90,10 @@ impl Trace {
         let mut height = self.height.iter().peekable();
         let mut last_h: Option<&HeightEst> = None;
         // estimates and setpoints joined by tick (robust to a restarted stage's gap)
-        let att: std::collections::HashMap<u64, &AttitudeEst> = self.attitude.iter().map(|a| (a.header.tick, a)).collect();
-        let sps: std::collections::HashMap<u64, &Setpoint> = self.setpoint.iter().map(|a| (a.header.tick, a)).collect();
+        let att: std::collections::HashMap<u64, &AttitudeEst> =
+            self.attitude.iter().map(|a| (a.header.tick, a)).collect();
+        let sps: std::collections::HashMap<u64, &Setpoint> =
+            self.setpoint.iter().map(|a| (a.header.tick, a)).collect();
         let mut takeoff: Option<u64> = None;
         let mut end_tick = 0;
         for t in self.truth.iter() {

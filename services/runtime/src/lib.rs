@@ -703,7 +703,11 @@ pub mod resume {
     use std::path::{Path, PathBuf};
 
     fn file(dir: &Path, stage: Stage, topic: &TopicSpec) -> PathBuf {
-        dir.join(format!("resume.{}.{}.bin", stage.name(), topic.name.replace('/', "_")))
+        dir.join(format!(
+            "resume.{}.{}.bin",
+            stage.name(),
+            topic.name.replace('/', "_")
+        ))
     }
 
     /// Saves `msg` for `stage`: the versioned type name, a newline, the message bytes.
@@ -719,15 +723,31 @@ pub mod resume {
     /// size, or with invalid values, is an error naming the file.
     pub fn load<T: Message>(dir: &Path, stage: Stage) -> Result<Option<T>> {
         let path = file(dir, stage, T::TOPIC);
-        let Ok(bytes) = std::fs::read(&path) else { return Ok(None) };
-        let nl = bytes.iter().position(|b| *b == b'\n').ok_or_else(|| anyhow!("{}: not a resume file", path.display()))?;
+        let Ok(bytes) = std::fs::read(&path) else {
+            return Ok(None);
+        };
+        let nl = bytes
+            .iter()
+            .position(|b| *b == b'\n')
+            .ok_or_else(|| anyhow!("{}: not a resume file", path.display()))?;
         let name = String::from_utf8_lossy(&bytes[..nl]);
         if name != T::versioned_name() {
-            anyhow::bail!("{}: holds {name}, this binary needs {}", path.display(), T::versioned_name());
+            anyhow::bail!(
+                "{}: holds {name}, this binary needs {}",
+                path.display(),
+                T::versioned_name()
+            );
         }
-        let m: T = ipc_types::from_bytes(&bytes[nl + 1..])
-            .ok_or_else(|| anyhow!("{}: {} bytes, expected {}", path.display(), bytes.len() - nl - 1, std::mem::size_of::<T>()))?;
-        m.validate().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let m: T = ipc_types::from_bytes(&bytes[nl + 1..]).ok_or_else(|| {
+            anyhow!(
+                "{}: {} bytes, expected {}",
+                path.display(),
+                bytes.len() - nl - 1,
+                std::mem::size_of::<T>()
+            )
+        })?;
+        m.validate()
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
         Ok(Some(m))
     }
 }
@@ -737,7 +757,13 @@ pub mod control {
     use super::*;
     use iceoryx2::port::server::Server;
 
-    type Factory = iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>;
+    type Factory = iceoryx2::service::port_factory::request_response::PortFactory<
+        ipc::Service,
+        ControlRequest,
+        (),
+        ControlResponse,
+        (),
+    >;
 
     fn open(node: &Node<ipc::Service>) -> Result<Factory> {
         let name: ServiceName = CONTROL_SERVICE.try_into().map_err(|e| anyhow!("{e:?}"))?;
@@ -753,21 +779,36 @@ pub mod control {
 
     impl ControlServer {
         pub fn new(rt: &Runtime) -> Result<ControlServer> {
-            let server = open(&rt.node)?.server_builder().create().map_err(|e| anyhow!("control server: {e:?}"))?;
+            let server = open(&rt.node)?
+                .server_builder()
+                .create()
+                .map_err(|e| anyhow!("control server: {e:?}"))?;
             Ok(ControlServer { server })
         }
         /// Answers every waiting request with `handle`.
-        pub fn serve(&self, mut handle: impl FnMut(&ControlRequest) -> ControlResponse) -> Result<()> {
-            while let Some(req) = self.server.receive().map_err(|e| anyhow!("control receive: {e:?}"))? {
+        pub fn serve(
+            &self,
+            mut handle: impl FnMut(&ControlRequest) -> ControlResponse,
+        ) -> Result<()> {
+            while let Some(req) = self
+                .server
+                .receive()
+                .map_err(|e| anyhow!("control receive: {e:?}"))?
+            {
                 let resp = handle(req.payload());
-                req.send_copy(resp).map_err(|e| anyhow!("control respond: {e:?}"))?;
+                req.send_copy(resp)
+                    .map_err(|e| anyhow!("control respond: {e:?}"))?;
             }
             Ok(())
         }
     }
 
     /// Sends one request to the supervisor of `pipeline` and waits for its answer.
-    pub fn request(pipeline: &str, req: ControlRequest, timeout: Duration) -> Result<ControlResponse> {
+    pub fn request(
+        pipeline: &str,
+        req: ControlRequest,
+        timeout: Duration,
+    ) -> Result<ControlResponse> {
         let config = domain_config(pipeline)?;
         let node = NodeBuilder::new()
             .config(&config)
@@ -775,11 +816,19 @@ pub mod control {
             .create::<ipc::Service>()
             .map_err(|e| anyhow!("{e:?}"))?;
         let svc = open(&node)?;
-        let client = svc.client_builder().create().map_err(|e| anyhow!("control client: {e:?}"))?;
+        let client = svc
+            .client_builder()
+            .create()
+            .map_err(|e| anyhow!("control client: {e:?}"))?;
         let deadline = std::time::Instant::now() + timeout;
-        let pending = client.send_copy(req).map_err(|e| anyhow!("control send: {e:?}"))?;
+        let pending = client
+            .send_copy(req)
+            .map_err(|e| anyhow!("control send: {e:?}"))?;
         loop {
-            if let Some(r) = pending.receive().map_err(|e| anyhow!("control receive: {e:?}"))? {
+            if let Some(r) = pending
+                .receive()
+                .map_err(|e| anyhow!("control receive: {e:?}"))?
+            {
                 return Ok(*r.payload());
             }
             if std::time::Instant::now() > deadline {

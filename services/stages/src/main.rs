@@ -107,7 +107,11 @@ fn last<T: Message>(dir: Option<&std::path::Path>, stage: Stage) -> Result<Optio
 /// A stage with one input and one output: step on every sample after `done` (the last tick its
 /// previous instance handled). The input asks for history, so a restarted instance gets the
 /// sample its predecessor may have died on.
-fn single<I: Message, O: Message>(rt: &mut Runtime, done: Option<u64>, mut step: impl FnMut(&I) -> O) -> Result<()> {
+fn single<I: Message, O: Message>(
+    rt: &mut Runtime,
+    done: Option<u64>,
+    mut step: impl FnMut(&I) -> O,
+) -> Result<()> {
     let input = rt.subscriber::<I>(BUF, 1)?;
     let mut output = rt.publisher::<O>()?;
     rt.run(&[&input], IDLE, |rt| {
@@ -128,7 +132,11 @@ fn single<I: Message, O: Message>(rt: &mut Runtime, done: Option<u64>, mut step:
     })
 }
 
-fn sensors_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path::Path>) -> Result<()> {
+fn sensors_shell(
+    rt: &mut Runtime,
+    cfg: &StackConfig,
+    resume: Option<&std::path::Path>,
+) -> Result<()> {
     let prev = last::<ImuCal>(resume, Stage::Sensors)?;
     let mut f = match &prev {
         Some(p) => sensors::Frontend::resume(cfg, p),
@@ -137,7 +145,11 @@ fn sensors_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path:
     single::<RawImu, ImuCal>(rt, prev.map(|p| p.header.tick), |m| f.step(m))
 }
 
-fn attitude_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path::Path>) -> Result<()> {
+fn attitude_shell(
+    rt: &mut Runtime,
+    cfg: &StackConfig,
+    resume: Option<&std::path::Path>,
+) -> Result<()> {
     let prev = last::<AttitudeEst>(resume, Stage::Attitude)?;
     let mut e = match &prev {
         Some(p) => attitude::Estimator::resume(cfg, p),
@@ -146,13 +158,21 @@ fn attitude_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path
     single::<ImuCal, AttitudeEst>(rt, prev.map(|p| p.header.tick), |m| e.step(m))
 }
 
-fn mixer_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path::Path>) -> Result<()> {
+fn mixer_shell(
+    rt: &mut Runtime,
+    cfg: &StackConfig,
+    resume: Option<&std::path::Path>,
+) -> Result<()> {
     let prev = last::<MotorPwm>(resume, Stage::Mixer)?;
     let mut m = mixer::Mixer::new(cfg);
     single::<ThrustMoments, MotorPwm>(rt, prev.map(|p| p.header.tick), |c| m.step(c))
 }
 
-fn heightflow_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path::Path>) -> Result<()> {
+fn heightflow_shell(
+    rt: &mut Runtime,
+    cfg: &StackConfig,
+    resume: Option<&std::path::Path>,
+) -> Result<()> {
     let prev = last::<HeightEst>(resume, Stage::Heightflow)?;
     let done = prev.map(|p| p.header.tick);
     let mut est = match &prev {
@@ -166,7 +186,9 @@ fn heightflow_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::pa
     let (mut att, mut range, mut flow) =
         (Pending::default(), Pending::default(), Pending::default());
     rt.run(&[&att_in, &range_in, &flow_in], IDLE, |rt| {
-        let n = att_in.drain_into(&mut att)? + range_in.drain_into(&mut range)? + flow_in.drain_into(&mut flow)?;
+        let n = att_in.drain_into(&mut att)?
+            + range_in.drain_into(&mut range)?
+            + flow_in.drain_into(&mut flow)?;
         if n == 0 {
             out.refresh();
         }
@@ -189,7 +211,11 @@ fn heightflow_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::pa
     })
 }
 
-fn controller_shell(rt: &mut Runtime, cfg: &StackConfig, resume: Option<&std::path::Path>) -> Result<()> {
+fn controller_shell(
+    rt: &mut Runtime,
+    cfg: &StackConfig,
+    resume: Option<&std::path::Path>,
+) -> Result<()> {
     let prev = last::<Setpoint>(resume, Stage::Controller)?;
     let height = last::<HeightEst>(resume, Stage::Controller)?;
     let mut ctl = match &prev {

@@ -1,0 +1,150 @@
+//! The supervisor: restart each stage mid-hover, kill -9 a stage, refuse a stage built against
+//! another message layout.
+
+use integration_tests::*;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Child) {
+    let out = scratch(tag);
+    let name = pipeline(tag);
+    let child = Command::new(bin_dir().join("flightctl"))
+        .args([
+            "run",
+            "--duration",
+            duration,
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+            "--no-record",
+        ])
+        .env("RUST_LOG", "error")
+        .env("QUAD_CONFIG", repo_root().join("config"))
+        .spawn()
+        .unwrap();
+    (name, out, child)
+}
+
+fn status(name: &str) -> Option<serde_json::Value> {
+    let out = Command::new(bin_dir().join("flightctl"))
+        .args(["status", "--json", "--pipeline", name])
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    serde_json::from_slice(&out.stdout).ok()
+}
+
+fn tick(name: &str) -> u64 {
+    status(name).and_then(|s| s["tick"].as_u64()).unwrap_or(0)
+}
+
+fn wait_tick(name: &str, at_least: u64) {
+    let t0 = Instant::now();
+    while tick(name) < at_least {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "pipeline {name} stuck at tick {}",
+            tick(name)
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn restarting_each_stage_mid_hover_keeps_flying() {
+    let (name, out, mut child) = start("restart-each", "30");
+    wait_tick(&name, 2500); // airborne, hovering
+    let mut t = tick(&name);
+    for stage in ["sensors", "attitude", "heightflow", "controller", "mixer"] {
+        let r = Command::new(bin_dir().join("flightctl"))
+            .args(["restart", stage, "--pipeline", &name])
+            .output()
+            .unwrap();
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        // the pipeline moves on: the new instance took over
+        t += 500;
+        wait_tick(&name, t);
+    }
+    assert!(child.wait().unwrap().success());
+    let s = summary(&run_dir(&out));
+    assert_eq!(
+        s["restarts"].as_array().unwrap().len(),
+        5,
+        "{}",
+        s["restarts"]
+    );
+    assert_eq!(s["metrics"]["collision"], false);
+    assert_eq!(s["metrics"]["crash"], false);
+    assert_eq!(s["metrics"]["landed"], true);
+    assert!(s["metrics"]["max_horizontal_m"].as_f64().unwrap() < 0.5);
+    assert_no_shm(&name);
+}
+
+#[test]
+fn a_killed_stage_is_restarted_and_the_vehicle_keeps_hovering() {
+    let (name, out, mut child) = start("kill-stage", "20");
+    wait_tick(&name, 2500);
+    let st = status(&name).unwrap();
+    let pid = st["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["stage"] == "controller")
+        .unwrap()["pid"]
+        .as_i64()
+        .unwrap();
+    unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    let t = tick(&name);
+    wait_tick(&name, t + 500);
+    let st = status(&name).unwrap();
+    let ctl = st["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["stage"] == "controller")
+        .unwrap()
+        .clone();
+    assert_ne!(ctl["pid"].as_i64().unwrap(), pid, "a new instance runs");
+    assert_eq!(ctl["restarts"], 1);
+    assert!(child.wait().unwrap().success());
+    let s = summary(&run_dir(&out));
+    assert!(
+        s["restarts"][0][2].as_str().unwrap().contains("SIGKILL"),
+        "{}",
+        s["restarts"]
+    );
+    assert_eq!(s["metrics"]["collision"], false);
+    assert_eq!(s["metrics"]["landed"], true);
+    assert_no_shm(&name);
+}
+
+#[test]
+fn a_stage_built_against_another_message_version_is_refused() {
+    let (name, _out, mut child) = start("stale", "30");
+    wait_tick(&name, 100);
+    let out = Command::new(bin_dir().join("stale-stage"))
+        .arg(&name)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(3), "{err}");
+    assert!(err.contains("quad/imu"), "names the topic: {err}");
+    assert!(
+        err.contains("quad.ImuCal.v0") && err.contains("quad.ImuCal.v1"),
+        "names both versions: {err}"
+    );
+    // the pipeline is not disturbed: it keeps flying until stopped
+    let t = tick(&name);
+    wait_tick(&name, t + 200);
+    let r = Command::new(bin_dir().join("flightctl"))
+        .args(["stop", "--pipeline", &name])
+        .output()
+        .unwrap();
+    assert!(r.status.success());
+    let _ = child.wait().unwrap();
+    assert_no_shm(&name);
+}
