@@ -148,3 +148,75 @@ fn a_stage_built_against_another_message_version_is_refused() {
     let _ = child.wait().unwrap();
     assert_no_shm(&name);
 }
+
+fn pid_of_stage(name: &str, stage: &str) -> i32 {
+    let st = status(name).expect("status");
+    st["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["stage"] == stage)
+        .unwrap()["pid"]
+        .as_i64()
+        .unwrap() as i32
+}
+
+#[test]
+fn real_time_kill_9_of_attitude_then_controller_keeps_hovering() {
+    let out = scratch("rt-kill");
+    let name = pipeline("rtkill");
+    let mut child = Command::new(bin_dir().join("flightctl"))
+        .args([
+            "run",
+            "--realtime",
+            "--duration",
+            "12",
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
+        .env("RUST_LOG", "error")
+        .env("QUAD_CONFIG", repo_root().join("config"))
+        .spawn()
+        .unwrap();
+    wait_tick(&name, 3000); // 6 s: hovering
+    unsafe { libc::kill(pid_of_stage(&name, "attitude"), libc::SIGKILL) };
+    wait_tick(&name, 4000);
+    unsafe { libc::kill(pid_of_stage(&name, "controller"), libc::SIGKILL) };
+    assert!(child.wait().unwrap().success());
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    let m = &s["metrics"];
+    assert_eq!(m["collision"], false, "{m}");
+    assert_eq!(m["crash"], false, "{m}");
+    assert!(m["max_tilt_deg"].as_f64().unwrap() < 15.0, "{m}");
+    assert_eq!(m["landed"], true);
+    let r = s["restarts"].as_array().unwrap();
+    assert_eq!(r.len(), 2, "{r:?}");
+    assert_eq!(r[0][0], "attitude");
+    assert_eq!(r[1][0], "controller");
+    assert!(s["late_commands"].as_u64().is_some() && s["missed_commands"].as_u64().is_some());
+    // the lifecycle topic (as recorded) shows the exits and restarts
+    let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
+    let events: Vec<ipc_types::StageStatus> = read
+        .messages
+        .iter()
+        .filter(|m| m.topic == ipc_types::STAGE_STATUS.name)
+        .map(|m| recording::decode(&m.data).unwrap())
+        .collect();
+    for stage in [ipc_types::Stage::Attitude, ipc_types::Stage::Controller] {
+        for ev in [ipc_types::lifecycle::EXIT, ipc_types::lifecycle::RESTART] {
+            assert!(
+                events
+                    .iter()
+                    .any(|e| e.stage == stage as u64 && e.event == ev),
+                "lifecycle shows {} {}",
+                stage.name(),
+                ipc_types::lifecycle::NAMES[ev as usize]
+            );
+        }
+    }
+    assert_no_shm(&name);
+}

@@ -252,12 +252,17 @@ fn realtime(
         }
         plant.step(&cmd.pwm);
         rt.stepped(plant.tick());
-        let last = plant.ended();
-        outs.publish(plant.frame(), last)?;
-        if last {
+        if plant.ended() {
             break;
         }
+        outs.publish(plant.frame(), false)?;
     }
+    // the END sample tells the observers that the run is over
+    let t = plant.frame().truth;
+    outs.truth.publish(Truth {
+        events: t.events | truth_events::END,
+        ..t
+    })?;
     let text = format!("late={late} missed={missed}");
     rt.lifecycle(lifecycle::EXIT, 0, &text);
     tracing::info!(

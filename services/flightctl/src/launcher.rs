@@ -63,6 +63,9 @@ pub struct Summary {
     pub completed: bool,
     pub metrics: Metrics,
     pub lifecycle_events: usize,
+    /// Real time only: commands that arrived after their tick, and ticks without a fresh command.
+    pub late_commands: Option<u64>,
+    pub missed_commands: Option<u64>,
     /// Stage restarts by the supervisor: (stage, tick, reason).
     pub restarts: Vec<(String, u64, String)>,
     /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording.
@@ -432,6 +435,19 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     Ok((observed, result?))
 }
 
+/// A `key=N` count from the plant's EXIT lifecycle text (real time: late, missed).
+fn plant_count(obs: &monitor::Observed, key: &str) -> Option<u64> {
+    let exit = obs
+        .lifecycle
+        .iter()
+        .rev()
+        .find(|e| e.stage == Stage::Plant as u64 && e.event == lifecycle::EXIT)?;
+    exit.text().split_whitespace().find_map(|kv| {
+        kv.strip_prefix(&format!("{key}="))
+            .and_then(|v| v.parse().ok())
+    })
+}
+
 /// Restart policy: at most this many restarts of one stage per window, with doubling backoff.
 pub const MAX_RESTARTS: usize = 5;
 pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
@@ -616,6 +632,8 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         completed,
         metrics,
         lifecycle_events: observed.lifecycle.len(),
+        late_commands: plant_count(&observed, "late"),
+        missed_commands: plant_count(&observed, "missed"),
         restarts: observed.restarts.clone(),
         recorder,
         config: cfg,
