@@ -71,9 +71,14 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
     p.place([0.0, 0.0, 1.0], [0.0; 3], [0.0; 3], [om; 4]);
     let pwm = [p.true_pwm_for(om); 4];
     let t0 = Instant::now();
-    for _ in 0..n {
+    for i in 0..n {
+        if i % 500 == 0 {
+            // open loop the vehicle drifts off: put it back before it leaves the room
+            p.place([0.0, 0.0, 1.0], [0.0; 3], [0.0; 3], [om; 4]);
+        }
         p.step(&pwm);
     }
+    assert!(!p.ended(), "the plant must be flying while measured");
     let plant_us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
     rows.push(row(
         "plant step (4 RK4 substeps, sensors)",
