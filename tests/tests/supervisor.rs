@@ -24,7 +24,30 @@ fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Child) {
         .env("QUAD_CONFIG", repo_root().join("config"))
         .spawn()
         .unwrap();
+    wait_supervisor(&out);
     (name, out, child)
+}
+
+/// The supervisor announces itself in the run folder once it answers control requests.
+fn wait_supervisor(out: &std::path::Path) {
+    let t0 = Instant::now();
+    loop {
+        let found = std::fs::read_dir(out)
+            .map(|rd| {
+                rd.flatten()
+                    .any(|e| e.path().join("supervisor.json").exists())
+            })
+            .unwrap_or(false);
+        if found {
+            return;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "no supervisor came up in {}",
+            out.display()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 fn status(name: &str) -> Option<serde_json::Value> {
@@ -33,6 +56,10 @@ fn status(name: &str) -> Option<serde_json::Value> {
         .output()
         .ok()?;
     if !out.status.success() {
+        eprintln!(
+            "status {name}: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
         return None;
     }
     serde_json::from_slice(&out.stdout).ok()
@@ -86,7 +113,7 @@ fn restarting_each_stage_mid_hover_keeps_flying() {
 
 #[test]
 fn a_killed_stage_is_restarted_and_the_vehicle_keeps_hovering() {
-    let (name, out, mut child) = start("kill-stage", "20");
+    let (name, out, mut child) = start("kill-stage", "60");
     wait_tick(&name, 2500);
     let st = status(&name).unwrap();
     let pid = st["processes"]
@@ -181,6 +208,7 @@ fn real_time_kill_9_of_attitude_then_controller_keeps_hovering() {
         .env("QUAD_CONFIG", repo_root().join("config"))
         .spawn()
         .unwrap();
+    wait_supervisor(&out);
     wait_tick(&name, 3000); // 6 s: hovering
     unsafe { libc::kill(pid_of_stage(&name, "attitude"), libc::SIGKILL) };
     wait_tick(&name, 4000);

@@ -219,7 +219,7 @@ pub struct PipelineSpec {
 pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     runtime::check_pipeline_name(&spec.pipeline)?;
     // stale files of a crashed run of the same pipeline
-    runtime::sweep_shm(&spec.pipeline);
+    runtime::prepare_domain(&spec.pipeline)?;
     runtime::signals::install();
     let common = CommonArgs {
         pipeline: spec.pipeline.clone(),
@@ -247,7 +247,6 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     // subscribe to lifecycle events before any stage starts, so no START is missed
     let mut sup = runtime::Runtime::new(Stage::Supervisor, &common)?;
     let life = sup.subscriber::<StageStatus>(64, 0)?;
-    let control_server = runtime::control::ControlServer::new(&sup)?;
     let mut procs: Vec<Proc> = Vec::new();
     let mut restarts: Vec<RestartEvent> = Vec::new();
     let result = (|| -> Result<bool> {
@@ -264,6 +263,13 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             &spec.plant_args,
             1,
         )?);
+        // answer control requests from here on (before, clients are told no supervisor runs)
+        let control_server = runtime::control::ControlServer::new(&sup)?;
+        std::fs::write(
+            spec.work_dir.join("supervisor.json"),
+            serde_json::json!({"pipeline": spec.pipeline, "pid": std::process::id()}).to_string(),
+        )
+        .ok();
         // watch: the plant ends the run; a stage that dies is restarted by policy
         loop {
             if runtime::signals::terminated() {
@@ -428,7 +434,6 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         .iter()
         .map(|r| (r.stage.name().to_string(), r.tick, r.reason.clone()))
         .collect();
-    drop(control_server);
     drop(life);
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);

@@ -112,6 +112,39 @@ pub fn sweep_shm(pipeline: &str) -> usize {
     removed
 }
 
+/// Number of live nodes (processes) in a pipeline's domain.
+pub fn alive_nodes(pipeline: &str) -> Result<usize> {
+    let config = domain_config(pipeline)?;
+    let mut n = 0;
+    Node::<ipc::Service>::list(&config, |state| {
+        if matches!(state, NodeState::Alive(_)) {
+            n += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("listing nodes of `{pipeline}`: {e:?}"))?;
+    Ok(n)
+}
+
+/// Prepares a pipeline's domain for a new run: when no process of it is alive, removes every
+/// file a crashed run left; otherwise only the resources of dead nodes (iceoryx2's cleanup),
+/// so that a client talking to the domain meanwhile is not disturbed.
+pub fn prepare_domain(pipeline: &str) -> Result<()> {
+    if alive_nodes(pipeline)? == 0 {
+        sweep_shm(pipeline);
+    } else {
+        let config = domain_config(pipeline)?;
+        Node::<ipc::Service>::list(&config, |state| {
+            if let NodeState::Dead(view) = state {
+                let _ = view.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| anyhow!("cleaning dead nodes of `{pipeline}`: {e:?}"))?;
+    }
+    Ok(())
+}
+
 /// Files a pipeline has in /dev/shm (for leak checks).
 pub fn shm_files(pipeline: &str) -> Vec<String> {
     let prefix = prefix_of(pipeline);
