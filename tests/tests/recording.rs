@@ -364,3 +364,59 @@ fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
         ],
     );
 }
+
+#[test]
+fn streams_live_to_a_running_viewer_server() {
+    // a gRPC server of the real rerun CLI that saves what it receives
+    let rerun = python().parent().unwrap().join("rerun");
+    let saved = scratch("live").join("live.rrd");
+    let port = 9800 + (std::process::id() % 150) as u16;
+    let mut server = Command::new(&rerun)
+        .args([
+            "--port",
+            &port.to_string(),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            saved.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("rerun server");
+    std::thread::sleep(Duration::from_secs(2));
+    let out = scratch("live-runs");
+    let name = pipeline("live");
+    let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+    flightctl(&[
+        "run",
+        "--duration",
+        "2",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+        "--viewer",
+        &url,
+    ]);
+    std::thread::sleep(Duration::from_secs(1));
+    unsafe { libc::kill(server.id() as i32, libc::SIGINT) };
+    let t0 = Instant::now();
+    while server.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = server.kill();
+    let _ = server.wait();
+    check(
+        "check_rrd.py",
+        &[
+            saved.to_str().unwrap(),
+            "--allow-truncated",
+            "--expect-entity",
+            "/topics/attitude/euler:1000",
+            "--expect-entity",
+            "/world/vehicle:100",
+        ],
+    );
+}
