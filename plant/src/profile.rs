@@ -114,27 +114,7 @@ pub struct Rig {
 /// Gravity of the plant's world, m/s².
 pub const GRAVITY: f64 = 9.81;
 
-/// Loads a TOML file into `T`; errors name the file and the offending key.
-pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-    parse_toml(&text, &path.display().to_string())
-}
-
-/// Parses TOML text; `origin` names the source in errors.
-pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> anyhow::Result<T> {
-    toml::from_str(text).map_err(|e| {
-        let msg = e.message().to_string();
-        let loc = e
-            .span()
-            .map(|s| {
-                let line = text[..s.start.min(text.len())].lines().count().max(1);
-                format!(" (line {line})")
-            })
-            .unwrap_or_default();
-        anyhow::anyhow!("{origin}{loc}: {msg}")
-    })
-}
+pub use quad_config::{load_toml, parse_toml};
 
 impl Profile {
     pub fn load(path: &Path) -> anyhow::Result<Profile> {
@@ -142,6 +122,15 @@ impl Profile {
         p.check()
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         Ok(p)
+    }
+
+    /// A profile by name (`course`, `mismatch`: built in) or by path to a TOML file.
+    pub fn named(v: &str) -> anyhow::Result<Profile> {
+        match v {
+            "course" => parse_toml(COURSE, "plant/profiles/course.toml"),
+            "mismatch" => parse_toml(MISMATCH, "plant/profiles/mismatch.toml"),
+            path => Profile::load(Path::new(path)),
+        }
     }
 
     /// The built-in course profile (the same text as `plant/profiles/course.toml`).

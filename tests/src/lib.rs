@@ -87,3 +87,30 @@ pub fn assert_no_shm(pipeline: &str) {
         "pipeline {pipeline} left /dev/shm files: {left:?}"
     );
 }
+
+/// Pids of the processes started for a pipeline (they carry it in their environment), with the
+/// file name of their executable.
+pub fn processes_of(pipeline: &str) -> Vec<(i32, String)> {
+    let needle = format!("QUAD_PIPELINE={pipeline}");
+    let mut found = vec![];
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Ok(env) = std::fs::read(e.path().join("environ")) else {
+            continue;
+        };
+        if !env.split(|b| *b == 0).any(|kv| kv == needle.as_bytes()) {
+            continue;
+        }
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        let argv0 =
+            String::from_utf8_lossy(cmd.split(|b| *b == 0).next().unwrap_or(&[])).into_owned();
+        let exe = Path::new(&argv0)
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        found.push((pid, exe));
+    }
+    found
+}

@@ -6,19 +6,8 @@ use std::os::unix::process::CommandExt;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-fn pids_of_pipeline(name: &str) -> Vec<String> {
-    // processes started for this pipeline carry it in their environment
-    let mut found = vec![];
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let env = e.path().join("environ");
-        if let Ok(bytes) = std::fs::read(&env) {
-            let needle = format!("QUAD_PIPELINE={name}");
-            if bytes.split(|b| *b == 0).any(|kv| kv == needle.as_bytes()) {
-                found.push(e.file_name().to_string_lossy().into_owned());
-            }
-        }
-    }
-    found
+fn pids_of_pipeline(name: &str) -> Vec<i32> {
+    processes_of(name).into_iter().map(|(pid, _)| pid).collect()
 }
 
 #[test]

@@ -4,7 +4,7 @@
 
 use integration_tests::*;
 use ipc_types::*;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
@@ -271,24 +271,10 @@ fn convert_regenerates_a_valid_rrd() {
 }
 
 fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(env) = std::fs::read(e.path().join("environ")) else {
-            continue;
-        };
-        let needle = format!("QUAD_PIPELINE={pipeline}");
-        if !env.split(|b| *b == 0).any(|kv| kv == needle.as_bytes()) {
-            continue;
-        }
-        let cmd = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
-        let argv0 = cmd.split(|b| *b == 0).next().unwrap_or(&[]);
-        if Path::new(&*String::from_utf8_lossy(argv0))
-            .file_name()
-            .is_some_and(|n| n == exe)
-        {
-            return e.file_name().to_string_lossy().parse().ok();
-        }
-    }
-    None
+    processes_of(pipeline)
+        .into_iter()
+        .find(|(_, e)| e == exe)
+        .map(|(pid, _)| pid)
 }
 
 #[test]

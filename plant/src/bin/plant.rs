@@ -9,7 +9,6 @@ use ipc_types::*;
 use plant::{Frame, Plant, PlantOptions, Profile, Rig};
 use runtime::{Clock, CommonArgs, Next, Output, Runtime};
 use std::collections::HashMap;
-use std::path::PathBuf;
 use std::time::Duration;
 
 #[derive(Debug, Parser)]
@@ -38,15 +37,6 @@ struct Cli {
     /// Number of observers (monitor, recorder) the plant must not outrun in lockstep.
     #[arg(long, default_value_t = 0)]
     observers: usize,
-}
-
-/// Loads a truth profile by name or path.
-fn load_profile(v: &str) -> Result<Profile> {
-    match v {
-        "course" => plant::parse_toml(plant::profile::COURSE, "course"),
-        "mismatch" => plant::parse_toml(plant::profile::MISMATCH, "mismatch"),
-        path => Profile::load(&PathBuf::from(path)),
-    }
 }
 
 struct Outs {
@@ -96,7 +86,7 @@ fn main() {
 
 fn run(cli: &Cli) -> Result<()> {
     let profile =
-        load_profile(&cli.vehicle).with_context(|| format!("truth profile `{}`", cli.vehicle))?;
+        Profile::named(&cli.vehicle).with_context(|| format!("truth profile `{}`", cli.vehicle))?;
     let mut plant = Plant::new(
         profile,
         PlantOptions {

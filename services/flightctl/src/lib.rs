@@ -12,9 +12,5 @@ pub use trace::{Metrics, Trace};
 
 /// Loads a plant truth profile by name (`course`, `mismatch`) or path.
 pub fn load_profile(v: &str) -> anyhow::Result<plant::Profile> {
-    match v {
-        "course" => plant::parse_toml(plant::profile::COURSE, "course"),
-        "mismatch" => plant::parse_toml(plant::profile::MISMATCH, "mismatch"),
-        path => plant::Profile::load(std::path::Path::new(path)),
-    }
+    plant::Profile::named(v)
 }
