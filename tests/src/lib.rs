@@ -114,3 +114,34 @@ pub fn processes_of(pipeline: &str) -> Vec<(i32, String)> {
     }
     found
 }
+
+/// Flies `flightctl run` with `extra` arguments in its own pipeline and scratch folder; returns
+/// the run folder and its summary, after checking the pipeline left no shared memory.
+pub fn fly_run(tag: &str, extra: &[&str]) -> (PathBuf, serde_json::Value) {
+    let out = scratch(tag);
+    let name = pipeline(tag);
+    let mut args = vec![
+        "run",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    flightctl(&args);
+    assert_no_shm(&name);
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    (dir, s)
+}
+
+/// Starts `flightctl run` with `args` in the background (the test drives it meanwhile).
+pub fn spawn_flightctl(args: &[&str]) -> std::process::Child {
+    Command::new(bin_dir().join("flightctl"))
+        .args(args)
+        .env("RUST_LOG", "error")
+        .env("QUAD_CONFIG", repo_root().join("config"))
+        .spawn()
+        .expect("flightctl starts")
+}

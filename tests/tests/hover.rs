@@ -4,25 +4,10 @@
 use integration_tests::*;
 
 fn hover(seed: u64, duration: &str) -> (std::path::PathBuf, serde_json::Value) {
-    let tag = format!("hover{seed}");
-    let out = scratch(&tag);
-    let name = pipeline(&tag);
-    flightctl(&[
-        "run",
-        "--duration",
-        duration,
-        "--seed",
-        &seed.to_string(),
-        "--pipeline",
-        &name,
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert_no_shm(&name);
-    let dir = run_dir(&out);
-    let s = summary(&dir);
-    (dir, s)
+    fly_run(
+        &format!("hover{seed}"),
+        &["--duration", duration, "--seed", &seed.to_string()],
+    )
 }
 
 fn check_hover(seed: u64) {

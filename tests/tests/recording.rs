@@ -52,26 +52,7 @@ fn check(script: &str, args: &[&str]) -> serde_json::Value {
 /// One recorded 60 s lockstep hover shared by the tests of this file.
 fn recorded_run() -> &'static (PathBuf, serde_json::Value) {
     static RUN: OnceLock<(PathBuf, serde_json::Value)> = OnceLock::new();
-    RUN.get_or_init(|| {
-        let out = scratch("recording");
-        let name = pipeline("recording");
-        flightctl(&[
-            "run",
-            "--duration",
-            "60",
-            "--seed",
-            "4",
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ]);
-        assert_no_shm(&name);
-        let dir = run_dir(&out);
-        let s = summary(&dir);
-        (dir, s)
-    })
+    RUN.get_or_init(|| fly_run("recording", &["--duration", "60", "--seed", "4"]))
 }
 
 #[test]
@@ -281,22 +262,17 @@ fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
 fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
     let out = scratch("kill-recorder");
     let name = pipeline("killrec");
-    let mut child = Command::new(bin_dir().join("flightctl"))
-        .args([
-            "run",
-            "--realtime",
-            "--duration",
-            "4",
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ])
-        .env("RUST_LOG", "error")
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .spawn()
-        .unwrap();
+    let mut child = spawn_flightctl(&[
+        "run",
+        "--realtime",
+        "--duration",
+        "4",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
     let t0 = Instant::now();
     let mut pid = None;
     while pid.is_none() && t0.elapsed() < Duration::from_secs(20) {

@@ -192,22 +192,17 @@ fn pid_of_stage(name: &str, stage: &str) -> i32 {
 fn real_time_kill_9_of_attitude_then_controller_keeps_hovering() {
     let out = scratch("rt-kill");
     let name = pipeline("rtkill");
-    let mut child = Command::new(bin_dir().join("flightctl"))
-        .args([
-            "run",
-            "--realtime",
-            "--duration",
-            "12",
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ])
-        .env("RUST_LOG", "error")
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .spawn()
-        .unwrap();
+    let mut child = spawn_flightctl(&[
+        "run",
+        "--realtime",
+        "--duration",
+        "12",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
     wait_supervisor(&out);
     wait_tick(&name, 3000); // 6 s: hovering
     unsafe { libc::kill(pid_of_stage(&name, "attitude"), libc::SIGKILL) };

@@ -325,7 +325,14 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                         if !s.success() {
                             bail!("the plant exited with {s}");
                         }
-                        return Ok(true);
+                        // finished only if its END sample came out; else Ctrl-C stopped it
+                        let t0 = Instant::now();
+                        while !latest.lock().unwrap().ended
+                            && t0.elapsed() < Duration::from_millis(500)
+                        {
+                            std::thread::sleep(Duration::from_millis(5));
+                        }
+                        return Ok(latest.lock().unwrap().ended);
                     }
                     if p.observer {
                         if !s.success() && !p.reported {

@@ -19,6 +19,8 @@ pub struct Latest {
     pub setpoint: Option<Setpoint>,
     pub motor: Option<MotorPwm>,
     pub truth_tick: u64,
+    /// The plant's END sample was seen: the run finished (not interrupted).
+    pub ended: bool,
     /// Last lifecycle event per stage index.
     pub status: std::collections::BTreeMap<u64, StageStatus>,
 }
@@ -119,7 +121,9 @@ pub fn run(
             }
         }
         if let Some(t) = obs.trace.truth.last() {
-            latest.lock().unwrap().truth_tick = t.header.tick;
+            let mut l = latest.lock().unwrap();
+            l.truth_tick = t.header.tick;
+            l.ended = obs.ended;
         }
         obs.lost = truth.lost()
             + att.lost()
