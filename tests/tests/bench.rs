@@ -12,6 +12,7 @@ fn bench_runs_and_reports_every_row() {
         "lockstep plant + test stage",
         "lockstep full stack, recorder off",
         "lockstep full stack, recorder on",
+        "pinned to one CPU",
         "MCAP size",
         ".rrd size",
         "recorder CPU",

@@ -22,6 +22,7 @@ fn constant_run(tag: &str, seed: u64) -> Vec<u8> {
         )],
         observers: 1,
         work_dir: std::env::temp_dir(),
+        pin_cpu: None,
         plant_args: [
             "--seed",
             &seed.to_string(),

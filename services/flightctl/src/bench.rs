@@ -140,6 +140,7 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
         )],
         observers: 1,
         work_dir: std::env::temp_dir(),
+        pin_cpu: None,
         plant_args: [
             "--max-ticks",
             &ticks.to_string(),
@@ -165,7 +166,7 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
 
     // full stack, multi-process, lockstep
     let scratch = std::env::temp_dir().join(format!("quad-bench-{}", std::process::id()));
-    for record in [false, true] {
+    for (record, pin_cpu) in [(false, None), (true, None), (true, Some(0))] {
         let opts = RunOptions {
             pipeline: name.clone(),
             clock: Clock::Lockstep,
@@ -180,13 +181,14 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
             quiet: true,
             record,
             viewer: None,
+            pin_cpu,
         };
         let (_, s) = launcher::run(&opts)?;
         rows.push(row(
-            if record {
-                "lockstep full stack, recorder on"
-            } else {
-                "lockstep full stack, recorder off"
+            match (record, pin_cpu) {
+                (false, _) => "lockstep full stack, recorder off",
+                (true, None) => "lockstep full stack, recorder on",
+                (true, Some(_)) => "lockstep full stack, recorder on, pinned to one CPU",
             },
             format!("{:.1}× real time", s.speed),
             &format!(
@@ -194,7 +196,7 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
                 s.sim_s, s.wall_s, s.samples_lost
             ),
         ));
-        if record {
+        if record && pin_cpu.is_none() {
             if let Some(r) = &s.recorder {
                 let mcap = r["mcap_bytes"].as_f64().unwrap_or(0.0);
                 rows.push(row(

@@ -42,6 +42,8 @@ pub struct RunOptions {
     pub record: bool,
     /// Stream live to a Rerun viewer at this gRPC URL (or `spawn`).
     pub viewer: Option<String>,
+    /// Pin the whole pipeline to one CPU (cross-core wake-ups cost more than sharing a core).
+    pub pin_cpu: Option<usize>,
 }
 
 #[derive(Debug, Serialize)]
@@ -179,6 +181,16 @@ fn spawn(
             std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
         );
     }
+    if let Some(cpu) = opts.pin_cpu {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: only async-signal-safe libc calls between fork and exec
+        unsafe {
+            cmd.pre_exec(move || {
+                pin_to(cpu);
+                Ok(())
+            });
+        }
+    }
     let child = cmd
         .spawn()
         .with_context(|| format!("cannot start {} ({})", name, program.display()))?;
@@ -209,6 +221,8 @@ pub struct PipelineSpec {
     pub observers: usize,
     /// Where resume files of restarted stages go (the run folder).
     pub work_dir: PathBuf,
+    /// Pin every process of the pipeline (and the launcher) to this CPU.
+    pub pin_cpu: Option<usize>,
     pub plant_args: Vec<String>,
     pub quiet: bool,
 }
@@ -221,6 +235,9 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     // stale files of a crashed run of the same pipeline
     runtime::prepare_domain(&spec.pipeline)?;
     runtime::signals::install();
+    if let Some(cpu) = spec.pin_cpu {
+        pin_to(cpu); // the monitor thread inherits it
+    }
     let common = CommonArgs {
         pipeline: spec.pipeline.clone(),
         clock: spec.clock,
@@ -447,6 +464,15 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     Ok((observed, result?))
 }
 
+/// Pins the calling thread (and what it forks) to one CPU.
+pub fn pin_to(cpu: usize) {
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+    }
+}
+
 /// A `key=N` count from the plant's EXIT lifecycle text (real time: late, missed).
 fn plant_count(obs: &monitor::Observed, key: &str) -> Option<u64> {
     let exit = obs
@@ -607,6 +633,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         stages,
         observers: 1 + opts.record as usize,
         work_dir: dir.clone(),
+        pin_cpu: opts.pin_cpu,
         plant_args,
         quiet: opts.quiet,
     };

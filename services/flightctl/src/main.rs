@@ -67,6 +67,9 @@ enum Cmd {
         /// `spawn` to start one (needs `rerun` on PATH).
         #[arg(long, num_args = 0..=1, default_missing_value = "spawn")]
         viewer: Option<String>,
+        /// Pin every process of the pipeline to this CPU (faster lockstep on few cores).
+        #[arg(long)]
+        pin_cpu: Option<usize>,
     },
     /// Replay a recorded run: re-publish it over iceoryx2, or with --stage re-run one stage on
     /// its recorded inputs and compare with its recorded outputs (first divergence reported).
@@ -156,6 +159,7 @@ fn run(cli: Cli) -> Result<()> {
             quiet,
             no_record,
             viewer,
+            pin_cpu,
         } => {
             let opts = RunOptions {
                 pipeline,
@@ -175,6 +179,7 @@ fn run(cli: Cli) -> Result<()> {
                 quiet,
                 record: !no_record,
                 viewer,
+                pin_cpu,
             };
             let (dir, summary) = launcher::run(&opts)?;
             launcher::print_summary(&dir, &summary);
