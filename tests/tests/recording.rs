@@ -72,8 +72,6 @@ fn zero_loss_in_a_60s_lockstep_run_with_everything_recorded() {
         assert!(!msgs.is_empty(), "{} recorded", t.name);
         let last = msgs.last().unwrap();
         let seq = u64::from_le_bytes(last.data[4 + 24..4 + 32].try_into().unwrap());
-        // the plant's END repeats its last truth sample
-        let extra = (t.name == TRUTH.name) as u64;
         assert_eq!(
             msgs.len() as u64,
             seq,
@@ -82,7 +80,6 @@ fn zero_loss_in_a_60s_lockstep_run_with_everything_recorded() {
             msgs.len(),
             seq
         );
-        let _ = extra;
     }
     let truth = read
         .messages
@@ -282,16 +279,10 @@ fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
     let pid = pid.expect("recorder running");
     std::thread::sleep(Duration::from_secs(4));
     unsafe { libc::kill(pid, libc::SIGKILL) };
-    let killed_at = Instant::now();
     let st = child.wait().unwrap();
     assert!(st.success(), "the flight goes on without its recorder");
     let dir = run_dir(&out);
     assert_no_shm(&name);
-    // the plant's truth (from the monitor) tells how far the run had got at the kill
-    let s = summary(&dir);
-    let wall = s["wall_s"].as_f64().unwrap();
-    let sim = s["sim_s"].as_f64().unwrap();
-    let _ = (wall, sim, killed_at);
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
     let last = read
         .messages

@@ -298,22 +298,10 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
     }
     let mut out = ReadResult::default();
     let mut channels: HashMap<u16, String> = HashMap::new();
-    let mut reader =
-        mcap::read::LinearReader::new(&buf).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-    for rec in &mut reader {
-        let rec = match rec {
-            Ok(r) => r,
-            Err(e) => {
-                out.error = Some(format!(
-                    "{} after {} messages: {e}",
-                    path.display(),
-                    out.messages.len()
-                ));
-                break;
-            }
-        };
-        use mcap::records::Record;
-        match rec {
+    use mcap::records::Record;
+    // channels and messages, whether at the top level or inside a chunk
+    let take =
+        |rec: Record<'_>, channels: &mut HashMap<u16, String>, out: &mut ReadResult| match rec {
             Record::Channel(c) => {
                 channels.insert(c.id, c.topic.to_string());
             }
@@ -328,35 +316,26 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
                     data: data.into_owned(),
                 });
             }
-            Record::Chunk { header, data } => match mcap::read::ChunkReader::new(header, &data) {
-                Ok(cr) => {
-                    for r in cr {
-                        match r {
-                            Ok(Record::Channel(c)) => {
-                                channels.insert(c.id, c.topic.to_string());
-                            }
-                            Ok(Record::Message { header, data }) => {
-                                let topic = channels
-                                    .get(&header.channel_id)
-                                    .cloned()
-                                    .unwrap_or_default();
-                                out.messages.push(Recorded {
-                                    topic,
-                                    log_time: header.log_time,
-                                    data: data.into_owned(),
-                                });
-                            }
-                            Ok(_) => {}
-                            Err(e) => {
-                                out.error = Some(format!(
-                                    "corrupt chunk after {} messages: {e}",
-                                    out.messages.len()
-                                ));
-                                return Ok(out);
-                            }
-                        }
-                    }
-                }
+            Record::Metadata(m) => out.metadata.push((m.name.clone(), m.metadata.clone())),
+            _ => {}
+        };
+    let mut reader =
+        mcap::read::LinearReader::new(&buf).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    for rec in &mut reader {
+        let rec = match rec {
+            Ok(r) => r,
+            Err(e) => {
+                out.error = Some(format!(
+                    "{} after {} messages: {e}",
+                    path.display(),
+                    out.messages.len()
+                ));
+                break;
+            }
+        };
+        if let Record::Chunk { header, data } = rec {
+            let records = match mcap::read::ChunkReader::new(header, &data) {
+                Ok(cr) => cr,
                 Err(e) => {
                     out.error = Some(format!(
                         "corrupt chunk after {} messages: {e}",
@@ -364,9 +343,21 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
                     ));
                     return Ok(out);
                 }
-            },
-            Record::Metadata(m) => out.metadata.push((m.name.clone(), m.metadata.clone())),
-            _ => {}
+            };
+            for r in records {
+                match r {
+                    Ok(r) => take(r, &mut channels, &mut out),
+                    Err(e) => {
+                        out.error = Some(format!(
+                            "corrupt chunk after {} messages: {e}",
+                            out.messages.len()
+                        ));
+                        return Ok(out);
+                    }
+                }
+            }
+        } else {
+            take(rec, &mut channels, &mut out);
         }
     }
     Ok(out)
