@@ -126,6 +126,13 @@ enum Cmd {
         #[arg(long, env = "QUAD_CONFIG")]
         config: Option<PathBuf>,
     },
+    /// Run the write-up's experiments (imu, identify, attitude, control, heightflow, hover,
+    /// all): prints the numbers, writes figures and reports/REPORT.md. `experiment --help`.
+    #[command(disable_help_flag = true)]
+    Experiment {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Fly the same mission in the in-process harness (same stage code, one process).
     Sim {
         #[command(flatten)]
@@ -223,6 +230,17 @@ fn run(cli: Cli) -> Result<()> {
                 println!("replayed {n} messages");
                 Ok(())
             }
+        }
+        Cmd::Experiment { args } => {
+            let bin = launcher::bin_dir().join("experiment");
+            let st = std::process::Command::new(&bin)
+                .args(&args)
+                .status()
+                .map_err(|e| anyhow::anyhow!("cannot run {}: {e}", bin.display()))?;
+            if !st.success() {
+                std::process::exit(st.code().unwrap_or(1));
+            }
+            Ok(())
         }
         Cmd::Convert { mcap, to, output } => {
             let rec = launcher::bin_dir().join("recorder");

@@ -1,0 +1,8 @@
+//! Placeholder: being written (see services/experiments/src/lib.rs for the phase list).
+
+use crate::{report::Section, Ctx};
+use anyhow::Result;
+
+pub fn run(_ctx: &Ctx) -> Result<Section> {
+    anyhow::bail!("experiment `identify` is not written yet")
+}
