@@ -22,6 +22,10 @@ pub struct ExperimentArgs {
     pub quick: bool,
     #[arg(long, global = true, default_value_t = 1)]
     pub seed: u64,
+    /// `identify`: write the identified values into `<config>/vehicle.toml` (otherwise into
+    /// `<out>/vehicle.toml`).
+    #[arg(long, global = true)]
+    pub write_config: bool,
 }
 
 #[derive(Debug, Clone, Copy, clap::Subcommand, PartialEq, Eq)]
@@ -68,17 +72,49 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         vec![args.which]
     };
     let mut sections = Vec::new();
+    let mut failed: Vec<String> = Vec::new();
     for w in list {
         let s = match w {
-            Which::Imu => crate::imu::run(&ctx)?,
-            Which::Identify => crate::identify::run(&ctx)?,
-            Which::Attitude => crate::attitude::run(&ctx)?,
-            Which::Control => crate::control::run(&ctx)?,
-            Which::Heightflow => crate::heightflow::run(&ctx)?,
-            Which::Hover => crate::hover::run(&ctx)?,
+            Which::Imu => crate::imu::run(&ctx),
+            Which::Identify => crate::identify::run_with(
+                &ctx,
+                &crate::identify::Options {
+                    write_config: args.write_config,
+                },
+            ),
+            Which::Attitude => crate::attitude::run(&ctx),
+            Which::Control => crate::control::run(&ctx),
+            Which::Heightflow => crate::heightflow::run(&ctx),
+            Which::Hover => crate::hover::run(&ctx),
             Which::All => unreachable!(),
         };
-        sections.push(s);
+        match s {
+            Ok(s) => {
+                s.print();
+                crate::report::write_section(&ctx.out_dir, &s)?;
+                sections.push(s);
+            }
+            Err(e) if args.which == Which::All => {
+                eprintln!("experiment {w:?}: error: {e:#}");
+                failed.push(format!("{w:?}: {e:#}"));
+                let mut s =
+                    Section::new(&format!("{w:?}").to_lowercase(), &format!("{w:?} (failed)"));
+                s.text = format!("The experiment failed: {e:#}\n");
+                sections.push(s);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    if args.which == Which::All {
+        let p = crate::report::write_report(&ctx.out_dir, &sections)?;
+        println!("report: {}", p.display());
+        if !failed.is_empty() {
+            anyhow::bail!(
+                "{} experiment(s) failed: {}",
+                failed.len(),
+                failed.join("; ")
+            );
+        }
     }
     Ok(sections)
 }

@@ -35,3 +35,48 @@ pub struct Ctx {
     /// Base seed.
     pub seed: u64,
 }
+
+/// Mean and (population) standard deviation; `(NaN, NaN)` for an empty slice.
+pub fn mean_std(x: &[f64]) -> (f64, f64) {
+    if x.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = x.len() as f64;
+    let m = x.iter().sum::<f64>() / n;
+    let v = x.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / n;
+    (m, v.sqrt())
+}
+
+/// Root mean square; NaN for an empty slice.
+pub fn rms(x: &[f64]) -> f64 {
+    if x.is_empty() {
+        return f64::NAN;
+    }
+    (x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64).sqrt()
+}
+
+/// The stack's configuration of an experiment (`<config_dir>/vehicle.toml` and `gains.toml`).
+pub fn stack_config(ctx: &Ctx) -> anyhow::Result<quad_config::StackConfig> {
+    quad_config::StackConfig::load_dir(&ctx.config_dir)
+}
+
+/// The plant's world for an experiment (never read by the stack's side of an experiment).
+pub fn world(ctx: &Ctx) -> anyhow::Result<plant::Profile> {
+    plant::Profile::named(&ctx.vehicle)
+}
+
+/// Formats a number with `sig` significant digits (tables).
+pub fn sig(x: f64, sig: usize) -> String {
+    if !x.is_finite() {
+        return format!("{x}");
+    }
+    if x == 0.0 {
+        return "0".into();
+    }
+    let mag = x.abs().log10().floor() as i32;
+    if !(-3..=5).contains(&mag) {
+        return format!("{:.*e}", sig.saturating_sub(1), x);
+    }
+    let dec = (sig as i32 - 1 - mag).max(0) as usize;
+    format!("{x:.dec$}")
+}

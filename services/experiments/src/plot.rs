@@ -149,25 +149,36 @@ pub fn mixed(
         .light_line_style(RGBColor(235, 235, 235))
         .draw()
         .map_err(|x| e(&x))?;
-    for (i, (s, style)) in series.iter().enumerate() {
-        let c = colour(i);
-        let pts = s
-            .points
-            .iter()
-            .copied()
-            .filter(|(x, y)| x.is_finite() && y.is_finite());
-        let anno = match style {
-            Style::Lines => chart
-                .draw_series(LineSeries::new(pts, c.stroke_width(2)))
-                .map_err(|x| e(&x))?,
-            Style::Points => chart
-                .draw_series(pts.map(|p| Circle::new(p, 3, c.filled())))
-                .map_err(|x| e(&x))?,
-        };
-        if !s.label.is_empty() {
-            anno.label(s.label).legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
-            });
+    // lines first, markers on top
+    for pass in [Style::Lines, Style::Points] {
+        for (i, (s, style)) in series.iter().enumerate() {
+            if *style != pass {
+                continue;
+            }
+            let c = colour(i);
+            let pts = s
+                .points
+                .iter()
+                .copied()
+                .filter(|(x, y)| x.is_finite() && y.is_finite());
+            let anno = match style {
+                Style::Lines => chart
+                    .draw_series(LineSeries::new(pts, c.stroke_width(2)))
+                    .map_err(|x| e(&x))?,
+                Style::Points => chart
+                    .draw_series(pts.map(|p| Circle::new(p, 4, c.filled())))
+                    .map_err(|x| e(&x))?,
+            };
+            if !s.label.is_empty() {
+                match style {
+                    Style::Lines => anno.label(s.label).legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
+                    }),
+                    Style::Points => anno
+                        .label(s.label)
+                        .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled())),
+                };
+            }
         }
     }
     if series.iter().any(|(s, _)| !s.label.is_empty()) {
