@@ -358,7 +358,7 @@ schema_struct! {
 /// The commander's setpoint and state.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.Setpoint.v1")]
+#[type_name("quad.Setpoint.v2")]
 pub struct Setpoint {
     pub header: Header,
     pub height: f64,
@@ -369,6 +369,8 @@ pub struct Setpoint {
     pub attitude: [f64; 2],
     /// Altitude integrator state (thrust trim, m/s²).
     pub alt_integral: f64,
+    /// Position-hold integrator state (horizontal acceleration trim, body-yaw frame, m/s²).
+    pub pos_integral: [f64; 2],
     /// One of [`phase`].
     pub phase: u64,
     /// Tick at which the current phase began.

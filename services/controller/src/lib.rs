@@ -9,6 +9,9 @@ use quad_config::StackConfig;
 /// A height estimate older than this is ignored (the altitude loop holds hover thrust), s.
 pub const HEIGHT_STALE_S: f64 = 0.1;
 
+/// Largest horizontal acceleration trim of the position integrator, m/s² (≈ 3° of tilt).
+pub const POS_INTEGRAL_MAX: f64 = 0.5;
+
 #[derive(Debug, Clone)]
 pub struct Controller {
     cfg: StackConfig,
@@ -159,8 +162,20 @@ impl Controller {
                             he.position[1] - self.sp.position[1],
                         ];
                         let eb = [c * ew[0] + s * ew[1], -s * ew[0] + c * ew[1]];
+                        let kp = 1.0 / (hv.tau_velocity * hv.tau_position);
+                        // integral with T_i = τp, in the body-yaw frame (where a tilt offset
+                        // from a gyro bias or a CoG offset lives); integrates on ticks with a
+                        // fresh estimate only, so that a held estimate cannot wind it up
+                        let ki = kp / hv.tau_position;
+                        let fresh_tick = height.is_some();
                         for i in 0..2 {
-                            a[i] -= eb[i] / (hv.tau_velocity * hv.tau_position);
+                            if fresh_tick && p == phase::HOVER {
+                                let dt = HEIGHT.divider as f64 * TICK_S;
+                                self.sp.pos_integral[i] = (self.sp.pos_integral[i]
+                                    + ki * eb[i] * dt)
+                                    .clamp(-POS_INTEGRAL_MAX, POS_INTEGRAL_MAX);
+                            }
+                            a[i] -= kp * eb[i] + self.sp.pos_integral[i];
                         }
                     }
                     acc[0] = a[0];
@@ -336,6 +351,46 @@ mod tests {
         let g = 9.81;
         assert!((o.attitude_cmd.euler[1] - (-0.3 / g)).abs() < 1e-12);
         assert!((o.attitude_cmd.euler[0] - (0.2 / g)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn position_integral_trims_a_steady_offset_and_resumes() {
+        let (mut c, cfg) = hover_ctrl();
+        c.sp.phase = phase::HOVER;
+        c.sp.phase_tick = 0;
+        c.sp.position = [0.0; 2];
+        let hv = cfg.gains.hover.clone();
+        // estimated 0.2 m ahead (+x) at yaw 0: the integrator grows at e/(τv τp²) per second
+        let h = |k| HeightEst {
+            header: Header::at(k),
+            height: 0.5,
+            position: [0.2, 0.0],
+            height_valid: 1,
+            ..Default::default()
+        };
+        let mut last = Setpoint::default();
+        for k in (5..5 + 500).step_by(5) {
+            last = c.step(&att(k, [0.0; 3], [0.0; 3]), Some(&h(k))).setpoint;
+        }
+        let ki = 1.0 / (hv.tau_velocity * hv.tau_position * hv.tau_position);
+        let expect = ki * 0.2 * 100.0 * 5.0 * TICK_S;
+        assert!(
+            (last.pos_integral[0] - expect).abs() < 1e-12,
+            "{:?}",
+            last.pos_integral
+        );
+        assert_eq!(last.pos_integral[1], 0.0);
+        // it adds to the proportional command: pitch back harder than P alone
+        let o = c.step(&att(505, [0.0; 3], [0.0; 3]), Some(&h(505)));
+        let p_only = -0.2 / (hv.tau_velocity * hv.tau_position) / 9.81;
+        assert!(o.attitude_cmd.euler[1] < p_only - 1e-4);
+        // a fresh instance resumed from the setpoint continues bit-identically
+        let mut r = Controller::resume(&cfg, &o.setpoint, Some(&h(505)));
+        for k in (510..600).step_by(5) {
+            let a = c.step(&att(k, [0.0; 3], [0.0; 3]), Some(&h(k)));
+            let b = r.step(&att(k, [0.0; 3], [0.0; 3]), Some(&h(k)));
+            assert_eq!(a, b);
+        }
     }
 
     #[test]

@@ -3,9 +3,14 @@
 //! * height: tilt-corrected range h = d·cos φ·cos θ, fused by a predictor–corrector with weight
 //!   `height_mix` on each new measurement; vertical velocity from successive measurements, same
 //!   weight;
-//! * horizontal velocity from optical flow with gyro compensation (rates averaged over the flow
-//!   window) and height scaling: v_bx = (ω_y − σ1)·Δ, v_by = (−ω_x − σ2)·Δ, Δ = h/(cos φ cos θ),
-//!   smoothed with weight `flow_smoothing` on the previous estimate;
+//! * horizontal velocity from optical flow with rotation compensation (rates averaged over the
+//!   flow window) and height scaling: v_bx = (ω_y − σ1)·Δ, v_by = (−ω_x − σ2)·Δ,
+//!   Δ = h/(cos φ cos θ), smoothed with weight `flow_smoothing` on the previous estimate. The
+//!   compensating rate is, by default, the rate of change of the attitude estimate (the gyro plus
+//!   the complementary filter's correction, see [`Compensation::Attitude`]): it sums over the
+//!   window to the change of a bounded angle, so a gyro bias — or its slow drift after the
+//!   turn-on calibration — does not turn into a velocity bias and dead-reckoning drift, as the
+//!   raw gyro of the write-up's formula does ([`Compensation::Gyro`]);
 //! * invalid, too-low, out-of-range, saturated and stale (older than `max_age_s`) samples are
 //!   rejected and counted;
 //! * dead-reckoned horizontal position (world frame, rotated by the yaw estimate).
@@ -15,9 +20,43 @@
 use ipc_types::*;
 use quad_config::{HeightFlow as Cfg, StackConfig};
 
+/// What rotation rate is subtracted from the optical flow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Compensation {
+    /// None: rotation reads as velocity (the write-up's "without" case).
+    None,
+    /// The calibrated gyro, as in the write-up's formula. A residual gyro bias b becomes a
+    /// velocity bias b·Δ (10 mm/s for 0.02 rad/s at 0.5 m), which dead reckoning integrates.
+    Gyro,
+    /// The rate of change of the attitude estimate, per tick
+    /// ω + ρ/((1 − ρ)·dt)·(θ_acc − θ) for the complementary filter θ' = (1 − ρ)(θ + ω dt) + ρ θ_acc
+    /// (exactly (θ_k − θ_{k−1})/dt, recovered from tick k's published estimate alone). Over a
+    /// flow window it sums to the change of the estimated angle: the same high-frequency
+    /// rotation as the gyro, with no bias. The default when `gyro_compensation` is on.
+    Attitude,
+}
+
+/// Per-tick rotation rates (roll, pitch) to subtract from the flow, for `comp`.
+pub fn compensation_rates(comp: Compensation, att: &AttitudeEst, dt: f64) -> [f64; 2] {
+    match comp {
+        Compensation::None => [0.0; 2],
+        Compensation::Gyro => [att.rates[0], att.rates[1]],
+        Compensation::Attitude => {
+            let rho = att.rho;
+            if att.valid == 1 && att.mode == 1 && rho > 0.0 && rho < 1.0 && dt > 0.0 {
+                let k = rho / ((1.0 - rho) * dt);
+                std::array::from_fn(|i| att.rates[i] + k * (att.accel_angles[i] - att.euler[i]))
+            } else {
+                [att.rates[0], att.rates[1]]
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Estimator {
     cfg: Cfg,
+    comp: Compensation,
     out: HeightEst,
     gyro_sum: [f64; 2],
     gyro_n: u32,
@@ -31,8 +70,14 @@ fn fresh(max_age: f64, now: u64, sample: u64) -> bool {
 
 impl Estimator {
     pub fn new(cfg: &StackConfig) -> Estimator {
+        let comp = if cfg.gains.height_flow.gyro_compensation {
+            Compensation::Attitude
+        } else {
+            Compensation::None
+        };
         Estimator {
             cfg: cfg.gains.height_flow.clone(),
+            comp,
             out: HeightEst::default(),
             gyro_sum: [0.0; 2],
             gyro_n: 0,
@@ -46,6 +91,16 @@ impl Estimator {
         e.out = *last;
         e.last_tick = Some(last.header.tick);
         e
+    }
+
+    /// The same estimator with another rotation compensation (experiments compare them).
+    pub fn with_compensation(mut self, comp: Compensation) -> Estimator {
+        self.comp = comp;
+        self
+    }
+
+    pub fn compensation(&self) -> Compensation {
+        self.comp
     }
 
     pub fn state(&self) -> &HeightEst {
@@ -77,8 +132,9 @@ impl Estimator {
         let (s, cy) = yaw.sin_cos();
         o.position[0] += (cy * o.v_body[0] - s * o.v_body[1]) * dt;
         o.position[1] += (s * o.v_body[0] + cy * o.v_body[1]) * dt;
-        self.gyro_sum[0] += att.rates[0];
-        self.gyro_sum[1] += att.rates[1];
+        let w = compensation_rates(self.comp, att, if dt > 0.0 { dt } else { TICK_S });
+        self.gyro_sum[0] += w[0];
+        self.gyro_sum[1] += w[1];
         self.gyro_n += 1;
 
         if let Some(r) = range {
@@ -123,11 +179,7 @@ impl Estimator {
                 && tilt_cos >= c.min_tilt_cos
                 && fresh(c.max_age_s, tick, f.header.tick);
             let n = self.gyro_n.max(1) as f64;
-            let (wx, wy) = if c.gyro_compensation {
-                (self.gyro_sum[0] / n, self.gyro_sum[1] / n)
-            } else {
-                (0.0, 0.0)
-            };
+            let (wx, wy) = (self.gyro_sum[0] / n, self.gyro_sum[1] / n);
             self.gyro_sum = [0.0; 2];
             self.gyro_n = 0;
             if ok {
@@ -260,6 +312,91 @@ mod tests {
             [w[1], -w[0]],
         );
         assert!((o.v_body[0] + 0.25).abs() < 1e-6, "{:?}", o.v_body);
+    }
+
+    /// A still vehicle over the floor whose gyro reads a bias `b` on the pitch axis; the attitude
+    /// estimate is the complementary filter (ρ) of that gyro and a level accelerometer. Returns
+    /// the velocity estimate after `secs`.
+    fn biased_gyro_hover(comp: Compensation, b: f64, secs: f64) -> HeightEst {
+        let cfg = StackConfig::defaults();
+        let mut e = Estimator::new(&cfg).with_compensation(comp);
+        let rho = 0.01;
+        let mut theta = 0.0;
+        let mut last = None;
+        for k in 0..(secs / TICK_S) as u64 {
+            theta = (1.0 - rho) * (theta + b * TICK_S) + rho * 0.0;
+            let a = AttitudeEst {
+                header: Header::at(k),
+                euler: [0.0, theta, 0.0],
+                rates: [0.0, b, 0.0],
+                accel_angles: [0.0, 0.0],
+                rho,
+                mode: 1,
+                valid: 1,
+            };
+            let r = RANGE.due(k).then(|| range(k, 0.5));
+            let f = FLOW.due(k).then(|| flow(k, [0.0; 2]));
+            if let Some(o) = e.step(&a, r.as_ref(), f.as_ref()) {
+                last = Some(o);
+            }
+        }
+        last.unwrap()
+    }
+
+    #[test]
+    fn attitude_rate_compensation_removes_gyro_bias() {
+        // the write-up's gyro formula turns a 0.02 rad/s bias into 0.02 · 0.5 m = 10 mm/s
+        let g = biased_gyro_hover(Compensation::Gyro, 0.02, 20.0);
+        assert!((g.v_body[0] - 0.01).abs() < 1e-4, "{:?}", g.v_body);
+        assert!(g.position[0] > 0.15, "drifts {:?}", g.position);
+        // the attitude-rate compensation sees the bounded angle change only
+        let a = biased_gyro_hover(Compensation::Attitude, 0.02, 20.0);
+        assert!(a.v_body[0].abs() < 1e-6, "{:?}", a.v_body);
+        // the dead-reckoned position moves by Δ times the filter's steady angle offset only
+        let offset = 0.5 * 0.02 * TICK_S * 0.99 / 0.01;
+        assert!(a.position[0].abs() < 1.5 * offset, "{:?}", a.position);
+    }
+
+    #[test]
+    fn attitude_rate_compensation_follows_fast_rotation() {
+        // still vehicle rocking in pitch at 2 Hz, estimate = truth (the accelerometer agrees):
+        // the per-tick attitude rate equals the angle's change, the flow is pure rotation
+        let cfg = StackConfig::defaults();
+        let mut e = Estimator::new(&cfg);
+        assert_eq!(e.compensation(), Compensation::Attitude);
+        let rho = 0.01;
+        let w = 2.0 * std::f64::consts::TAU;
+        let amp = 0.2;
+        let mut worst: f64 = 0.0;
+        let mut theta_prev = 0.0;
+        for k in 1..2000u64 {
+            let t = k as f64 * TICK_S;
+            let theta = amp * (w * t).sin();
+            // rates such that the filter with accel = truth reproduces theta exactly
+            let rate = (theta - rho * theta) / ((1.0 - rho) * TICK_S) - theta_prev / TICK_S;
+            theta_prev = theta;
+            let a = AttitudeEst {
+                header: Header::at(k),
+                euler: [0.0, theta, 0.0],
+                rates: [0.0, rate, 0.0],
+                accel_angles: [0.0, theta],
+                rho,
+                mode: 1,
+                valid: 1,
+            };
+            let r = RANGE.due(k).then(|| range(k, 0.5 / theta.cos()));
+            // the sensor's flow over the window: the angle change / window (σ1 = ω_y)
+            let f = FLOW.due(k).then(|| {
+                let t0 = (k - 5) as f64 * TICK_S;
+                flow(k, [(theta - amp * (w * t0).sin()) / 0.01, 0.0])
+            });
+            if let Some(o) = e.step(&a, r.as_ref(), f.as_ref()) {
+                if k > 500 {
+                    worst = worst.max(o.v_flow_meas[0].abs());
+                }
+            }
+        }
+        assert!(worst < 1e-9, "rotation leaks into velocity: {worst}");
     }
 
     #[test]
