@@ -76,7 +76,7 @@ fn bounds(series: &[Series]) -> ((f64, f64), (f64, f64)) {
             (a - span * frac, b + span * frac)
         }
     };
-    (pad(x0, x1, 0.0), pad(y0, y1, 0.06))
+    (pad(x0, x1, 0.01), pad(y0, y1, 0.06))
 }
 
 /// Line plot to PNG (800x500), one colour per series, legend, axis labels.
