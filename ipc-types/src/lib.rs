@@ -474,13 +474,23 @@ pub mod lifecycle {
     pub const RESTART: u64 = 3;
     pub const SWAP: u64 = 4;
     pub const REJECTED_INPUT: u64 = 5;
-    pub const NAMES: [&str; 6] = [
+    /// A shadow instance is in step with the instance it replaces (`status` = that instance's
+    /// id); the old one answers with [`SWAP`] (`status` = the hand-over tick) and exits.
+    pub const SWAP_READY: u64 = 6;
+    /// A swap did not happen (`text` says why); the old instance keeps flying.
+    pub const SWAP_FAILED: u64 = 7;
+    /// The mixer's failsafe changed state (`text`: Hold, Descend or Stop).
+    pub const FAILSAFE: u64 = 8;
+    pub const NAMES: [&str; 9] = [
         "start",
         "heartbeat",
         "exit",
         "restart",
         "swap",
         "rejected_input",
+        "swap_ready",
+        "swap_failed",
+        "failsafe",
     ];
 }
 
@@ -555,7 +565,9 @@ pub mod control {
     pub const STATUS: u64 = 0;
     pub const RESTART: u64 = 1;
     pub const STOP: u64 = 2;
-    pub const NAMES: [&str; 3] = ["status", "restart", "stop"];
+    /// Hot-swap a stage; the request's text is JSON `{"bin": path|null, "sets": ["k=v", ...]}`.
+    pub const SWAP: u64 = 3;
+    pub const NAMES: [&str; 4] = ["status", "restart", "stop", "swap"];
 }
 
 /// iceoryx2 request-response service of the supervisor.
@@ -564,13 +576,54 @@ pub const CONTROL_SERVICE: &str = "quad/control";
 schema_struct! {
 /// A request to the running supervisor.
 #[repr(C)]
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.ControlRequest.v1")]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.ControlRequest.v2")]
 pub struct ControlRequest {
     pub command: u64,
-    /// Index into [`STAGES`] (restart).
+    /// Index into [`STAGES`] (restart, swap).
     pub stage: u64,
+    /// Length of `text` in bytes.
+    pub len: u64,
+    /// Arguments as JSON text (swap), NUL padded.
+    pub text: [u64; 128],
 }
+}
+
+impl Default for ControlRequest {
+    fn default() -> Self {
+        ControlRequest {
+            command: 0,
+            stage: 0,
+            len: 0,
+            text: [0; 128],
+        }
+    }
+}
+
+impl ControlRequest {
+    /// A request with a text argument; `None` when the text does not fit (1024 bytes).
+    pub fn with_text(command: u64, stage: u64, text: &str) -> Option<Self> {
+        let bytes = text.as_bytes();
+        if bytes.len() > 128 * 8 {
+            return None;
+        }
+        let mut r = ControlRequest {
+            command,
+            stage,
+            len: bytes.len() as u64,
+            ..Default::default()
+        };
+        let mut buf = vec![0u8; 128 * 8];
+        buf[..bytes.len()].copy_from_slice(bytes);
+        for (i, w) in r.text.iter_mut().enumerate() {
+            *w = u64::from_le_bytes(buf[i * 8..i * 8 + 8].try_into().unwrap());
+        }
+        Some(r)
+    }
+    pub fn text(&self) -> String {
+        let bytes: Vec<u8> = self.text.iter().flat_map(|w| w.to_le_bytes()).collect();
+        String::from_utf8_lossy(&bytes[..(self.len as usize).min(bytes.len())]).into_owned()
+    }
 }
 
 schema_struct! {

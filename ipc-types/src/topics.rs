@@ -106,7 +106,7 @@ const fn topic<T: Message>(name: &'static str, divider: u64, writer: Stage) -> T
         history: 1,
         max_buffer: 256,
         max_publishers: 2,
-        max_subscribers: 8,
+        max_subscribers: 10,
         max_nodes: 16,
     }
 }
@@ -128,8 +128,9 @@ pub static THRUST_MOMENTS: TopicSpec =
     topic::<ThrustMoments>("quad/thrust_moments", 1, Stage::Controller);
 pub static MOTOR_PWM: TopicSpec = topic::<MotorPwm>("quad/motor_pwm", 1, Stage::Mixer);
 pub static STAGE_STATUS: TopicSpec = TopicSpec {
-    max_publishers: 12,
-    max_nodes: 24,
+    max_publishers: 16,
+    max_subscribers: 16,
+    max_nodes: 32,
     ..topic::<StageStatus>("quad/lifecycle", 0, Stage::Supervisor)
 };
 pub static OBSERVER_ACK: TopicSpec = topic::<ObserverAck>("quad/observer_ack", 0, Stage::Monitor);

@@ -70,6 +70,8 @@ pub struct Summary {
     pub missed_commands: Option<u64>,
     /// Stage restarts by the supervisor: (stage, tick, reason).
     pub restarts: Vec<(String, u64, String)>,
+    /// Hot swaps: stage, hand-over tick, binary, overrides, time from request to hand-over.
+    pub swaps: Vec<SwapRecord>,
     /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording.
     pub recorder: Option<serde_json::Value>,
     pub config: StackConfig,
@@ -125,6 +127,12 @@ struct Proc {
     restart_requested: bool,
     /// Replaced by a new instance.
     restarted: bool,
+    /// A hot-swap shadow of the process at this index, not yet live.
+    shadow_for: Option<usize>,
+    /// Handed over to a shadow: its clean exit is expected.
+    swapped_out: bool,
+    /// When the swap that started this shadow was requested.
+    swap_requested: Option<Instant>,
     child: Child,
     done: Option<std::process::ExitStatus>,
     /// An observer (recorder) ends by itself after the plant's last sample.
@@ -201,6 +209,9 @@ fn spawn(
         stage: None,
         restart_requested: false,
         restarted: false,
+        shadow_for: None,
+        swapped_out: false,
+        swap_requested: None,
         child,
         done: None,
         observer: name == Stage::Recorder.name(),
@@ -266,6 +277,10 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     let life = sup.subscriber::<StageStatus>(64, 0)?;
     let mut procs: Vec<Proc> = Vec::new();
     let mut restarts: Vec<RestartEvent> = Vec::new();
+    let mut swaps: Vec<SwapRecord> = Vec::new();
+    let mut failed_swaps: Vec<(String, String)> = Vec::new();
+    let mut pending_swaps: std::collections::HashMap<u64, SwapArgs> = Default::default();
+    let mut shadow_texts: std::collections::HashMap<u64, String> = Default::default();
     let result = (|| -> Result<bool> {
         for (i, (st, program, args)) in spec.stages.iter().enumerate() {
             let mut p = spawn(spec, st.name(), program, args, 100 + i as u64)?;
@@ -295,11 +310,54 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             sup.set_tick(latest.lock().unwrap().truth_tick);
             let mut stop_requested = false;
             let mut restart_requested: Option<Stage> = None;
+            let mut swap_requested: Option<(Stage, SwapArgs)> = None;
             control_server.serve(|req| match req.command {
                 control::STATUS => ControlResponse::new(
                     true,
-                    &status_json(&procs, &latest.lock().unwrap(), &restarts),
+                    &status_json(&procs, &latest.lock().unwrap(), &restarts, &swaps),
                 ),
+                control::SWAP => {
+                    let live = |st: Stage| {
+                        procs.iter().any(|p| {
+                            p.stage.as_ref().is_some_and(|s| s.0 == st)
+                                && !p.restarted
+                                && p.done.is_none()
+                                && p.shadow_for.is_none()
+                                && !p.swapped_out
+                        })
+                    };
+                    let busy = procs
+                        .iter()
+                        .any(|p| p.shadow_for.is_some() && p.done.is_none());
+                    match (
+                        Stage::ALL.get(req.stage as usize).copied(),
+                        serde_json::from_str::<SwapArgs>(&req.text()),
+                    ) {
+                        (_, Err(e)) => ControlResponse::new(false, &format!("bad swap arguments: {e}")),
+                        (Some(st), Ok(_)) if !STACK.contains(&st) => ControlResponse::new(
+                            false,
+                            &format!("{} cannot be swapped (stages: sensors, attitude, heightflow, controller, mixer)", st.name()),
+                        ),
+                        (Some(_), Ok(_)) if busy => {
+                            ControlResponse::new(false, "another swap is in progress")
+                        }
+                        (Some(st), Ok(a)) if live(st) => {
+                            if let Some(b) = &a.bin {
+                                if !Path::new(b).is_file() {
+                                    return ControlResponse::new(false, &format!("no binary at {b}"));
+                                }
+                            }
+                            if let Err(e) = StackConfig::load_dir(&spec.config_dir)
+                                .and_then(|c| c.with_overrides(&a.sets))
+                            {
+                                return ControlResponse::new(false, &format!("{e:#}"));
+                            }
+                            swap_requested = Some((st, a));
+                            ControlResponse::new(true, &format!("swapping {}", st.name()))
+                        }
+                        _ => ControlResponse::new(false, "no such running stage"),
+                    }
+                }
                 control::STOP => {
                     stop_requested = true;
                     ControlResponse::new(true, "stopping")
@@ -323,6 +381,121 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                 runtime::signals::request();
                 return Ok(false);
             }
+            if let Some((st, a)) = swap_requested {
+                let i = procs
+                    .iter()
+                    .position(|p| {
+                        !p.restarted
+                            && p.done.is_none()
+                            && p.shadow_for.is_none()
+                            && p.stage.as_ref().is_some_and(|s| s.0 == st)
+                    })
+                    .expect("checked live");
+                let (_, program, base_args) = procs[i].stage.clone().unwrap();
+                let program = a.bin.as_ref().map(PathBuf::from).unwrap_or(program);
+                let mut args = base_args.clone();
+                for kv in &a.sets {
+                    args.push("--set".into());
+                    args.push(kv.clone());
+                }
+                args.push("--shadow-of".into());
+                args.push(procs[i].instance.to_string());
+                let instance = 2000 + swaps.len() as u64 + procs.len() as u64;
+                let mut p = spawn(spec, st.name(), &program, &args, instance)?;
+                // what a later restart of the new instance starts with (no --shadow-of)
+                args.truncate(args.len() - 2);
+                p.stage = Some((st, program.clone(), args));
+                p.shadow_for = Some(i);
+                p.swap_requested = Some(Instant::now());
+                tracing::info!(
+                    "supervisor: swapping {} (pid {}) for {} (pid {}), overrides {:?}",
+                    st.name(),
+                    procs[i].child.id(),
+                    program.display(),
+                    p.child.id(),
+                    a.sets
+                );
+                pending_swaps.insert(p.instance, a);
+                procs.push(p);
+            }
+            // hand-overs announced on the lifecycle topic (samples of different publishers
+            // come in no particular order: readiness first, then hand-overs)
+            let mut events = Vec::new();
+            while let Some(m) = life.take()? {
+                events.push(m);
+            }
+            events.sort_by_key(|m| m.event != lifecycle::SWAP_READY);
+            for m in events {
+                let from = m.header.instance_id;
+                if m.event == lifecycle::SWAP {
+                    let Some(old) = procs.iter().position(|p| p.instance == from) else {
+                        continue;
+                    };
+                    let Some(new) = procs.iter().position(|p| p.shadow_for == Some(old)) else {
+                        continue;
+                    };
+                    procs[old].swapped_out = true;
+                    procs[new].shadow_for = None;
+                    let st = procs[new].stage.as_ref().unwrap().0;
+                    let took = procs[new]
+                        .swap_requested
+                        .map(|t| t.elapsed())
+                        .unwrap_or_default();
+                    let a = pending_swaps
+                        .remove(&procs[new].instance)
+                        .unwrap_or_default();
+                    let rec = SwapRecord {
+                        stage: st.name().to_string(),
+                        tick: m.status as u64,
+                        old_pid: procs[old].child.id(),
+                        new_pid: procs[new].child.id(),
+                        binary: procs[new].program.display().to_string(),
+                        binary_hash: binary_hash(&procs[new].program),
+                        sets: a.sets.clone(),
+                        request_to_handover_ms: took.as_secs_f64() * 1e3,
+                        shadow: shadow_texts
+                            .remove(&procs[new].instance)
+                            .unwrap_or_default(),
+                    };
+                    sup.lifecycle_of(
+                        st,
+                        rec.new_pid as u64,
+                        lifecycle::SWAP,
+                        rec.tick as i64,
+                        &format!("tick {} hash {}", rec.tick, &rec.binary_hash[..8]),
+                    );
+                    tracing::info!(
+                        "supervisor: {} swapped at tick {} in {:.1} ms",
+                        st.name(),
+                        rec.tick,
+                        rec.request_to_handover_ms
+                    );
+                    swaps.push(rec);
+                } else if m.event == lifecycle::SWAP_READY {
+                    shadow_texts.insert(from, m.text());
+                }
+            }
+            // shadows that died or never got in step: the swap failed, the old one flies on
+            for p in procs.iter_mut() {
+                if p.shadow_for.is_none() {
+                    continue;
+                }
+                let timed_out = p.swap_requested.is_some_and(|t| t.elapsed() > SWAP_TIMEOUT);
+                let exited = p.poll();
+                if exited.is_some() || timed_out {
+                    p.kill();
+                    p.restarted = true;
+                    p.shadow_for = None;
+                    let why = match exited {
+                        Some(s) => format!("shadow exited with {s}"),
+                        None => format!("not in step within {SWAP_TIMEOUT:?}"),
+                    };
+                    let st = p.stage.as_ref().unwrap().0;
+                    tracing::warn!("supervisor: swap of {} failed: {why}", st.name());
+                    sup.lifecycle_of(st, p.child.id() as u64, lifecycle::SWAP_FAILED, 0, &why);
+                    failed_swaps.push((st.name().to_string(), why));
+                }
+            }
             if let Some(st) = restart_requested {
                 for p in procs
                     .iter_mut()
@@ -334,7 +507,13 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             }
             let mut to_restart = Vec::new();
             for (i, p) in procs.iter_mut().enumerate() {
-                if p.restarted {
+                if p.restarted || p.shadow_for.is_some() {
+                    continue;
+                }
+                if p.swapped_out {
+                    if p.poll().is_some() {
+                        p.restarted = true; // replaced by its shadow, as planned
+                    }
                     continue;
                 }
                 if let Some(s) = p.poll() {
@@ -458,6 +637,8 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         .iter()
         .map(|r| (r.stage.name().to_string(), r.tick, r.reason.clone()))
         .collect();
+    observed.swaps = swaps;
+    observed.failed_swaps = failed_swaps;
     drop(life);
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);
@@ -515,10 +696,78 @@ fn save_resume(dir: &Path, st: Stage, l: &monitor::Latest) -> Result<()> {
     }
 }
 
+/// Arguments of a swap request (JSON in the control request's text).
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+pub struct SwapArgs {
+    /// The new binary (default: the one the stage runs).
+    pub bin: Option<String>,
+    /// Configuration overrides for the new instance (on top of the run's).
+    #[serde(default)]
+    pub sets: Vec<String>,
+}
+
+/// One completed hot swap.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct SwapRecord {
+    pub stage: String,
+    /// The first tick the new instance stepped live.
+    pub tick: u64,
+    pub old_pid: u32,
+    pub new_pid: u32,
+    pub binary: String,
+    /// FNV-1a 64 of the binary file, hex.
+    pub binary_hash: String,
+    pub sets: Vec<String>,
+    /// Wall time from the request to the hand-over (start-up, shadow sync, in-step check).
+    pub request_to_handover_ms: f64,
+    /// The shadow's comparison with the old instance ("N/M same, max diff ...").
+    pub shadow: String,
+}
+
+/// A shadow that is not in step by then is stopped; the old instance flies on.
+pub const SWAP_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// FNV-1a 64 of a file, hex (identifies the binary a stage runs), cached per path and mtime.
+pub fn binary_hash(path: &Path) -> String {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static CACHE: Mutex<Option<HashMap<(PathBuf, std::time::SystemTime), String>>> =
+        Mutex::new(None);
+    let mtime = std::fs::metadata(path)
+        .and_then(|m| m.modified())
+        .unwrap_or(std::time::UNIX_EPOCH);
+    let key = (path.to_path_buf(), mtime);
+    let mut cache = CACHE.lock().unwrap();
+    if let Some(h) = cache.get_or_insert_with(HashMap::new).get(&key) {
+        return h.clone();
+    }
+    let h = match std::fs::read(path) {
+        Ok(bytes) => {
+            let mut h: u64 = 0xcbf29ce484222325;
+            for b in bytes {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x100000001b3);
+            }
+            format!("{h:016x}")
+        }
+        Err(_) => "unreadable".repeat(2)[..16].to_string(),
+    };
+    cache.as_mut().unwrap().insert(key, h.clone());
+    h
+}
+
 /// `flightctl status --json`: one entry per running process.
-fn status_json(procs: &[Proc], l: &monitor::Latest, restarts: &[RestartEvent]) -> String {
+fn status_json(
+    procs: &[Proc],
+    l: &monitor::Latest,
+    restarts: &[RestartEvent],
+    swaps: &[SwapRecord],
+) -> String {
     let mut rows = Vec::new();
-    for p in procs.iter().filter(|p| !p.restarted) {
+    for p in procs
+        .iter()
+        .filter(|p| !p.restarted && !(p.swapped_out && p.done.is_some()))
+    {
         let stage = Stage::from_name(&p.name);
         let beat = stage.and_then(|s| l.status.get(&(s as u64)));
         rows.push(serde_json::json!({
@@ -527,11 +776,17 @@ fn status_json(procs: &[Proc], l: &monitor::Latest, restarts: &[RestartEvent]) -
             "instance": p.instance,
             "binary": p.program.display().to_string(),
             "last_tick": beat.map(|b| b.header.tick),
-            "health": match p.done { None => "running".to_string(), Some(s) => format!("exited ({s})") },
+            "binary_hash": binary_hash(&p.program),
+            "health": match (p.done, p.shadow_for.is_some(), p.swapped_out) {
+                (Some(s), _, _) => format!("exited ({s})"),
+                (None, true, _) => "shadow".to_string(),
+                (None, _, true) => "handing over".to_string(),
+                (None, false, false) => "running".to_string(),
+            },
             "restarts": restarts.iter().filter(|r| Some(r.stage) == stage).count(),
         }));
     }
-    serde_json::json!({ "tick": l.truth_tick, "processes": rows, "restarts": restarts.iter().map(|r| serde_json::json!({"stage": r.stage.name(), "tick": r.tick, "reason": r.reason, "pid": r.pid})).collect::<Vec<_>>() }).to_string()
+    serde_json::json!({ "tick": l.truth_tick, "processes": rows, "swaps": swaps, "restarts": restarts.iter().map(|r| serde_json::json!({"stage": r.stage.name(), "tick": r.tick, "reason": r.reason, "pid": r.pid})).collect::<Vec<_>>() }).to_string()
 }
 
 /// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
@@ -674,6 +929,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         late_commands: plant_count(&observed, "late"),
         missed_commands: plant_count(&observed, "missed"),
         restarts: observed.restarts.clone(),
+        swaps: observed.swaps.clone(),
         recorder,
         config: cfg,
     };

@@ -110,6 +110,23 @@ enum Cmd {
         #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
         pipeline: String,
     },
+    /// Hot-swap one stage of a running pipeline: a new instance (another binary and/or new
+    /// parameters) starts beside the old one, takes its state from the old one's last output,
+    /// runs in shadow until in step, and takes over at a defined tick.
+    Swap {
+        stage: String,
+        /// The new binary (default: the one the stage runs now).
+        #[arg(long)]
+        bin: Option<PathBuf>,
+        /// Configuration overrides for the new instance, e.g. `attitude_estimator.rho=0.02`.
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+        /// Give up waiting for the hand-over after this many seconds.
+        #[arg(long, default_value_t = 30.0)]
+        timeout: f64,
+    },
     /// Stop a running pipeline cleanly.
     Stop {
         #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
@@ -263,6 +280,7 @@ fn run(cli: Cli) -> Result<()> {
                 ipc_types::ControlRequest {
                     command: ipc_types::control::STATUS,
                     stage: 0,
+                    ..Default::default()
                 },
                 std::time::Duration::from_secs(3),
             )?;
@@ -298,6 +316,7 @@ fn run(cli: Cli) -> Result<()> {
                 ipc_types::ControlRequest {
                     command: ipc_types::control::RESTART,
                     stage: st as u64,
+                    ..Default::default()
                 },
                 std::time::Duration::from_secs(3),
             )?;
@@ -307,12 +326,20 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Cmd::Swap {
+            stage,
+            bin,
+            sets,
+            pipeline,
+            timeout,
+        } => swap(&stage, bin, sets, &pipeline, timeout),
         Cmd::Stop { pipeline } => {
             let r = runtime::control::request(
                 &pipeline,
                 ipc_types::ControlRequest {
                     command: ipc_types::control::STOP,
                     stage: 0,
+                    ..Default::default()
                 },
                 std::time::Duration::from_secs(3),
             )?;
@@ -358,5 +385,79 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+    }
+}
+
+/// Asks the supervisor for a swap, then follows its status until the hand-over (or failure).
+fn swap(
+    stage: &str,
+    bin: Option<PathBuf>,
+    sets: Vec<String>,
+    pipeline: &str,
+    timeout: f64,
+) -> Result<()> {
+    use std::time::{Duration, Instant};
+    let st = ipc_types::Stage::from_name(stage)
+        .ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}`"))?;
+    let bin = match bin {
+        Some(b) => Some(
+            std::fs::canonicalize(&b)
+                .map_err(|e| anyhow::anyhow!("--bin {}: {e}", b.display()))?
+                .display()
+                .to_string(),
+        ),
+        None => None,
+    };
+    let args = launcher::SwapArgs { bin, sets };
+    let status = |pipeline: &str| -> Result<serde_json::Value> {
+        let r = runtime::control::request(
+            pipeline,
+            ipc_types::ControlRequest {
+                command: ipc_types::control::STATUS,
+                ..Default::default()
+            },
+            Duration::from_secs(3),
+        )?;
+        Ok(serde_json::from_str(&r.text())?)
+    };
+    let before = status(pipeline)?["swaps"].as_array().map_or(0, |a| a.len());
+    let req = ipc_types::ControlRequest::with_text(
+        ipc_types::control::SWAP,
+        st as u64,
+        &serde_json::to_string(&args)?,
+    )
+    .ok_or_else(|| anyhow::anyhow!("swap arguments too long (1024 bytes at most)"))?;
+    let r = runtime::control::request(pipeline, req, Duration::from_secs(3))?;
+    if r.ok == 0 {
+        anyhow::bail!("supervisor refused: {}", r.text());
+    }
+    let t0 = Instant::now();
+    loop {
+        let v = status(pipeline)?;
+        if let Some(rec) = v["swaps"].as_array().and_then(|a| a.get(before)) {
+            println!(
+                "{} swapped at tick {} in {:.1} ms (pid {} -> {}, {}; shadow: {})",
+                rec["stage"].as_str().unwrap_or(""),
+                rec["tick"],
+                rec["request_to_handover_ms"].as_f64().unwrap_or(0.0),
+                rec["old_pid"],
+                rec["new_pid"],
+                rec["binary"].as_str().unwrap_or(""),
+                rec["shadow"].as_str().unwrap_or("")
+            );
+            return Ok(());
+        }
+        let shadowing = v["processes"]
+            .as_array()
+            .is_some_and(|p| p.iter().any(|p| p["health"] == "shadow"));
+        if !shadowing && t0.elapsed() > Duration::from_secs(2) {
+            anyhow::bail!(
+                "the swap of {stage} failed (see the supervisor's log; the old instance flies on)"
+            );
+        }
+        if t0.elapsed().as_secs_f64() > timeout {
+            anyhow::bail!("no hand-over within {timeout} s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
     }
 }

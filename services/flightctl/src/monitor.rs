@@ -36,6 +36,9 @@ pub struct Observed {
     pub ended: bool,
     /// Restarts done by the supervisor: (stage, tick, reason).
     pub restarts: Vec<(String, u64, String)>,
+    /// Hot swaps done by the supervisor, and the ones that failed: (stage, why).
+    pub swaps: Vec<crate::launcher::SwapRecord>,
+    pub failed_swaps: Vec<(String, String)>,
 }
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.

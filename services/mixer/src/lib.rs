@@ -22,6 +22,24 @@ pub struct Mixer {
     f_min: f64,
     f_max: f64,
     clamped: u64,
+    cfg: StackConfig,
+    /// Tick of the last command received (failsafe ages are measured from it).
+    last_cmd_tick: Option<u64>,
+    /// The last command was armed and in flight.
+    flying: bool,
+    last_out: MotorPwm,
+    rejected: u64,
+}
+
+/// What the failsafe does at a given age of the last command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Failsafe {
+    /// Fresh enough: nothing to do (the plant keeps the last command).
+    Hold,
+    /// Older than `hold_s`: level out on the attitude estimate and descend.
+    Descend,
+    /// Older than `descend_s`: motors off.
+    Stop,
 }
 
 /// Allocation matrix of the X layout above.
@@ -51,6 +69,85 @@ impl Mixer {
             f_min: v.kappa * omega(cfg.gains.mixer.pwm_idle).powi(2),
             f_max: v.kappa * omega(255.0).powi(2),
             clamped: 0,
+            cfg: cfg.clone(),
+            last_cmd_tick: None,
+            flying: false,
+            last_out: MotorPwm::default(),
+            rejected: 0,
+        }
+    }
+
+    /// A fresh instance that continues from the last published command.
+    pub fn resume(cfg: &StackConfig, last: &MotorPwm) -> Mixer {
+        let mut m = Mixer::new(cfg);
+        m.clamped = last.clamped;
+        m.last_cmd_tick = Some(last.header.tick);
+        m.flying = last.flags & motor_flags::ARMED != 0;
+        m.last_out = *last;
+        m
+    }
+
+    /// The failsafe state at tick `now` (judged by the age of the last command).
+    pub fn failsafe_state(&self, now: u64) -> Failsafe {
+        let Some(t) = self.last_cmd_tick else {
+            return Failsafe::Hold;
+        };
+        let age = now.saturating_sub(t) as f64 * TICK_S;
+        let g = &self.cfg.gains.mixer;
+        if age <= g.hold_s {
+            Failsafe::Hold
+        } else if age <= g.descend_s {
+            Failsafe::Descend
+        } else {
+            Failsafe::Stop
+        }
+    }
+
+    /// Real time, on every clock tick `now` without a fresh command: when the last command is
+    /// older than `hold_s`, the command of the failsafe — levelled out on `attitude` (if it is
+    /// fresh, else no moments) at `descend_thrust` of the weight, then, older than `descend_s`,
+    /// motors off. `None` while the last command is fresh (or the vehicle was not flying).
+    pub fn failsafe(&mut self, now: u64, attitude: Option<&AttitudeEst>) -> Option<MotorPwm> {
+        if !self.flying {
+            return None;
+        }
+        let mut out = MotorPwm {
+            header: Header::at(now),
+            clamped: self.clamped,
+            ..Default::default()
+        };
+        match self.failsafe_state(now) {
+            Failsafe::Hold => None,
+            Failsafe::Stop => {
+                out.flags = motor_flags::STOPPED;
+                Some(out)
+            }
+            Failsafe::Descend => {
+                let v = &self.cfg.vehicle;
+                let c = &self.cfg.gains.attitude_control;
+                let fresh = attitude.filter(|a| {
+                    a.validate().is_ok()
+                        && now.saturating_sub(a.header.tick) as f64 * TICK_S
+                            <= self.cfg.gains.mixer.hold_s
+                });
+                // the cascaded law of the controller with a level target
+                let moments = match fresh {
+                    Some(a) => std::array::from_fn(|i| {
+                        let angle = if i < 2 { a.euler[i] } else { 0.0 };
+                        let rate_des = -angle / c.tau_angle[i];
+                        v.inertia[i] * (rate_des - a.rates[i]) / c.tau_rate[i]
+                    }),
+                    None => [0.0; 3],
+                };
+                let thrust = self.cfg.gains.mixer.descend_thrust * v.mass * v.gravity;
+                let (f, _) = self.desaturate(thrust, moments);
+                out.thrust = f;
+                out.flags = motor_flags::ARMED | motor_flags::DESCEND;
+                for i in 0..4 {
+                    out.pwm[i] = self.pwm_for_thrust(f[i]).clamp(0.0, 255.0);
+                }
+                Some(out)
+            }
         }
     }
 
@@ -113,7 +210,34 @@ impl Mixer {
         if cmd.phase == phase::LANDED {
             out.flags |= motor_flags::MISSION_DONE;
         }
-        if cmd.armed == 0 || cmd.validate().is_err() {
+        if cmd.validate().is_err() {
+            // a poisoned command: hold the last good output (this tick's stamp), flagged
+            self.rejected += 1;
+            let mut o = self.last_out;
+            o.header = cmd.header;
+            o.flags = (o.flags | motor_flags::HOLD) & !motor_flags::MISSION_DONE;
+            o.clamped = self.clamped;
+            return o;
+        }
+        self.last_cmd_tick = Some(cmd.header.tick);
+        self.flying = cmd.armed != 0 && cmd.phase != phase::LANDED;
+        let out = self.command(cmd, out);
+        self.last_out = out;
+        out
+    }
+
+    /// Whether the last command had the vehicle armed in flight (the failsafe applies).
+    pub fn flying(&self) -> bool {
+        self.flying
+    }
+
+    /// Commands rejected as invalid (NaN, ±Inf, absurd) since start.
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
+    fn command(&mut self, cmd: &ThrustMoments, mut out: MotorPwm) -> MotorPwm {
+        if cmd.armed == 0 {
             out.clamped = self.clamped;
             return out;
         }
@@ -209,11 +333,93 @@ mod tests {
             o.pwm
         );
         assert!(o.flags & motor_flags::ARMED != 0);
-        // NaN command: motors off, not NaN
+        // NaN command: rejected, the last good output held (flagged), never NaN
         cmd.thrust = f64::NAN;
-        assert_eq!(m.step(&cmd).pwm, [0.0; 4]);
+        let held = m.step(&cmd);
+        assert_eq!(held.pwm, o.pwm);
+        assert!(held.flags & motor_flags::HOLD != 0);
+        assert_eq!(m.rejected(), 1);
+        cmd.thrust = f64::INFINITY;
+        assert_eq!(m.step(&cmd).pwm, o.pwm);
         // absurd thrust: clamped to 255
         cmd.thrust = 50.0;
         assert!(m.step(&cmd).pwm.iter().all(|p| *p <= 255.0));
+    }
+
+    fn flying(m: &mut Mixer, tick: u64) -> MotorPwm {
+        m.step(&ThrustMoments {
+            header: Header::at(tick),
+            thrust: 0.032 * 9.81,
+            armed: 1,
+            phase: phase::HOVER,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn failsafe_holds_then_levels_and_descends_then_stops() {
+        let cfg = StackConfig::defaults();
+        let g = cfg.gains.mixer.clone();
+        let mut m = Mixer::new(&cfg);
+        assert_eq!(m.failsafe(10, None), None, "not flying: nothing to do");
+        let normal = flying(&mut m, 100);
+        let ticks = |s: f64| (s / TICK_S).round() as u64;
+        // within hold_s: the plant keeps the last command
+        assert_eq!(m.failsafe_state(100 + ticks(g.hold_s)), Failsafe::Hold);
+        assert_eq!(m.failsafe(100 + ticks(g.hold_s), None), None);
+        // older: level out (rolled right → a moment to the left) and descend below hover
+        let now = 100 + ticks(g.hold_s) + 1;
+        let att = AttitudeEst {
+            header: Header::at(now),
+            euler: [0.2, 0.0, 0.0],
+            valid: 1,
+            ..Default::default()
+        };
+        let d = m.failsafe(now, Some(&att)).expect("descending");
+        assert!(d.flags & motor_flags::DESCEND != 0);
+        assert_eq!(d.header.tick, now);
+        let total: f64 = d.thrust.iter().sum();
+        assert!(
+            (total - g.descend_thrust * 0.032 * 9.81).abs() < 1e-3 * total,
+            "{total}"
+        );
+        assert!(total < normal.thrust.iter().sum::<f64>());
+        let roll = (m.allocation * Vector4::from(d.thrust))[1];
+        assert!(roll < 0.0, "levelling moment {roll}");
+        // a stale attitude is not used: no moments
+        let stale = m.failsafe(now + ticks(g.hold_s) + 5, Some(&att)).unwrap();
+        let n = m.allocation * Vector4::from(stale.thrust);
+        assert!(n[1].abs() < 1e-12 && n[2].abs() < 1e-12);
+        // older than descend_s: motors off
+        let s = m.failsafe(100 + ticks(g.descend_s) + 1, None).unwrap();
+        assert_eq!(s.pwm, [0.0; 4]);
+        assert!(s.flags & motor_flags::STOPPED != 0);
+        // a fresh command ends the failsafe
+        flying(&mut m, 100 + ticks(g.descend_s) + 2);
+        assert_eq!(m.failsafe(100 + ticks(g.descend_s) + 3, None), None);
+    }
+
+    #[test]
+    fn resume_continues_from_last_output() {
+        let cfg = StackConfig::defaults();
+        let mut a = Mixer::new(&cfg);
+        let mut cmd = ThrustMoments {
+            thrust: 1.2, // saturates: clamped count grows
+            armed: 1,
+            phase: phase::HOVER,
+            moments: [1e-3, 0.0, 0.0],
+            ..Default::default()
+        };
+        let mut last = MotorPwm::default();
+        for k in 0..10 {
+            cmd.header = Header::at(k);
+            last = a.step(&cmd);
+        }
+        let mut b = Mixer::resume(&cfg, &last);
+        for k in 10..20 {
+            cmd.header = Header::at(k);
+            assert_eq!(a.step(&cmd), b.step(&cmd));
+        }
+        assert_eq!(a.failsafe(200, None), b.failsafe(200, None));
     }
 }

@@ -176,11 +176,47 @@ pub struct Output<T: Message> {
     notifier: Notifier<ipc::Service>,
     instance: u64,
     seq: u64,
+    /// A shadow instance holds its outputs instead of sending them (see [`swap`]).
+    held: Option<VecDeque<T>>,
 }
 
+/// Outputs a shadow instance keeps (more than the ticks between its step and the hand-over).
+const HELD_MAX: usize = 64;
+
 impl<T: Message> Output<T> {
-    /// Stamps the header (instance, sequence), sends, and wakes the consumers.
-    pub fn publish(&mut self, mut msg: T) -> Result<()> {
+    /// Stamps the header (instance, sequence), sends, and wakes the consumers. While held (a
+    /// shadow instance), keeps the message instead.
+    pub fn publish(&mut self, msg: T) -> Result<()> {
+        if let Some(h) = self.held.as_mut() {
+            if h.len() == HELD_MAX {
+                h.pop_front();
+            }
+            h.push_back(msg);
+            return Ok(());
+        }
+        self.send(msg)
+    }
+
+    /// From now on keep outputs instead of sending them (shadow mode).
+    pub fn hold(&mut self) {
+        self.held = Some(VecDeque::new());
+    }
+
+    /// Ends shadow mode at the hand-over tick: sends the kept outputs of ticks `>= from`
+    /// (the old instance published everything before), drops the others, and sends from now on.
+    /// Returns how many were sent.
+    pub fn release(&mut self, from: u64) -> Result<usize> {
+        let mut n = 0;
+        if let Some(h) = self.held.take() {
+            for m in h.into_iter().filter(|m| m.header().tick >= from) {
+                self.send(m)?;
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    fn send(&mut self, mut msg: T) -> Result<()> {
         self.seq += 1;
         let h = msg.header_mut();
         h.instance_id = self.instance;
@@ -290,6 +326,14 @@ impl<T: Message> Pending<T> {
     pub fn is_empty(&self) -> bool {
         self.q.is_empty()
     }
+    /// Removes every sample up to `tick` and returns the newest of them.
+    pub fn newest_upto(&mut self, tick: u64) -> Option<T> {
+        let mut best = None;
+        while self.front_tick().is_some_and(|t| t <= tick) {
+            best = self.pop();
+        }
+        best
+    }
     /// Drops samples older than `tick`.
     pub fn drop_before(&mut self, tick: u64) {
         while self.front_tick().is_some_and(|t| t < tick) {
@@ -310,14 +354,8 @@ impl<T: Message> Pending<T> {
                     _ => Join::Wait,
                 }
             }
-            Clock::Realtime => {
-                // the newest sample not after `tick`
-                let mut best = None;
-                while self.front_tick().is_some_and(|t| t <= tick) {
-                    best = self.pop();
-                }
-                Join::Ready(best)
-            }
+            // the newest sample not after `tick`
+            Clock::Realtime => Join::Ready(self.newest_upto(tick)),
         }
     }
 }
@@ -461,6 +499,7 @@ impl Runtime {
             notifier,
             instance: self.instance,
             seq: 0,
+            held: None,
         })
     }
 
@@ -560,18 +599,15 @@ impl Runtime {
         timeout: Duration,
         mut body: impl FnMut(&mut Runtime) -> Result<Next>,
     ) -> Result<()> {
-        let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow!("waitset: {e:?}"))?;
-        let mut guards = Vec::new();
-        for i in inputs {
-            guards.push(
-                waitset
-                    .attach_notification(i.listener())
-                    .map_err(|e| anyhow!("waitset attach: {e:?}"))?,
-            );
+        self.announce();
+        if self.run_phase(inputs, timeout, &mut body)? {
+            tracing::info!("{}: termination requested", self.stage.name());
         }
+        self.finish(0)
+    }
+
+    /// Publishes START (with the binary's path) and logs it.
+    pub fn announce(&mut self) {
         self.lifecycle(
             lifecycle::START,
             0,
@@ -586,9 +622,32 @@ impl Runtime {
             self.pipeline,
             self.clock
         );
+    }
+
+    /// One phase of the loop (a shadow instance runs two: shadow, then live, each waking on
+    /// its own inputs): calls `body` once, then after every wake-up, until `body` returns
+    /// [`Next::Stop`] (`Ok(false)`) or SIGINT/SIGTERM arrives (`Ok(true)`).
+    pub fn run_phase(
+        &mut self,
+        inputs: &[&dyn Wake],
+        timeout: Duration,
+        mut body: impl FnMut(&mut Runtime) -> Result<Next>,
+    ) -> Result<bool> {
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow!("waitset: {e:?}"))?;
+        let mut guards = Vec::new();
+        for i in inputs {
+            guards.push(
+                waitset
+                    .attach_notification(i.listener())
+                    .map_err(|e| anyhow!("waitset attach: {e:?}"))?,
+            );
+        }
         // inputs may already hold samples (history, or sent before we attached)
         if body(self)? == Next::Stop {
-            return self.finish(0);
+            return Ok(false);
         }
         loop {
             let r = waitset
@@ -603,20 +662,23 @@ impl Runtime {
                 )
                 .map_err(|e| anyhow!("waitset: {e:?}"))?;
             match r {
-                WaitSetRunResult::TerminationRequest => {
-                    tracing::info!("{}: termination requested", self.stage.name());
-                    return self.finish(0);
-                }
+                WaitSetRunResult::TerminationRequest => return Ok(true),
                 _ => {
                     if body(self)? == Next::Stop {
-                        return self.finish(0);
+                        return Ok(false);
                     }
                 }
             }
         }
     }
 
-    fn finish(&mut self, status: i64) -> Result<()> {
+    /// The tick of the last step (0 before the first).
+    pub fn last_tick(&self) -> u64 {
+        self.last_tick
+    }
+
+    /// Publishes EXIT and logs the counts.
+    pub fn finish(&mut self, status: i64) -> Result<()> {
         self.lifecycle(lifecycle::EXIT, status, "");
         tracing::info!(
             "{} exits after {} steps ({} inputs rejected)",
@@ -868,6 +930,267 @@ pub mod control {
                 anyhow::bail!("no supervisor answered in pipeline `{pipeline}` (is it running?)");
             }
             std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
+
+/// Hot-swap: a new instance of a stage starts beside the old one as a **shadow**: it takes its
+/// state from the old instance's last published output, steps on the same inputs with its
+/// outputs held back, compares them with the old instance's, and once it has stepped
+/// [`swap::IN_STEP_TICKS`] ticks in step and has no input waiting, announces
+/// [`lifecycle::SWAP_READY`]. The old instance answers before its next step with
+/// [`lifecycle::SWAP`] carrying the hand-over tick `H` (the first tick it did not step) and
+/// exits; the new one sends its held outputs of ticks `>= H` and goes live. In lockstep no tick
+/// is lost or stepped twice, and with the same binary and parameters the trajectory is
+/// bit-identical to a run without the swap.
+pub mod swap {
+    use super::*;
+    use std::cell::RefCell;
+
+    /// Ticks the shadow must have stepped and compared before it may take over.
+    pub const IN_STEP_TICKS: u64 = 50;
+
+    /// The old instance's side: notices a shadow's SWAP_READY addressed to it.
+    pub struct Retire {
+        life: Input<StageStatus>,
+    }
+
+    impl Retire {
+        pub fn new(rt: &Runtime) -> Result<Retire> {
+            Ok(Retire {
+                life: rt.subscriber::<StageStatus>(64, 0)?,
+            })
+        }
+        pub fn waker(&self) -> &dyn Wake {
+            &self.life
+        }
+        /// Call before stepping: when a shadow of this instance is ready, publishes the
+        /// hand-over (the next tick) and returns true; the caller must then stop without
+        /// stepping again.
+        pub fn check(&self, rt: &mut Runtime) -> Result<bool> {
+            while let Some(m) = self.life.take()? {
+                if m.event == lifecycle::SWAP_READY
+                    && m.stage == rt.stage as u64
+                    && m.status as u64 == rt.instance
+                    && rt.steps() > 0
+                {
+                    let h = rt.last_tick() + 1;
+                    let text = format!("to {} at {h}", m.header.instance_id);
+                    rt.lifecycle(lifecycle::SWAP, h as i64, &text);
+                    tracing::info!(
+                        "{}: handing over to instance {} at tick {h}",
+                        rt.stage.name(),
+                        m.header.instance_id
+                    );
+                    return Ok(true);
+                }
+            }
+            Ok(false)
+        }
+    }
+
+    struct State<S> {
+        /// The old instance's outputs not yet compared.
+        seen: VecDeque<S>,
+        /// Ours, not yet compared.
+        mine: VecDeque<S>,
+        started_at: Option<u64>,
+        compared: u64,
+        identical: u64,
+        max_diff: f64,
+        ready: bool,
+        lost: u64,
+    }
+
+    /// The new instance's side.
+    pub struct Shadow<S: Message> {
+        pub old: u64,
+        watch: Input<S>,
+        life: Input<StageStatus>,
+        st: RefCell<State<S>>,
+    }
+
+    /// Bitwise equality of two messages, ignoring the transport fields (instance, sequence).
+    pub fn same<S: Message>(a: &S, b: &S) -> bool {
+        let (mut a, mut b) = (*a, *b);
+        for m in [&mut a, &mut b] {
+            let h = m.header_mut();
+            h.instance_id = 0;
+            h.seq = 0;
+        }
+        as_bytes(&a) == as_bytes(&b)
+    }
+
+    /// Largest absolute difference of the f64 fields (a crude distance for the report).
+    fn diff<S: Message>(a: &S, b: &S) -> f64 {
+        let (a, b) = (as_bytes(a), as_bytes(b));
+        let words = a.len() / 8;
+        (4..words) // skip the header (tick, sim time, instance, seq)
+            .map(|i| {
+                let x = f64::from_le_bytes(a[i * 8..i * 8 + 8].try_into().unwrap());
+                let y = f64::from_le_bytes(b[i * 8..i * 8 + 8].try_into().unwrap());
+                if x.is_finite() && y.is_finite() {
+                    (x - y).abs()
+                } else {
+                    0.0
+                }
+            })
+            .fold(0.0, f64::max)
+    }
+
+    impl<S: Message> Shadow<S> {
+        /// Watches the old instance `old` (its state output `S` and the lifecycle topic).
+        pub fn new(rt: &Runtime, old: u64) -> Result<Shadow<S>> {
+            Ok(Shadow {
+                old,
+                watch: rt.subscriber::<S>(S::TOPIC.max_buffer, 1)?,
+                life: rt.subscriber::<StageStatus>(64, 0)?,
+                st: RefCell::new(State {
+                    seen: VecDeque::new(),
+                    mine: VecDeque::new(),
+                    started_at: None,
+                    compared: 0,
+                    identical: 0,
+                    max_diff: 0.0,
+                    ready: false,
+                    lost: 0,
+                }),
+            })
+        }
+
+        pub fn wakers(&self) -> [&dyn Wake; 2] {
+            [&self.watch, &self.life]
+        }
+
+        fn drain(&self) -> Result<()> {
+            let mut st = self.st.borrow_mut();
+            while let Some(m) = self.watch.take()? {
+                if m.header().instance_id == self.old {
+                    st.seen.push_back(m);
+                }
+            }
+            while st.seen.len() > 4 * S::TOPIC.max_buffer {
+                st.seen.pop_front();
+            }
+            Ok(())
+        }
+
+        /// Before the shadow has state: the newest output of the old instance, at tick `j`,
+        /// for which `can_start(j)` says every input from `j + 1` on is at hand. The caller
+        /// resumes from it and steps the inputs after `j`.
+        pub fn start(&self, can_start: impl Fn(u64) -> bool) -> Result<Option<S>> {
+            self.drain()?;
+            let mut st = self.st.borrow_mut();
+            let pick = st
+                .seen
+                .iter()
+                .rev()
+                .find(|m| can_start(m.header().tick))
+                .copied();
+            if let Some(m) = &pick {
+                let j = m.header().tick;
+                st.seen.retain(|x| x.header().tick > j);
+                st.started_at = Some(j);
+                tracing::info!("shadow: resumed from the old instance's output of tick {j}");
+            }
+            Ok(pick)
+        }
+
+        /// Whether the shadow has state.
+        pub fn started(&self) -> bool {
+            self.st.borrow().started_at.is_some()
+        }
+
+        /// Starts over (an input was lost while in shadow: the state is no longer exact).
+        pub fn resync(&self) {
+            let mut st = self.st.borrow_mut();
+            tracing::warn!("shadow: input lost, resynchronising from the old instance");
+            st.started_at = None;
+            st.mine.clear();
+            st.compared = 0;
+            st.identical = 0;
+        }
+
+        /// Our state output of a tick (compared with the old instance's of the same tick).
+        pub fn record(&self, mine: &S) {
+            self.st.borrow_mut().mine.push_back(*mine);
+        }
+
+        fn compare(st: &mut State<S>) {
+            loop {
+                let (Some(a), Some(b)) = (st.mine.front(), st.seen.front()) else {
+                    break;
+                };
+                let (ta, tb) = (a.header().tick, b.header().tick);
+                if ta < tb {
+                    st.mine.pop_front();
+                } else if tb < ta {
+                    st.seen.pop_front();
+                } else {
+                    st.compared += 1;
+                    if same(a, b) {
+                        st.identical += 1;
+                    } else {
+                        st.max_diff = st.max_diff.max(diff(a, b));
+                    }
+                    st.mine.pop_front();
+                    st.seen.pop_front();
+                }
+            }
+        }
+
+        /// After stepping: compares, announces SWAP_READY once in step and `caught_up` (no
+        /// input waiting), and returns the hand-over tick once the old instance answered.
+        pub fn poll(&self, rt: &mut Runtime, caught_up: bool, lost: u64) -> Result<Option<u64>> {
+            self.drain()?;
+            let mut st = self.st.borrow_mut();
+            if lost > st.lost {
+                st.lost = lost;
+                if !st.ready {
+                    drop(st);
+                    self.resync();
+                    return Ok(None);
+                }
+                tracing::error!("shadow: input lost after SWAP_READY; taking over regardless");
+            }
+            Self::compare(&mut st);
+            if !st.ready && st.started_at.is_some() && st.compared >= IN_STEP_TICKS && caught_up {
+                st.ready = true;
+                let text = format!(
+                    "{}/{} same, max diff {:.3e}",
+                    st.identical, st.compared, st.max_diff
+                );
+                tracing::info!(
+                    "{}: in step with instance {} ({text}); ready",
+                    rt.stage.name(),
+                    self.old
+                );
+                rt.lifecycle(lifecycle::SWAP_READY, self.old as i64, &text);
+            }
+            if !st.ready {
+                return Ok(None);
+            }
+            while let Some(m) = self.life.take()? {
+                if m.event == lifecycle::SWAP
+                    && m.stage == rt.stage as u64
+                    && m.header.instance_id == self.old
+                {
+                    return Ok(Some(m.status as u64));
+                }
+                if m.event == lifecycle::EXIT
+                    && m.stage == rt.stage as u64
+                    && m.header.instance_id == self.old
+                {
+                    anyhow::bail!("the instance being replaced exited without handing over");
+                }
+            }
+            Ok(None)
+        }
+
+        /// (compared, identical) so far.
+        pub fn counts(&self) -> (u64, u64) {
+            let st = self.st.borrow();
+            (st.compared, st.identical)
         }
     }
 }

@@ -6,7 +6,8 @@ use anyhow::Result;
 use clap::Parser;
 use ipc_types::*;
 use quad_config::StackConfig;
-use runtime::{CommonArgs, Join, Next, Pending, Runtime};
+use runtime::swap::{Retire, Shadow};
+use runtime::{CommonArgs, Join, Next, Pending, Runtime, Wake};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -30,6 +31,10 @@ struct Cli {
     /// instance died): the new instance continues from the last outputs.
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Start as a hot-swap shadow of the running instance with this id: take its state from
+    /// its last output, step in shadow until in step, then take over (set by the supervisor).
+    #[arg(long)]
+    shadow_of: Option<u64>,
     /// For the `constant` test stage: the PWM it answers every tick with.
     #[arg(long, default_value_t = 137.0)]
     pwm: f64,
@@ -55,11 +60,12 @@ fn run(cli: &Cli) -> Result<()> {
         // test stage: answers every raw IMU tick with a constant command, as the mixer would
         let mut rt = Runtime::new(Stage::Mixer, &cli.common)?;
         let pwm = cli.pwm;
-        return single::<RawImu, MotorPwm>(&mut rt, None, |m| MotorPwm {
+        let answer = move |m: &RawImu| MotorPwm {
             header: m.header,
             pwm: [pwm; 4],
             ..Default::default()
-        });
+        };
+        return single::<RawImu, MotorPwm, _>(&mut rt, cli, Stage::Mixer, |_| answer);
     }
     let stage = Stage::from_name(&cli.stage)
         .filter(|s| {
@@ -79,13 +85,24 @@ fn run(cli: &Cli) -> Result<()> {
             )
         })?;
     let mut rt = Runtime::new(stage, &cli.common)?;
-    let resume = cli.resume.as_deref();
     match stage {
-        Stage::Sensors => sensors_shell(&mut rt, &cfg, resume),
-        Stage::Attitude => attitude_shell(&mut rt, &cfg, resume),
-        Stage::Heightflow => heightflow_shell(&mut rt, &cfg, resume),
-        Stage::Controller => controller_shell(&mut rt, &cfg, resume),
-        Stage::Mixer => mixer_shell(&mut rt, &cfg, resume),
+        Stage::Sensors => single::<RawImu, ImuCal, _>(&mut rt, cli, stage, |prev| {
+            let mut f = match prev {
+                Some(p) => sensors::Frontend::resume(&cfg, p),
+                None => sensors::Frontend::new(&cfg),
+            };
+            move |m: &RawImu| f.step(m)
+        }),
+        Stage::Attitude => single::<ImuCal, AttitudeEst, _>(&mut rt, cli, stage, |prev| {
+            let mut e = match prev {
+                Some(p) => attitude::Estimator::resume(&cfg, p),
+                None => attitude::Estimator::new(&cfg),
+            };
+            move |m: &ImuCal| e.step(m)
+        }),
+        Stage::Heightflow => heightflow_shell(&mut rt, cli, &cfg),
+        Stage::Controller => controller_shell(&mut rt, cli, &cfg),
+        Stage::Mixer => mixer_shell(&mut rt, cli, &cfg),
         _ => unreachable!(),
     }
 }
@@ -104,97 +121,278 @@ fn last<T: Message>(dir: Option<&std::path::Path>, stage: Stage) -> Result<Optio
     }
 }
 
-/// A stage with one input and one output: step on every sample after `done` (the last tick its
-/// previous instance handled). The input asks for history, so a restarted instance gets the
-/// sample its predecessor may have died on.
-fn single<I: Message, O: Message>(
+/// Runs a stage's loop: as a shadow first when `shadow` is given (waking also on the old
+/// instance's output and the lifecycle topic) until it takes over, then live until SIGTERM or
+/// until a shadow of its own takes over. `body(rt, shadow)` drains the inputs and steps.
+fn drive<S: Message>(
     rt: &mut Runtime,
-    done: Option<u64>,
-    mut step: impl FnMut(&I) -> O,
+    inputs: &[&dyn Wake],
+    retire: &Retire,
+    shadow: Option<&Shadow<S>>,
+    mut body: impl FnMut(&mut Runtime, Option<&Shadow<S>>) -> Result<Next>,
+) -> Result<()> {
+    rt.announce();
+    let mut live: Vec<&dyn Wake> = inputs.to_vec();
+    live.push(retire.waker());
+    let mut terminated = false;
+    if let Some(sh) = shadow {
+        let mut w = live.clone();
+        w.extend(sh.wakers());
+        terminated = rt.run_phase(&w, IDLE, |rt| body(rt, Some(sh)))?;
+        if !terminated {
+            let (n, same) = sh.counts();
+            tracing::info!(
+                "{}: took over from instance {} ({same}/{n} shadow outputs identical)",
+                rt.stage.name(),
+                sh.old
+            );
+        }
+    }
+    if !terminated {
+        rt.run_phase(&live, IDLE, |rt| {
+            if retire.check(rt)? {
+                return Ok(Next::Stop); // a shadow took over
+            }
+            body(rt, None)
+        })?;
+    }
+    rt.finish(0)
+}
+
+/// A stage's first state: from the supervisor's resume files, or none (a shadow takes it from
+/// the old instance's output instead).
+fn first<O: Message>(rt: &Runtime, cli: &Cli, stage: Stage) -> Result<Option<O>> {
+    if cli.shadow_of.is_some() {
+        return Ok(None);
+    }
+    let _ = rt;
+    last::<O>(cli.resume.as_deref(), stage)
+}
+
+/// Opens the shadow side when this instance starts as a hot-swap shadow.
+fn shadow_of<S: Message>(rt: &Runtime, cli: &Cli) -> Result<Option<Shadow<S>>> {
+    cli.shadow_of
+        .map(|old| Shadow::<S>::new(rt, old))
+        .transpose()
+}
+
+/// A stage with one input and one output: step on every sample after the last tick its
+/// previous instance handled. `make(prev)` builds the stage's logic from its last output (or
+/// fresh). A sample that fails validation is counted and answered with the last good output
+/// (this tick's stamp), so the pipeline keeps its rate and the consumer holds its state.
+fn single<I: Message, O: Message, F: FnMut(&I) -> O>(
+    rt: &mut Runtime,
+    cli: &Cli,
+    stage: Stage,
+    make: impl Fn(Option<&O>) -> F,
 ) -> Result<()> {
     let input = rt.subscriber::<I>(BUF, 1)?;
     let mut output = rt.publisher::<O>()?;
-    rt.run(&[&input], IDLE, |rt| {
-        let mut idle = true;
-        while let Some(m) = input.take()? {
-            idle = false;
-            if done.is_some_and(|d| m.header().tick <= d) {
-                continue;
+    let retire = Retire::new(rt)?;
+    let shadow = shadow_of::<O>(rt, cli)?;
+    if shadow.is_some() {
+        output.hold();
+    }
+    let prev = first::<O>(rt, cli, stage)?;
+    let mut done = prev.map(|p| p.header().tick);
+    let mut logic = shadow.is_none().then(|| make(prev.as_ref()));
+    let mut last_good = prev;
+    let mut q = Pending::<I>::default();
+    drive(rt, &[&input], &retire, shadow.as_ref(), |rt, sh| {
+        let n = input.drain_into(&mut q)?;
+        if let Some(sh) = sh {
+            if !sh.started() {
+                let Some(s) = sh.start(|j| q.front_tick().is_some_and(|f| f <= j + 1))? else {
+                    return Ok(Next::Continue);
+                };
+                logic = Some(make(Some(&s)));
+                done = Some(s.header().tick);
+                last_good = Some(s);
             }
-            let o = step(&m);
+        }
+        if let Some(d) = done {
+            q.drop_before(d + 1);
+        }
+        let step = logic.as_mut().expect("state");
+        while let Some(m) = q.pop() {
+            let o = match m.validate() {
+                Ok(()) => step(&m),
+                Err(why) => {
+                    rt.rejected(I::TOPIC.name, &why);
+                    let mut o = last_good.unwrap_or_default();
+                    *o.header_mut() = *m.header();
+                    o
+                }
+            };
+            last_good = Some(o);
+            if let Some(sh) = sh {
+                sh.record(&o);
+            }
             output.publish(o)?;
             rt.stepped(m.header().tick);
         }
-        if idle {
+        if let Some(sh) = sh {
+            if let Some(h) = sh.poll(rt, true, input.lost())? {
+                output.release(h)?;
+                return Ok(Next::Stop);
+            }
+            if !sh.started() {
+                logic = None; // resynchronising
+                done = None;
+            }
+        }
+        if n == 0 {
             output.refresh();
         }
         Ok(Next::Continue)
     })
 }
 
-fn sensors_shell(
-    rt: &mut Runtime,
-    cfg: &StackConfig,
-    resume: Option<&std::path::Path>,
-) -> Result<()> {
-    let prev = last::<ImuCal>(resume, Stage::Sensors)?;
-    let mut f = match &prev {
-        Some(p) => sensors::Frontend::resume(cfg, p),
-        None => sensors::Frontend::new(cfg),
-    };
-    single::<RawImu, ImuCal>(rt, prev.map(|p| p.header.tick), |m| f.step(m))
+fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
+    if rt.clock == runtime::Clock::Lockstep {
+        // the plant waits for every command: ages never grow, no failsafe clock needed
+        let mixer = |prev: Option<&MotorPwm>| {
+            let mut m = match prev {
+                Some(p) => mixer::Mixer::resume(cfg, p),
+                None => mixer::Mixer::new(cfg),
+            };
+            move |c: &ThrustMoments| m.step(c)
+        };
+        return single::<ThrustMoments, MotorPwm, _>(rt, cli, Stage::Mixer, mixer);
+    }
+    // real time: the plant's IMU is the failsafe's clock; the attitude estimate levels it out
+    let cmd_in = rt.subscriber::<ThrustMoments>(BUF, 1)?;
+    let clock_in = rt.subscriber::<RawImu>(BUF, 0)?;
+    let att_in = rt.subscriber::<AttitudeEst>(BUF, 1)?;
+    let mut out = rt.publisher::<MotorPwm>()?;
+    let retire = Retire::new(rt)?;
+    let shadow = shadow_of::<MotorPwm>(rt, cli)?;
+    if shadow.is_some() {
+        out.hold();
+    }
+    let prev = first::<MotorPwm>(rt, cli, Stage::Mixer)?;
+    let mut done = prev.map(|p| p.header.tick);
+    let mut mixer = prev.map(|p| mixer::Mixer::resume(cfg, &p));
+    if shadow.is_none() && mixer.is_none() {
+        mixer = Some(mixer::Mixer::new(cfg));
+    }
+    let mut att: Option<AttitudeEst> = None;
+    let mut q = Pending::<ThrustMoments>::default();
+    let mut mode = mixer::Failsafe::Hold;
+    let inputs: [&dyn Wake; 3] = [&cmd_in, &clock_in, &att_in];
+    drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
+        let n = cmd_in.drain_into(&mut q)?;
+        while let Some(a) = att_in.take()? {
+            if a.validate().is_ok() {
+                att = Some(a);
+            }
+        }
+        let mut now = None;
+        while let Some(c) = clock_in.take()? {
+            now = Some(c.header.tick);
+        }
+        if let Some(sh) = sh {
+            if !sh.started() {
+                let Some(s) = sh.start(|j| q.front_tick().is_some_and(|f| f <= j + 1))? else {
+                    return Ok(Next::Continue);
+                };
+                mixer = Some(mixer::Mixer::resume(cfg, &s));
+                done = Some(s.header.tick);
+            }
+        }
+        if let Some(d) = done {
+            q.drop_before(d + 1);
+        }
+        let m = mixer.as_mut().expect("state");
+        while let Some(c) = q.pop() {
+            let o = m.step(&c);
+            if c.validate().is_err() {
+                rt.rejected(ThrustMoments::TOPIC.name, &c.validate().unwrap_err());
+            }
+            if let Some(sh) = sh {
+                sh.record(&o);
+            }
+            out.publish(o)?;
+            rt.stepped(c.header.tick);
+        }
+        if let Some(now) = now {
+            let state = if m.flying() {
+                m.failsafe_state(now)
+            } else {
+                mixer::Failsafe::Hold
+            };
+            if state != mode {
+                tracing::warn!("mixer: failsafe {mode:?} -> {state:?} at tick {now}");
+                rt.lifecycle(
+                    lifecycle::FAILSAFE,
+                    0,
+                    &format!("{state:?} (commands stale)"),
+                );
+                mode = state;
+            }
+            if let Some(o) = m.failsafe(now, att.as_ref()) {
+                out.publish(o)?;
+            }
+        }
+        if let Some(sh) = sh {
+            if let Some(h) = sh.poll(rt, true, cmd_in.lost())? {
+                out.release(h)?;
+                return Ok(Next::Stop);
+            }
+            if !sh.started() {
+                mixer = None;
+                done = None;
+            }
+        }
+        if n == 0 {
+            out.refresh();
+        }
+        Ok(Next::Continue)
+    })
 }
 
-fn attitude_shell(
-    rt: &mut Runtime,
-    cfg: &StackConfig,
-    resume: Option<&std::path::Path>,
-) -> Result<()> {
-    let prev = last::<AttitudeEst>(resume, Stage::Attitude)?;
-    let mut e = match &prev {
-        Some(p) => attitude::Estimator::resume(cfg, p),
-        None => attitude::Estimator::new(cfg),
-    };
-    single::<ImuCal, AttitudeEst>(rt, prev.map(|p| p.header.tick), |m| e.step(m))
-}
-
-fn mixer_shell(
-    rt: &mut Runtime,
-    cfg: &StackConfig,
-    resume: Option<&std::path::Path>,
-) -> Result<()> {
-    let prev = last::<MotorPwm>(resume, Stage::Mixer)?;
-    let mut m = mixer::Mixer::new(cfg);
-    single::<ThrustMoments, MotorPwm>(rt, prev.map(|p| p.header.tick), |c| m.step(c))
-}
-
-fn heightflow_shell(
-    rt: &mut Runtime,
-    cfg: &StackConfig,
-    resume: Option<&std::path::Path>,
-) -> Result<()> {
-    let prev = last::<HeightEst>(resume, Stage::Heightflow)?;
-    let done = prev.map(|p| p.header.tick);
-    let mut est = match &prev {
-        Some(p) => heightflow::Estimator::resume(cfg, p),
-        None => heightflow::Estimator::new(cfg),
-    };
+fn heightflow_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
     let att_in = rt.subscriber::<AttitudeEst>(BUF, 1)?;
     let range_in = rt.subscriber::<Range>(BUF, 1)?;
     let flow_in = rt.subscriber::<Flow>(BUF, 1)?;
     let mut out = rt.publisher::<HeightEst>()?;
+    let retire = Retire::new(rt)?;
+    let shadow = shadow_of::<HeightEst>(rt, cli)?;
+    if shadow.is_some() {
+        out.hold();
+    }
+    let prev = first::<HeightEst>(rt, cli, Stage::Heightflow)?;
+    let mut done = prev.map(|p| p.header.tick);
+    let mut est = match (&prev, &shadow) {
+        (Some(p), _) => Some(heightflow::Estimator::resume(cfg, p)),
+        (None, None) => Some(heightflow::Estimator::new(cfg)),
+        (None, Some(_)) => None,
+    };
     let (mut att, mut range, mut flow) =
         (Pending::default(), Pending::default(), Pending::default());
-    rt.run(&[&att_in, &range_in, &flow_in], IDLE, |rt| {
+    let inputs: [&dyn Wake; 3] = [&att_in, &range_in, &flow_in];
+    drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = att_in.drain_into(&mut att)?
             + range_in.drain_into(&mut range)?
             + flow_in.drain_into(&mut flow)?;
+        if let Some(sh) = sh {
+            if !sh.started() {
+                let at_hand = |p: Option<u64>, j: u64| p.is_some_and(|f| f <= j + 1);
+                let (a, r, f) = (att.front_tick(), range.front_tick(), flow.front_tick());
+                let Some(s) = sh.start(|j| at_hand(a, j) && at_hand(r, j) && at_hand(f, j))? else {
+                    return Ok(Next::Continue);
+                };
+                est = Some(heightflow::Estimator::resume(cfg, &s));
+                done = Some(s.header.tick);
+            }
+        }
         if n == 0 {
             out.refresh();
         }
         if let Some(d) = done {
             att.drop_before(d + 1);
         }
+        let e = est.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
             let (Join::Ready(r), Join::Ready(f)) =
                 (range.join(k, rt.clock), flow.join(k, rt.clock))
@@ -202,35 +400,90 @@ fn heightflow_shell(
                 break; // lockstep: a due sample has not arrived yet
             };
             let a = att.pop().unwrap();
-            if let Some(o) = est.step(&a, r.as_ref(), f.as_ref()) {
-                out.publish(o)?;
+            // poisoned secondary samples count as absent; a poisoned attitude is skipped
+            let r = r.filter(|m| valid(rt, m));
+            let f = f.filter(|m| valid(rt, m));
+            if valid(rt, &a) {
+                if let Some(o) = e.step(&a, r.as_ref(), f.as_ref()) {
+                    if let Some(sh) = sh {
+                        sh.record(&o);
+                    }
+                    out.publish(o)?;
+                }
             }
             rt.stepped(k);
+        }
+        if let Some(sh) = sh {
+            let lost = att_in.lost() + range_in.lost() + flow_in.lost();
+            if let Some(h) = sh.poll(rt, att.is_empty(), lost)? {
+                out.release(h)?;
+                return Ok(Next::Stop);
+            }
+            if !sh.started() {
+                est = None;
+                done = None;
+            }
         }
         Ok(Next::Continue)
     })
 }
 
-fn controller_shell(
-    rt: &mut Runtime,
-    cfg: &StackConfig,
-    resume: Option<&std::path::Path>,
-) -> Result<()> {
-    let prev = last::<Setpoint>(resume, Stage::Controller)?;
-    let height = last::<HeightEst>(resume, Stage::Controller)?;
-    let mut ctl = match &prev {
-        Some(p) => controller::Controller::resume(cfg, p, height.as_ref()),
-        None => controller::Controller::new(cfg),
-    };
-    let done = prev.map(|p| p.header.tick);
+/// Validates an input sample; a bad one is counted (and logged once per burst).
+fn valid<T: Message>(rt: &mut Runtime, m: &T) -> bool {
+    match m.validate() {
+        Ok(()) => true,
+        Err(why) => {
+            rt.rejected(T::TOPIC.name, &why);
+            false
+        }
+    }
+}
+
+fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
     let att_in = rt.subscriber::<AttitudeEst>(BUF, 1)?;
     let height_in = rt.subscriber::<HeightEst>(BUF, 1)?;
     let mut sp_out = rt.publisher::<Setpoint>()?;
     let mut cmd_out = rt.publisher::<AttitudeCmd>()?;
     let mut tm_out = rt.publisher::<ThrustMoments>()?;
-    let (mut att, mut height) = (Pending::default(), Pending::default());
-    rt.run(&[&att_in, &height_in], IDLE, |rt| {
-        if att_in.drain_into(&mut att)? + height_in.drain_into(&mut height)? == 0 {
+    let retire = Retire::new(rt)?;
+    let shadow = shadow_of::<Setpoint>(rt, cli)?;
+    if shadow.is_some() {
+        sp_out.hold();
+        cmd_out.hold();
+        tm_out.hold();
+    }
+    let prev = first::<Setpoint>(rt, cli, Stage::Controller)?;
+    let height0 = match &prev {
+        Some(_) => last::<HeightEst>(cli.resume.as_deref(), Stage::Controller)?,
+        None => None,
+    };
+    let mut done = prev.map(|p| p.header.tick);
+    let mut ctl = match (&prev, &shadow) {
+        (Some(p), _) => Some(controller::Controller::resume(cfg, p, height0.as_ref())),
+        (None, None) => Some(controller::Controller::new(cfg)),
+        (None, Some(_)) => None,
+    };
+    let mut last_good: Option<controller::Output> = None;
+    let (mut att, mut height) = (Pending::default(), Pending::<HeightEst>::default());
+    let inputs: [&dyn Wake; 2] = [&att_in, &height_in];
+    drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
+        let n = att_in.drain_into(&mut att)? + height_in.drain_into(&mut height)?;
+        if let Some(sh) = sh {
+            if !sh.started() {
+                // the old instance's last height at `j` must be at hand too
+                let (a, h) = (att.front_tick(), height.front_tick());
+                let Some(s) =
+                    sh.start(|j| a.is_some_and(|f| f <= j + 1) && h.is_some_and(|f| f <= j))?
+                else {
+                    return Ok(Next::Continue);
+                };
+                let j = s.header.tick;
+                let h = height.newest_upto(j);
+                ctl = Some(controller::Controller::resume(cfg, &s, h.as_ref()));
+                done = Some(j);
+            }
+        }
+        if n == 0 {
             sp_out.refresh();
             cmd_out.refresh();
             tm_out.refresh();
@@ -238,17 +491,45 @@ fn controller_shell(
         if let Some(d) = done {
             att.drop_before(d + 1);
         }
+        let c = ctl.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
             let Join::Ready(h) = height.join(k, rt.clock) else {
                 break;
             };
             let a = att.pop().unwrap();
-            let o = ctl.step(&a, h.as_ref());
+            let h = h.filter(|m| valid(rt, m));
+            let o = if valid(rt, &a) {
+                c.step(&a, h.as_ref())
+            } else {
+                // a poisoned estimate: hold the last command, stamped with this tick
+                let mut o = last_good.unwrap_or_default();
+                o.setpoint.header = a.header;
+                o.attitude_cmd.header = a.header;
+                o.thrust_moments.header = a.header;
+                o
+            };
+            last_good = Some(o);
+            if let Some(sh) = sh {
+                sh.record(&o.setpoint);
+            }
             sp_out.publish(o.setpoint)?;
             cmd_out.publish(o.attitude_cmd)?;
             // the mixer's input last, so that everything else of this tick is out first
             tm_out.publish(o.thrust_moments)?;
             rt.stepped(k);
+        }
+        if let Some(sh) = sh {
+            let lost = att_in.lost() + height_in.lost();
+            if let Some(h) = sh.poll(rt, att.is_empty(), lost)? {
+                sp_out.release(h)?;
+                cmd_out.release(h)?;
+                tm_out.release(h)?;
+                return Ok(Next::Stop);
+            }
+            if !sh.started() {
+                ctl = None;
+                done = None;
+            }
         }
         Ok(Next::Continue)
     })
