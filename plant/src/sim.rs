@@ -100,7 +100,10 @@ pub struct Plant {
     impact_speed: f64,
     /// Seconds of motor-on time (battery drain).
     motor_time: f64,
+    /// Turn-on offset of the gyro (constant for the run).
     gyro_bias: Vector3<f64>,
+    /// Slow Gauss–Markov walk on top of it (starts at zero).
+    gyro_walk: Vector3<f64>,
     flow_acc: [f64; 2],
     flow_frac: [f64; 2],
     flow_ticks: u64,
@@ -183,6 +186,7 @@ impl Plant {
             impact_speed: 0.0,
             motor_time: 0.0,
             gyro_bias,
+            gyro_walk: Vector3::zeros(),
             flow_acc: [0.0; 2],
             flow_frac: [0.0; 2],
             flow_ticks: 0,
@@ -528,10 +532,10 @@ impl Plant {
         let mut acc = self.specific_force();
         if self.opts.noise {
             let dt = ipc_types::TICK_S / IMU_PER_TICK as f64;
-            // Gauss–Markov bias walk
+            // Gauss–Markov walk on top of the constant turn-on offset
             let decay = (-dt / imu.gyro_bias_tau).exp();
             for i in 0..3 {
-                self.gyro_bias[i] = self.gyro_bias[i] * decay
+                self.gyro_walk[i] = self.gyro_walk[i] * decay
                     + imu.gyro_bias_walk * dt.sqrt() * gauss(&mut self.rng);
             }
             let s: [f64; 4] =
@@ -555,6 +559,7 @@ impl Plant {
                     .sum::<f64>()
                     * self.tone_amp[i];
                 gyro[i] += self.gyro_bias[i]
+                    + self.gyro_walk[i]
                     + root2
                         * (imu.gyro_sigma_off * gauss(&mut self.rng)
                             + broadband * gauss(&mut self.rng))
