@@ -15,8 +15,10 @@ pub mod imu;
 
 // Phases 4–6 (attitude control, height/flow, hover)
 pub mod control;
+pub mod flight;
 pub mod heightflow;
 pub mod hover;
+pub mod stepmetrics;
 
 use std::path::PathBuf;
 
