@@ -185,7 +185,15 @@ impl StackConfig {
             vehicle: load_toml(vehicle)?,
             gains: load_toml(gains)?,
         };
-        cfg.check()?;
+        // a value that parses but makes no sense: name the file it came from too
+        cfg.check().map_err(|e| {
+            let file = if e.to_string().contains("`vehicle.") {
+                vehicle
+            } else {
+                gains
+            };
+            anyhow::anyhow!("{}: {e}", file.display())
+        })?;
         Ok(cfg)
     }
 

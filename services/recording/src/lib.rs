@@ -135,6 +135,10 @@ pub struct McapOut {
 /// Chunk size: about a quarter second of the pipeline's data.
 pub const CHUNK_BYTES: usize = 128 * 1024;
 
+/// Largest record or uncompressed chunk [`read_messages`] accepts: a bound against corrupt size
+/// fields (our chunks are ~[`CHUNK_BYTES`]).
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
+
 impl McapOut {
     pub fn create(path: &Path, metadata: &[(String, BTreeMap<String, String>)]) -> Result<McapOut> {
         let file = std::fs::File::create(path)
@@ -319,11 +323,30 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
             Record::Metadata(m) => out.metadata.push((m.name.clone(), m.metadata.clone())),
             _ => {}
         };
-    let mut reader =
-        mcap::read::LinearReader::new(&buf).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-    for rec in &mut reader {
-        let rec = match rec {
-            Ok(r) => r,
+    // the sans-io reader with a bound on every record and chunk: a corrupt length field is an
+    // error, not a huge allocation (mcap's ChunkReader has no such bound); chunks are unpacked
+    // by the reader itself (their CRCs checked)
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_record_length_limit(MAX_RECORD_BYTES)
+            .with_validate_chunk_crcs(true),
+    );
+    let mut rest: &[u8] = &buf;
+    while let Some(event) = reader.next_event() {
+        let record = match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+                continue;
+            }
+            Ok(LinearReadEvent::Record { data, opcode }) => mcap::parse_record(opcode, data),
+            Err(e) => Err(e),
+        };
+        match record {
+            Ok(r) => take(r, &mut channels, &mut out),
             Err(e) => {
                 out.error = Some(format!(
                     "{} after {} messages: {e}",
@@ -332,32 +355,6 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
                 ));
                 break;
             }
-        };
-        if let Record::Chunk { header, data } = rec {
-            let records = match mcap::read::ChunkReader::new(header, &data) {
-                Ok(cr) => cr,
-                Err(e) => {
-                    out.error = Some(format!(
-                        "corrupt chunk after {} messages: {e}",
-                        out.messages.len()
-                    ));
-                    return Ok(out);
-                }
-            };
-            for r in records {
-                match r {
-                    Ok(r) => take(r, &mut channels, &mut out),
-                    Err(e) => {
-                        out.error = Some(format!(
-                            "corrupt chunk after {} messages: {e}",
-                            out.messages.len()
-                        ));
-                        return Ok(out);
-                    }
-                }
-            }
-        } else {
-            take(rec, &mut channels, &mut out);
         }
     }
     Ok(out)
