@@ -591,3 +591,59 @@ write-up's own 0.035 s oscillate too.\n",
         figures,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tuned_step_rises_within_250_ms_with_at_most_5_percent_overshoot() {
+        let profile = Profile::course();
+        let cfg = with_gains(
+            &step_config(&StackConfig::defaults(), 30.0).unwrap(),
+            0.015,
+            0.08,
+        );
+        for seed in [1, 2, 3] {
+            let (recs, end) = fly_step(&profile, &cfg, vec![], seed, STEP_HOLD_S);
+            let m = metrics(&recs, 30.0);
+            assert!(m.rise_s.unwrap() <= 0.25, "seed {seed}: {m:?}");
+            assert!(m.overshoot_pct <= 5.0, "seed {seed}: {m:?}");
+            assert!(m.settling_s.unwrap() < 0.5, "seed {seed}: {m:?}");
+            assert_eq!(end, End::Done);
+        }
+    }
+
+    #[test]
+    fn inverted_rate_gain_doubles_near_the_linearized_prediction() {
+        let profile = Profile::course();
+        let hover = with_gains(
+            &step_config(&StackConfig::defaults(), 0.0)
+                .unwrap()
+                .with_overrides(&["mission.attitude_steps=[]".into()])
+                .unwrap(),
+            0.035,
+            0.097,
+        );
+        let mut bad = hover.clone();
+        bad.gains.attitude_control.tau_rate[1] = -0.035;
+        let swap = vec![Swap {
+            at_s: STEP_AT_S,
+            config: bad,
+        }];
+        let (recs, _) = fly_step(&profile, &hover, swap, 1, 1.0);
+        let pts: Vec<(f64, f64)> = recs
+            .iter()
+            .filter(|r| r.t >= 0.0)
+            .map(|r| (r.t, r.rate_true))
+            .collect();
+        let (d, _, r2) = doubling_time(&pts, 0.05, 5.0).unwrap();
+        let pred = std::f64::consts::LN_2
+            / dominant_root(profile.motor.tau_up, -0.035, 0.097, LOOP_DELAY_S).0;
+        assert!(r2 > 0.95, "{r2}");
+        assert!(
+            (d - pred).abs() < 0.3 * pred,
+            "measured {d}, predicted {pred}"
+        );
+    }
+}
