@@ -16,6 +16,23 @@ fn bench_runs_and_reports_every_row() {
         "MCAP size",
         ".rrd size",
         "recorder CPU",
+        "raw iceoryx2 ping-pong, event + WaitSet",
+        "raw iceoryx2 ping-pong, busy-poll",
+        "per hop through the stage runtime",
+        "real-time sensor→actuator, recorder off",
+        "real-time sensor→actuator, recorder on",
+        "recorder throughput",
+        "recorder CPU, real time",
+        "peak RSS plant",
+        "peak RSS sensors",
+        "peak RSS attitude",
+        "peak RSS heightflow",
+        "peak RSS controller",
+        "peak RSS mixer",
+        "peak RSS recorder",
+        "shared memory in use",
+        "stage restart (attitude)",
+        "stage swap (controller)",
     ] {
         assert!(text.contains(row), "row `{row}` missing:\n{text}");
     }

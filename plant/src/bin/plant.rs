@@ -37,6 +37,10 @@ struct Cli {
     /// Number of observers (monitor, recorder) the plant must not outrun in lockstep.
     #[arg(long, default_value_t = 0)]
     observers: usize,
+    /// Real time: write the sensor→actuator latency (IMU of tick k published → command of
+    /// tick k received, p50/p99/max) and the late/missed counts to this JSON file at exit.
+    #[arg(long, env = "QUAD_PLANT_STATS")]
+    stats: Option<std::path::PathBuf>,
 }
 
 struct Outs {
@@ -213,19 +217,47 @@ fn realtime(
     _acks: &runtime::Input<ObserverAck>,
     cli: &Cli,
 ) -> Result<()> {
+    use runtime::pacing::now_ns;
+    use runtime::Wake;
     runtime::signals::install();
     rt.lifecycle(lifecycle::START, 0, "realtime");
-    let t0 = runtime::pacing::now_ns() + 1_000_000;
+    let t0 = now_ns() + 1_000_000;
     let mut cmd = MotorPwm::default();
     let (mut late, mut missed) = (0u64, 0u64);
+    // sensor→actuator latency: IMU of tick k published → the command of tick k received
+    let mut latency = Latency::default();
     outs.publish(plant.frame(), false)?;
+    let mut published_at = now_ns();
     loop {
         let k = plant.tick();
-        runtime::pacing::sleep_until(t0 + (k + 1) * TICK_NS);
+        let deadline = t0 + (k + 1) * TICK_NS;
+        // wait for the command of tick k until the tick's deadline, stamping its arrival; the
+        // plant still applies it at the deadline (paced by absolute sleeps)
+        let mut fresh = false;
+        loop {
+            while let Some(m) = motor.take()? {
+                if m.header.tick == k {
+                    if !fresh {
+                        latency.push(now_ns().saturating_sub(published_at));
+                    }
+                    fresh = true;
+                } else if m.header.tick + 1 == k {
+                    late += 1;
+                }
+                cmd = m;
+            }
+            let now = now_ns();
+            if fresh || now + 20_000 >= deadline || runtime::signals::terminated() {
+                break;
+            }
+            let _ = motor
+                .listener()
+                .timed_wait(|_| {}, Duration::from_nanos(deadline - now - 10_000));
+        }
+        runtime::pacing::sleep_until(deadline);
         if runtime::signals::terminated() {
             break;
         }
-        let mut fresh = false;
         while let Some(m) = motor.take()? {
             if m.header.tick == k {
                 fresh = true;
@@ -246,6 +278,7 @@ fn realtime(
             break;
         }
         outs.publish(plant.frame(), false)?;
+        published_at = now_ns();
     }
     // the END sample tells the observers that the run is over
     let t = plant.frame().truth;
@@ -253,11 +286,87 @@ fn realtime(
         events: t.events | truth_events::END,
         ..t
     })?;
-    let text = format!("late={late} missed={missed}");
+    let [p50, p99, max] = latency.percentiles_us();
+    let text = format!("late={late} missed={missed} s2a_us={p50:.0}/{p99:.0}/{max:.0}");
+    if let Some(path) = &cli.stats {
+        let json = format!(
+            "{{\"ticks\": {}, \"late\": {late}, \"missed\": {missed}, \"sensor_to_actuator_us\": {{\"n\": {}, \"p50\": {p50:.2}, \"p99\": {p99:.2}, \"max\": {max:.2}}}}}\n",
+            plant.tick(),
+            latency.n()
+        );
+        if let Err(e) = std::fs::write(path, json) {
+            tracing::warn!("plant: cannot write {}: {e}", path.display());
+        }
+    }
     rt.lifecycle(lifecycle::EXIT, 0, &text);
     tracing::info!(
         "plant: real-time run ended at tick {}: {text}",
         plant.tick()
     );
     Ok(())
+}
+
+/// Latency samples as a log-linear histogram (1 µs bins below 1 ms, 100 µs bins above, up to
+/// 1 s): fixed memory, however long the run.
+struct Latency {
+    fine: Vec<u64>,
+    coarse: Vec<u64>,
+    n: u64,
+    max_ns: u64,
+}
+
+impl Default for Latency {
+    fn default() -> Self {
+        Latency {
+            fine: vec![0; 1000],
+            coarse: vec![0; 10_000],
+            n: 0,
+            max_ns: 0,
+        }
+    }
+}
+
+impl Latency {
+    fn push(&mut self, ns: u64) {
+        let us = ns / 1000;
+        if us < 1000 {
+            self.fine[us as usize] += 1;
+        } else {
+            self.coarse[((us / 100) as usize).min(9_999)] += 1;
+        }
+        self.n += 1;
+        self.max_ns = self.max_ns.max(ns);
+    }
+    fn n(&self) -> u64 {
+        self.n
+    }
+    /// The upper edge of the bin holding quantile `q`, µs.
+    fn quantile_us(&self, q: f64) -> f64 {
+        let want = ((self.n as f64 * q).ceil() as u64).max(1);
+        let mut seen = 0;
+        for (i, c) in self.fine.iter().enumerate() {
+            seen += c;
+            if seen >= want {
+                return (i + 1) as f64;
+            }
+        }
+        for (i, c) in self.coarse.iter().enumerate() {
+            seen += c;
+            if seen >= want {
+                return ((i + 1) * 100) as f64;
+            }
+        }
+        self.max_ns as f64 / 1e3
+    }
+    /// p50, p99, max in µs (zeros without samples).
+    fn percentiles_us(&self) -> [f64; 3] {
+        if self.n == 0 {
+            return [0.0; 3];
+        }
+        [
+            self.quantile_us(0.5),
+            self.quantile_us(0.99),
+            self.max_ns as f64 / 1e3,
+        ]
+    }
 }

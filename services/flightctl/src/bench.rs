@@ -27,6 +27,14 @@ fn row(name: &str, value: String, note: &str) -> Row {
     }
 }
 
+/// The 1-minute load average (other builds and sweeps share the machine).
+pub fn load() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|t| t.split_whitespace().next().map(String::from))
+        .unwrap_or_default()
+}
+
 /// The machine: CPU model, cores, memory.
 pub fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
@@ -37,9 +45,7 @@ pub fn machine() -> String {
                 .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
         })
         .unwrap_or_else(|| "unknown CPU".into());
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
+    let cores = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1);
     let mem = std::fs::read_to_string("/proc/meminfo")
         .ok()
         .and_then(|t| {
@@ -50,13 +56,44 @@ pub fn machine() -> String {
         })
         .map(|kb| format!("{:.0} GiB", kb / 1048576.0))
         .unwrap_or_default();
-    format!("{cpu}, {cores} cores, {mem}")
+    format!("{cpu}, {cores} vCPUs, {mem}, load average {}", load())
 }
 
-pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row>> {
+pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
     let cfg = StackConfig::load_dir(config_dir)?;
     let n = if quick { 5_000 } else { 50_000 };
+
+    // ping-pong between two processes: the raw iceoryx2 baseline and our runtime
+    let trips = if quick { 2_000 } else { 20_000 };
+    // interleaved in rounds, so that load changes hit all three alike
+    let (mut ev, mut poll, mut stage) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..4 {
+        ev.extend(pingpong::raw(trips / 4, false)?);
+        poll.extend(pingpong::raw(trips / 4, true)?);
+        stage.extend(pingpong::stage_runtime(trips / 4)?);
+    }
+    let (ev, poll, stage) = (
+        percentiles_us(&mut ev, true),
+        percentiles_us(&mut poll, true),
+        percentiles_us(&mut stage, true),
+    );
+    let note = format!("p50 / p99 / max of round trip / 2, {trips} round trips");
+    rows.push(row(
+        "raw iceoryx2 ping-pong, event + WaitSet",
+        fmt3(ev),
+        &note,
+    ));
+    rows.push(row("raw iceoryx2 ping-pong, busy-poll", fmt3(poll), &note));
+    rows.push(row(
+        "per hop through the stage runtime",
+        fmt3(stage),
+        &format!(
+            "Output::publish → Runtime::run wake → quad-stage constant steps and answers; {:.2}× raw p50, {:.2}× raw p99",
+            stage[0] / ev[0],
+            stage[1] / ev[1]
+        ),
+    ));
 
     // plant alone, at hover, noise on
     let mut p = Plant::new(
@@ -192,8 +229,11 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
             },
             format!("{:.1}× real time", s.speed),
             &format!(
-                "{:.1} s sim in {:.1} s wall (incl. start-up), {} samples lost",
-                s.sim_s, s.wall_s, s.samples_lost
+                "{:.1} s sim in {:.1} s wall (incl. start-up, {:.0} µs per tick), {} samples lost",
+                s.sim_s,
+                s.wall_s,
+                s.wall_s * 1e6 * TICK_S / s.sim_s.max(1e-9),
+                s.samples_lost
             ),
         ));
         if record && pin_cpu.is_none() {
@@ -203,6 +243,19 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
                     "MCAP size",
                     format!("{:.0} kB per sim s", mcap / 1e3 / s.sim_s),
                     "",
+                ));
+                let msgs = r["mcap_messages"].as_f64().unwrap_or(0.0);
+                rows.push(row(
+                    "recorder throughput",
+                    format!(
+                        "{:.0} messages/s, {:.2} MB/s",
+                        msgs / s.wall_s,
+                        mcap / 1e6 / s.wall_s
+                    ),
+                    &format!(
+                        "MCAP, lockstep at {:.1}× real time, {:.0} messages",
+                        s.speed, msgs
+                    ),
                 ));
                 let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
                 rows.push(row(
@@ -224,6 +277,139 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
             }
         }
     }
+
+    // real time: sensor→actuator latency measured by the plant, recorder off and on; memory
+    let hover_rt = if quick { 1.0 } else { 16.0 };
+    std::fs::create_dir_all(&scratch)?;
+    let rt_opts = |record: bool, hover: f64| RunOptions {
+        pipeline: name.clone(),
+        clock: Clock::Realtime,
+        seed: 1,
+        vehicle: "course".into(),
+        noise: true,
+        duration: hover,
+        out: scratch.clone(),
+        config_dir: config_dir.to_path_buf(),
+        sets: vec![],
+        bin_dir: bins.clone(),
+        quiet: true,
+        record,
+        viewer: None,
+        pin_cpu: None,
+    };
+    let realtime =
+        |opts: &RunOptions, tag: &str| -> Result<(launcher::Summary, serde_json::Value)> {
+            let stats = scratch.join(format!("plant-{tag}.json"));
+            std::env::set_var("QUAD_PLANT_STATS", &stats);
+            let r = launcher::run(opts);
+            std::env::remove_var("QUAD_PLANT_STATS");
+            let (dir, s) = r?;
+            let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats)?)?;
+            let _ = std::fs::copy(&stats, dir.join("plant.json"));
+            Ok((s, j))
+        };
+    let mut p99 = [0.0; 2];
+    let mut mem = None;
+    for record in [false, true] {
+        let hover = if record && long { 600.0 } else { hover_rt };
+        let sampler = record.then(|| {
+            memory::Sampler::start(
+                &name,
+                std::time::Duration::from_millis(200),
+                std::time::Duration::from_secs(2),
+            )
+        });
+        let r = realtime(
+            &rt_opts(record, hover),
+            if record { "rec" } else { "norec" },
+        );
+        mem = sampler.map(|s| (s.finish(), hover));
+        let (s, j) = r?;
+        let l = &j["sensor_to_actuator_us"];
+        let p = [
+            l["p50"].as_f64().unwrap_or(0.0),
+            l["p99"].as_f64().unwrap_or(0.0),
+            l["max"].as_f64().unwrap_or(0.0),
+        ];
+        p99[record as usize] = p[1];
+        rows.push(row(
+            if record {
+                "real-time sensor→actuator, recorder on"
+            } else {
+                "real-time sensor→actuator, recorder off"
+            },
+            fmt3(p),
+            &format!(
+                "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}",
+                l["n"],
+                j["ticks"],
+                j["late"],
+                j["missed"],
+                if record {
+                    format!("; p99 on/off = {:.2}", p[1] / p99[0].max(1e-9))
+                } else {
+                    String::new()
+                }
+            ),
+        ));
+        if record {
+            if let Some(r) = &s.recorder {
+                let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
+                rows.push(row(
+                    "recorder CPU, real time",
+                    format!("{:.0} % of one core", 100.0 * cpu / s.wall_s),
+                    &format!("{cpu:.2} s CPU in {:.1} s wall", s.wall_s),
+                ));
+            }
+        }
+    }
+    if let Some((m, hover)) = mem {
+        for (proc_name, p) in &m.procs {
+            rows.push(row(
+                &format!("peak RSS {proc_name}"),
+                format!("{:.1} MiB", p.hwm_kb as f64 / 1024.0),
+                &format!(
+                    "VmHWM; RSS {:.1} → {:.1} MiB from {:.0} s to {:.0} s (real time, recorder on, hover {hover:.0} s)",
+                    p.rss_start_kb.unwrap_or(0) as f64 / 1024.0,
+                    p.rss_end_kb as f64 / 1024.0,
+                    p.start_s,
+                    p.end_s
+                ),
+            ));
+        }
+        rows.push(row(
+            "shared memory in use",
+            format!("{:.1} MiB", m.shm_bytes_max as f64 / 1048576.0),
+            &format!(
+                "/dev/shm/{}* (allocated blocks), {} files",
+                runtime::prefix_of(&name),
+                m.shm_files_max
+            ),
+        ));
+    }
+
+    // restart and swap on a running real-time pipeline
+    let ops = {
+        let name = name.clone();
+        std::thread::spawn(move || operate(&name, Stage::Attitude, Stage::Controller))
+    };
+    let r = launcher::run(&rt_opts(false, if quick { 3.0 } else { 5.0 }));
+    let restart_ms = ops
+        .join()
+        .map_err(|_| anyhow::anyhow!("operate panicked"))??;
+    let (_, s) = r?;
+    rows.push(row(
+        "stage restart (attitude)",
+        restart_ms.map_or("not seen".into(), |t| format!("{t:.0} ms")),
+        "request → SIGTERM → exit → supervisor respawns (20 ms backoff) → first step of the new instance, real time",
+    ));
+    rows.push(row(
+        "stage swap (controller)",
+        s.swaps
+            .first()
+            .map_or("not done".into(), |w| format!("{:.0} ms", w.request_to_handover_ms)),
+        "request → shadow started, in step for 50 ticks → hand-over (summary.json swaps[].request_to_handover_ms), real time",
+    ));
     let _ = std::fs::remove_dir_all(&scratch);
 
     let mut table = String::from("| measure | value | note |\n|---|---|---|\n");
@@ -239,4 +425,482 @@ pub fn run(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row
         std::fs::write(path, text)?;
     }
     Ok(rows)
+}
+
+/// p50, p99 and max of `v` (ns), in µs, halved when `half` (round trip / 2).
+pub fn percentiles_us(v: &mut [u64], half: bool) -> [f64; 3] {
+    if v.is_empty() {
+        return [0.0; 3];
+    }
+    v.sort_unstable();
+    let d = if half { 2e3 } else { 1e3 };
+    let q = |p: f64| v[((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1] as f64 / d;
+    [q(0.5), q(0.99), v[v.len() - 1] as f64 / d]
+}
+
+fn fmt3(p: [f64; 3]) -> String {
+    format!("{:.1} / {:.1} / {:.0} µs", p[0], p[1], p[2])
+}
+
+/// Ping-pong between two processes: raw iceoryx2 (event + WaitSet, or busy-poll) and through
+/// the stage runtime (`Output::publish` → `Runtime::run` → the `quad-stage constant` stage).
+pub mod pingpong {
+    use super::*;
+    use iceoryx2::port::listener::Listener;
+    use iceoryx2::port::notifier::Notifier;
+    use iceoryx2::port::publisher::Publisher;
+    use iceoryx2::port::subscriber::Subscriber;
+    use iceoryx2::prelude::*;
+    use runtime::iceoryx2;
+    use runtime::pacing::now_ns;
+    use std::time::Duration;
+
+    /// The last sample of a run: the peer exits.
+    const STOP: u64 = u64::MAX;
+
+    struct Ports {
+        publisher: Publisher<ipc::Service, RawImu, ()>,
+        subscriber: Subscriber<ipc::Service, RawImu, ()>,
+        notifier: Notifier<ipc::Service>,
+        listener: Listener<ipc::Service>,
+    }
+
+    fn ports(node: &Node<ipc::Service>, tx: &str, rx: &str) -> Result<Ports> {
+        let e = |e: &dyn std::fmt::Debug| anyhow::anyhow!("{e:?}");
+        let svc = |n: &str| -> Result<ServiceName> { n.try_into().map_err(|x| e(&x)) };
+        let tx_ps = node
+            .service_builder(&svc(tx)?)
+            .publish_subscribe::<RawImu>()
+            .open_or_create()
+            .map_err(|x| e(&x))?;
+        let rx_ps = node
+            .service_builder(&svc(rx)?)
+            .publish_subscribe::<RawImu>()
+            .open_or_create()
+            .map_err(|x| e(&x))?;
+        let tx_ev = node
+            .service_builder(&svc(tx)?)
+            .event()
+            .open_or_create()
+            .map_err(|x| e(&x))?;
+        let rx_ev = node
+            .service_builder(&svc(rx)?)
+            .event()
+            .open_or_create()
+            .map_err(|x| e(&x))?;
+        Ok(Ports {
+            publisher: tx_ps.publisher_builder().create().map_err(|x| e(&x))?,
+            subscriber: rx_ps.subscriber_builder().create().map_err(|x| e(&x))?,
+            notifier: tx_ev.notifier_builder().create().map_err(|x| e(&x))?,
+            listener: rx_ev.listener_builder().create().map_err(|x| e(&x))?,
+        })
+    }
+
+    fn node(pipeline: &str) -> Result<Node<ipc::Service>> {
+        NodeBuilder::new()
+            .config(&runtime::domain_config(pipeline)?)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+    }
+
+    /// Sends `m`, and wakes the other side unless it busy-polls.
+    fn send(p: &Ports, m: RawImu, poll: bool) -> Result<()> {
+        p.publisher
+            .send_copy(m)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        if !poll {
+            p.notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        }
+        Ok(())
+    }
+
+    /// Waits for the next wake-up as `Runtime::run` does (WaitSet, events consumed in the
+    /// callback); busy-poll returns at once.
+    fn wait(ws: &WaitSet<ipc::Service>, p: &Ports, poll: bool, timeout: Duration) -> Result<()> {
+        if poll {
+            std::hint::spin_loop();
+            return Ok(());
+        }
+        ws.wait_and_process_once_with_timeout(
+            |_| {
+                let _ = p.listener.try_wait(|_| {});
+                CallbackProgression::Continue
+            },
+            timeout,
+        )
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        Ok(())
+    }
+
+    /// The echo side (`flightctl bench-peer`): answers every ping until the STOP sample.
+    pub fn pong(pipeline: &str, poll: bool) -> Result<()> {
+        let node = node(pipeline)?;
+        let p = ports(&node, "bench/pong", "bench/ping")?;
+        let ws = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let _g = ws
+            .attach_notification(&p.listener)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let t0 = std::time::Instant::now();
+        loop {
+            while let Some(s) = p
+                .subscriber
+                .receive()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            {
+                let m = *s.payload();
+                if m.header.tick == STOP {
+                    return Ok(());
+                }
+                send(&p, m, poll)?;
+            }
+            if t0.elapsed() > Duration::from_secs(120) {
+                anyhow::bail!("bench-peer: no STOP within 120 s");
+            }
+            wait(&ws, &p, poll, Duration::from_millis(100))?;
+        }
+    }
+
+    /// Round trips (ns) of `n` pings to a `flightctl bench-peer` process.
+    pub fn raw(n: usize, poll: bool) -> Result<Vec<u64>> {
+        let pipeline = format!("bench-pp-{}", std::process::id());
+        runtime::sweep_shm(&pipeline);
+        let node = node(&pipeline)?;
+        let p = ports(&node, "bench/ping", "bench/pong")?;
+        let ws = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let _g = ws
+            .attach_notification(&p.listener)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let exe = std::env::current_exe()?;
+        let mut child = std::process::Command::new(exe)
+            .args(["bench-peer", "--pipeline", &pipeline])
+            .args(poll.then_some("--poll"))
+            .spawn()?;
+        let warm = 200;
+        let mut rtt = Vec::with_capacity(n);
+        let res = (|| -> Result<()> {
+            let t_start = std::time::Instant::now();
+            for i in 0..(n + warm) as u64 {
+                let mut m = RawImu::default();
+                m.header.tick = i;
+                let mut t = now_ns();
+                send(&p, m, poll)?;
+                'answer: loop {
+                    while let Some(s) = p
+                        .subscriber
+                        .receive()
+                        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                    {
+                        if s.payload().header.tick == i {
+                            break 'answer;
+                        }
+                    }
+                    if i == 0 && now_ns() - t > 10_000_000 {
+                        // the peer is not connected yet
+                        send(&p, m, poll)?;
+                        t = now_ns();
+                    }
+                    if t_start.elapsed() > Duration::from_secs(60) {
+                        anyhow::bail!("ping-pong: no answer");
+                    }
+                    wait(&ws, &p, poll, Duration::from_millis(10))?;
+                }
+                if i >= warm as u64 {
+                    rtt.push(now_ns() - t);
+                }
+            }
+            Ok(())
+        })();
+        let mut m = RawImu::default();
+        m.header.tick = STOP;
+        let _ = send(&p, m, poll);
+        let _ = child.wait();
+        drop(_g);
+        drop(ws);
+        drop(p);
+        drop(node);
+        runtime::sweep_shm(&pipeline);
+        res.map(|_| rtt)
+    }
+
+    /// Round trips (ns) through the stage runtime: this process publishes a raw IMU sample
+    /// with `Output::publish` and waits in `Runtime::run`; `quad-stage constant` (the shell of
+    /// a one-input stage, `single` + `drive`) answers with a motor command.
+    pub fn stage_runtime(n: usize) -> Result<Vec<u64>> {
+        use runtime::{CommonArgs, Next, Runtime};
+        let pipeline = format!("bench-rt-{}", std::process::id());
+        runtime::sweep_shm(&pipeline);
+        let mut child = std::process::Command::new(launcher::bin_dir().join("quad-stage"))
+            .args(["constant", "--pwm", "0"])
+            .env("QUAD_PIPELINE", &pipeline)
+            .env("QUAD_CLOCK", "lockstep")
+            .env("RUST_LOG", "warn")
+            .spawn()?;
+        let warm = 200u64;
+        let mut rtt = Vec::with_capacity(n);
+        let res = (|| -> Result<()> {
+            let mut rt = Runtime::new(
+                Stage::Plant,
+                &CommonArgs {
+                    pipeline: pipeline.clone(),
+                    clock: Clock::Lockstep,
+                    instance: 0,
+                },
+            )?;
+            let mut imu = rt.publisher::<RawImu>()?;
+            let motor = rt.subscriber::<MotorPwm>(16, 0)?;
+            let (mut k, mut sent_at) = (0u64, 0u64);
+            let t_start = std::time::Instant::now();
+            let total = n as u64 + warm;
+            rt.run(&[&motor], Duration::from_millis(10), |_| {
+                let mut got = false;
+                while let Some(m) = motor.take()? {
+                    got |= m.header.tick == k;
+                }
+                if got {
+                    if k >= warm {
+                        rtt.push(now_ns() - sent_at);
+                    }
+                    k += 1;
+                    if k == total {
+                        return Ok(Next::Stop);
+                    }
+                }
+                if got || now_ns() - sent_at > 10_000_000 {
+                    sent_at = now_ns();
+                    imu.publish(RawImu {
+                        header: Header::at(k),
+                        ..Default::default()
+                    })?;
+                }
+                if t_start.elapsed() > Duration::from_secs(60) {
+                    anyhow::bail!("runtime ping-pong: no answer");
+                }
+                Ok(Next::Continue)
+            })
+        })();
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        let _ = child.wait();
+        runtime::sweep_shm(&pipeline);
+        res.map(|_| rtt)
+    }
+}
+
+/// Resident memory of the pipeline's processes (children of this process, and this process:
+/// supervisor + monitor) and the domain's shared memory, sampled while a run flies.
+pub mod memory {
+    use std::collections::BTreeMap;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+
+    #[derive(Debug, Default, Clone)]
+    pub struct Proc {
+        /// RSS at the first sample at least `settle` into the run, and at the last one, kB.
+        pub rss_start_kb: Option<u64>,
+        pub rss_end_kb: u64,
+        /// Peak resident memory (VmHWM), kB.
+        pub hwm_kb: u64,
+        pub start_s: f64,
+        pub end_s: f64,
+    }
+
+    #[derive(Debug, Default)]
+    pub struct Report {
+        pub procs: BTreeMap<String, Proc>,
+        pub shm_bytes_max: u64,
+        pub shm_files_max: usize,
+    }
+
+    fn status_kb(pid: u32, key: &str) -> Option<u64> {
+        let t = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        t.lines()
+            .find(|l| l.starts_with(key))?
+            .split_whitespace()
+            .nth(1)?
+            .parse()
+            .ok()
+    }
+
+    fn name_of(pid: u32) -> Option<String> {
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        let args: Vec<String> = cmd
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let exe = std::path::Path::new(args.first()?)
+            .file_name()?
+            .to_string_lossy()
+            .into_owned();
+        Some(match exe.as_str() {
+            "quad-stage" => args.get(1).cloned().unwrap_or(exe),
+            _ => exe,
+        })
+    }
+
+    fn children() -> Vec<u32> {
+        let me = std::process::id();
+        let Ok(rd) = std::fs::read_dir("/proc") else {
+            return vec![];
+        };
+        rd.flatten()
+            .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+            .filter(|pid| {
+                std::fs::read_to_string(format!("/proc/{pid}/stat"))
+                    .ok()
+                    .and_then(|s| {
+                        // pid (comm) state ppid ...
+                        let rest = &s[s.rfind(')')? + 2..];
+                        rest.split_whitespace().nth(1)?.parse::<u32>().ok()
+                    })
+                    == Some(me)
+            })
+            .collect()
+    }
+
+    /// Bytes (allocated) and count of the domain's files in /dev/shm.
+    pub fn shm(pipeline: &str) -> (u64, usize) {
+        use std::os::unix::fs::MetadataExt;
+        let prefix = runtime::prefix_of(pipeline);
+        let mut bytes = 0;
+        let mut n = 0;
+        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    if let Ok(m) = e.metadata() {
+                        bytes += m.blocks() * 512;
+                        n += 1;
+                    }
+                }
+            }
+        }
+        (bytes, n)
+    }
+
+    pub struct Sampler {
+        stop: Arc<AtomicBool>,
+        handle: std::thread::JoinHandle<Report>,
+    }
+
+    impl Sampler {
+        /// Samples every `every` until stopped; start values are taken after `settle`.
+        pub fn start(pipeline: &str, every: Duration, settle: Duration) -> Sampler {
+            let stop = Arc::new(AtomicBool::new(false));
+            let pipeline = pipeline.to_string();
+            let s = stop.clone();
+            let handle = std::thread::spawn(move || {
+                let mut r = Report::default();
+                let t0 = Instant::now();
+                while !s.load(Ordering::SeqCst) {
+                    let t = t0.elapsed();
+                    let mut pids: Vec<(u32, String)> = children()
+                        .into_iter()
+                        .filter_map(|p| Some((p, name_of(p)?)))
+                        .collect();
+                    pids.push((
+                        std::process::id(),
+                        "flightctl (supervisor + monitor)".into(),
+                    ));
+                    for (pid, name) in pids {
+                        let (Some(rss), Some(hwm)) =
+                            (status_kb(pid, "VmRSS:"), status_kb(pid, "VmHWM:"))
+                        else {
+                            continue;
+                        };
+                        let e = r.procs.entry(name).or_default();
+                        if t >= settle && e.rss_start_kb.is_none() {
+                            e.rss_start_kb = Some(rss);
+                            e.start_s = t.as_secs_f64();
+                        }
+                        e.rss_end_kb = rss;
+                        e.end_s = t.as_secs_f64();
+                        e.hwm_kb = e.hwm_kb.max(hwm);
+                    }
+                    let (b, n) = shm(&pipeline);
+                    r.shm_bytes_max = r.shm_bytes_max.max(b);
+                    r.shm_files_max = r.shm_files_max.max(n);
+                    std::thread::sleep(every);
+                }
+                r
+            });
+            Sampler { stop, handle }
+        }
+
+        pub fn finish(self) -> Report {
+            self.stop.store(true, Ordering::SeqCst);
+            self.handle.join().unwrap_or_default()
+        }
+    }
+}
+
+/// Restart and swap times, measured on a running pipeline from another thread: restart =
+/// the supervisor's RESTART request (it terminates the stage) → the first step (heartbeat) of
+/// the new instance; swap = the supervisor's `request_to_handover_ms`.
+fn operate(pipeline: &str, restart: Stage, swap: Stage) -> Result<Option<f64>> {
+    use ipc_types::control as cmd;
+    use runtime::{control, CommonArgs, Runtime};
+    use std::time::{Duration, Instant};
+    let status = || {
+        control::request(
+            pipeline,
+            ControlRequest {
+                command: cmd::STATUS,
+                ..Default::default()
+            },
+            Duration::from_millis(500),
+        )
+    };
+    let t0 = Instant::now();
+    while status().is_err() {
+        if t0.elapsed() > Duration::from_secs(30) {
+            anyhow::bail!("no supervisor in pipeline {pipeline}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    let rt = Runtime::new(
+        Stage::Monitor,
+        &CommonArgs {
+            pipeline: pipeline.into(),
+            clock: Clock::Realtime,
+            instance: 9_000_001,
+        },
+    )?;
+    let life = rt.subscriber::<StageStatus>(64, 0)?;
+    while life.take()?.is_some() {}
+    let asked = Instant::now();
+    let r = control::request(
+        pipeline,
+        ControlRequest {
+            command: cmd::RESTART,
+            stage: restart as u64,
+            ..Default::default()
+        },
+        Duration::from_secs(3),
+    )?;
+    anyhow::ensure!(r.ok != 0, "restart refused: {}", r.text());
+    let mut restart_ms = None;
+    while asked.elapsed() < Duration::from_secs(10) && restart_ms.is_none() {
+        while let Some(m) = life.take()? {
+            if m.stage == restart as u64
+                && m.event == lifecycle::HEARTBEAT
+                && m.header.instance_id >= 1000
+                && m.header.instance_id < 2000
+            {
+                restart_ms = Some(asked.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    std::thread::sleep(Duration::from_millis(1000));
+    let args = launcher::SwapArgs::default();
+    let req = ControlRequest::with_text(cmd::SWAP, swap as u64, &serde_json::to_string(&args)?)
+        .ok_or_else(|| anyhow::anyhow!("swap arguments too long"))?;
+    let r = control::request(pipeline, req, Duration::from_secs(3))?;
+    anyhow::ensure!(r.ok != 0, "swap refused: {}", r.text());
+    Ok(restart_ms)
 }

@@ -142,6 +142,18 @@ enum Cmd {
         write: Option<PathBuf>,
         #[arg(long, env = "QUAD_CONFIG")]
         config: Option<PathBuf>,
+        /// Measure memory over a 10-minute real-time run (default: the ~20 s latency run).
+        #[arg(long)]
+        long: bool,
+    },
+    /// The echo side of the bench's raw iceoryx2 ping-pong (internal).
+    #[command(hide = true)]
+    BenchPeer {
+        #[arg(long)]
+        pipeline: String,
+        /// Busy-poll instead of waking through an event in a WaitSet.
+        #[arg(long)]
+        poll: bool,
     },
     /// Run the write-up's experiments (imu, identify, attitude, control, heightflow, hover,
     /// all): prints the numbers, writes figures and reports/REPORT.md. `experiment --help`.
@@ -350,11 +362,13 @@ fn run(cli: Cli) -> Result<()> {
             quick,
             write,
             config,
+            long,
         } => {
             let dir = config.unwrap_or_else(StackConfig::default_dir);
-            flightctl::bench::run(&dir, quick, write.as_deref())?;
+            flightctl::bench::run(&dir, quick, long, write.as_deref())?;
             Ok(())
         }
+        Cmd::BenchPeer { pipeline, poll } => flightctl::bench::pingpong::pong(&pipeline, poll),
         Cmd::Sim { mission, truth_out } => {
             let mut sets = mission.sets.clone();
             sets.push(format!("mission.hover_s={}", mission.duration));
