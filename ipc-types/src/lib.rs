@@ -305,7 +305,10 @@ pub struct AttitudeEst {
 }
 message!(AttitudeEst, ATTITUDE, |m| {
     check_all("euler", &m.euler, 1.0e4)?;
-    check_all("rates", &m.rates, 1.0e3)
+    check_all("rates", &m.rates, 1.0e3)?;
+    // the height estimator's flow compensation uses these too
+    check_all("accel_angles", &m.accel_angles, 1.0e4)?;
+    check("rho", m.rho, 1.0)
 });
 
 schema_struct! {

@@ -145,3 +145,188 @@ pub fn spawn_flightctl(args: &[&str]) -> std::process::Child {
         .spawn()
         .expect("flightctl starts")
 }
+
+// ---------------------------------------------------------------------------------------------
+// Driving a running pipeline (supervisor, chaos, soak, poison tests)
+// ---------------------------------------------------------------------------------------------
+
+/// Waits until the supervisor of a run in `out` answers control requests (it announces itself
+/// with `supervisor.json` in the run folder).
+pub fn wait_supervisor(out: &Path) {
+    let t0 = std::time::Instant::now();
+    loop {
+        let found = std::fs::read_dir(out)
+            .map(|rd| {
+                rd.flatten()
+                    .any(|e| e.path().join("supervisor.json").exists())
+            })
+            .unwrap_or(false);
+        if found {
+            return;
+        }
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(60),
+            "no supervisor came up in {}",
+            out.display()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+}
+
+/// `flightctl status --json` of a running pipeline (None while it does not answer).
+pub fn status(name: &str) -> Option<serde_json::Value> {
+    let out = Command::new(bin_dir().join("flightctl"))
+        .args(["status", "--json", "--pipeline", name])
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    serde_json::from_slice(&out.stdout).ok()
+}
+
+/// The plant's tick as the supervisor last saw it (0 when it does not answer).
+pub fn tick(name: &str) -> u64 {
+    status(name).and_then(|s| s["tick"].as_u64()).unwrap_or(0)
+}
+
+/// Waits until the plant reached `at_least` (panics after 90 s of wall time).
+pub fn wait_tick(name: &str, at_least: u64) {
+    let t0 = std::time::Instant::now();
+    loop {
+        let t = tick(name);
+        if t >= at_least {
+            return;
+        }
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(90),
+            "pipeline {name} stuck at tick {t}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// The row of `stage` in a status answer.
+pub fn stage_row(st: &serde_json::Value, stage: &str) -> Option<serde_json::Value> {
+    st["processes"]
+        .as_array()?
+        .iter()
+        .find(|p| p["stage"] == stage)
+        .cloned()
+}
+
+/// Resident set size of a process in kB (None once it is gone).
+pub fn rss_kb(pid: i32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+}
+
+/// Number and total size (bytes) of a pipeline's files in /dev/shm.
+pub fn shm_usage(pipeline: &str) -> (usize, u64) {
+    let files = runtime::shm_files(pipeline);
+    let bytes = files
+        .iter()
+        .filter_map(|f| std::fs::metadata(Path::new("/dev/shm").join(f)).ok())
+        .map(|m| m.len())
+        .sum();
+    (files.len(), bytes)
+}
+
+/// Lifecycle events of a recorded run (the `quad/lifecycle` topic of its MCAP).
+pub fn recorded_lifecycle(mcap: &Path) -> Vec<ipc_types::StageStatus> {
+    let read = recording::read_messages(mcap).expect("readable MCAP");
+    read.messages
+        .iter()
+        .filter(|m| m.topic == ipc_types::STAGE_STATUS.name)
+        .map(|m| recording::decode(&m.data).expect("lifecycle decodes"))
+        .collect()
+}
+
+// ---------------------------------------------------------------------------------------------
+// The Python checkers (tests/python) with the real clients (rerun-sdk, mcap)
+// ---------------------------------------------------------------------------------------------
+
+/// The test's Python virtual environment (installed by the test command's own script).
+pub fn python() -> PathBuf {
+    static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    PY.get_or_init(|| {
+        let out = Command::new("bash")
+            .arg(repo_root().join("scripts/setup-python.sh"))
+            .arg("--print-venv")
+            .output()
+            .expect("setup-python runs");
+        assert!(
+            out.status.success(),
+            "setup-python failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let venv = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .last()
+            .expect("venv path")
+            .trim()
+            .to_string();
+        PathBuf::from(venv).join("bin/python")
+    })
+    .clone()
+}
+
+/// Runs a checker of tests/python; panics with its output when it fails; returns its JSON.
+pub fn check(script: &str, args: &[&str]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(repo_root().join("tests/python").join(script))
+        .args(args)
+        .output()
+        .expect("checker runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{script} {args:?} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&stdout).unwrap_or(serde_json::Value::Null)
+}
+
+/// What a recorder killed -9 left: the MCAP is readable up to `until_s` of sim time less one
+/// second (the last chunk in flight may be lost), the official reader accepts it as truncated,
+/// and `rerun rrd verify` passes on the .rrd written so far. Returns the last truth time read.
+pub fn check_killed_recording(dir: &Path, until_s: f64) -> f64 {
+    let read = recording::read_messages(&dir.join("run.mcap")).expect("readable MCAP");
+    let last = read
+        .messages
+        .iter()
+        .filter(|m| m.topic == ipc_types::TRUTH.name)
+        .map(|m| m.log_time)
+        .max()
+        .expect("truth recorded") as f64
+        * 1e-9;
+    assert!(
+        last >= until_s - 1.0,
+        "MCAP readable up to {last:.2} s of the {until_s:.2} s recorded"
+    );
+    let j = check(
+        "check_mcap.py",
+        &[dir.join("run.mcap").to_str().unwrap(), "--allow-truncated"],
+    );
+    assert!(
+        j["quad/truth"]["count"].as_u64().unwrap_or(0) as f64 >= (until_s - 1.0) * 400.0,
+        "{}",
+        j["quad/truth"]
+    );
+    check(
+        "check_rrd.py",
+        &[
+            dir.join("run.rrd").to_str().unwrap(),
+            "--allow-truncated",
+            "--verify",
+            "--expect-entity",
+            &format!(
+                "/topics/truth/position:{}",
+                ((until_s - 1.0) * 200.0) as u64
+            ),
+        ],
+    );
+    last
+}

@@ -9,46 +9,6 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-/// The test's Python virtual environment (installed by the test command's own script).
-fn python() -> PathBuf {
-    static PY: OnceLock<PathBuf> = OnceLock::new();
-    PY.get_or_init(|| {
-        let out = Command::new("bash")
-            .arg(repo_root().join("scripts/setup-python.sh"))
-            .arg("--print-venv")
-            .output()
-            .expect("setup-python runs");
-        assert!(
-            out.status.success(),
-            "setup-python failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let venv = String::from_utf8_lossy(&out.stdout)
-            .lines()
-            .last()
-            .expect("venv path")
-            .trim()
-            .to_string();
-        PathBuf::from(venv).join("bin/python")
-    })
-    .clone()
-}
-
-fn check(script: &str, args: &[&str]) -> serde_json::Value {
-    let out = Command::new(python())
-        .arg(repo_root().join("tests/python").join(script))
-        .args(args)
-        .output()
-        .expect("checker runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{script} {args:?} failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_str(&stdout).unwrap_or(serde_json::Value::Null)
-}
-
 /// One recorded 60 s lockstep hover shared by the tests of this file.
 fn recorded_run() -> &'static (PathBuf, serde_json::Value) {
     static RUN: OnceLock<(PathBuf, serde_json::Value)> = OnceLock::new();
@@ -283,39 +243,8 @@ fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
     assert!(st.success(), "the flight goes on without its recorder");
     let dir = run_dir(&out);
     assert_no_shm(&name);
-    let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
-    let last = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == TRUTH.name)
-        .map(|m| m.log_time)
-        .max()
-        .unwrap();
     // the recorder ran ~4 s of real time: all but the last second must be there
-    assert!(
-        last as f64 * 1e-9 >= 2.5,
-        "readable up to {:.2} s",
-        last as f64 * 1e-9
-    );
-    let j = check(
-        "check_mcap.py",
-        &[dir.join("run.mcap").to_str().unwrap(), "--allow-truncated"],
-    );
-    assert!(
-        j["quad/truth"]["count"].as_u64().unwrap() > 1000,
-        "{}",
-        j["quad/truth"]
-    );
-    check(
-        "check_rrd.py",
-        &[
-            dir.join("run.rrd").to_str().unwrap(),
-            "--allow-truncated",
-            "--verify",
-            "--expect-entity",
-            "/topics/truth/position:500",
-        ],
-    );
+    check_killed_recording(&dir, 3.5);
 }
 
 #[test]

@@ -3,7 +3,6 @@
 
 use integration_tests::*;
 use std::process::{Child, Command};
-use std::time::{Duration, Instant};
 
 fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Child) {
     let out = scratch(tag);
@@ -26,59 +25,6 @@ fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Child) {
         .unwrap();
     wait_supervisor(&out);
     (name, out, child)
-}
-
-/// The supervisor announces itself in the run folder once it answers control requests.
-fn wait_supervisor(out: &std::path::Path) {
-    let t0 = Instant::now();
-    loop {
-        let found = std::fs::read_dir(out)
-            .map(|rd| {
-                rd.flatten()
-                    .any(|e| e.path().join("supervisor.json").exists())
-            })
-            .unwrap_or(false);
-        if found {
-            return;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "no supervisor came up in {}",
-            out.display()
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-fn status(name: &str) -> Option<serde_json::Value> {
-    let out = Command::new(bin_dir().join("flightctl"))
-        .args(["status", "--json", "--pipeline", name])
-        .output()
-        .ok()?;
-    if !out.status.success() {
-        eprintln!(
-            "status {name}: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        );
-        return None;
-    }
-    serde_json::from_slice(&out.stdout).ok()
-}
-
-fn tick(name: &str) -> u64 {
-    status(name).and_then(|s| s["tick"].as_u64()).unwrap_or(0)
-}
-
-fn wait_tick(name: &str, at_least: u64) {
-    let t0 = Instant::now();
-    while tick(name) < at_least {
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "pipeline {name} stuck at tick {}",
-            tick(name)
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 #[test]

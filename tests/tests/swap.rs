@@ -4,33 +4,7 @@
 
 use integration_tests::*;
 use std::process::{Child, Command};
-use std::time::{Duration, Instant};
-
-fn status(name: &str) -> Option<serde_json::Value> {
-    let out = Command::new(bin_dir().join("flightctl"))
-        .args(["status", "--json", "--pipeline", name])
-        .output()
-        .ok()?;
-    out.status
-        .success()
-        .then(|| serde_json::from_slice(&out.stdout).ok())
-        .flatten()
-}
-
-fn wait_tick(name: &str, at_least: u64) {
-    let t0 = Instant::now();
-    loop {
-        let t = status(name).and_then(|s| s["tick"].as_u64()).unwrap_or(0);
-        if t >= at_least {
-            return;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(90),
-            "pipeline {name} stuck at tick {t}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
+use std::time::Duration;
 
 fn start(tag: &str, extra: &[&str]) -> (String, std::path::PathBuf, Child) {
     let out = scratch(tag);

@@ -10,8 +10,20 @@ use rand_chacha::ChaCha8Rng;
 const CASES: usize = 1500;
 
 const VALUES: [&str; 14] = [
-    "nan", "inf", "-inf", "-1", "0", "1e308", "-0.0", "\"x\"", "[]", "[1, 2]", "{}", "true",
-    "18446744073709551616", "1979-05-27",
+    "nan",
+    "inf",
+    "-inf",
+    "-1",
+    "0",
+    "1e308",
+    "-0.0",
+    "\"x\"",
+    "[]",
+    "[1, 2]",
+    "{}",
+    "true",
+    "18446744073709551616",
+    "1979-05-27",
 ];
 
 fn mutate(rng: &mut ChaCha8Rng, text: &str) -> String {
@@ -89,9 +101,15 @@ fn mutated_config_files_parse_or_fail_with_their_name() {
                 let c = StackConfig { vehicle, gains };
                 if c.check().is_ok() {
                     ok += 1;
-                    assert!(positive(c.vehicle.mass) && positive(c.vehicle.kappa), "{what}");
+                    assert!(
+                        positive(c.vehicle.mass) && positive(c.vehicle.kappa),
+                        "{what}"
+                    );
                     assert!(c.vehicle.inertia.iter().all(|i| positive(*i)), "{what}");
-                    assert!((0.0..=1.0).contains(&c.gains.attitude_estimator.rho), "{what}");
+                    assert!(
+                        (0.0..=1.0).contains(&c.gains.attitude_estimator.rho),
+                        "{what}"
+                    );
                 } else {
                     err += 1;
                 }
@@ -144,7 +162,8 @@ fn random_overrides_never_panic_and_name_the_key() {
             Err(_) => panic!("{what}: with_overrides panicked"),
             Ok(Ok(c)) => {
                 ok += 1;
-                c.check().unwrap_or_else(|e| panic!("{what}: accepted but fails check: {e}"));
+                c.check()
+                    .unwrap_or_else(|e| panic!("{what}: accepted but fails check: {e}"));
             }
             Ok(Err(e)) => {
                 err += 1;

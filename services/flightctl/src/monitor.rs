@@ -65,25 +65,29 @@ pub fn run(
     let mut last_ack = None;
     // wake on truth only: every stage output of tick k is published before the truth of k + 1
     rt.run(&[&truth, &life], Duration::from_millis(50), |rt| {
-        // stage outputs of a tick are published before the plant's next tick: drain them first
+        // stage outputs of a tick are published before the plant's next tick: drain them first.
+        // Samples that fail validation (a faulty or poisoned writer) are rejected by the stack:
+        // they stay out of the metrics and out of what a restarted stage resumes from.
         while let Some(m) = att.take()? {
-            obs.trace.attitude.push(m);
+            keep(&mut obs.trace.attitude, m);
         }
         while let Some(m) = height.take()? {
-            obs.trace.height.push(m);
+            keep(&mut obs.trace.height, m);
         }
         while let Some(m) = sp.take()? {
-            obs.trace.setpoint.push(m);
+            keep(&mut obs.trace.setpoint, m);
         }
         while let Some(m) = cmd.take()? {
-            obs.trace.attitude_cmd.push(m);
+            keep(&mut obs.trace.attitude_cmd, m);
         }
         while let Some(m) = motor.take()? {
-            obs.trace.motor.push(m);
+            keep(&mut obs.trace.motor, m);
         }
         let mut last_imu = None;
         while let Some(m) = imu.take()? {
-            last_imu = Some(m);
+            if m.validate().is_ok() {
+                last_imu = Some(m);
+            }
         }
         {
             let mut l = latest.lock().unwrap();
@@ -146,16 +150,23 @@ pub fn run(
     // the stage outputs of the last tick may still be in flight
     std::thread::sleep(Duration::from_millis(20));
     while let Some(m) = att.take()? {
-        obs.trace.attitude.push(m);
+        keep(&mut obs.trace.attitude, m);
     }
     while let Some(m) = sp.take()? {
-        obs.trace.setpoint.push(m);
+        keep(&mut obs.trace.setpoint, m);
     }
     while let Some(m) = motor.take()? {
-        obs.trace.motor.push(m);
+        keep(&mut obs.trace.motor, m);
     }
     while let Some(m) = life.take()? {
         obs.lifecycle.push(m);
     }
     Ok(obs)
+}
+
+/// Keeps a valid sample.
+fn keep<T: Message>(v: &mut Vec<T>, m: T) {
+    if m.validate().is_ok() {
+        v.push(m);
+    }
 }

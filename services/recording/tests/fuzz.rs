@@ -91,17 +91,25 @@ fn truncated_files_give_a_prefix_of_the_messages_and_an_error() {
     let dir = scratch("truncated");
     let (bytes, all) = valid(&dir);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut cuts: Vec<usize> = (0..CASES).map(|_| rng.random_range(0..bytes.len())).collect();
+    let mut cuts: Vec<usize> = (0..CASES)
+        .map(|_| rng.random_range(0..bytes.len()))
+        .collect();
     cuts.extend([0, 1, 7, 8, 9, 16, bytes.len() - 1, bytes.len() - 8]);
     for cut in cuts {
         let what = format!("cut at {cut} of {}", bytes.len());
         let Some(r) = read(&dir, &bytes[..cut], &what) else {
-            assert!(cut < 8 + 9, "{what}: only a file without its first record may be refused");
+            assert!(
+                cut < 8 + 9,
+                "{what}: only a file without its first record may be refused"
+            );
             continue;
         };
         assert!(r.messages.len() <= all.len(), "{what}");
         for (i, m) in r.messages.iter().enumerate() {
-            assert!(same(m, &all[i]), "{what}: message {i} differs from the original");
+            assert!(
+                same(m, &all[i]),
+                "{what}: message {i} differs from the original"
+            );
         }
         if cut < bytes.len() {
             assert!(r.error.is_some(), "{what}: the damage is reported");

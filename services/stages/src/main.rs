@@ -11,13 +11,16 @@ use runtime::{CommonArgs, Join, Next, Pending, Runtime, Wake};
 use std::path::PathBuf;
 use std::time::Duration;
 
+mod poison;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "quad-stage",
     about = "Runs one stage of the quadrotor flight stack"
 )]
 struct Cli {
-    /// sensors | attitude | heightflow | controller | mixer
+    /// sensors | attitude | heightflow | controller | mixer (or `poison --topic NAME`: see
+    /// `quad-stage poison --help`)
     stage: String,
     #[command(flatten)]
     common: CommonArgs,
@@ -46,6 +49,9 @@ const BUF: usize = 16;
 
 fn main() {
     runtime::init_logging();
+    if std::env::args().nth(1).as_deref() == Some("poison") {
+        return poison::main(); // fault injector of the reliability tests (its own arguments)
+    }
     let cli = Cli::parse();
     if let Err(e) = run(&cli) {
         eprintln!("quad-stage {}: error: {e:#}", cli.stage);
@@ -283,7 +289,7 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
     drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = cmd_in.drain_into(&mut q)?;
         while let Some(a) = att_in.take()? {
-            if a.validate().is_ok() {
+            if valid(rt, &a) {
                 att = Some(a);
             }
         }

@@ -1,0 +1,167 @@
+//! Poisoned messages: during a real-time hover, `quad-stage poison` publishes NaN, ±Inf and
+//! absurd values into each input topic in turn, beside the real writer. Every consumer rejects
+//! them (counted in its lifecycle events, REJECTED_INPUT logged once per burst), holds its last
+//! good state, and the vehicle survives.
+
+use integration_tests::*;
+use ipc_types::*;
+use std::collections::BTreeMap;
+use std::process::Command;
+
+/// Input topics and their consumers; `true` when the topic is the consumer's primary input
+/// (every sample is stepped on, so every poisoned one must be rejected; a secondary sample can
+/// be superseded by a newer one before it is used, and then needs no rejection).
+const INPUTS: [(&str, &[(Stage, bool)]); 7] = [
+    ("quad/raw_imu", &[(Stage::Sensors, true)]),
+    ("quad/range", &[(Stage::Heightflow, false)]),
+    ("quad/flow", &[(Stage::Heightflow, false)]),
+    ("quad/imu", &[(Stage::Attitude, true)]),
+    (
+        "quad/attitude",
+        &[
+            (Stage::Heightflow, true),
+            (Stage::Controller, true),
+            (Stage::Mixer, true), // drained fully in real time (the failsafe's attitude)
+        ],
+    ),
+    ("quad/height", &[(Stage::Controller, false)]),
+    ("quad/thrust_moments", &[(Stage::Mixer, true)]),
+];
+
+/// One round of poison (every f64 field of the topic with every bad value); its report.
+fn poison(name: &str, topic: &str) -> serde_json::Value {
+    let out = Command::new(bin_dir().join("quad-stage"))
+        .args(["poison", "--topic", topic])
+        .args(["--period-ms", "15"])
+        .env("QUAD_PIPELINE", name)
+        .env("QUAD_CLOCK", "realtime")
+        .env("RUST_LOG", "error")
+        .output()
+        .expect("poison runs");
+    assert!(
+        out.status.success(),
+        "poison {topic}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("poison report")
+}
+
+#[test]
+fn poisoned_inputs_are_rejected_and_the_vehicle_survives() {
+    let out = scratch("poison");
+    let name = pipeline("poison");
+    let mut child = spawn_flightctl(&[
+        "run",
+        "--realtime",
+        "--duration",
+        "16",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    wait_supervisor(&out);
+    wait_tick(&name, 3000); // hovering
+    let mut invalid: BTreeMap<&str, u64> = BTreeMap::new();
+    // each topic in turn, then the actuator command (its consumer is the plant: the motors
+    // clamp and count what they get)
+    for (topic, _) in INPUTS.iter().chain([("quad/motor_pwm", &[][..])].iter()) {
+        let r = poison(&name, topic);
+        eprintln!("{r}");
+        let fields = r["fields"].as_array().unwrap().len();
+        assert_eq!(r["published"].as_u64().unwrap() as usize, fields * 5);
+        invalid.insert(topic, r["invalid"].as_u64().unwrap());
+    }
+    let t_poisoned = tick(&name);
+    assert!(child.wait().unwrap().success(), "the run completes");
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    let m = &s["metrics"];
+    assert_eq!(m["collision"], false, "{m}");
+    assert_eq!(m["crash"], false, "{m}");
+    assert_eq!(m["landed"], true, "{m}");
+    assert!(m["max_tilt_deg"].as_f64().unwrap() < 15.0, "{m}");
+    // the poison stays out of the run's metrics (the monitor keeps valid samples only)
+    for k in ["rms_roll_deg", "rms_height_m", "rms_vxy_m_s"] {
+        assert!(m[k].as_f64().is_some_and(f64::is_finite), "{k}: {m}");
+    }
+    assert!(
+        s["restarts"].as_array().unwrap().is_empty(),
+        "no stage died of poison: {}",
+        s["restarts"]
+    );
+    assert!(
+        s["metrics"]["ticks"].as_u64().unwrap() > t_poisoned,
+        "flew on after the poison"
+    );
+    // rejection counts as the stages report them (heartbeats and events carry `rejected`)
+    let life = recorded_lifecycle(&dir.join("run.mcap"));
+    let rejected = |st: Stage| {
+        life.iter()
+            .filter(|e| e.stage == st as u64 && e.header.instance_id < 9_000_000)
+            .map(|e| e.rejected)
+            .max()
+            .unwrap_or(0)
+    };
+    let events = |st: Stage| {
+        life.iter()
+            .filter(|e| e.stage == st as u64 && e.event == lifecycle::REJECTED_INPUT)
+            .map(|e| e.text())
+            .collect::<Vec<_>>()
+    };
+    for st in [
+        Stage::Sensors,
+        Stage::Attitude,
+        Stage::Heightflow,
+        Stage::Controller,
+        Stage::Mixer,
+    ] {
+        let (mut must, mut may) = (0, 0);
+        for (topic, consumers) in INPUTS {
+            for (c, primary) in consumers {
+                if *c == st {
+                    assert!(invalid[topic] > 0, "{topic}: some poison fails validate()");
+                    may += invalid[topic];
+                    if *primary {
+                        must += invalid[topic];
+                    }
+                }
+            }
+        }
+        let n = rejected(st);
+        eprintln!(
+            "{}: rejected {n} (must {must}, at most {may}); events {:?}",
+            st.name(),
+            events(st)
+        );
+        assert!(
+            n >= must && n <= may,
+            "{}: rejected {n}, expected {must}..={may}",
+            st.name()
+        );
+        // logged once per burst, not once per sample
+        let ev = events(st);
+        assert!(!ev.is_empty(), "{}: REJECTED_INPUT events", st.name());
+        assert!(
+            ev.len() < 16,
+            "{}: {} events for {n} rejections",
+            st.name(),
+            ev.len()
+        );
+    }
+    // the real mixer never sent an out-of-range PWM
+    let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
+    for msg in read.messages.iter().filter(|m| m.topic == MOTOR_PWM.name) {
+        let p: MotorPwm = recording::decode(&msg.data).unwrap();
+        if p.header.instance_id < 9_000_000 {
+            assert!(
+                p.pwm.iter().all(|x| (0.0..=255.0).contains(x)),
+                "pwm {:?} at tick {}",
+                p.pwm,
+                p.header.tick
+            );
+        }
+    }
+    assert_no_shm(&name);
+}
