@@ -190,7 +190,9 @@ pub fn tick(name: &str) -> u64 {
     status(name).and_then(|s| s["tick"].as_u64()).unwrap_or(0)
 }
 
-/// Waits until the plant reached `at_least` (panics after 90 s of wall time).
+/// Waits until the plant reached `at_least` (panics after 90 s of wall time). Polls less often
+/// while far away (each poll starts a `flightctl status` process, which loads the machine a
+/// real-time pipeline runs on): at most a third of the remaining real-time span, at least 20 ms.
 pub fn wait_tick(name: &str, at_least: u64) {
     let t0 = std::time::Instant::now();
     loop {
@@ -202,7 +204,10 @@ pub fn wait_tick(name: &str, at_least: u64) {
             t0.elapsed() < std::time::Duration::from_secs(90),
             "pipeline {name} stuck at tick {t}"
         );
-        std::thread::sleep(std::time::Duration::from_millis(20));
+        let remaining_ms = (at_least - t) * 2; // 500 Hz in real time; lockstep is faster
+        std::thread::sleep(std::time::Duration::from_millis(
+            (remaining_ms / 3).clamp(20, 500),
+        ));
     }
 }
 

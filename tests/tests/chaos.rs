@@ -1,0 +1,222 @@
+//! Chaos: during a real-time hover, kill -9 random stages on a seeded schedule (ChaCha8). Each
+//! run must end without collision, tilt < 15°, every kill answered by a restart, no stale
+//! /dev/shm files and no message-version refusal (IncompatibleTypes) on restart. Some
+//! schedules also kill the recorder: its MCAP is then readable up to its last second and
+//! `rerun rrd verify` passes on what it wrote.
+//!
+//! Default: 2 schedules × 10 s hover (~40 s). The 20-schedule variant is `#[ignore]` (~6 min):
+//! `cargo test --release -p integration-tests --test chaos -- --ignored`.
+
+use integration_tests::*;
+use ipc_types::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::io::Read;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const HOVER_S: u64 = 10;
+/// Hover starts after calibration, spin-up and take-off (~4 s of sim time): kill from 6 s on,
+/// up to 1.5 s before the landing.
+const FIRST_KILL: u64 = 3000;
+const LAST_KILL: u64 = (4 + HOVER_S) * 500 - 750;
+const STACK: [&str; 5] = ["sensors", "attitude", "heightflow", "controller", "mixer"];
+
+#[derive(Debug)]
+struct Schedule {
+    /// (tick, stage) of each stage kill, in order.
+    kills: Vec<(u64, &'static str)>,
+    /// Tick at which the recorder is killed too.
+    recorder: Option<u64>,
+}
+
+fn schedule(seed: u64, kill_recorder: bool) -> Schedule {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = rng.random_range(2..=4);
+    // at least 1 s between kills, so that each is answered before the next
+    let span = LAST_KILL - FIRST_KILL - (n as u64 - 1) * 500;
+    let mut offsets: Vec<u64> = (0..n).map(|_| rng.random_range(0..span)).collect();
+    offsets.sort();
+    let kills = offsets
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            (
+                FIRST_KILL + o + i as u64 * 500,
+                STACK[rng.random_range(0..STACK.len())],
+            )
+        })
+        .collect();
+    let recorder = kill_recorder.then(|| rng.random_range(FIRST_KILL..LAST_KILL));
+    Schedule { kills, recorder }
+}
+
+/// What one chaos run measured (printed for RELIABILITY.md).
+#[derive(Debug)]
+struct Outcome {
+    restarts: usize,
+    samples_lost: u64,
+    max_tilt_deg: f64,
+    late: u64,
+    missed: u64,
+}
+
+fn fly(seed: u64, kill_recorder: bool) -> Outcome {
+    let plan = schedule(seed, kill_recorder);
+    let tag = format!("chaos{seed}");
+    let out = scratch(&tag);
+    let name = pipeline(&tag);
+    let mut child = Command::new(bin_dir().join("flightctl"))
+        .args(["run", "--realtime", "--duration", &HOVER_S.to_string()])
+        .args(["--seed", &(seed + 1).to_string(), "--pipeline", &name])
+        .args(["--out", out.to_str().unwrap(), "--quiet"])
+        .env("RUST_LOG", "error")
+        .env("QUAD_CONFIG", repo_root().join("config"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("flightctl starts");
+    // the stages' errors (a refused restart would say so here)
+    let mut err = child.stderr.take().unwrap();
+    let errors = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = err.read_to_string(&mut s);
+        s
+    });
+    wait_supervisor(&out);
+    let mut events: Vec<(u64, &str)> = plan.kills.clone();
+    if let Some(t) = plan.recorder {
+        events.push((t, "recorder"));
+        events.sort();
+    }
+    let mut killed = 0;
+    let mut recorder_killed_at = None;
+    for (at, victim) in &events {
+        wait_tick(&name, *at);
+        if *victim == "recorder" {
+            let pid = processes_of(&name)
+                .into_iter()
+                .find(|(_, e)| e == "recorder")
+                .expect("recorder running")
+                .0;
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+            recorder_killed_at = Some(tick(&name));
+            continue;
+        }
+        // the previous kill was answered: a new instance runs
+        let t0 = Instant::now();
+        let pid = loop {
+            let st = status(&name).expect("status");
+            let answered = st["restarts"].as_array().unwrap().len() == killed;
+            let row = stage_row(&st, victim).expect("stage listed");
+            if answered && row["health"] == "running" {
+                break row["pid"].as_i64().unwrap() as i32;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "seed {seed}: kill {killed} not answered: {st}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        killed += 1;
+    }
+    let ok = child.wait().unwrap().success();
+    let errors = errors.join().unwrap();
+    assert!(ok, "seed {seed} {plan:?}: the run failed:\n{errors}");
+    for bad in ["IncompatibleTypes", "version mismatch", "cannot open"] {
+        assert!(
+            !errors.contains(bad),
+            "seed {seed}: {bad} on restart:\n{errors}"
+        );
+    }
+    assert_no_shm(&name);
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    let m = &s["metrics"];
+    assert_eq!(m["collision"], false, "seed {seed} {plan:?}: {m}");
+    assert_eq!(m["crash"], false, "seed {seed} {plan:?}: {m}");
+    assert_eq!(m["landed"], true, "seed {seed} {plan:?}: {m}");
+    let tilt = m["max_tilt_deg"].as_f64().unwrap();
+    assert!(tilt < 15.0, "seed {seed} {plan:?}: tilt {tilt}");
+    // every kill answered by exactly one restart, of that stage, for that reason
+    let r = s["restarts"].as_array().unwrap();
+    assert_eq!(r.len(), plan.kills.len(), "seed {seed} {plan:?}: {r:?}");
+    for ((_, stage), r) in plan.kills.iter().zip(r) {
+        assert_eq!(r[0], *stage, "seed {seed}: {r:?}");
+        assert!(r[2].as_str().unwrap().contains("SIGKILL"), "{r:?}");
+    }
+    match recorder_killed_at {
+        Some(t) => {
+            check_killed_recording(&dir, t as f64 * TICK_S);
+        }
+        None => {
+            // the lifecycle topic as recorded shows every exit and restart
+            let life = recorded_lifecycle(&dir.join("run.mcap"));
+            for (_, stage) in &plan.kills {
+                let st = Stage::from_name(stage).unwrap() as u64;
+                for ev in [lifecycle::EXIT, lifecycle::RESTART] {
+                    assert!(
+                        life.iter().any(|e| e.stage == st && e.event == ev),
+                        "seed {seed}: lifecycle shows {stage} {}",
+                        lifecycle::NAMES[ev as usize]
+                    );
+                }
+            }
+        }
+    }
+    let o = Outcome {
+        restarts: r.len(),
+        samples_lost: s["samples_lost"].as_u64().unwrap(),
+        max_tilt_deg: tilt,
+        late: s["late_commands"].as_u64().unwrap_or(0),
+        missed: s["missed_commands"].as_u64().unwrap_or(0),
+    };
+    eprintln!("chaos seed {seed}: {plan:?} -> {o:?}");
+    o
+}
+
+fn run_schedules(n: u64) {
+    let mut total = (0, 0, 0u64, 0.0f64);
+    for seed in 0..n {
+        // every other schedule kills the recorder too
+        let o = fly(seed, seed % 2 == 1);
+        total.0 += 1;
+        total.1 += o.restarts;
+        total.2 += o.samples_lost;
+        total.3 = total.3.max(o.max_tilt_deg);
+        let _ = (o.late, o.missed);
+    }
+    eprintln!(
+        "chaos: {} runs, {} stage kills answered, {} samples lost, max tilt {:.1} deg",
+        total.0, total.1, total.2, total.3
+    );
+}
+
+#[test]
+fn seeded_kill_9_schedules_in_real_time_keep_the_vehicle_flying() {
+    run_schedules(2);
+}
+
+/// The 20 schedules (~6 min).
+#[test]
+#[ignore]
+fn twenty_seeded_kill_9_schedules() {
+    run_schedules(20);
+}
+
+#[test]
+fn schedules_are_seeded_and_spaced() {
+    let a = schedule(3, true);
+    let b = schedule(3, true);
+    assert_eq!(format!("{a:?}"), format!("{b:?}"));
+    for s in (0..20).map(|k| schedule(k, false)) {
+        assert!((2..=4).contains(&s.kills.len()));
+        for w in s.kills.windows(2) {
+            assert!(w[1].0 >= w[0].0 + 500, "{s:?}");
+        }
+        assert!(s
+            .kills
+            .iter()
+            .all(|k| (FIRST_KILL..LAST_KILL + 1).contains(&k.0)));
+    }
+}
