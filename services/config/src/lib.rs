@@ -80,6 +80,18 @@ pub struct AttitudeEstimator {
     pub rho: f64,
 }
 
+/// Which rotation rate is subtracted from the optical flow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum FlowRotation {
+    /// The calibrated gyro (the write-up's formula).
+    #[default]
+    Gyro,
+    /// The rate of the attitude estimate (gyro plus the complementary filter's correction):
+    /// unbiased in steady hover, but wrong in accelerated flight.
+    Attitude,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HeightFlow {
@@ -98,6 +110,9 @@ pub struct HeightFlow {
     pub min_tilt_cos: f64,
     /// Optical flow sign and gyro compensation on (off only for the write-up's comparison).
     pub gyro_compensation: bool,
+    /// The rotation rate used for the compensation (`gyro` or `attitude`).
+    #[serde(default)]
+    pub flow_rotation: FlowRotation,
     /// Tilt correction h = d cos φ cos θ on (off only for the write-up's comparison).
     pub tilt_correction: bool,
 }

@@ -21,7 +21,8 @@
 //!   forward, stop, left, stop) and a scripted rotation (±15° pitch, then roll, alternating every 0.2 s),
 //!   with the rotation compensation off (`height_flow.gyro_compensation = false`), the write-up's
 //!   gyro ([`heightflow::Compensation::Gyro`]) and the attitude-estimate rate
-//!   ([`heightflow::Compensation::Attitude`], the stack's default), against the true body-frame
+//!   ([`heightflow::Compensation::Attitude`], `flow_rotation = "attitude"`, flown here; the stack's
+//!   default is the gyro since this experiment), against the true body-frame
 //!   horizontal velocity (what v_b = (ω − σ)·Δ recovers).
 
 use crate::control::hall;
@@ -315,9 +316,11 @@ pub fn tilt_run(profile: &Profile, base: &StackConfig, seed: u64) -> Result<Run>
     Ok(run)
 }
 
-/// The flow test: flies the default stack; shadows without compensation and with the gyro.
+/// The flow test: flies the stack with the attitude-rate compensation; shadows without
+/// compensation and with the gyro (the stack's default).
 pub fn flow_run(profile: &Profile, base: &StackConfig, seed: u64) -> Result<Run> {
-    let cfg = flow_config(base)?;
+    let cfg =
+        flow_config(base)?.with_overrides(&["height_flow.flow_rotation=\"attitude\"".into()])?;
     ensure!(
         cfg.gains.height_flow.gyro_compensation,
         "the flow test expects the stack's rotation compensation on"
@@ -486,14 +489,14 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             cms(fr.attitude)
         ),
         &format!(
-            "±15° rocking every 0.2 s, gyro rate RMS {} rad/s; the gyro compensation cuts the error {:.0}×, the attitude-rate one (stack default) {:.1}×",
+            "±15° rocking every 0.2 s, gyro rate RMS {} rad/s; the gyro compensation cuts the error {:.0}×, the attitude-rate one {:.1}×",
             sig(fr.rate, 2),
             fr.none / fr.gyro,
             fr.none / fr.attitude
         ),
     );
     sec.row(
-        "stack default (attitude-rate) vs gyro compensation in maneuvers",
+        "attitude-rate vs gyro compensation in maneuvers",
         "— (write-up uses the gyro)",
         format!(
             "{:.1}× the gyro's error in rotation, {:.1}× in translation",
@@ -666,7 +669,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
                     points: &pts(&fl, |r| r.gyro.v_body[axis]),
                 },
                 plot::Series {
-                    label: "attitude-rate compensation (stack)",
+                    label: "attitude-rate compensation (flown)",
                     points: &pts(&fl, |r| r.stack.v_body[axis]),
                 },
                 plot::Series {
@@ -679,7 +682,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     }
 
     sec.text = format!(
-        "Both tests fly the default stack in a hall (the profile's room enlarged; a held 30° tilt \
+        "Both tests fly the stack in a hall (the profile's room enlarged; a held 30° tilt \
          accelerates at 5.7 m/s²) at the write-up's {HOLD_H} m, with scripted attitude steps of the \
          commander. The estimator variants run as shadows on exactly the attitude, range and flow \
          samples of the stack's height/flow stage (a shadow built like the stage matched it bit for \
@@ -700,7 +703,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
          rotation none {} / gyro {} / attitude-rate {}. Without compensation the rotation reads as \
          ω·Δ of velocity; the write-up's gyro compensation removes it ({:.0}× smaller error in the \
          rotation segment).\n\n\
-         **Finding: the stack's default compensation is worse than the gyro's in maneuvers.** \
+         **Finding: the attitude-rate compensation is worse than the gyro's in maneuvers.** \
          `Compensation::Attitude` subtracts the rate of the attitude *estimate*, i.e. the gyro plus \
          the complementary filter's correction ρ/((1−ρ)dt)·(θ_acc − θ) ≈ 5 s⁻¹·(θ_acc − θ). In \
          accelerated flight the accelerometer reads ≈ level, so while the vehicle is tilted that \
@@ -708,8 +711,10 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
          gyro's {} in rotation, {} vs {} in translation (the attitude estimate itself is off by {:.1}° \
          / {:.1}° RMS in those segments, for the same reason). It removes a gyro bias from the \
          velocity in steady hover (services/heightflow unit tests), where θ_acc ≈ θ; for \
-         maneuvering, the plain calibrated gyro is the better compensation. (services/heightflow is \
-         not this phase's code; reported, not changed.)\n",
+         maneuvering, the plain calibrated gyro is the better compensation, and since this \
+         experiment it is the stack's default (`height_flow.flow_rotation = \"gyro\"`; with the \
+         turn-on bias calibrated away both hold a 600 s hover in 20/20 seeds). The flow flight here \
+         flies the attitude-rate variant so that both are measured on the same data.\n",
         mm(tm.rms_corrected),
         mm(tm.rms_raw),
         tm.mean_raw * 1e3,

@@ -34,12 +34,12 @@ pub fn writeup(base: &StackConfig, mix: f64) -> Result<Variant> {
     })
 }
 
-/// Our stack as configured (position hold with integral, attitude-rate flow compensation).
+/// Our stack as configured (position hold with integral, the configured flow compensation).
 pub fn ours(base: &StackConfig) -> Variant {
     Variant {
         name: "ours".into(),
         config: base.clone(),
-        compensation: Compensation::Attitude,
+        compensation: heightflow::Estimator::new(base).compensation(),
     }
 }
 

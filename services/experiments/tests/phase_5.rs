@@ -39,8 +39,8 @@ fn rotation_compensation_removes_rotation_from_the_flow_velocity() {
     // the rotation segment rotates: without compensation the error is of the order of ω·h
     assert!(r.rate > 1.0, "{r:?}");
     assert!(r.none > 0.3 * r.rate * HOLD_H, "{r:?}");
-    // the write-up's gyro compensation removes most of it, and the stack's default compensation
-    // (attitude-estimate rate) at least halves it
+    // the write-up's gyro compensation (the stack's default) removes most of it, and the
+    // attitude-estimate rate at least halves it
     assert!(r.gyro < 0.2 * r.none, "{r:?}");
     assert!(r.attitude < 0.5 * r.none, "{r:?}");
     // with compensation the rotation segment is about as clean as the translation segment

@@ -6,11 +6,13 @@
 //! * horizontal velocity from optical flow with rotation compensation (rates averaged over the
 //!   flow window) and height scaling: v_bx = (ω_y − σ1)·Δ, v_by = (−ω_x − σ2)·Δ,
 //!   Δ = h/(cos φ cos θ), smoothed with weight `flow_smoothing` on the previous estimate. The
-//!   compensating rate is, by default, the rate of change of the attitude estimate (the gyro plus
-//!   the complementary filter's correction, see [`Compensation::Attitude`]): it sums over the
-//!   window to the change of a bounded angle, so a gyro bias — or its slow drift after the
-//!   turn-on calibration — does not turn into a velocity bias and dead-reckoning drift, as the
-//!   raw gyro of the write-up's formula does ([`Compensation::Gyro`]);
+//!   compensating rate is the calibrated gyro by default (`height_flow.flow_rotation = "gyro"`,
+//!   [`Compensation::Gyro`], the write-up's formula). The alternative, the rate of change of the
+//!   attitude estimate ([`Compensation::Attitude`]), sums over a window to the change of a
+//!   bounded angle and so carries no gyro bias — it held a hover when the plant's gyro bias
+//!   drifted after calibration — but in accelerated flight the filter's accelerometer correction
+//!   reads as a false rotation (4.4× the gyro's error when manoeuvring, phase-5 experiment);
+//!   with a constant turn-on bias calibrated away both hold 600 s in 20/20 seeds;
 //! * invalid, too-low, out-of-range, saturated and stale (older than `max_age_s`) samples are
 //!   rejected and counted;
 //! * dead-reckoned horizontal position (world frame, rotated by the yaw estimate).
@@ -32,7 +34,7 @@ pub enum Compensation {
     /// ω + ρ/((1 − ρ)·dt)·(θ_acc − θ) for the complementary filter θ' = (1 − ρ)(θ + ω dt) + ρ θ_acc
     /// (exactly (θ_k − θ_{k−1})/dt, recovered from tick k's published estimate alone). Over a
     /// flow window it sums to the change of the estimated angle: the same high-frequency
-    /// rotation as the gyro, with no bias. The default when `gyro_compensation` is on.
+    /// rotation as the gyro, with no bias (`flow_rotation = "attitude"`).
     Attitude,
 }
 
@@ -70,10 +72,11 @@ fn fresh(max_age: f64, now: u64, sample: u64) -> bool {
 
 impl Estimator {
     pub fn new(cfg: &StackConfig) -> Estimator {
-        let comp = if cfg.gains.height_flow.gyro_compensation {
-            Compensation::Attitude
-        } else {
-            Compensation::None
+        let hf = &cfg.gains.height_flow;
+        let comp = match (hf.gyro_compensation, hf.flow_rotation) {
+            (false, _) => Compensation::None,
+            (true, quad_config::FlowRotation::Gyro) => Compensation::Gyro,
+            (true, quad_config::FlowRotation::Attitude) => Compensation::Attitude,
         };
         Estimator {
             cfg: cfg.gains.height_flow.clone(),
@@ -362,8 +365,8 @@ mod tests {
         // still vehicle rocking in pitch at 2 Hz, estimate = truth (the accelerometer agrees):
         // the per-tick attitude rate equals the angle's change, the flow is pure rotation
         let cfg = StackConfig::defaults();
-        let mut e = Estimator::new(&cfg);
-        assert_eq!(e.compensation(), Compensation::Attitude);
+        assert_eq!(Estimator::new(&cfg).compensation(), Compensation::Gyro);
+        let mut e = Estimator::new(&cfg).with_compensation(Compensation::Attitude);
         let rho = 0.01;
         let w = 2.0 * std::f64::consts::TAU;
         let amp = 0.2;
