@@ -93,6 +93,11 @@ impl Stage {
     }
 }
 
+/// Samples every topic keeps for late joiners (0.256 s at 500 Hz): a stage restarted after its
+/// predecessor died gets every input sample since the predecessor's last output and catches up
+/// exactly, instead of bridging the gap with one sample (in real time the pipeline moved on).
+pub const RESUME_HISTORY: usize = 128;
+
 const fn topic<T: Message>(name: &'static str, divider: u64, writer: Stage) -> TopicSpec {
     TopicSpec {
         name,
@@ -103,7 +108,7 @@ const fn topic<T: Message>(name: &'static str, divider: u64, writer: Stage) -> T
         size: core::mem::size_of::<T>(),
         divider,
         writer,
-        history: 1,
+        history: RESUME_HISTORY,
         max_buffer: 256,
         max_publishers: 2,
         max_subscribers: 10,

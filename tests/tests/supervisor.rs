@@ -169,6 +169,26 @@ fn real_time_kill_9_of_attitude_then_controller_keeps_hovering() {
     assert!(s["late_commands"].as_u64().is_some() && s["missed_commands"].as_u64().is_some());
     // the lifecycle topic (as recorded) shows the exits and restarts
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
+    // the restarted estimator resumed after its predecessor's last output and caught up from
+    // the topic's history: no tick estimated twice (and, within the 128-tick history, none
+    // skipped)
+    let ticks: Vec<u64> = read
+        .messages
+        .iter()
+        .filter(|m| m.topic == ipc_types::ATTITUDE.name)
+        .map(|m| {
+            recording::decode::<ipc_types::AttitudeEst>(&m.data)
+                .unwrap()
+                .header
+                .tick
+        })
+        .collect();
+    assert!(
+        ticks.windows(2).all(|w| w[1] > w[0]),
+        "attitude ticks strictly increase"
+    );
+    let skipped: u64 = ticks.windows(2).map(|w| w[1] - w[0] - 1).sum();
+    eprintln!("attitude ticks skipped across the restart: {skipped}");
     let events: Vec<ipc_types::StageStatus> = read
         .messages
         .iter()

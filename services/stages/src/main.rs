@@ -45,7 +45,11 @@ struct Cli {
 
 /// Wake at least this often when no input arrives (heartbeat, shutdown checks).
 const IDLE: Duration = Duration::from_millis(100);
-const BUF: usize = 16;
+/// Input buffer: room for the whole history a restarted instance asks for, and more.
+const BUF: usize = 2 * RESUME_HISTORY;
+/// Past samples asked for on connection: a restarted instance steps every input after its
+/// predecessor's last output (`drop_before(done + 1)` skips the ones already handled).
+const HISTORY: usize = RESUME_HISTORY;
 
 fn main() {
     runtime::init_logging();
@@ -192,7 +196,7 @@ fn single<I: Message, O: Message, F: FnMut(&I) -> O>(
     stage: Stage,
     make: impl Fn(Option<&O>) -> F,
 ) -> Result<()> {
-    let input = rt.subscriber::<I>(BUF, 1)?;
+    let input = rt.subscriber::<I>(BUF, HISTORY)?;
     let mut output = rt.publisher::<O>()?;
     let retire = Retire::new(rt)?;
     let shadow = shadow_of::<O>(rt, cli)?;
@@ -267,9 +271,9 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
         return single::<ThrustMoments, MotorPwm, _>(rt, cli, Stage::Mixer, mixer);
     }
     // real time: the plant's IMU is the failsafe's clock; the attitude estimate levels it out
-    let cmd_in = rt.subscriber::<ThrustMoments>(BUF, 1)?;
+    let cmd_in = rt.subscriber::<ThrustMoments>(BUF, HISTORY)?;
     let clock_in = rt.subscriber::<RawImu>(BUF, 0)?;
-    let att_in = rt.subscriber::<AttitudeEst>(BUF, 1)?;
+    let att_in = rt.subscriber::<AttitudeEst>(BUF, HISTORY)?;
     let mut out = rt.publisher::<MotorPwm>()?;
     let retire = Retire::new(rt)?;
     let shadow = shadow_of::<MotorPwm>(rt, cli)?;
@@ -358,9 +362,9 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
 }
 
 fn heightflow_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
-    let att_in = rt.subscriber::<AttitudeEst>(BUF, 1)?;
-    let range_in = rt.subscriber::<Range>(BUF, 1)?;
-    let flow_in = rt.subscriber::<Flow>(BUF, 1)?;
+    let att_in = rt.subscriber::<AttitudeEst>(BUF, HISTORY)?;
+    let range_in = rt.subscriber::<Range>(BUF, HISTORY)?;
+    let flow_in = rt.subscriber::<Flow>(BUF, HISTORY)?;
     let mut out = rt.publisher::<HeightEst>()?;
     let retire = Retire::new(rt)?;
     let shadow = shadow_of::<HeightEst>(rt, cli)?;
@@ -446,8 +450,8 @@ fn valid<T: Message>(rt: &mut Runtime, m: &T) -> bool {
 }
 
 fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
-    let att_in = rt.subscriber::<AttitudeEst>(BUF, 1)?;
-    let height_in = rt.subscriber::<HeightEst>(BUF, 1)?;
+    let att_in = rt.subscriber::<AttitudeEst>(BUF, HISTORY)?;
+    let height_in = rt.subscriber::<HeightEst>(BUF, HISTORY)?;
     let mut sp_out = rt.publisher::<Setpoint>()?;
     let mut cmd_out = rt.publisher::<AttitudeCmd>()?;
     let mut tm_out = rt.publisher::<ThrustMoments>()?;
