@@ -20,11 +20,36 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> a
         let loc = e
             .span()
             .map(|s| {
-                let line = text[..s.start.min(text.len())].lines().count().max(1);
-                format!(" (line {line})")
+                let start = s.start.min(text.len());
+                let line = text[..start].lines().count().max(1);
+                // a value error (wrong type, bad number) names the line only: add its key
+                match key_at(text, start) {
+                    Some(k) if !e.message().contains('`') => format!(" (line {line}, key `{k}`)"),
+                    _ => format!(" (line {line})"),
+                }
             })
             .unwrap_or_default();
         anyhow::anyhow!("{origin}{loc}: {}", e.message())
+    })
+}
+
+/// The dotted key (`table.key`) of the `key = value` line holding byte `at` of `text`.
+fn key_at(text: &str, at: usize) -> Option<String> {
+    let begin = text[..at].rfind('\n').map_or(0, |i| i + 1);
+    let end = text[at..].find('\n').map_or(text.len(), |i| at + i);
+    let (key, _) = text[begin..end].split_once('=')?;
+    let key = key.trim();
+    if key.is_empty() || key.starts_with('#') || key.starts_with('[') {
+        return None;
+    }
+    let table = text[..begin].lines().rev().map(str::trim).find_map(|l| {
+        l.strip_prefix('[')
+            .and_then(|l| l.split(']').next())
+            .map(|t| t.trim().trim_matches('[').to_string())
+    });
+    Some(match table {
+        Some(t) if !t.is_empty() => format!("{t}.{key}"),
+        _ => key.to_string(),
     })
 }
 
@@ -369,7 +394,12 @@ mod tests {
         let e = parse_toml::<Vehicle>(&wrong, "v.toml")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("line"), "{e}");
+        assert!(e.contains("line 4") && e.contains("`mass`"), "{e}");
+        let wrong = DEFAULT_GAINS.replace("rho = 0.01", "rho = [1, 2]");
+        let e = parse_toml::<Gains>(&wrong, "g.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`attitude_estimator.rho`"), "{e}");
     }
 
     #[test]
