@@ -158,6 +158,31 @@ pub fn shm_files(pipeline: &str) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// Makes a pipeline's files in /dev/shm that this user owns owner-only (0600). iceoryx2 0.10
+/// creates the domain's global management segment (`<prefix>…_node.0_10_0.global_mgmt`, the
+/// node counter) with `enable_global_access(true)` hard-coded, i.e. rw-rw-rw-, and has no
+/// setting for it; every other file it creates is already rw-------. Called once a node exists
+/// (the segment is then initialized: iceoryx2 marks initialization by the owner-read bit, which
+/// stays set), so other processes of the same user are not affected. Returns how many files
+/// it changed.
+pub fn restrict_shm(pipeline: &str) -> usize {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let uid = unsafe { libc::geteuid() };
+    let mut changed = 0;
+    for f in shm_files(pipeline) {
+        let p = std::path::Path::new("/dev/shm").join(f);
+        let Ok(m) = std::fs::symlink_metadata(&p) else {
+            continue;
+        };
+        if m.is_file() && m.uid() == uid && m.mode() & 0o077 != 0 {
+            let mode = m.mode() & 0o700;
+            changed += std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).is_ok()
+                as usize;
+        }
+    }
+    changed
+}
+
 /// Installs the `tracing` subscriber (RUST_LOG, default `info`), writing to stderr.
 pub fn init_logging() {
     let _ = tracing_subscriber::fmt()
@@ -409,6 +434,7 @@ impl Runtime {
                 )
             })?;
         let _ = node.try_cleanup_dead_nodes();
+        restrict_shm(&args.pipeline);
         let mut rt = Runtime {
             stage,
             pipeline: args.pipeline.clone(),
