@@ -412,9 +412,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
                 .join(", ")
         ),
         &format!(
-            "{secs:.0} s each after the stack's 1 s still-window bias calibration; the plant's \
-             Gauss–Markov τ also decays the turn-on offset (bias/τ ≈ 1e-4 rad/s per s), which \
-             dominates this drift"
+            "{secs:.0} s each after the stack's 1 s still-window bias calibration: what is left is \
+             the calibration's residual (noise over the 1 s window) and the bias's slow walk"
         ),
     );
     s.row(

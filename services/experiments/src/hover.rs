@@ -341,21 +341,30 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         "hover endurance, our stack",
         "—",
         &results[3].1,
-        "position hold + integral, attitude-rate flow compensation; target 600 s in 20/20",
+        "position hold + integral, gyro flow compensation; target 600 s in 20/20",
     ));
+    let dmax = |e: &[Endurance]| e.iter().map(|x| x.max_dist).fold(0.0, f64::max);
+    let dmean = |e: &[Endurance]| e.iter().map(|x| x.max_dist).sum::<f64>() / e.len() as f64;
+    let (wu_max, our_max) = (dmax(&results[0].1), dmax(&results[3].1));
+    let (wu_mean, our_mean) = (dmean(&results[0].1), dmean(&results[3].1));
+    let seed = ctx.seed;
     let text = format!(
         "Endurance = hover time until the first wall or ceiling contact (or crash), capped at the run \
 length, over {n} seeds in the 3 × 3 × 2.5 m room with every noise source on, flown in the in-process \
-harness on two threads. The write-up's structure (velocity damping a = −v/τh only, flow compensated with \
-the raw gyro) drifts: nothing holds position, and the raw gyro turns the residual gyro bias — the \
-turn-on bias decays after the still calibration (Gauss–Markov, 300 s) by ≈ 1.4e-4 rad/s per second — \
-into a flow-velocity bias b·Δ. Our stack (i) compensates the flow with the rate of change of the \
-attitude estimate, which sums over a window to the change of a bounded angle, so no bias reaches the \
-dead-reckoned position, and (ii) holds the dead-reckoned position with an integral (T_i = τp) that \
-removes the tilt offset b·(dt/ρ + τ_angle) the gyro bias leaves through the complementary filter and \
-the rate loop (0.47 m of steady position error with the proportional hold alone). What is left is the \
-random walk of the flow's count noise (1 count ≈ 1.2 mm at 0.5 m per 10 ms window: ≈ 0.3 m per axis in \
-600 s).\n"
+harness on two threads. In our plant the write-up's own structure (velocity damping a = −v/τh only, \
+flow compensated with the raw gyro) already lasts the full run: the write-up's 5 s and 30 s came from \
+a real vehicle (airflow, a less ideal flow sensor, battery), which the plant does not reproduce, so \
+these rows say that the structure is sound, not that we out-tuned it. What separates the variants is \
+the drift: the largest distance from the start over all seeds is {wu_max:.2} m for the write-up's \
+structure (mix 0.3; the mix weight barely changes it: it filters the velocity's noise, not its slow \
+error) and {our_max:.2} m for ours (mean over seeds of each run's largest distance: {wu_mean:.2} m vs \
+{our_mean:.2} m; the distance figure shows seed {seed}). Our stack holds the dead-reckoned position with an integral \
+(T_i = τp) that removes the tilt offset b·(dt/ρ + τ_angle) a residual gyro bias leaves through the \
+complementary filter and the rate loop (0.47 m of steady position error with the proportional hold \
+alone). What is left is the random walk of the flow's count noise (1 count ≈ 1.2 mm at 0.5 m per \
+10 ms window: ≈ 0.3 m per axis in 600 s); without flow noise the drift stays under 0.12 m. Because \
+every mix weight lasts the full run, the binary search on it is decided by the drift term of its \
+score alone.\n"
     );
     let figures = [f1, f2, f3]
         .iter()
