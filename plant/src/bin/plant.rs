@@ -226,6 +226,7 @@ fn realtime(
     let (mut late, mut missed) = (0u64, 0u64);
     // sensor→actuator latency: IMU of tick k published → the command of tick k received
     let mut latency = Latency::default();
+    let spin = runtime::anticipation_ns(Clock::Realtime);
     outs.publish(plant.frame(), false)?;
     let mut published_at = now_ns();
     loop {
@@ -249,6 +250,13 @@ fn realtime(
             let now = now_ns();
             if fresh || now + 20_000 >= deadline || runtime::signals::terminated() {
                 break;
+            }
+            if spin > 0 && now < published_at + spin {
+                // QUAD_RT_SPIN_US: poll for the command a while before blocking
+                if motor.pending() != Some(true) {
+                    std::thread::yield_now();
+                }
+                continue;
             }
             let _ = motor
                 .listener()

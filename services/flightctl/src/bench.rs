@@ -27,6 +27,23 @@ fn row(name: &str, value: String, note: &str) -> Row {
     }
 }
 
+/// The real-time tuning the bench compares with the defaults: stages sleep until shortly
+/// before their next input is due and poll for it, the plant polls for the command before it
+/// blocks, and the plant and stages run under SCHED_FIFO.
+pub const RT_TUNED: &[(&str, &str)] = &[("QUAD_RT_SPIN_US", "150"), ("QUAD_RT_PRIORITY", "10")];
+
+/// Runs `f` with the environment variables `vars` set (inherited by the processes it starts).
+fn with_env<T>(vars: &[(&str, &str)], f: impl FnOnce() -> T) -> T {
+    for (k, v) in vars {
+        std::env::set_var(k, v);
+    }
+    let r = f();
+    for (k, _) in vars {
+        std::env::remove_var(k);
+    }
+    r
+}
+
 /// The 1-minute load average (other builds and sweeps share the machine).
 pub fn load() -> String {
     std::fs::read_to_string("/proc/loadavg")
@@ -67,12 +84,14 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // ping-pong between two processes: the raw iceoryx2 baseline and our runtime
     let trips = if quick { 2_000 } else { 20_000 };
     // interleaved in rounds, so that load changes hit all three alike
-    let (mut ev, mut poll, mut stage) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut ev, mut poll, mut stage, mut spun) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..4 {
         ev.extend(pingpong::raw(trips / 4, false)?);
         poll.extend(pingpong::raw(trips / 4, true)?);
-        stage.extend(pingpong::stage_runtime(trips / 4)?);
+        stage.extend(with_env(NO_SPIN, || pingpong::stage_runtime(trips / 4))?);
+        spun.extend(pingpong::stage_runtime(trips / 4)?);
     }
+    let spun = percentiles_us(&mut spun, true);
     let (ev, poll, stage) = (
         percentiles_us(&mut ev, true),
         percentiles_us(&mut poll, true),
@@ -89,9 +108,19 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         "per hop through the stage runtime",
         fmt3(stage),
         &format!(
-            "Output::publish → Runtime::run wake → quad-stage constant steps and answers; {:.2}× raw p50, {:.2}× raw p99",
+            "same wake mechanism (QUAD_SPIN_US=0): Output::publish → Runtime::run wake → quad-stage constant steps and answers; {:.2}× raw p50, {:.2}× raw p99",
             stage[0] / ev[0],
             stage[1] / ev[1]
+        ),
+    ));
+    rows.push(row(
+        "per hop through the stage runtime, spin before block",
+        fmt3(spun),
+        &format!(
+            "lockstep default: polls its inputs (yielding) up to {} µs before the WaitSet; {:.2}× raw event p50, {:.2}× raw busy-poll p50",
+            runtime::SPIN_LOCKSTEP_US,
+            spun[0] / ev[0],
+            spun[0] / poll[0]
         ),
     ));
 
@@ -203,14 +232,51 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
 
     // full stack, multi-process, lockstep
     let scratch = std::env::temp_dir().join(format!("quad-bench-{}", std::process::id()));
-    for (record, pin_cpu) in [(false, None), (true, None), (true, Some(0))] {
+    const NO_SPIN: &[(&str, &str)] = &[("QUAD_SPIN_US", "0"), ("QUAD_SPIN_OBSERVER_US", "0")];
+    const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 7] = [
+        (
+            "lockstep full stack, recorder off, before: no spin",
+            false,
+            None,
+            NO_SPIN,
+        ),
+        (
+            "lockstep full stack, recorder on, before: no spin",
+            true,
+            None,
+            NO_SPIN,
+        ),
+        ("lockstep full stack, recorder off", false, None, &[]),
+        ("lockstep full stack, recorder on", true, None, &[]),
+        (
+            "lockstep full stack, recorder on, pinned to one CPU",
+            true,
+            Some(0),
+            &[],
+        ),
+        (
+            "lockstep full stack, recorder off, stages on CPU 0, observers on CPU 1",
+            false,
+            None,
+            SPLIT,
+        ),
+        (
+            "lockstep full stack, recorder on, stages on CPU 0, observers on CPU 1",
+            true,
+            None,
+            SPLIT,
+        ),
+    ];
+    let hover_ls = if quick { hover } else { 120.0 };
+    for (label, record, pin_cpu, env) in lockstep_runs {
         let opts = RunOptions {
             pipeline: name.clone(),
             clock: Clock::Lockstep,
             seed: 1,
             vehicle: "course".into(),
             noise: true,
-            duration: hover,
+            duration: hover_ls,
             out: scratch.clone(),
             config_dir: config_dir.to_path_buf(),
             sets: vec![],
@@ -220,13 +286,9 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             viewer: None,
             pin_cpu,
         };
-        let (_, s) = launcher::run(&opts)?;
+        let (dir, s) = with_env(env, || launcher::run(&opts))?;
         rows.push(row(
-            match (record, pin_cpu) {
-                (false, _) => "lockstep full stack, recorder off",
-                (true, None) => "lockstep full stack, recorder on",
-                (true, Some(_)) => "lockstep full stack, recorder on, pinned to one CPU",
-            },
+            label,
             format!("{:.1}× real time", s.speed),
             &format!(
                 "{:.1} s sim in {:.1} s wall (incl. start-up, {:.0} µs per tick), {} samples lost",
@@ -236,7 +298,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 s.samples_lost
             ),
         ));
-        if record && pin_cpu.is_none() {
+        if label == "lockstep full stack, recorder on" {
             if let Some(r) = &s.recorder {
                 let mcap = r["mcap_bytes"].as_f64().unwrap_or(0.0);
                 rows.push(row(
@@ -264,16 +326,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                     &format!("{cpu:.2} s CPU"),
                 ));
             }
-            if let Ok(rd) = std::fs::read_dir(&scratch) {
-                for e in rd.flatten() {
-                    if let Ok(m) = std::fs::metadata(e.path().join("run.rrd")) {
-                        rows.push(row(
-                            ".rrd size",
-                            format!("{:.0} kB per sim s", m.len() as f64 / 1e3 / s.sim_s),
-                            "",
-                        ));
-                    }
-                }
+            if let Ok(m) = std::fs::metadata(dir.join("run.rrd")) {
+                rows.push(row(
+                    ".rrd size",
+                    format!("{:.0} kB per sim s", m.len() as f64 / 1e3 / s.sim_s),
+                    "",
+                ));
             }
         }
     }
@@ -310,20 +368,31 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         };
     let mut p99 = [0.0; 2];
     let mut mem = None;
-    for record in [false, true] {
-        let hover = if record && long { 600.0 } else { hover_rt };
-        let sampler = record.then(|| {
+    let tuned_note = RT_TUNED
+        .iter()
+        .map(|(k, v)| format!("{k}={v}"))
+        .collect::<Vec<_>>()
+        .join(" ");
+    for (tuned, record) in [(false, false), (false, true), (true, false), (true, true)] {
+        let hover = if record && long && !tuned {
+            600.0
+        } else {
+            hover_rt
+        };
+        let sample = record && !tuned;
+        let sampler = sample.then(|| {
             memory::Sampler::start(
                 &name,
                 std::time::Duration::from_millis(200),
                 std::time::Duration::from_secs(2),
             )
         });
-        let r = realtime(
-            &rt_opts(record, hover),
-            if record { "rec" } else { "norec" },
-        );
-        mem = sampler.map(|s| (s.finish(), hover));
+        let env: &[(&str, &str)] = if tuned { RT_TUNED } else { &[] };
+        let tag = format!("{}{}", if tuned { "tuned-" } else { "" }, record);
+        let r = with_env(env, || realtime(&rt_opts(record, hover), &tag));
+        if let Some(s) = sampler {
+            mem = Some((s.finish(), hover));
+        }
         let (s, j) = r?;
         let l = &j["sensor_to_actuator_us"];
         let p = [
@@ -332,21 +401,27 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             l["max"].as_f64().unwrap_or(0.0),
         ];
         p99[record as usize] = p[1];
+        let label = format!(
+            "real-time sensor→actuator, recorder {}{}",
+            if record { "on" } else { "off" },
+            if tuned { ", tuned" } else { "" }
+        );
         rows.push(row(
-            if record {
-                "real-time sensor→actuator, recorder on"
-            } else {
-                "real-time sensor→actuator, recorder off"
-            },
+            &label,
             fmt3(p),
             &format!(
-                "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}",
+                "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}",
                 l["n"],
                 j["ticks"],
                 j["late"],
                 j["missed"],
                 if record {
                     format!("; p99 on/off = {:.2}", p[1] / p99[0].max(1e-9))
+                } else {
+                    String::new()
+                },
+                if tuned {
+                    format!("; {tuned_note}")
                 } else {
                     String::new()
                 }
@@ -356,7 +431,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             if let Some(r) = &s.recorder {
                 let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
                 rows.push(row(
-                    "recorder CPU, real time",
+                    &format!(
+                        "recorder CPU, real time{}",
+                        if tuned { ", tuned" } else { "" }
+                    ),
                     format!("{:.0} % of one core", 100.0 * cpu / s.wall_s),
                     &format!("{cpu:.2} s CPU in {:.1} s wall", s.wall_s),
                 ));
@@ -389,11 +467,18 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     }
 
     // restart and swap on a running real-time pipeline
+    let ops_dir = scratch.join("ops");
+    let _ = std::fs::remove_dir_all(&ops_dir);
+    std::fs::create_dir_all(&ops_dir)?;
     let ops = {
         let name = name.clone();
-        std::thread::spawn(move || operate(&name, Stage::Attitude, Stage::Controller))
+        let dir = ops_dir.clone();
+        std::thread::spawn(move || operate(&name, &dir, Stage::Attitude, Stage::Controller))
     };
-    let r = launcher::run(&rt_opts(false, if quick { 3.0 } else { 5.0 }));
+    let r = launcher::run(&RunOptions {
+        out: ops_dir.clone(),
+        ..rt_opts(false, if quick { 3.0 } else { 5.0 })
+    });
     let restart_ms = ops
         .join()
         .map_err(|_| anyhow::anyhow!("operate panicked"))??;
@@ -840,7 +925,7 @@ pub mod memory {
 /// Restart and swap times, measured on a running pipeline from another thread: restart =
 /// the supervisor's RESTART request (it terminates the stage) → the first step (heartbeat) of
 /// the new instance; swap = the supervisor's `request_to_handover_ms`.
-fn operate(pipeline: &str, restart: Stage, swap: Stage) -> Result<Option<f64>> {
+fn operate(pipeline: &str, scratch: &Path, restart: Stage, swap: Stage) -> Result<Option<f64>> {
     use ipc_types::control as cmd;
     use runtime::{control, CommonArgs, Runtime};
     use std::time::{Duration, Instant};
@@ -854,8 +939,15 @@ fn operate(pipeline: &str, restart: Stage, swap: Stage) -> Result<Option<f64>> {
             Duration::from_millis(500),
         )
     };
+    // the supervisor writes supervisor.json into the run folder once it answers requests
     let t0 = Instant::now();
-    while status().is_err() {
+    let has_marker = || {
+        std::fs::read_dir(scratch).is_ok_and(|rd| {
+            rd.flatten()
+                .any(|e| e.path().join("supervisor.json").exists())
+        })
+    };
+    while !has_marker() || status().is_err() {
         if t0.elapsed() > Duration::from_secs(30) {
             anyhow::bail!("no supervisor in pipeline {pipeline}");
         }

@@ -271,6 +271,11 @@ impl<T: Message> Output<T> {
 /// Something the WaitSet can wake on.
 pub trait Wake {
     fn listener(&self) -> &Listener<ipc::Service>;
+    /// Whether a sample is waiting, checked in shared memory without a system call (`None`:
+    /// cannot tell; the loop then never spins on this input set).
+    fn pending(&self) -> Option<bool> {
+        None
+    }
 }
 
 /// The input side of a topic: a subscriber and the listener of its events.
@@ -324,6 +329,114 @@ impl<T: Message> Input<T> {
 impl<T: Message> Wake for Input<T> {
     fn listener(&self) -> &Listener<ipc::Service> {
         &self.listener
+    }
+    fn pending(&self) -> Option<bool> {
+        Some(self.subscriber.has_samples().unwrap_or(false))
+    }
+}
+
+/// How long the WaitSet loop polls its inputs (yielding the CPU between polls) before it
+/// blocks: `QUAD_SPIN_US`, by default [`SPIN_LOCKSTEP_US`] in lockstep and 0 in real time.
+/// While a consumer finds its input by polling, it leaves the event pending, so the producer's
+/// `notify` costs no system call and nobody sleeps or is woken.
+pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
+    let observer = matches!(stage, Stage::Monitor | Stage::Recorder | Stage::Supervisor);
+    let default = match clock {
+        Clock::Lockstep => SPIN_LOCKSTEP_US,
+        _ => 0,
+    };
+    let var = if observer {
+        "QUAD_SPIN_OBSERVER_US"
+    } else {
+        "QUAD_SPIN_US"
+    };
+    std::env::var(var)
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(default)
+        * 1000
+}
+
+/// Placement and priority of the calling thread, from the environment (all optional):
+/// `QUAD_PIN_STAGES=CPU` / `QUAD_PIN_OBSERVERS=CPU` pin the plant and stages / the monitor and
+/// recorder to one CPU; `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under SCHED_FIFO
+/// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies).
+fn tune_thread(stage: Stage, clock: Clock) {
+    let observer = matches!(stage, Stage::Monitor | Stage::Recorder | Stage::Supervisor);
+    let var = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<i32>().ok());
+    let pin = if observer {
+        var("QUAD_PIN_OBSERVERS")
+    } else {
+        var("QUAD_PIN_STAGES")
+    };
+    if let Some(cpu) = pin.filter(|c| (0..1024).contains(c)) {
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu as usize, &mut set);
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
+            }
+        }
+    }
+    if clock == Clock::Realtime {
+        // absolute sleeps (pacing, anticipation) wake on time, not up to 50 µs late
+        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+    }
+    if let Some(prio) = var("QUAD_RT_PRIORITY").filter(|p| (1..=99).contains(p)) {
+        if clock == Clock::Realtime && !observer {
+            let param = libc::sched_param {
+                sched_priority: prio,
+            };
+            if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+                tracing::warn!(
+                    "{}: cannot set SCHED_FIFO priority {prio}: {}",
+                    stage.name(),
+                    std::io::Error::last_os_error()
+                );
+            }
+        }
+    }
+}
+
+/// Real time: how long before its next input is due (a tick after the last one) a stage stops
+/// sleeping and polls for it, and how long after it keeps polling before it blocks in the
+/// WaitSet (`QUAD_RT_SPIN_US`, default 0: off). The wake-up of a sleeping process (tens of µs
+/// on a VM, more under load) then happens before the data arrives instead of after it.
+pub fn anticipation_ns(clock: Clock) -> u64 {
+    match clock {
+        Clock::Lockstep => 0,
+        Clock::Realtime => {
+            std::env::var("QUAD_RT_SPIN_US")
+                .ok()
+                .and_then(|v| v.parse::<u64>().ok())
+                .unwrap_or(0)
+                .min(1000)
+                * 1000
+        }
+    }
+}
+
+/// Default spin before blocking in lockstep, µs.
+pub const SPIN_LOCKSTEP_US: u64 = 50;
+
+/// Polls `inputs` for up to `budget_ns`, yielding between polls; true once one has a sample.
+fn spin_for_input(inputs: &[&dyn Wake], budget_ns: u64) -> bool {
+    if budget_ns == 0 {
+        return false;
+    }
+    let t0 = pacing::now_ns();
+    loop {
+        for i in inputs {
+            match i.pending() {
+                Some(true) => return true,
+                Some(false) => {}
+                None => return false,
+            }
+        }
+        if pacing::now_ns() - t0 > budget_ns {
+            return false;
+        }
+        std::thread::yield_now();
     }
 }
 
@@ -435,6 +548,7 @@ impl Runtime {
             })?;
         let _ = node.try_cleanup_dead_nodes();
         restrict_shm(&args.pipeline);
+        tune_thread(stage, args.clock);
         let mut rt = Runtime {
             stage,
             pipeline: args.pipeline.clone(),
@@ -675,7 +789,45 @@ impl Runtime {
         if body(self)? == Next::Stop {
             return Ok(false);
         }
+        let spin = spin_budget_ns(self.clock, self.stage);
+        let lead = anticipation_ns(self.clock);
+        // real time: when the primary input (the first) last arrived; the next one is due a
+        // tick later
+        let mut primary_at: Option<u64> = None;
+        let mut early: Option<u64> = None;
+        let primary_pending =
+            |lead: u64| lead > 0 && inputs.first().and_then(|i| i.pending()) == Some(true);
         loop {
+            let mut found = spin_for_input(inputs, spin);
+            if !found && lead > 0 {
+                if let (Some(t), Some(first)) = (primary_at, inputs.first()) {
+                    // sleep (hrtimer, µs) until shortly before the primary's next sample is
+                    // due, then poll for it
+                    let next = t + TICK_NS;
+                    if pacing::now_ns() + lead < next {
+                        pacing::sleep_until(next - lead);
+                        if first.pending() == Some(true) {
+                            // it came while we slept: we are late, wake earlier next time
+                            early = Some(pacing::now_ns().saturating_sub(2 * lead));
+                        }
+                    }
+                    let now = pacing::now_ns();
+                    found = spin_for_input(inputs, (next + lead).saturating_sub(now).max(1));
+                }
+            }
+            if found {
+                // (this consumes the request, as the WaitSet's own check does)
+                if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+                    return Ok(true);
+                }
+                if primary_pending(lead) {
+                    primary_at = Some(early.take().unwrap_or_else(pacing::now_ns));
+                }
+                if body(self)? == Next::Stop {
+                    return Ok(false);
+                }
+                continue;
+            }
             let r = waitset
                 .wait_and_process_once_with_timeout(
                     |_id| {
@@ -690,6 +842,10 @@ impl Runtime {
             match r {
                 WaitSetRunResult::TerminationRequest => return Ok(true),
                 _ => {
+                    early = None;
+                    if primary_pending(lead) {
+                        primary_at = Some(pacing::now_ns());
+                    }
                     if body(self)? == Next::Stop {
                         return Ok(false);
                     }
@@ -942,9 +1098,12 @@ pub mod control {
             .create()
             .map_err(|e| anyhow!("control client: {e:?}"))?;
         let deadline = std::time::Instant::now() + timeout;
-        let pending = client
-            .send_copy(req)
-            .map_err(|e| anyhow!("control send: {e:?}"))?;
+        let send = || {
+            client
+                .send_copy(req)
+                .map_err(|e| anyhow!("control send: {e:?}"))
+        };
+        let mut pending = send()?;
         loop {
             if let Some(r) = pending
                 .receive()
@@ -956,6 +1115,10 @@ pub mod control {
                 anyhow::bail!("no supervisor answered in pipeline `{pipeline}` (is it running?)");
             }
             std::thread::sleep(Duration::from_millis(2));
+            if pending.number_of_server_connections() == 0 {
+                // no server had the request (the supervisor is starting): send it again
+                pending = send()?;
+            }
         }
     }
 }
