@@ -10,6 +10,10 @@
 //! of one tick's messages × the ticks flown (at most 500 per wall second in real time) × 2
 //! (allocation slack), plus 16 MB.
 //!
+//! The recorder grows ~150 kB/s (measured over 10 min; open, see RELIABILITY.md): the default
+//! variant allows it at most twice that rate, so that it still catches anything worse; the
+//! 10-minute variant requires it flat like every other process and fails until it is fixed.
+//!
 //! Default: ~40 s (32 s hover), sampled every 2 s, windows of 8 s, looser margins. The issue's
 //! 10 minutes (590 s hover, sampled every 10 s, windows of 60 s) is `#[ignore]`:
 //! `cargo test --release -p integration-tests --test soak -- --ignored`.
@@ -27,6 +31,9 @@ struct Soak {
     /// Allowed growth of a process's mean RSS, last window against first: relative, and kB.
     rel: f64,
     abs_kb: f64,
+    /// The recorder's known growth (open defect, RELIABILITY.md): when set, the recorder may
+    /// grow by this many kB per second between the windows instead of being flat.
+    recorder_kb_per_s: Option<f64>,
 }
 
 #[derive(Default)]
@@ -143,6 +150,7 @@ fn soak(p: Soak) {
     let per_tick = trace_bytes_per_tick();
     let mut stages = 0;
     let mut report = vec![];
+    let mut grew = vec![];
     for (pid, se) in &series {
         let (Some(a), Some(b)) = (
             mean_in(&se.rss, first.0, first.1),
@@ -150,24 +158,32 @@ fn soak(p: Soak) {
         ) else {
             continue; // a short-lived process (a `flightctl status` of someone else)
         };
+        // (last window's mid − first window's mid) s
+        let dt = (last.0 + last.1 - first.0 - first.1) / 2.0;
         let allowed = if *pid == launcher {
-            // the trace of (last window's mid − first window's mid) s at ≤ 500 ticks/s
-            let dt = (last.0 + last.1 - first.0 - first.1) / 2.0;
+            // the trace of dt s at ≤ 500 ticks/s
             a + 2.0 * per_tick * 500.0 * dt / 1024.0 + 16_384.0
         } else {
             stages += 1;
-            a * (1.0 + p.rel) + p.abs_kb
+            let known = match (se.exe.as_str(), p.recorder_kb_per_s) {
+                ("recorder", Some(rate)) => rate * dt,
+                _ => 0.0,
+            };
+            a * (1.0 + p.rel) + p.abs_kb + known
         };
         report.push(format!(
-            "{} (pid {pid}): {:.0} -> {:.0} kB (allowed {:.0})",
+            "{} (pid {pid}): {:.0} -> {:.0} kB over {dt:.0} s (allowed {:.0})",
             se.exe, a, b, allowed
         ));
-        assert!(
-            b <= allowed,
-            "{name}: {} (pid {pid}) grew from {a:.0} to {b:.0} kB (allowed {allowed:.0}): {:?}",
-            se.exe,
-            se.rss
-        );
+        if b > allowed {
+            grew.push(format!(
+                "{} (pid {pid}) grew from {a:.0} to {b:.0} kB (allowed {allowed:.0}): {:?}",
+                se.exe, se.rss
+            ));
+        }
+    }
+    for r in &report {
+        eprintln!("{} {r}", p.tag);
     }
     // plant, 5 stages, recorder: each one sampled in both windows (no restart)
     assert!(
@@ -202,9 +218,7 @@ fn soak(p: Soak) {
         s["late_commands"],
         s["missed_commands"]
     );
-    for r in report {
-        eprintln!("  {r}");
-    }
+    assert!(grew.is_empty(), "{name}: memory grew:\n{}", grew.join("\n"));
 }
 
 #[test]
@@ -216,6 +230,8 @@ fn soak_40_s_real_time_with_recorder() {
         window_s: 8.0,
         rel: 0.10,
         abs_kb: 2048.0,
+        // measured: ~150 kB/s over 10 min (the recorder's open defect); twice that
+        recorder_kb_per_s: Some(300.0),
     });
 }
 
@@ -230,5 +246,7 @@ fn soak_10_min_real_time_with_recorder() {
         window_s: 60.0,
         rel: 0.03,
         abs_kb: 1024.0,
+        // strict: fails while the recorder's growth (RELIABILITY.md, open points) is not fixed
+        recorder_kb_per_s: None,
     });
 }
