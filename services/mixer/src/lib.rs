@@ -29,6 +29,84 @@ pub struct Mixer {
     flying: bool,
     last_out: MotorPwm,
     rejected: u64,
+    fallback: Fallback,
+}
+
+/// The attitude the failsafe levels out on: the newest estimate, propagated with the raw gyro
+/// (less the bias learnt from the estimates) while the estimate is stale — the sensor frontend
+/// or the estimator may be the stage that died.
+#[derive(Debug, Clone, Default)]
+struct Fallback {
+    /// body = rot_t · sensor
+    rot_t: [[f64; 3]; 3],
+    /// Recent raw body rates by tick (the estimate of a tick arrives after its raw sample).
+    raw: std::collections::VecDeque<(u64, [f64; 3])>,
+    bias: [f64; 3],
+    bias_n: u64,
+    /// Roll, pitch at `tick`, and the body rates then.
+    angles: [f64; 2],
+    rates: [f64; 3],
+    tick: Option<u64>,
+    /// Tick of the newest estimate the propagation started from.
+    att_tick: Option<u64>,
+}
+
+impl Fallback {
+    fn body(&self, raw: &RawImu) -> [f64; 3] {
+        let v = raw.gyro_dps.map(f64::to_radians);
+        std::array::from_fn(|i| (0..3).map(|j| self.rot_t[i][j] * v[j]).sum())
+    }
+
+    fn propagate(&mut self, upto: u64) {
+        let Some(mut t) = self.tick else { return };
+        for &(k, w) in self.raw.iter() {
+            if k > t && k <= upto {
+                let dt = (k - t) as f64 * TICK_S;
+                let r: [f64; 3] = std::array::from_fn(|i| w[i] - self.bias[i]);
+                self.angles[0] += r[0] * dt;
+                self.angles[1] += r[1] * dt;
+                self.rates = r;
+                t = k;
+            }
+        }
+        self.tick = Some(t);
+    }
+
+    fn gyro(&mut self, raw: &RawImu) {
+        if raw.validate().is_err() {
+            return;
+        }
+        let w = self.body(raw);
+        if self.raw.len() == 32 {
+            self.raw.pop_front();
+        }
+        self.raw.push_back((raw.header.tick, w));
+        self.propagate(raw.header.tick);
+    }
+
+    fn attitude(&mut self, a: &AttitudeEst) {
+        if a.validate().is_err() || a.valid == 0 {
+            return;
+        }
+        let k = a.header.tick;
+        if self.att_tick.is_some_and(|t| k <= t) {
+            return;
+        }
+        if let Some(&(_, w)) = self.raw.iter().find(|(t, _)| *t == k) {
+            // the estimate's rates are the calibrated gyro: the difference is the bias
+            let g = 1.0 / (self.bias_n.min(499) + 1) as f64;
+            for i in 0..3 {
+                self.bias[i] += g * (w[i] - a.rates[i] - self.bias[i]);
+            }
+            self.bias_n += 1;
+        }
+        self.att_tick = Some(k);
+        self.angles = [a.euler[0], a.euler[1]];
+        self.rates = a.rates;
+        self.tick = Some(k);
+        let newest = self.raw.back().map(|r| r.0).unwrap_or(k);
+        self.propagate(newest);
+    }
 }
 
 /// What the failsafe does at a given age of the last command.
@@ -74,6 +152,10 @@ impl Mixer {
             flying: false,
             last_out: MotorPwm::default(),
             rejected: 0,
+            fallback: Fallback {
+                rot_t: std::array::from_fn(|i| std::array::from_fn(|j| v.imu_rotation[j][i])),
+                ..Default::default()
+            },
         }
     }
 
@@ -103,10 +185,33 @@ impl Mixer {
         }
     }
 
+    /// Real time: the plant's raw IMU sample of every tick (the failsafe's clock and, when the
+    /// estimate goes stale, its gyro).
+    pub fn observe_gyro(&mut self, raw: &RawImu) {
+        self.fallback.gyro(raw);
+    }
+
+    /// Real time: every attitude estimate (what the failsafe levels out on; its difference to
+    /// the raw gyro teaches the fallback the gyro's bias).
+    pub fn observe_attitude(&mut self, att: &AttitudeEst) {
+        self.fallback.attitude(att);
+    }
+
+    /// The attitude the failsafe would level out on at `now`: roll, pitch, body rates — the
+    /// newest estimate propagated with the raw gyro, if the gyro is fresh.
+    pub fn fallback_attitude(&self, now: u64) -> Option<([f64; 2], [f64; 3])> {
+        let f = &self.fallback;
+        let t = f.tick?;
+        f.att_tick?;
+        (now.saturating_sub(t) as f64 * TICK_S <= self.cfg.gains.mixer.hold_s)
+            .then_some((f.angles, f.rates))
+    }
+
     /// Real time, on every clock tick `now` without a fresh command: when the last command is
     /// older than `hold_s`, the command of the failsafe — levelled out on `attitude` (if it is
-    /// fresh, else no moments) at `descend_thrust` of the weight, then, older than `descend_s`,
-    /// motors off. `None` while the last command is fresh (or the vehicle was not flying).
+    /// fresh; else on the fallback attitude of [`Mixer::observe_gyro`]; else no moments) at
+    /// `descend_thrust` of the weight, then, older than `descend_s`, motors off. `None` while
+    /// the last command is fresh (or the vehicle was not flying).
     pub fn failsafe(&mut self, now: u64, attitude: Option<&AttitudeEst>) -> Option<MotorPwm> {
         if !self.flying {
             return None;
@@ -131,11 +236,15 @@ impl Mixer {
                             <= self.cfg.gains.mixer.hold_s
                 });
                 // the cascaded law of the controller with a level target
-                let moments = match fresh {
-                    Some(a) => std::array::from_fn(|i| {
-                        let angle = if i < 2 { a.euler[i] } else { 0.0 };
+                let level = match fresh {
+                    Some(a) => Some(([a.euler[0], a.euler[1]], a.rates)),
+                    None => self.fallback_attitude(now),
+                };
+                let moments = match level {
+                    Some((angles, rates)) => std::array::from_fn(|i| {
+                        let angle = if i < 2 { angles[i] } else { 0.0 };
                         let rate_des = -angle / c.tau_angle[i];
-                        v.inertia[i] * (rate_des - a.rates[i]) / c.tau_rate[i]
+                        v.inertia[i] * (rate_des - rates[i]) / c.tau_rate[i]
                     }),
                     None => [0.0; 3],
                 };
@@ -386,7 +495,7 @@ mod tests {
         assert!(total < normal.thrust.iter().sum::<f64>());
         let roll = (m.allocation * Vector4::from(d.thrust))[1];
         assert!(roll < 0.0, "levelling moment {roll}");
-        // a stale attitude is not used: no moments
+        // a stale attitude and no gyro: no moments
         let stale = m.failsafe(now + ticks(g.hold_s) + 5, Some(&att)).unwrap();
         let n = m.allocation * Vector4::from(stale.thrust);
         assert!(n[1].abs() < 1e-12 && n[2].abs() < 1e-12);
@@ -421,5 +530,44 @@ mod tests {
             assert_eq!(a.step(&cmd), b.step(&cmd));
         }
         assert_eq!(a.failsafe(200, None), b.failsafe(200, None));
+    }
+
+    #[test]
+    fn failsafe_levels_out_on_the_gyro_when_the_estimate_is_stale() {
+        let cfg = StackConfig::defaults();
+        let hold = (cfg.gains.mixer.hold_s / TICK_S).round() as u64;
+        let mut m = Mixer::new(&cfg);
+        flying(&mut m, 100);
+        // estimates with a gyro bias of 0.01 rad/s on x: raw = calibrated + bias
+        let bias = 0.01;
+        let raw = |k: u64, wx: f64| RawImu {
+            header: Header::at(k),
+            gyro_dps: [(wx + bias).to_degrees(), 0.0, 0.0],
+            ..Default::default()
+        };
+        for k in 1..=600 {
+            m.observe_gyro(&raw(k, 0.0));
+            m.observe_attitude(&AttitudeEst {
+                header: Header::at(k),
+                euler: [0.0; 3],
+                valid: 1,
+                ..Default::default()
+            });
+        }
+        // the estimator dies; the vehicle rolls right at 0.5 rad/s for 0.1 s
+        for k in 601..=650 {
+            m.observe_gyro(&raw(k, 0.5));
+        }
+        let (angles, rates) = m.fallback_attitude(650).expect("gyro fresh");
+        assert!((angles[0] - 0.05).abs() < 2e-3, "{angles:?}"); // bias learnt and removed
+        assert!((rates[0] - 0.5).abs() < 1e-3, "{rates:?}");
+        let d = m.failsafe(650, None).expect("descending");
+        let roll = (m.allocation * Vector4::from(d.thrust))[1];
+        assert!(roll < 0.0, "moment against the roll: {roll}");
+        // no gyro either: no moments
+        let mut m2 = Mixer::new(&cfg);
+        flying(&mut m2, 100);
+        let d = m2.failsafe(100 + hold + 1, None).unwrap();
+        assert!((m2.allocation * Vector4::from(d.thrust))[1].abs() < 1e-12);
     }
 }

@@ -292,15 +292,18 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
     let inputs: [&dyn Wake; 3] = [&cmd_in, &clock_in, &att_in];
     drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = cmd_in.drain_into(&mut q)?;
+        let mut atts = Vec::new();
         while let Some(a) = att_in.take()? {
             if valid(rt, &a) {
                 att = Some(a);
+                atts.push(a);
             }
         }
-        let mut now = None;
+        let mut raws = Vec::new();
         while let Some(c) = clock_in.take()? {
-            now = Some(c.header.tick);
+            raws.push(c);
         }
+        let now = raws.last().map(|c| c.header.tick);
         if let Some(sh) = sh {
             if !sh.started() {
                 let Some(s) = sh.start(|j| q.front_tick().is_some_and(|f| f <= j + 1))? else {
@@ -314,6 +317,9 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
             q.drop_before(d + 1);
         }
         let m = mixer.as_mut().expect("state");
+        // the failsafe's fallback attitude: raw gyro first (the estimates look their tick up)
+        raws.iter().for_each(|r| m.observe_gyro(r));
+        atts.iter().for_each(|a| m.observe_attitude(a));
         while let Some(c) = q.pop() {
             let o = m.step(&c);
             if c.validate().is_err() {
