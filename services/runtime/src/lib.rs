@@ -433,12 +433,21 @@ fn spin_for_input(inputs: &[&dyn Wake], budget_ns: u64) -> bool {
                 None => return false,
             }
         }
-        if pacing::now_ns() - t0 > budget_ns {
+        let before = pacing::now_ns();
+        if before - t0 > budget_ns {
             return false;
         }
         std::thread::yield_now();
+        if pacing::now_ns() - before > YIELD_CONTENDED_NS {
+            // another process held the CPU for a while: the machine is oversubscribed, and
+            // polling would only take CPU time from it; block instead
+            return false;
+        }
     }
 }
+
+/// A yield that takes longer than this means other work was waiting for the CPU.
+const YIELD_CONTENDED_NS: u64 = 250_000;
 
 /// Samples of one input waiting to be joined with others by tick.
 pub struct Pending<T: Message> {
