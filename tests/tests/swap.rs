@@ -19,6 +19,8 @@ fn start(tag: &str, extra: &[&str]) -> (String, std::path::PathBuf, Child) {
     ];
     args.extend_from_slice(extra);
     let child = spawn_flightctl(&args);
+    // lockstep runs go at ~15-20x real time: poll only once the supervisor answers
+    wait_supervisor(&out);
     (name, out, child)
 }
 
@@ -32,7 +34,7 @@ fn swap(name: &str, stage: &str, extra: &[&str]) -> String {
 fn swapping_each_stage_with_the_same_binary_leaves_the_trajectory_bit_identical() {
     let (name, out, mut child) = start(
         "swap-each",
-        &["--duration", "60", "--seed", "4", "--no-record"],
+        &["--duration", "120", "--seed", "4", "--no-record"],
     );
     wait_tick(&name, 2000); // taking off
     for stage in ["sensors", "attitude", "heightflow", "controller", "mixer"] {
@@ -68,7 +70,7 @@ fn swapping_each_stage_with_the_same_binary_leaves_the_trajectory_bit_identical(
     flightctl(&[
         "sim",
         "--duration",
-        "60",
+        "120",
         "--seed",
         "4",
         "--truth-out",
@@ -83,7 +85,7 @@ fn swapping_each_stage_with_the_same_binary_leaves_the_trajectory_bit_identical(
 
 #[test]
 fn swapping_the_attitude_estimator_with_another_rho_takes_effect_at_the_swap_tick() {
-    let (name, out, mut child) = start("swap-rho", &["--duration", "40"]);
+    let (name, out, mut child) = start("swap-rho", &["--duration", "60"]);
     wait_tick(&name, 3000); // hovering
     let said = swap(
         &name,
@@ -140,7 +142,7 @@ fn swapping_the_attitude_estimator_with_another_rho_takes_effect_at_the_swap_tic
 
 #[test]
 fn a_swap_to_a_missing_binary_or_bad_override_is_refused_and_the_run_goes_on() {
-    let (name, out, mut child) = start("swap-bad", &["--duration", "20", "--no-record"]);
+    let (name, out, mut child) = start("swap-bad", &["--duration", "60", "--no-record"]);
     wait_tick(&name, 500);
     let run = |args: &[&str]| {
         Command::new(bin_dir().join("flightctl"))
