@@ -821,10 +821,11 @@ pub mod memory {
             .file_name()?
             .to_string_lossy()
             .into_owned();
-        Some(match exe.as_str() {
-            "quad-stage" => args.get(1).cloned().unwrap_or(exe),
-            _ => exe,
-        })
+        match exe.as_str() {
+            "quad-stage" => args.get(1).cloned(),
+            "plant" | "recorder" => Some(exe),
+            _ => None, // not a process of the pipeline (e.g. the launcher's `git`)
+        }
     }
 
     fn children() -> Vec<u32> {
