@@ -447,18 +447,39 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
         last_truth: None,
         ended: false,
     };
+    // a damaged file may hold records that read but do not decode: skip them, say how many
+    let mut undecodable = 0usize;
+    let mut first: Option<String> = None;
     for m in &read.messages {
-        dispatch(&mut sink, m)?;
+        if let Err(e) = dispatch(&mut sink, m)? {
+            undecodable += 1;
+            first.get_or_insert_with(|| format!("{e:#}"));
+        }
+    }
+    if let Some(e) = first {
+        eprintln!(
+            "recorder: warning: {}: {undecodable} messages could not be decoded and were skipped (first: {e}); converting what was readable",
+            input.display()
+        );
     }
     sink.rrd.flush_all()?;
     close(sink.rrd);
-    println!("{} messages → {}", read.messages.len(), output.display());
+    println!(
+        "{} messages → {}",
+        read.messages.len() - undecodable,
+        output.display()
+    );
     Ok(())
 }
 
-fn dispatch(sink: &mut Sink, m: &recording::Recorded) -> Result<()> {
-    fn go<T: Message>(sink: &mut Sink, data: &[u8]) -> Result<()> {
-        sink.handle(&recording::decode::<T>(data)?)
+/// Logs one recorded message; the inner error is a message that does not decode (the outer
+/// one, a failure to write).
+fn dispatch(sink: &mut Sink, m: &recording::Recorded) -> Result<Result<()>> {
+    fn go<T: Message>(sink: &mut Sink, data: &[u8]) -> Result<Result<()>> {
+        match recording::decode::<T>(data) {
+            Ok(msg) => sink.handle(&msg).map(Ok),
+            Err(e) => Ok(Err(e)),
+        }
     }
     let d = &m.data;
     match m.topic.as_str() {
@@ -475,6 +496,6 @@ fn dispatch(sink: &mut Sink, m: &recording::Recorded) -> Result<()> {
         t if t == THRUST_MOMENTS.name => go::<ThrustMoments>(sink, d),
         t if t == MOTOR_PWM.name => go::<MotorPwm>(sink, d),
         t if t == STAGE_STATUS.name => go::<StageStatus>(sink, d),
-        _ => Ok(()), // /tf and observer acks: derived or infrastructure
+        _ => Ok(Ok(())), // /tf and observer acks: derived or infrastructure
     }
 }
