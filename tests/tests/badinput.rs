@@ -249,12 +249,7 @@ fn mixer_clamps_and_counts_out_of_range_pwm_in_a_recording() {
     assert!(clamped > 0, "nothing clamped: {s}");
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
     assert!(read.error.is_none(), "{:?}", read.error);
-    let pwm: Vec<MotorPwm> = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == MOTOR_PWM.name)
-        .map(|m| recording::decode(&m.data).unwrap())
-        .collect();
+    let pwm: Vec<MotorPwm> = recording::topic(&read.messages).unwrap();
     assert!(pwm.len() > 1000, "{} motor commands recorded", pwm.len());
     for w in pwm.windows(2) {
         assert!(w[1].clamped >= w[0].clamped, "count went down: {w:?}");

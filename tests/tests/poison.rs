@@ -152,8 +152,7 @@ fn poisoned_inputs_are_rejected_and_the_vehicle_survives() {
     }
     // the real mixer never sent an out-of-range PWM
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
-    for msg in read.messages.iter().filter(|m| m.topic == MOTOR_PWM.name) {
-        let p: MotorPwm = recording::decode(&msg.data).unwrap();
+    for p in recording::topic::<MotorPwm>(&read.messages).unwrap() {
         if p.header.instance_id < 9_000_000 {
             assert!(
                 p.pwm.iter().all(|x| (0.0..=255.0).contains(x)),

@@ -172,16 +172,10 @@ fn real_time_kill_9_of_attitude_then_controller_keeps_hovering() {
     // the restarted estimator resumed after its predecessor's last output and caught up from
     // the topic's history: no tick estimated twice (and, within the 128-tick history, none
     // skipped)
-    let ticks: Vec<u64> = read
-        .messages
+    let ticks: Vec<u64> = recording::topic::<ipc_types::AttitudeEst>(&read.messages)
+        .unwrap()
         .iter()
-        .filter(|m| m.topic == ipc_types::ATTITUDE.name)
-        .map(|m| {
-            recording::decode::<ipc_types::AttitudeEst>(&m.data)
-                .unwrap()
-                .header
-                .tick
-        })
+        .map(|a| a.header.tick)
         .collect();
     assert!(
         ticks.windows(2).all(|w| w[1] > w[0]),
@@ -189,12 +183,7 @@ fn real_time_kill_9_of_attitude_then_controller_keeps_hovering() {
     );
     let skipped: u64 = ticks.windows(2).map(|w| w[1] - w[0] - 1).sum();
     eprintln!("attitude ticks skipped across the restart: {skipped}");
-    let events: Vec<ipc_types::StageStatus> = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == ipc_types::STAGE_STATUS.name)
-        .map(|m| recording::decode(&m.data).unwrap())
-        .collect();
+    let events: Vec<ipc_types::StageStatus> = recording::topic(&read.messages).unwrap();
     for stage in [ipc_types::Stage::Attitude, ipc_types::Stage::Controller] {
         for ev in [ipc_types::lifecycle::EXIT, ipc_types::lifecycle::RESTART] {
             assert!(

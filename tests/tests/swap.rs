@@ -103,12 +103,7 @@ fn swapping_the_attitude_estimator_with_another_rho_takes_effect_at_the_swap_tic
     // the recording: ρ = 0.01 up to the tick before the hand-over, 0.005 from it on, every tick
     // exactly once
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
-    let att: Vec<ipc_types::AttitudeEst> = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == ipc_types::ATTITUDE.name)
-        .map(|m| recording::decode(&m.data).unwrap())
-        .collect();
+    let att: Vec<ipc_types::AttitudeEst> = recording::topic(&read.messages).unwrap();
     assert!(att.len() > 10_000, "{} attitude samples", att.len());
     for w in att.windows(2) {
         assert_eq!(
@@ -122,12 +117,7 @@ fn swapping_the_attitude_estimator_with_another_rho_takes_effect_at_the_swap_tic
         assert_eq!(a.rho, want, "tick {} (hand-over at {h})", a.header.tick);
     }
     // the lifecycle topic shows the shadow getting in step and the hand-over
-    let events: Vec<ipc_types::StageStatus> = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == ipc_types::STAGE_STATUS.name)
-        .map(|m| recording::decode(&m.data).unwrap())
-        .collect();
+    let events: Vec<ipc_types::StageStatus> = recording::topic(&read.messages).unwrap();
     for ev in [ipc_types::lifecycle::SWAP_READY, ipc_types::lifecycle::SWAP] {
         assert!(
             events
@@ -205,12 +195,7 @@ fn real_time_stale_commands_make_the_mixer_level_out_and_descend_then_recover() 
     assert!(m["max_tilt_deg"].as_f64().unwrap() < 15.0, "{m}");
     assert_eq!(m["landed"], true, "control came back and landed: {m}");
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
-    let pwm: Vec<ipc_types::MotorPwm> = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == ipc_types::MOTOR_PWM.name)
-        .map(|m| recording::decode(&m.data).unwrap())
-        .collect();
+    let pwm: Vec<ipc_types::MotorPwm> = recording::topic(&read.messages).unwrap();
     let descending: Vec<&ipc_types::MotorPwm> = pwm
         .iter()
         .filter(|p| p.flags & ipc_types::motor_flags::DESCEND != 0)
@@ -224,11 +209,9 @@ fn real_time_stale_commands_make_the_mixer_level_out_and_descend_then_recover() 
     assert!(!pwm
         .iter()
         .any(|p| p.flags & ipc_types::motor_flags::STOPPED != 0));
-    let events: Vec<ipc_types::StageStatus> = read
-        .messages
-        .iter()
-        .filter(|m| m.topic == ipc_types::STAGE_STATUS.name)
-        .map(|m| recording::decode(&m.data).unwrap())
+    let events: Vec<ipc_types::StageStatus> = recording::topic(&read.messages)
+        .unwrap()
+        .into_iter()
         .filter(|e: &ipc_types::StageStatus| e.event == ipc_types::lifecycle::FAILSAFE)
         .collect();
     let texts: Vec<String> = events.iter().map(|e| e.text()).collect();

@@ -4,18 +4,11 @@
 use anyhow::{anyhow, bail, Result};
 use ipc_types::*;
 use quad_config::StackConfig;
-use recording::{decode, read_messages, Recorded};
+pub use recording::topic;
+use recording::{decode, read_messages};
 use runtime::{CommonArgs, Output, Runtime};
 use std::collections::HashMap;
 use std::path::Path;
-
-/// Messages of one topic, in recorded order.
-pub fn topic<T: Message>(msgs: &[Recorded]) -> Result<Vec<T>> {
-    msgs.iter()
-        .filter(|m| m.topic == T::TOPIC.name)
-        .map(|m| decode::<T>(&m.data))
-        .collect()
-}
 
 /// The stack configuration stored in the recording's metadata.
 pub fn recorded_config(

@@ -292,6 +292,14 @@ pub struct ReadResult {
     pub metadata: Vec<(String, BTreeMap<String, String>)>,
 }
 
+/// The decoded messages of `T`'s topic, in recorded order.
+pub fn topic<T: Message>(msgs: &[Recorded]) -> Result<Vec<T>> {
+    msgs.iter()
+        .filter(|m| m.topic == T::TOPIC.name)
+        .map(|m| decode::<T>(&m.data))
+        .collect()
+}
+
 /// Reads every message of an MCAP file in file order. A truncated or corrupt file gives the
 /// messages before the damage and the error in [`ReadResult::error`]; a file that is not MCAP at
 /// all is an error.
