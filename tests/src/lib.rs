@@ -115,20 +115,41 @@ pub fn processes_of(pipeline: &str) -> Vec<(i32, String)> {
     found
 }
 
-/// Flies `flightctl run` with `extra` arguments in its own pipeline and scratch folder; returns
-/// the run folder and its summary, after checking the pipeline left no shared memory.
-pub fn fly_run(tag: &str, extra: &[&str]) -> (PathBuf, serde_json::Value) {
+/// `flightctl run` in its own pipeline (named after `tag`) and scratch folder, with `extra`.
+fn run_args(tag: &str, extra: &[&str]) -> (String, PathBuf, Vec<String>) {
     let out = scratch(tag);
     let name = pipeline(tag);
-    let mut args = vec![
+    let mut args: Vec<String> = [
         "run",
         "--pipeline",
         &name,
         "--out",
         out.to_str().unwrap(),
         "--quiet",
-    ];
-    args.extend_from_slice(extra);
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect();
+    args.extend(extra.iter().map(|a| a.to_string()));
+    (name, out, args)
+}
+
+/// Starts `flightctl run` with `extra` in its own pipeline and scratch folder, in the background,
+/// and waits until its supervisor answers; returns the pipeline name, the scratch folder and the
+/// child (the test drives the pipeline meanwhile).
+pub fn start_run(tag: &str, extra: &[&str]) -> (String, PathBuf, std::process::Child) {
+    let (name, out, args) = run_args(tag, extra);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let child = spawn_flightctl(&args);
+    wait_supervisor(&out);
+    (name, out, child)
+}
+
+/// Flies `flightctl run` with `extra` arguments in its own pipeline and scratch folder; returns
+/// the run folder and its summary, after checking the pipeline left no shared memory.
+pub fn fly_run(tag: &str, extra: &[&str]) -> (PathBuf, serde_json::Value) {
+    let (name, out, args) = run_args(tag, extra);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     flightctl(&args);
     assert_no_shm(&name);
     let dir = run_dir(&out);

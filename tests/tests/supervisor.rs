@@ -5,26 +5,7 @@ use integration_tests::*;
 use std::process::{Child, Command};
 
 fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Child) {
-    let out = scratch(tag);
-    let name = pipeline(tag);
-    let child = Command::new(bin_dir().join("flightctl"))
-        .args([
-            "run",
-            "--duration",
-            duration,
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-            "--no-record",
-        ])
-        .env("RUST_LOG", "error")
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .spawn()
-        .unwrap();
-    wait_supervisor(&out);
-    (name, out, child)
+    start_run(tag, &["--duration", duration, "--no-record"])
 }
 
 #[test]

@@ -7,21 +7,8 @@ use std::process::{Child, Command};
 use std::time::Duration;
 
 fn start(tag: &str, extra: &[&str]) -> (String, std::path::PathBuf, Child) {
-    let out = scratch(tag);
-    let name = pipeline(tag);
-    let mut args = vec![
-        "run",
-        "--pipeline",
-        &name,
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ];
-    args.extend_from_slice(extra);
-    let child = spawn_flightctl(&args);
-    // lockstep runs go at ~15-20x real time: poll only once the supervisor answers
-    wait_supervisor(&out);
-    (name, out, child)
+    // lockstep runs go at ~15-20x real time: start_run polls only once the supervisor answers
+    start_run(tag, extra)
 }
 
 fn swap(name: &str, stage: &str, extra: &[&str]) -> String {
