@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 /// `target/release` (or debug): the folder of the binaries the tests drive.
 pub fn bin_dir() -> PathBuf {
@@ -46,14 +47,15 @@ pub fn scratch(tag: &str) -> PathBuf {
     d
 }
 
-/// Runs `flightctl` with args; panics with its output on failure.
+/// Runs `flightctl` with args; panics with its output on failure, or when it has not finished
+/// within [`COMMAND_LIMIT`] (a pipeline that stalls must fail the test, never hang it).
 pub fn flightctl(args: &[&str]) -> String {
-    let out = Command::new(bin_dir().join("flightctl"))
-        .args(args)
+    let mut cmd = Command::new(bin_dir().join("flightctl"));
+    cmd.args(args)
         .env("RUST_LOG", "warn")
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .output()
-        .expect("flightctl runs");
+        .env("QUAD_CONFIG", repo_root().join("config"));
+    let limit = limit_for(args);
+    let out = output_within(&mut cmd, limit, pipeline_arg(args).as_deref());
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&out.stdout),
@@ -61,6 +63,145 @@ pub fn flightctl(args: &[&str]) -> String {
     );
     assert!(out.status.success(), "flightctl {args:?} failed:\n{text}");
     text
+}
+
+/// The longest a control command (status, swap, restart, stop) may take.
+pub const COMMAND_LIMIT: Duration = Duration::from_secs(120);
+
+/// How long a `flightctl` invocation may take: a run gets 2 × (its duration + 10 s) + 60 s (real
+/// time runs at 1×, lockstep much faster; a loaded machine is slower), anything else
+/// [`COMMAND_LIMIT`].
+fn limit_for(args: &[&str]) -> Duration {
+    if !matches!(args.first(), Some(&"run") | Some(&"sim")) {
+        return COMMAND_LIMIT;
+    }
+    let duration = args
+        .iter()
+        .position(|a| *a == "--duration")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|d| d.parse::<f64>().ok())
+        .unwrap_or(60.0);
+    Duration::from_secs_f64(60.0 + 2.0 * (duration + 10.0))
+}
+
+fn pipeline_arg(args: &[&str]) -> Option<String> {
+    args.iter()
+        .position(|a| *a == "--pipeline")
+        .and_then(|i| args.get(i + 1))
+        .map(|s| s.to_string())
+}
+
+/// Runs `cmd` to completion and returns its output; when it is still running after `limit`,
+/// stops it (and every process of `pipeline`, if given) and panics.
+pub fn output_within(
+    cmd: &mut Command,
+    limit: Duration,
+    pipeline: Option<&str>,
+) -> std::process::Output {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("command starts");
+    let read = |mut r: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut v = Vec::new();
+            let _ = r.read_to_end(&mut v);
+            v
+        })
+    };
+    let out = read(Box::new(child.stdout.take().unwrap()));
+    let err = read(Box::new(child.stderr.take().unwrap()));
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            break st;
+        }
+        if t0.elapsed() > limit {
+            stop(&mut child, pipeline);
+            panic!(
+                "{cmd:?} still running after {:.0} s: stopped (pipeline {pipeline:?})",
+                limit.as_secs_f64()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    std::process::Output {
+        status,
+        stdout: out.join().unwrap(),
+        stderr: err.join().unwrap(),
+    }
+}
+
+/// Stops a launcher that overran: SIGTERM (it stops its stages and writes what it has), then
+/// after 10 s SIGKILL to it and to every process left in its pipeline, and a sweep of the
+/// pipeline's shared memory.
+fn stop(child: &mut std::process::Child, pipeline: Option<&str>) {
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    if let Some(p) = pipeline {
+        for (pid, _) in processes_of(p) {
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        for f in runtime::shm_files(p) {
+            let _ = std::fs::remove_file(Path::new("/dev/shm").join(f));
+        }
+    }
+}
+
+/// A `flightctl run` started in the background. Waiting on it is bounded (see [`limit_for`]):
+/// a pipeline that stalls fails its test instead of hanging the test binary; dropping it (a
+/// failed assertion) stops the run and its stages.
+pub struct Flight {
+    child: std::process::Child,
+    pipeline: Option<String>,
+    limit: Duration,
+    started: Instant,
+}
+
+impl Flight {
+    pub fn id(&self) -> u32 {
+        self.child.id()
+    }
+    /// Waits for the run to end; panics (after stopping it) once it overruns its limit.
+    pub fn wait(&mut self) -> std::io::Result<std::process::ExitStatus> {
+        loop {
+            if let Some(st) = self.child.try_wait()? {
+                return Ok(st);
+            }
+            if self.started.elapsed() > self.limit {
+                stop(&mut self.child, self.pipeline.as_deref());
+                panic!(
+                    "run of pipeline {:?} still going after {:.0} s: stopped",
+                    self.pipeline,
+                    self.limit.as_secs_f64()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+    pub fn take_stderr(&mut self) -> Option<std::process::ChildStderr> {
+        self.child.stderr.take()
+    }
+    pub fn try_wait(&mut self) -> std::io::Result<Option<std::process::ExitStatus>> {
+        self.child.try_wait()
+    }
+}
+
+impl Drop for Flight {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            stop(&mut self.child, self.pipeline.as_deref());
+        }
+    }
 }
 
 /// The single run folder in `out`.
@@ -137,7 +278,7 @@ fn run_args(tag: &str, extra: &[&str]) -> (String, PathBuf, Vec<String>) {
 /// Starts `flightctl run` with `extra` in its own pipeline and scratch folder, in the background,
 /// and waits until its supervisor answers; returns the pipeline name, the scratch folder and the
 /// child (the test drives the pipeline meanwhile).
-pub fn start_run(tag: &str, extra: &[&str]) -> (String, PathBuf, std::process::Child) {
+pub fn start_run(tag: &str, extra: &[&str]) -> (String, PathBuf, Flight) {
     let (name, out, args) = run_args(tag, extra);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let child = spawn_flightctl(&args);
@@ -158,13 +299,32 @@ pub fn fly_run(tag: &str, extra: &[&str]) -> (PathBuf, serde_json::Value) {
 }
 
 /// Starts `flightctl run` with `args` in the background (the test drives it meanwhile).
-pub fn spawn_flightctl(args: &[&str]) -> std::process::Child {
-    Command::new(bin_dir().join("flightctl"))
-        .args(args)
+/// `QUAD_TEST_LOG_DIR=<dir>`: each run's log (RUST_LOG=info) goes to `<dir>/<pipeline>.log`.
+pub fn spawn_flightctl(args: &[&str]) -> Flight {
+    spawn_flightctl_with(args, false)
+}
+
+/// [`spawn_flightctl`], with its stderr piped to the test when `pipe_stderr` (take it with
+/// [`Flight::take_stderr`]).
+pub fn spawn_flightctl_with(args: &[&str], pipe_stderr: bool) -> Flight {
+    let pipeline = pipeline_arg(args);
+    let mut cmd = Command::new(bin_dir().join("flightctl"));
+    cmd.args(args)
         .env("RUST_LOG", "error")
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .spawn()
-        .expect("flightctl starts")
+        .env("QUAD_CONFIG", repo_root().join("config"));
+    if let Some(dir) = std::env::var_os("QUAD_TEST_LOG_DIR") {
+        let name = pipeline.clone().unwrap_or_else(|| "run".into());
+        let f = std::fs::File::create(Path::new(&dir).join(format!("{name}.log"))).unwrap();
+        cmd.env("RUST_LOG", "info").stderr(f);
+    } else if pipe_stderr {
+        cmd.stderr(std::process::Stdio::piped());
+    }
+    Flight {
+        child: cmd.spawn().expect("flightctl starts"),
+        pipeline,
+        limit: limit_for(args),
+        started: Instant::now(),
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -196,10 +356,9 @@ pub fn wait_supervisor(out: &Path) {
 
 /// `flightctl status --json` of a running pipeline (None while it does not answer).
 pub fn status(name: &str) -> Option<serde_json::Value> {
-    let out = Command::new(bin_dir().join("flightctl"))
-        .args(["status", "--json", "--pipeline", name])
-        .output()
-        .ok()?;
+    let mut cmd = Command::new(bin_dir().join("flightctl"));
+    cmd.args(["status", "--json", "--pipeline", name]);
+    let out = output_within(&mut cmd, COMMAND_LIMIT, None);
     if !out.status.success() {
         return None;
     }
@@ -278,11 +437,11 @@ pub fn recorded_lifecycle(mcap: &Path) -> Vec<ipc_types::StageStatus> {
 pub fn python() -> PathBuf {
     static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     PY.get_or_init(|| {
-        let out = Command::new("bash")
-            .arg(repo_root().join("scripts/setup-python.sh"))
-            .arg("--print-venv")
-            .output()
-            .expect("setup-python runs");
+        // a fresh machine downloads the packages: bounded, generously
+        let mut cmd = Command::new("bash");
+        cmd.arg(repo_root().join("scripts/setup-python.sh"))
+            .arg("--print-venv");
+        let out = output_within(&mut cmd, Duration::from_secs(1200), None);
         assert!(
             out.status.success(),
             "setup-python failed:\n{}",
@@ -301,11 +460,10 @@ pub fn python() -> PathBuf {
 
 /// Runs a checker of tests/python; panics with its output when it fails; returns its JSON.
 pub fn check(script: &str, args: &[&str]) -> serde_json::Value {
-    let out = Command::new(python())
-        .arg(repo_root().join("tests/python").join(script))
-        .args(args)
-        .output()
-        .expect("checker runs");
+    let mut cmd = Command::new(python());
+    cmd.arg(repo_root().join("tests/python").join(script))
+        .args(args);
+    let out = output_within(&mut cmd, Duration::from_secs(600), None);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),

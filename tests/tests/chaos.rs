@@ -12,7 +12,6 @@ use ipc_types::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::io::Read;
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const HOVER_S: u64 = 10;
@@ -66,20 +65,31 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     let tag = format!("chaos{seed}");
     let out = scratch(&tag);
     let name = pipeline(&tag);
-    let mut child = Command::new(bin_dir().join("flightctl"))
-        .args(["run", "--realtime", "--duration", &HOVER_S.to_string()])
-        .args(["--seed", &(seed + 1).to_string(), "--pipeline", &name])
-        .args(["--out", out.to_str().unwrap(), "--quiet"])
-        .env("RUST_LOG", "error")
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("flightctl starts");
+    let (hover, seed1) = (HOVER_S.to_string(), (seed + 1).to_string());
+    let mut child = spawn_flightctl_with(
+        &[
+            "run",
+            "--realtime",
+            "--duration",
+            &hover,
+            "--seed",
+            &seed1,
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ],
+        true,
+    );
     // the stages' errors (a refused restart would say so here)
-    let mut err = child.stderr.take().unwrap();
+    // (none when QUAD_TEST_LOG_DIR sends them to a file)
+    let err = child.take_stderr();
     let errors = std::thread::spawn(move || {
         let mut s = String::new();
-        let _ = err.read_to_string(&mut s);
+        if let Some(mut err) = err {
+            let _ = err.read_to_string(&mut s);
+        }
         s
     });
     wait_supervisor(&out);

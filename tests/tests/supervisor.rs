@@ -2,9 +2,9 @@
 //! another message layout.
 
 use integration_tests::*;
-use std::process::{Child, Command};
+use std::process::Command;
 
-fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Child) {
+fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Flight) {
     start_run(tag, &["--duration", duration, "--no-record"])
 }
 

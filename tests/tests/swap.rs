@@ -3,10 +3,10 @@
 //! failsafe when commands go stale in real time.
 
 use integration_tests::*;
-use std::process::{Child, Command};
+use std::process::Command;
 use std::time::Duration;
 
-fn start(tag: &str, extra: &[&str]) -> (String, std::path::PathBuf, Child) {
+fn start(tag: &str, extra: &[&str]) -> (String, std::path::PathBuf, Flight) {
     // lockstep runs go at ~15-20x real time: start_run polls only once the supervisor answers
     start_run(tag, extra)
 }
@@ -48,7 +48,7 @@ fn swapping_each_stage_with_the_same_binary_leaves_the_trajectory_bit_identical(
             .0
             .split_once('/')
             .unwrap();
-        assert_eq!(same, n, "{shadow}");
+        assert_eq!(same, n, "{w}");
         assert_ne!(w["old_pid"], w["new_pid"]);
     }
     assert!(s["restarts"].as_array().unwrap().is_empty());

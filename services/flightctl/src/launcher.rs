@@ -189,12 +189,23 @@ fn spawn(
             std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()),
         );
     }
-    if let Some(cpu) = opts.pin_cpu {
+    let pin = opts.pin_cpu;
+    let parent = std::process::id() as i32;
+    {
         use std::os::unix::process::CommandExt;
         // SAFETY: only async-signal-safe libc calls between fork and exec
         unsafe {
             cmd.pre_exec(move || {
-                pin_to(cpu);
+                // a stage outlives no supervisor: when this launcher dies (even by kill -9), the
+                // stage gets SIGTERM and shuts down cleanly (the launcher spawns from its main
+                // thread, which lives as long as the run)
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if libc::getppid() != parent {
+                    libc::raise(libc::SIGTERM);
+                }
+                if let Some(cpu) = pin {
+                    pin_to(cpu);
+                }
                 Ok(())
             });
         }

@@ -203,6 +203,9 @@ pub struct Output<T: Message> {
     seq: u64,
     /// A shadow instance holds its outputs instead of sending them (see [`swap`]).
     held: Option<VecDeque<T>>,
+    /// After a hand-over at tick H: outputs of ticks before H are dropped (the old instance
+    /// sent them; a shadow that was still behind at the hand-over steps them for its state).
+    live_from: Option<u64>,
 }
 
 /// Outputs a shadow instance keeps (more than the ticks between its step and the hand-over).
@@ -219,6 +222,9 @@ impl<T: Message> Output<T> {
             h.push_back(msg);
             return Ok(());
         }
+        if self.live_from.is_some_and(|f| msg.header().tick < f) {
+            return Ok(());
+        }
         self.send(msg)
     }
 
@@ -228,9 +234,11 @@ impl<T: Message> Output<T> {
     }
 
     /// Ends shadow mode at the hand-over tick: sends the kept outputs of ticks `>= from`
-    /// (the old instance published everything before), drops the others, and sends from now on.
-    /// Returns how many were sent.
+    /// (the old instance published everything before), drops the others, and from now on sends
+    /// every output of tick `>= from` (outputs of earlier ticks, stepped after the hand-over by a
+    /// shadow that was behind, are dropped). Returns how many were sent.
     pub fn release(&mut self, from: u64) -> Result<usize> {
+        self.live_from = Some(from);
         let mut n = 0;
         if let Some(h) = self.held.take() {
             for m in h.into_iter().filter(|m| m.header().tick >= from) {
@@ -312,8 +320,9 @@ impl<T: Message> Input<T> {
     pub fn drain_into(&self, q: &mut Pending<T>) -> Result<usize> {
         let mut n = 0;
         while let Some(m) = self.take()? {
-            q.push(m);
-            n += 1;
+            if q.push(m) {
+                n += 1;
+            }
         }
         Ok(n)
     }
@@ -452,23 +461,58 @@ const YIELD_CONTENDED_NS: u64 = 250_000;
 /// Samples of one input waiting to be joined with others by tick.
 pub struct Pending<T: Message> {
     q: VecDeque<T>,
+    /// The newest tick taken out: a sample of this tick or older is a repeat (two writers in a
+    /// hand-over, or history re-delivered by a restarted publisher) and is dropped.
+    taken: Option<u64>,
+    repeats: u64,
 }
 
 impl<T: Message> Default for Pending<T> {
     fn default() -> Self {
-        Pending { q: VecDeque::new() }
+        Pending {
+            q: VecDeque::new(),
+            taken: None,
+            repeats: 0,
+        }
     }
 }
 
 impl<T: Message> Pending<T> {
-    pub fn push(&mut self, m: T) {
-        self.q.push_back(m);
+    /// Queues a sample in tick order. A sample of a tick already queued or already taken out is
+    /// a repeat and is dropped: a stage must never step a tick twice (a repeated primary sample
+    /// would wait forever for a secondary sample already consumed). Samples of two writers (the
+    /// old and the new instance around a hand-over) may arrive out of order: they are sorted
+    /// in. Returns whether the sample was kept.
+    pub fn push(&mut self, m: T) -> bool {
+        let t = m.header().tick;
+        if self.taken.is_some_and(|n| t <= n) {
+            self.repeats += 1;
+            return false;
+        }
+        // almost always the newest: found at the back
+        let at = self
+            .q
+            .iter()
+            .rposition(|x| x.header().tick <= t)
+            .map_or(0, |i| i + 1);
+        if at > 0 && self.q[at - 1].header().tick == t {
+            self.repeats += 1;
+            return false;
+        }
+        self.q.insert(at, m);
+        true
+    }
+    /// Samples dropped as repeats.
+    pub fn repeats(&self) -> u64 {
+        self.repeats
     }
     pub fn front_tick(&self) -> Option<u64> {
         self.q.front().map(|m| m.header().tick)
     }
     pub fn pop(&mut self) -> Option<T> {
-        self.q.pop_front()
+        let m = self.q.pop_front()?;
+        self.taken = Some(m.header().tick);
+        Some(m)
     }
     pub fn is_empty(&self) -> bool {
         self.q.is_empty()
@@ -484,7 +528,7 @@ impl<T: Message> Pending<T> {
     /// Drops samples older than `tick`.
     pub fn drop_before(&mut self, tick: u64) {
         while self.front_tick().is_some_and(|t| t < tick) {
-            self.q.pop_front();
+            self.pop();
         }
     }
     /// For a secondary input at tick `tick` of the primary:
@@ -649,6 +693,7 @@ impl Runtime {
             instance: self.instance,
             seq: 0,
             held: None,
+            live_from: None,
         })
     }
 
@@ -1390,5 +1435,51 @@ pub mod swap {
             let st = self.st.borrow();
             (st.compared, st.identical)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::ImuCal;
+
+    fn at(tick: u64) -> ImuCal {
+        ImuCal {
+            header: Header::at(tick),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn pending_sorts_in_and_drops_repeats() {
+        let mut q = Pending::<ImuCal>::default();
+        assert!(q.push(at(10)));
+        assert!(q.push(at(12)));
+        // the new instance of a hand-over sending tick 12 again; the old one's 11 arriving late
+        assert!(!q.push(at(12)));
+        assert!(q.push(at(11)));
+        assert!(!q.push(at(10)));
+        assert_eq!(q.repeats(), 2);
+        assert_eq!(q.pop().unwrap().header.tick, 10);
+        // a tick older than one taken out is a repeat, even if never queued
+        assert!(!q.push(at(9)));
+        assert!(q.push(at(13)));
+        let ticks: Vec<u64> = std::iter::from_fn(|| q.pop().map(|m| m.header.tick)).collect();
+        assert_eq!(ticks, [11, 12, 13]);
+        // history re-delivered later: repeats
+        assert!(!q.push(at(12)));
+        assert!(!q.push(at(13)));
+        assert!(q.push(at(14)));
+        assert_eq!(q.repeats(), 5);
+    }
+
+    #[test]
+    fn lockstep_join_waits_only_for_a_due_sample() {
+        let mut q = Pending::<ImuCal>::default();
+        q.push(at(5));
+        q.push(at(7));
+        assert!(matches!(q.join(5, Clock::Lockstep), Join::Ready(Some(m)) if m.header.tick == 5));
+        assert!(matches!(q.join(6, Clock::Lockstep), Join::Wait));
+        assert!(matches!(q.join(7, Clock::Lockstep), Join::Ready(Some(_))));
     }
 }
