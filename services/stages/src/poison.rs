@@ -1,7 +1,10 @@
 //! `quad-stage poison --topic NAME`: a fault injector for the reliability tests. Beside the
 //! topic's real writer (every topic allows two publishers), it publishes copies of the newest
 //! real sample with one floating-point field replaced by NaN, ±Inf or an absurd magnitude,
-//! cycling over every f64 field of the payload and every bad value. The consumers must reject
+//! cycling over every f64 field of the payload and every bad value. Each copy is stamped with
+//! the topic's next due tick and sent at once, ahead of the real writer's sample of that tick:
+//! to a consumer it is the writer's own sample gone bad (consumers step each tick once and
+//! drop the late real sample as a repeat). The consumers must reject
 //! them (counted, logged once per burst, REJECTED_INPUT on the lifecycle topic) and hold their
 //! last good state or their failsafe.
 //!
@@ -13,7 +16,7 @@ use anyhow::{anyhow, bail, Result};
 use clap::Parser;
 use ipc_types::schema::FieldKind;
 use ipc_types::*;
-use runtime::{CommonArgs, Runtime};
+use runtime::{CommonArgs, Runtime, Wake};
 use std::time::{Duration, Instant};
 
 #[derive(Debug, Parser)]
@@ -108,11 +111,22 @@ fn poison<T: Message>(args: &Args) -> Result<serde_json::Value> {
     let mut unchecked = std::collections::BTreeSet::new();
     let mut last_real = Instant::now();
     while published < count {
-        while let Some(m) = input.take()? {
-            if m.header().instance_id != common.instance {
-                newest = Some(m);
-                last_real = Instant::now();
+        // wait for a fresh real sample (its successor is a whole period away)
+        let mut fresh = false;
+        while !fresh {
+            while let Some(m) = input.take()? {
+                if m.header().instance_id != common.instance {
+                    newest = Some(m);
+                    last_real = Instant::now();
+                    fresh = true;
+                }
             }
+            if fresh || last_real.elapsed().as_secs_f64() > args.wait_s {
+                break;
+            }
+            let _ = input
+                .listener()
+                .timed_wait(|_| {}, Duration::from_millis(10));
         }
         if last_real.elapsed().as_secs_f64() > args.wait_s {
             bail!(
@@ -126,7 +140,11 @@ fn poison<T: Message>(args: &Args) -> Result<serde_json::Value> {
             let value = VALUES[(published / fields.len()) % VALUES.len()];
             let mut bytes = as_bytes(&real).to_vec();
             bytes[word * 8..word * 8 + 8].copy_from_slice(&value.to_le_bytes());
-            let bad: T = from_bytes(&bytes).ok_or_else(|| anyhow!("layout"))?;
+            let mut bad: T = from_bytes(&bytes).ok_or_else(|| anyhow!("layout"))?;
+            let h = bad.header_mut();
+            let next = (h.tick + 1..).find(|t| T::TOPIC.due(*t)).unwrap();
+            h.sim_time_ns += (next - h.tick) * TICK_NS;
+            h.tick = next;
             if bad.validate().is_err() {
                 invalid += 1;
             } else {
