@@ -2,7 +2,7 @@
 """Checks a Rerun .rrd recording with the real reader (rerun-sdk's `rerun.experimental.RrdReader`).
 
     check_rrd.py RRD [--expect-entity PATH[:MIN_ROWS[:LO:HI]]]... [--expect-timeline NAME[:KIND]]...
-                     [--verify] [--allow-truncated] [--report FILE] [--quiet]
+                     [--verify] [--allow-truncated | --streamed] [--report FILE] [--quiet]
 
 * Every `--expect-entity` must exist with at least MIN_ROWS rows (default 1); with LO:HI every
   scalar value (`Scalars:scalars`) of that entity must be finite and within [LO, HI].
@@ -15,6 +15,10 @@
   `--allow-truncated`).
 * A file without footer/manifest (recorder killed) fails unless `--allow-truncated`; the readable
   chunks are still counted.
+* `--streamed`: the file is a live recording, written without footer by design (the footer's
+  chunk manifest would grow the recorder's memory for the whole run); a footer must be absent,
+  and `rerun rrd verify` runs with `--check-footers false`. (`flightctl convert` writes a file
+  with footer from the MCAP; so does `rerun rrd optimize`.)
 
 stdout: one JSON object `{entity: {rows, min, max, ...}}` for all entities (min/max are null for
 entities without scalars; `series` lists per-series count/min/max for multi-value entities). Human-readable notes and failures go to stderr.
@@ -312,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--expect-timeline", action="append", default=[], type=parse_timeline_spec, metavar="NAME[:KIND]")
     ap.add_argument("--verify", action="store_true", help="also run `rerun rrd verify`")
     ap.add_argument("--allow-truncated", action="store_true", help="accept a file without footer (killed recorder)")
+    ap.add_argument("--streamed", action="store_true", help="a live recording: no footer by design")
     ap.add_argument("--report", type=Path, help="write a full JSON report (summary + file info) here")
     ap.add_argument("--quiet", action="store_true", help="do not print the JSON summary")
     args = ap.parse_args(argv)
@@ -326,7 +331,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     failures: list[str] = []
-    if not info["footer"]:
+    if args.streamed and info["footer"]:
+        failures.append("--streamed: the file has a footer (the live recorder writes none)")
+    elif args.streamed:
+        note(f"note: no footer (live recording, by design); {sum(s.rows for s in entities.values())} rows")
+    elif not info["footer"]:
         msg = f"no RRD footer/manifest (recording not closed cleanly?): {info.get('footer_error', '')}"
         if args.allow_truncated:
             note(f"note: {msg}; {sum(s.rows for s in entities.values())} rows readable")
@@ -386,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
 
     verify_ok = None
     if args.verify:
-        verify_ok, out = run_verify(args.rrd, args.allow_truncated)
+        verify_ok, out = run_verify(args.rrd, args.allow_truncated or args.streamed)
         note(out.replace("\n", "\n    "))
         if not verify_ok:
             failures.append("`rerun rrd verify` failed (output above)")

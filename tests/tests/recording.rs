@@ -88,6 +88,7 @@ fn rrd_verifies_and_holds_the_expected_entities() {
         &[
             rrd.to_str().unwrap(),
             "--verify",
+            "--streamed",
             "--expect-entity",
             "/topics/attitude/euler[roll]:5000:-0.2:0.2",
             "--expect-entity",

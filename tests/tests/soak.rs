@@ -10,9 +10,8 @@
 //! of one tick's messages × the ticks flown (at most 500 per wall second in real time) × 2
 //! (allocation slack), plus 16 MB.
 //!
-//! The recorder grows ~150 kB/s (measured over 10 min; open, see RELIABILITY.md): the default
-//! variant allows it at most twice that rate, so that it still catches anything worse; the
-//! 10-minute variant requires it flat like every other process and fails until it is fixed.
+//! The recorder is flat like the stages since its .rrd is written without footer (the footer's
+//! chunk manifest grew it by ~150 kB/s, RELIABILITY.md finding 9).
 //!
 //! Default: ~40 s (32 s hover), sampled every 2 s, windows of 8 s, looser margins. The issue's
 //! 10 minutes (590 s hover, sampled every 10 s, windows of 60 s) is `#[ignore]`:
@@ -31,9 +30,6 @@ struct Soak {
     /// Allowed growth of a process's mean RSS, last window against first: relative, and kB.
     rel: f64,
     abs_kb: f64,
-    /// The recorder's known growth (open defect, RELIABILITY.md): when set, the recorder may
-    /// grow by this many kB per second between the windows instead of being flat.
-    recorder_kb_per_s: Option<f64>,
 }
 
 #[derive(Default)]
@@ -165,11 +161,7 @@ fn soak(p: Soak) {
             a + 2.0 * per_tick * 500.0 * dt / 1024.0 + 16_384.0
         } else {
             stages += 1;
-            let known = match (se.exe.as_str(), p.recorder_kb_per_s) {
-                ("recorder", Some(rate)) => rate * dt,
-                _ => 0.0,
-            };
-            a * (1.0 + p.rel) + p.abs_kb + known
+            a * (1.0 + p.rel) + p.abs_kb
         };
         report.push(format!(
             "{} (pid {pid}): {:.0} -> {:.0} kB over {dt:.0} s (allowed {:.0})",
@@ -230,8 +222,6 @@ fn soak_40_s_real_time_with_recorder() {
         window_s: 8.0,
         rel: 0.10,
         abs_kb: 2048.0,
-        // measured: ~150 kB/s over 10 min (the recorder's open defect); twice that
-        recorder_kb_per_s: Some(300.0),
     });
 }
 
@@ -246,7 +236,5 @@ fn soak_10_min_real_time_with_recorder() {
         window_s: 60.0,
         rel: 0.03,
         abs_kb: 1024.0,
-        // strict: fails while the recorder's growth (RELIABILITY.md, open points) is not fixed
-        recorder_kb_per_s: None,
     });
 }

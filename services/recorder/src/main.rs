@@ -139,17 +139,30 @@ fn blueprint() -> rerun::blueprint::Blueprint {
 }
 
 /// An .rrd file sink, plus a live viewer when asked: a gRPC URL, or `spawn` to start one.
-fn recording_stream(path: &Path, viewer: Option<&str>, id: &str) -> Result<rerun::RecordingStream> {
+/// `footer`: end the file with rerun's footer (a manifest of every chunk). Its metadata stays in
+/// memory until the file is closed, ~1.4 kB per chunk (the live recorder's memory grew 183 kB
+/// per second of flight with it, 12 kB/s without), so the live recorder writes none and
+/// `convert` (a finite input) does: `flightctl convert RUN.mcap` or `rerun rrd optimize`
+/// gives a live recording its manifest afterwards.
+fn recording_stream(
+    path: &Path,
+    viewer: Option<&str>,
+    id: &str,
+    footer: bool,
+) -> Result<rerun::RecordingStream> {
     use rerun::sink::{FileSink, GrpcSink, LogSink};
     let builder = rerun::RecordingStreamBuilder::new("quadstack")
         .recording_id(id)
         .send_properties(true)
         .recording_name(id)
         .with_blueprint(blueprint());
-    let mut sinks: Vec<Box<dyn LogSink>> =
-        vec![Box::new(FileSink::new(path).map_err(|e| {
-            anyhow!("cannot create {}: {e}", path.display())
-        })?)];
+    let options = rerun::sink::FileSinkOptions {
+        write_footer: footer,
+    };
+    let mut sinks: Vec<Box<dyn LogSink>> = vec![Box::new(
+        FileSink::with_options(path, options)
+            .map_err(|e| anyhow!("cannot create {}: {e}", path.display()))?,
+    )];
     if let Some(v) = viewer {
         let url = if v == "spawn" {
             let info = rerun::spawn(&rerun::SpawnOptions::default())
@@ -171,7 +184,7 @@ fn recording_stream(path: &Path, viewer: Option<&str>, id: &str) -> Result<rerun
     Ok(rec)
 }
 
-/// Flushes and closes the Rerun stream (the file footer is written when the stream drops).
+/// Flushes and closes the Rerun stream (`convert` writes its footer when the stream drops).
 fn close(rrd: rrd::RrdOut) {
     if let Err(e) = rrd.rec.flush_blocking() {
         tracing::warn!(
@@ -331,7 +344,7 @@ fn record(
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "run".into());
-    let rec = recording_stream(&out.join("run.rrd"), viewer, &id)?;
+    let rec = recording_stream(&out.join("run.rrd"), viewer, &id, false)?;
     let mut sink = Sink {
         mcap: Some(McapOut::create(
             &out.join("run.mcap"),
@@ -439,7 +452,7 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
         .and_then(|p| p.file_name())
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "run".into());
-    let rec = recording_stream(&output, None, &id)?;
+    let rec = recording_stream(&output, None, &id, true)?;
     let mut sink = Sink {
         mcap: None,
         rrd: rrd::RrdOut::new(rec, ROOM)?,
