@@ -21,7 +21,7 @@ fn constant_run(tag: &str, seed: u64) -> Vec<u8> {
             vec!["constant".into(), "--pwm".into(), "140".into()],
         )],
         observers: 1,
-        work_dir: std::env::temp_dir(),
+        work_dir: scratch(tag),
         pin_cpu: None,
         plant_args: [
             "--seed",
@@ -38,14 +38,20 @@ fn constant_run(tag: &str, seed: u64) -> Vec<u8> {
     let (obs, completed) = fly_pipeline(&spec).expect("pipeline flies");
     assert!(completed);
     assert_no_shm(&name);
-    let t = &obs.trace.truth;
+    // the monitor streams the ground truth to truth.bin in the work folder
+    let bytes = std::fs::read(spec.work_dir.join("truth.bin")).unwrap();
+    let t: Vec<Truth> = bytes
+        .chunks_exact(std::mem::size_of::<Truth>())
+        .map(|c| from_bytes::<Truth>(c).unwrap())
+        .collect();
+    assert_eq!(t.len() as u64, obs.ticks);
     assert!(t.len() > 500, "ran {} ticks", t.len());
     for (i, s) in t.iter().enumerate() {
         assert_eq!(s.header.tick, i as u64, "no tick lost or repeated");
     }
     assert!(t.iter().any(|s| s.position[2] > 0.01), "140 PWM lifts off");
     assert_eq!(obs.lost, 0);
-    obs.trace.truth_bytes()
+    bytes
 }
 
 #[test]

@@ -4,11 +4,8 @@
 //! first window against the mean of the last, with a small margin — and no growth of the
 //! pipeline's /dev/shm (file count and total size).
 //!
-//! `flightctl` is the exception, by design: its monitor keeps the whole trace (truth, attitude,
-//! height, setpoint, attitude command and motor command of every tick) in memory for the
-//! run's metrics and truth.bin. Its growth is bounded by what that trace can take: the bytes
-//! of one tick's messages × the ticks flown (at most 500 per wall second in real time) × 2
-//! (allocation slack), plus 16 MB.
+//! `flightctl` included: its monitor scores the run as it flies and streams truth.bin, in
+//! bounded memory.
 //!
 //! The recorder is flat like the stages since its .rrd is written without footer (the footer's
 //! chunk manifest grew it by ~150 kB/s, RELIABILITY.md finding 9).
@@ -18,7 +15,6 @@
 //! `cargo test --release -p integration-tests --test soak -- --ignored`.
 
 use integration_tests::*;
-use ipc_types::*;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
@@ -46,17 +42,6 @@ fn mean_in(s: &[(f64, u64)], from: f64, to: f64) -> Option<f64> {
         .map(|(_, r)| *r as f64)
         .collect();
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-}
-
-/// Bytes the monitor's trace takes per tick (truth, attitude, setpoint, attitude command and
-/// motor command every tick; height every 5th).
-fn trace_bytes_per_tick() -> f64 {
-    (std::mem::size_of::<Truth>()
-        + std::mem::size_of::<AttitudeEst>()
-        + std::mem::size_of::<Setpoint>()
-        + std::mem::size_of::<AttitudeCmd>()
-        + std::mem::size_of::<MotorPwm>()) as f64
-        + std::mem::size_of::<HeightEst>() as f64 / 5.0
 }
 
 fn soak(p: Soak) {
@@ -143,7 +128,6 @@ fn soak(p: Soak) {
         last.0 > first.1,
         "run too short for two windows: {end:.0} s"
     );
-    let per_tick = trace_bytes_per_tick();
     let mut stages = 0;
     let mut report = vec![];
     let mut grew = vec![];
@@ -156,13 +140,10 @@ fn soak(p: Soak) {
         };
         // (last window's mid − first window's mid) s
         let dt = (last.0 + last.1 - first.0 - first.1) / 2.0;
-        let allowed = if *pid == launcher {
-            // the trace of dt s at ≤ 500 ticks/s
-            a + 2.0 * per_tick * 500.0 * dt / 1024.0 + 16_384.0
-        } else {
+        if *pid != launcher {
             stages += 1;
-            a * (1.0 + p.rel) + p.abs_kb
-        };
+        }
+        let allowed = a * (1.0 + p.rel) + p.abs_kb;
         report.push(format!(
             "{} (pid {pid}): {:.0} -> {:.0} kB over {dt:.0} s (allowed {:.0})",
             se.exe, a, b, allowed

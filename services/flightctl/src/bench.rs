@@ -223,10 +223,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     let wall = t0.elapsed().as_secs_f64();
     rows.push(row(
         "lockstep plant + test stage",
-        format!("{:.0} ticks/s", obs.trace.truth.len() as f64 / wall),
+        format!("{:.0} ticks/s", obs.ticks as f64 / wall),
         &format!(
             "{:.0}× real time incl. start-up",
-            obs.trace.truth.len() as f64 * TICK_S / wall
+            obs.ticks as f64 * TICK_S / wall
         ),
     ));
 

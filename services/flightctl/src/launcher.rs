@@ -268,12 +268,13 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     let stop = Arc::new(AtomicBool::new(false));
     let latest = Arc::new(std::sync::Mutex::new(monitor::Latest::default()));
     let (ready_tx, ready_rx) = mpsc::channel();
+    let truth_out = spec.work_dir.join("truth.bin");
     let mon = {
         let common = common.clone();
         let stop = stop.clone();
         let latest = latest.clone();
         std::thread::spawn(move || {
-            let r = monitor::run(&common, ready_tx, &stop, &latest);
+            let r = monitor::run(&common, ready_tx, &stop, &latest, &truth_out);
             if r.as_ref().is_ok_and(|o| !o.ended) && !stop.load(Ordering::SeqCst) {
                 runtime::signals::request(); // the monitor's WaitSet saw SIGINT/SIGTERM
             }
@@ -917,8 +918,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         .as_ref()
         .and_then(|r| r["lost_total"].as_u64())
         .unwrap_or(0);
-    let trace = &observed.trace;
-    let metrics = trace.metrics();
+    let metrics = observed.metrics.clone();
     let sim_s = metrics.sim_time_s;
     let summary = Summary {
         pipeline: opts.pipeline.clone(),
@@ -936,7 +936,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         samples_lost: observed.lost + rec_lost,
         completed,
         metrics,
-        lifecycle_events: observed.lifecycle.len(),
+        lifecycle_events: observed.lifecycle_events,
         late_commands: plant_count(&observed, "late"),
         missed_commands: plant_count(&observed, "missed"),
         restarts: observed.restarts.clone(),
@@ -948,7 +948,6 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         dir.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
-    std::fs::write(dir.join("truth.bin"), trace.truth_bytes())?;
     if !completed {
         bail!("run interrupted; partial results in {}", dir.display());
     }

@@ -1,9 +1,10 @@
-//! The monitor: an observer of a running pipeline that collects the topics needed for the run's
-//! summary (truth, estimates, setpoints, commands, lifecycle) and acknowledges each tick, so that
-//! in lockstep the plant never outruns it (zero loss).
+//! The monitor: an observer of a running pipeline that scores the run as it flies (truth against
+//! estimates and setpoints: the summary's metrics), streams the ground truth to truth.bin, keeps
+//! the lifecycle events, and acknowledges each tick, so that in lockstep the plant never outruns
+//! it (zero loss). Its memory does not grow with the run's length.
 
-use crate::trace::Trace;
-use anyhow::Result;
+use crate::trace::{truth_record, Metrics, Online};
+use anyhow::{Context, Result};
 use ipc_types::*;
 use runtime::{CommonArgs, Next, Runtime};
 use std::sync::mpsc;
@@ -28,8 +29,12 @@ pub struct Latest {
 /// What the monitor saw.
 #[derive(Debug, Default)]
 pub struct Observed {
-    pub trace: Trace,
+    pub metrics: Metrics,
+    /// Truth samples (plant ticks) seen.
+    pub ticks: u64,
+    /// Lifecycle events other than heartbeats (they are only counted).
     pub lifecycle: Vec<StageStatus>,
+    pub lifecycle_events: usize,
     /// Samples lost per topic (sequence gaps).
     pub lost: u64,
     /// The plant published its last sample (END).
@@ -42,13 +47,20 @@ pub struct Observed {
 }
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.
-/// Sends `()` on `ready` once every subscriber exists.
+/// Sends `()` on `ready` once every subscriber exists. Writes every truth sample to `truth_out`
+/// as it comes (see [`truth_record`]).
 pub fn run(
     args: &CommonArgs,
     ready: mpsc::Sender<()>,
     stop: &std::sync::atomic::AtomicBool,
     latest: &std::sync::Mutex<Latest>,
+    truth_out: &std::path::Path,
 ) -> Result<Observed> {
+    use std::io::Write;
+    let mut truth_file = std::io::BufWriter::new(
+        std::fs::File::create(truth_out)
+            .with_context(|| format!("cannot create {}", truth_out.display()))?,
+    );
     let mut rt = Runtime::new(Stage::Monitor, args)?;
     let buf = 2 * OBSERVER_WINDOW as usize + 8;
     let truth = rt.subscriber::<Truth>(buf, 0)?;
@@ -62,62 +74,62 @@ pub fn run(
     let mut ack = rt.publisher::<ObserverAck>()?;
     let _ = ready.send(());
     let mut obs = Observed::default();
+    let mut score = Online::default();
     let mut last_ack = None;
+    let mut last_truth: Option<u64> = None;
     // wake on truth only: every stage output of tick k is published before the truth of k + 1
     rt.run(&[&truth, &life], Duration::from_millis(50), |rt| {
         // stage outputs of a tick are published before the plant's next tick: drain them first.
         // Samples that fail validation (a faulty or poisoned writer) are rejected by the stack:
         // they stay out of the metrics and out of what a restarted stage resumes from.
+        let mut l = latest.lock().unwrap();
         while let Some(m) = att.take()? {
-            keep(&mut obs.trace.attitude, m);
+            if valid(&m) {
+                score.attitude(&m);
+                l.attitude = Some(m);
+            }
         }
         while let Some(m) = height.take()? {
-            keep(&mut obs.trace.height, m);
+            if valid(&m) {
+                score.height(&m);
+                l.height = Some(m);
+            }
         }
         while let Some(m) = sp.take()? {
-            keep(&mut obs.trace.setpoint, m);
+            if valid(&m) {
+                score.setpoint(&m);
+                l.setpoint = Some(m);
+            }
         }
         while let Some(m) = cmd.take()? {
-            keep(&mut obs.trace.attitude_cmd, m);
+            let _ = m; // counted for loss only
         }
         while let Some(m) = motor.take()? {
-            keep(&mut obs.trace.motor, m);
+            if valid(&m) {
+                score.motor(&m);
+                l.motor = Some(m);
+            }
         }
-        let mut last_imu = None;
         while let Some(m) = imu.take()? {
-            if m.validate().is_ok() {
-                last_imu = Some(m);
+            if valid(&m) {
+                l.imu = Some(m);
             }
-        }
-        {
-            let mut l = latest.lock().unwrap();
-            if last_imu.is_some() {
-                l.imu = last_imu;
-            }
-            l.attitude = obs.trace.attitude.last().copied().or(l.attitude);
-            l.height = obs.trace.height.last().copied().or(l.height);
-            l.setpoint = obs.trace.setpoint.last().copied().or(l.setpoint);
-            l.motor = obs.trace.motor.last().copied().or(l.motor);
         }
         while let Some(m) = life.take()? {
-            latest.lock().unwrap().status.insert(m.stage, m);
-            obs.lifecycle.push(m);
+            l.status.insert(m.stage, m);
+            keep_event(&mut obs, m);
         }
         while let Some(m) = truth.take()? {
             if m.events & truth_events::END != 0 {
                 obs.ended = true;
             }
             // the END sample repeats the last tick when the mission ends by landing
-            if obs
-                .trace
-                .truth
-                .last()
-                .is_none_or(|t: &Truth| t.header.tick < m.header.tick)
-            {
-                obs.trace.truth.push(m);
+            if score.truth(&m) {
+                truth_file.write_all(&truth_record(&m))?;
+                last_truth = Some(m.header.tick);
             }
         }
-        if let Some(t) = obs.trace.truth.last().map(|t| t.header.tick) {
+        if let Some(t) = last_truth {
             if last_ack != Some(t) {
                 ack.publish(ObserverAck {
                     header: Header::at(t),
@@ -126,12 +138,10 @@ pub fn run(
                 last_ack = Some(t);
                 rt.stepped(t);
             }
-        }
-        if let Some(t) = obs.trace.truth.last() {
-            let mut l = latest.lock().unwrap();
-            l.truth_tick = t.header.tick;
+            l.truth_tick = t;
             l.ended = obs.ended;
         }
+        drop(l);
         obs.lost = truth.lost()
             + att.lost()
             + height.lost()
@@ -150,23 +160,39 @@ pub fn run(
     // the stage outputs of the last tick may still be in flight
     std::thread::sleep(Duration::from_millis(20));
     while let Some(m) = att.take()? {
-        keep(&mut obs.trace.attitude, m);
+        if valid(&m) {
+            score.attitude(&m);
+        }
     }
     while let Some(m) = sp.take()? {
-        keep(&mut obs.trace.setpoint, m);
+        if valid(&m) {
+            score.setpoint(&m);
+        }
     }
     while let Some(m) = motor.take()? {
-        keep(&mut obs.trace.motor, m);
+        if valid(&m) {
+            score.motor(&m);
+        }
     }
     while let Some(m) = life.take()? {
-        obs.lifecycle.push(m);
+        keep_event(&mut obs, m);
     }
+    truth_file
+        .flush()
+        .with_context(|| format!("cannot write {}", truth_out.display()))?;
+    obs.ticks = score.ticks();
+    obs.metrics = score.finish();
     Ok(obs)
 }
 
-/// Keeps a valid sample.
-fn keep<T: Message>(v: &mut Vec<T>, m: T) {
-    if m.validate().is_ok() {
-        v.push(m);
+fn valid<T: Message>(m: &T) -> bool {
+    m.validate().is_ok()
+}
+
+/// Counts a lifecycle event and keeps it unless it is a heartbeat.
+fn keep_event(obs: &mut Observed, m: StageStatus) {
+    obs.lifecycle_events += 1;
+    if m.event != lifecycle::HEARTBEAT {
+        obs.lifecycle.push(m);
     }
 }

@@ -5,6 +5,7 @@ use crate::harness::TickOut;
 use ipc_types::*;
 use plant::Frame;
 use serde::Serialize;
+use std::collections::{BTreeMap, VecDeque};
 
 #[derive(Debug, Default, Clone)]
 pub struct Trace {
@@ -64,107 +65,208 @@ impl Trace {
     /// The ground-truth trajectory as raw bytes (the message layout, with the transport fields
     /// `instance_id` and `seq` zeroed), for bit-exact comparison of runs.
     pub fn truth_bytes(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(self.truth.len() * std::mem::size_of::<Truth>());
-        for t in &self.truth {
-            let mut t = *t;
-            t.header.instance_id = 0;
-            t.header.seq = 0;
-            out.extend_from_slice(as_bytes(&t));
-        }
-        out
+        self.truth.iter().flat_map(|t| truth_record(t)).collect()
     }
 
     pub fn metrics(&self) -> Metrics {
-        let mut m = Metrics {
-            ticks: self.truth.len() as u64,
-            ..Default::default()
-        };
-        m.sim_time_s = self
-            .truth
-            .last()
-            .map(|t| t.header.sim_time_ns as f64 * 1e-9)
-            .unwrap_or(0.0);
-        let start = self.truth.first().map(|t| t.position).unwrap_or_default();
-        let mut sq = [0.0f64; 8];
-        let mut n = 0usize;
-        let mut height = self.height.iter().peekable();
-        let mut last_h: Option<&HeightEst> = None;
-        // estimates and setpoints joined by tick (robust to a restarted stage's gap)
-        let att: std::collections::HashMap<u64, &AttitudeEst> =
-            self.attitude.iter().map(|a| (a.header.tick, a)).collect();
-        let sps: std::collections::HashMap<u64, &Setpoint> =
-            self.setpoint.iter().map(|a| (a.header.tick, a)).collect();
-        let mut takeoff: Option<u64> = None;
-        let mut end_tick = 0;
-        for t in self.truth.iter() {
-            while let Some(h) = height.peek() {
-                if h.header.tick <= t.header.tick {
-                    last_h = height.next();
-                } else {
-                    break;
-                }
+        let mut o = Online::default();
+        for a in &self.attitude {
+            o.attitude(a);
+        }
+        for h in &self.height {
+            o.height(h);
+        }
+        for sp in &self.setpoint {
+            o.setpoint(sp);
+        }
+        for m in &self.motor {
+            o.motor(m);
+        }
+        for t in &self.truth {
+            o.truth(t);
+        }
+        o.finish()
+    }
+}
+
+/// A truth sample as stored in truth.bin: the message layout with the transport fields
+/// `instance_id` and `seq` zeroed (bit-exact comparison of runs).
+pub fn truth_record(t: &Truth) -> Vec<u8> {
+    let mut t = *t;
+    t.header.instance_id = 0;
+    t.header.seq = 0;
+    as_bytes(&t).to_vec()
+}
+
+/// The run's metrics computed as the samples arrive, in bounded memory (the monitor of a
+/// multi-process run, however long it flies). Truth samples are scored [`Online::LAG`] ticks
+/// after they arrive, when the estimates and setpoints of their tick are in (a restarted stage
+/// catches up from topic history, at most 128 ticks late); estimates older than the scored
+/// tick are then dropped.
+#[derive(Debug, Default)]
+pub struct Online {
+    truth: VecDeque<Truth>,
+    attitude: BTreeMap<u64, AttitudeEst>,
+    setpoint: BTreeMap<u64, Setpoint>,
+    heights: VecDeque<HeightEst>,
+    last_height: Option<HeightEst>,
+    newest_height: Option<HeightEst>,
+    newest_motor: Option<MotorPwm>,
+    newest_truth_tick: Option<u64>,
+    m: Metrics,
+    start: Option<[f64; 3]>,
+    sq: [f64; 8],
+    n: usize,
+    takeoff: Option<u64>,
+    end_tick: u64,
+}
+
+impl Online {
+    /// Ticks between a truth sample's arrival and its scoring.
+    pub const LAG: u64 = 256;
+
+    pub fn attitude(&mut self, a: &AttitudeEst) {
+        self.attitude.insert(a.header.tick, *a);
+    }
+    pub fn setpoint(&mut self, sp: &Setpoint) {
+        self.setpoint.insert(sp.header.tick, *sp);
+    }
+    pub fn height(&mut self, h: &HeightEst) {
+        if self
+            .heights
+            .back()
+            .is_none_or(|b| b.header.tick < h.header.tick)
+        {
+            self.heights.push_back(*h);
+        }
+        self.newest_height = Some(*h);
+    }
+    pub fn motor(&mut self, m: &MotorPwm) {
+        self.newest_motor = Some(*m);
+    }
+    /// A truth sample; returns false for a repeat of an earlier tick (not scored).
+    pub fn truth(&mut self, t: &Truth) -> bool {
+        if self.newest_truth_tick.is_some_and(|n| t.header.tick <= n) {
+            return false;
+        }
+        self.newest_truth_tick = Some(t.header.tick);
+        self.truth.push_back(*t);
+        if let Some(upto) = t.header.tick.checked_sub(Self::LAG) {
+            self.score_upto(upto);
+        }
+        true
+    }
+    /// Truth samples taken in.
+    pub fn ticks(&self) -> u64 {
+        self.m.ticks + self.truth.len() as u64
+    }
+
+    fn score_upto(&mut self, upto: u64) {
+        while self.truth.front().is_some_and(|t| t.header.tick <= upto) {
+            let t = self.truth.pop_front().unwrap();
+            self.score(&t);
+            let tick = t.header.tick;
+            while self
+                .attitude
+                .first_key_value()
+                .is_some_and(|(k, _)| *k <= tick)
+            {
+                self.attitude.pop_first();
             }
-            end_tick = t.header.tick;
-            if t.events & truth_events::COLLISION != 0 {
-                m.collision = true;
-                m.impact_speed = t.impact_speed;
-            }
-            if t.events & truth_events::CRASH != 0 {
-                m.crash = true;
-                m.impact_speed = t.impact_speed;
-            }
-            if t.on_ground == 0 && takeoff.is_none() {
-                takeoff = Some(t.header.tick);
-            }
-            let dxy =
-                ((t.position[0] - start[0]).powi(2) + (t.position[1] - start[1]).powi(2)).sqrt();
-            m.max_horizontal_m = m.max_horizontal_m.max(dxy);
-            if t.on_ground == 0 {
-                let tilt = (t.euler[0].cos() * t.euler[1].cos())
-                    .clamp(-1.0, 1.0)
-                    .acos()
-                    .to_degrees();
-                m.max_tilt_deg = m.max_tilt_deg.max(tilt);
-            }
-            let (Some(a), Some(sp)) = (att.get(&t.header.tick), sps.get(&t.header.tick)) else {
-                continue;
-            };
-            if sp.phase == phase::LANDED {
-                m.landed = true;
-            }
-            if sp.phase != phase::HOVER || t.on_ground == 1 {
-                continue;
-            }
-            m.final_horizontal_m = dxy;
-            n += 1;
-            let wrap = |x: f64| {
-                (x + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
-            };
-            sq[0] += (a.euler[0] - t.euler[0]).powi(2);
-            sq[1] += (a.euler[1] - t.euler[1]).powi(2);
-            sq[2] += wrap(a.euler[2] - t.euler[2]).powi(2);
-            sq[7] += (t.position[2] - sp.height).powi(2);
-            if let Some(h) = last_h {
-                sq[3] += (h.height - t.position[2]).powi(2);
-                sq[4] += (h.vz - t.velocity[2]).powi(2);
-                let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                    t.quaternion[0],
-                    t.quaternion[1],
-                    t.quaternion[2],
-                    t.quaternion[3],
-                ));
-                let vb = q.inverse_transform_vector(&nalgebra::Vector3::from(t.velocity));
-                sq[5] += (h.v_body[0] - vb.x).powi(2) + (h.v_body[1] - vb.y).powi(2);
-                sq[6] += (h.position[0] - (t.position[0] - start[0])).powi(2)
-                    + (h.position[1] - (t.position[1] - start[1])).powi(2);
+            while self
+                .setpoint
+                .first_key_value()
+                .is_some_and(|(k, _)| *k <= tick)
+            {
+                self.setpoint.pop_first();
             }
         }
+    }
+
+    fn score(&mut self, t: &Truth) {
+        let m = &mut self.m;
+        m.ticks += 1;
+        m.sim_time_s = t.header.sim_time_ns as f64 * 1e-9;
+        let start = *self.start.get_or_insert(t.position);
+        while self
+            .heights
+            .front()
+            .is_some_and(|h| h.header.tick <= t.header.tick)
+        {
+            self.last_height = self.heights.pop_front();
+        }
+        self.end_tick = t.header.tick;
+        if t.events & truth_events::COLLISION != 0 {
+            m.collision = true;
+            m.impact_speed = t.impact_speed;
+        }
+        if t.events & truth_events::CRASH != 0 {
+            m.crash = true;
+            m.impact_speed = t.impact_speed;
+        }
+        if t.on_ground == 0 && self.takeoff.is_none() {
+            self.takeoff = Some(t.header.tick);
+        }
+        let dxy = ((t.position[0] - start[0]).powi(2) + (t.position[1] - start[1]).powi(2)).sqrt();
+        m.max_horizontal_m = m.max_horizontal_m.max(dxy);
+        if t.on_ground == 0 {
+            let tilt = (t.euler[0].cos() * t.euler[1].cos())
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees();
+            m.max_tilt_deg = m.max_tilt_deg.max(tilt);
+        }
+        let (Some(a), Some(sp)) = (
+            self.attitude.get(&t.header.tick),
+            self.setpoint.get(&t.header.tick),
+        ) else {
+            return;
+        };
+        if sp.phase == phase::LANDED {
+            m.landed = true;
+        }
+        if sp.phase != phase::HOVER || t.on_ground == 1 {
+            return;
+        }
+        m.final_horizontal_m = dxy;
+        self.n += 1;
+        let wrap = |x: f64| {
+            (x + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+        };
+        let sq = &mut self.sq;
+        sq[0] += (a.euler[0] - t.euler[0]).powi(2);
+        sq[1] += (a.euler[1] - t.euler[1]).powi(2);
+        sq[2] += wrap(a.euler[2] - t.euler[2]).powi(2);
+        sq[7] += (t.position[2] - sp.height).powi(2);
+        if let Some(h) = &self.last_height {
+            sq[3] += (h.height - t.position[2]).powi(2);
+            sq[4] += (h.vz - t.velocity[2]).powi(2);
+            let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                t.quaternion[0],
+                t.quaternion[1],
+                t.quaternion[2],
+                t.quaternion[3],
+            ));
+            let vb = q.inverse_transform_vector(&nalgebra::Vector3::from(t.velocity));
+            sq[5] += (h.v_body[0] - vb.x).powi(2) + (h.v_body[1] - vb.y).powi(2);
+            sq[6] += (h.position[0] - (t.position[0] - start[0])).powi(2)
+                + (h.position[1] - (t.position[1] - start[1])).powi(2);
+        }
+    }
+
+    /// Scores what is left and returns the metrics.
+    pub fn finish(mut self) -> Metrics {
+        self.score_upto(u64::MAX);
+        let n = self.n;
+        let mut m = self.m;
         let hover_ticks = n as f64;
         m.hover_s = hover_ticks * TICK_S;
-        m.airborne_s = takeoff
-            .map(|t0| (end_tick - t0) as f64 * TICK_S)
+        m.airborne_s = self
+            .takeoff
+            .map(|t0| (self.end_tick - t0) as f64 * TICK_S)
             .unwrap_or(0.0);
         let rms = |s: f64| if n > 0 { (s / hover_ticks).sqrt() } else { 0.0 };
+        let sq = self.sq;
         m.rms_roll_deg = rms(sq[0]).to_degrees();
         m.rms_pitch_deg = rms(sq[1]).to_degrees();
         m.rms_yaw_deg = rms(sq[2]).to_degrees();
@@ -173,11 +275,11 @@ impl Trace {
         m.rms_vxy_m_s = rms(sq[5]);
         m.rms_position_m = rms(sq[6]);
         m.rms_height_tracking_m = rms(sq[7]);
-        if let Some(h) = self.height.last() {
+        if let Some(h) = self.newest_height {
             m.range_rejected = h.range_rejected;
             m.flow_rejected = h.flow_rejected;
         }
-        m.pwm_clamped = self.motor.last().map(|p| p.clamped).unwrap_or(0);
+        m.pwm_clamped = self.newest_motor.map(|p| p.clamped).unwrap_or(0);
         m
     }
 }
