@@ -285,3 +285,64 @@ impl Online {
 }
 
 pub use ipc_types::as_bytes;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::harness::{fly, RunSpec};
+    use plant::{PlantOptions, Rig};
+    use quad_config::StackConfig;
+
+    /// A 6 s hover flown in-process, with every tick's samples.
+    fn flown() -> Trace {
+        let config = StackConfig::load_dir(&StackConfig::default_dir())
+            .unwrap()
+            .with_overrides(&["mission.hover_s=6".to_string()])
+            .unwrap();
+        let spec = RunSpec {
+            profile: plant::Profile::named("course").unwrap(),
+            options: PlantOptions {
+                seed: 3,
+                noise: true,
+                rig: Rig::Free,
+            },
+            config,
+            max_ticks: 40_000,
+        };
+        fly(&spec, |_, _| {})
+    }
+
+    #[test]
+    fn online_scoring_in_arrival_order_equals_scoring_the_whole_trace() {
+        let tr = flown();
+        let whole = tr.metrics();
+        assert!(whole.hover_s > 5.0 && whole.landed, "{whole:?}");
+        // as the monitor sees it: a tick's estimates and commands, then the plant's next truth;
+        // heights every 5th tick; a restarted estimator's outputs up to 100 ticks late
+        let mut o = Online::default();
+        let mut late = Vec::new();
+        let mut heights = tr.height.iter().peekable();
+        for (i, t) in tr.truth.iter().enumerate() {
+            let a = &tr.attitude[i];
+            if (2000..2100).contains(&a.header.tick) {
+                late.push(*a);
+            } else {
+                o.attitude(a);
+            }
+            if a.header.tick == 2200 {
+                for a in late.drain(..) {
+                    o.attitude(&a);
+                }
+            }
+            while let Some(h) = heights.next_if(|h| h.header.tick <= t.header.tick) {
+                o.height(h);
+            }
+            o.setpoint(&tr.setpoint[i]);
+            o.motor(&tr.motor[i]);
+            assert!(o.truth(t));
+            assert!(!o.truth(t), "a repeated tick is not scored twice");
+        }
+        assert_eq!(o.ticks(), tr.truth.len() as u64);
+        assert_eq!(o.finish(), whole);
+    }
+}
