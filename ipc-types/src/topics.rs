@@ -140,6 +140,14 @@ pub static STAGE_STATUS: TopicSpec = TopicSpec {
 };
 pub static OBSERVER_ACK: TopicSpec = topic::<ObserverAck>("quad/observer_ack", 0, Stage::Monitor);
 
+/// The position of a topic in [`TOPICS`] (for per-topic tables indexed without hashing).
+pub fn topic_index(t: &TopicSpec) -> usize {
+    TOPICS
+        .iter()
+        .position(|x| std::ptr::eq(*x, t) || x.name == t.name)
+        .expect("every topic is in the table")
+}
+
 /// Every topic, in pipeline order.
 pub static TOPICS: [&TopicSpec; 14] = [
     &RAW_IMU,

@@ -198,14 +198,15 @@ fn close(rrd: rrd::RrdOut) {
 struct Sink {
     mcap: Option<McapOut>,
     rrd: rrd::RrdOut,
-    counts: BTreeMap<&'static str, u64>,
+    /// Messages per topic, indexed like [`TOPICS`].
+    counts: [u64; TOPICS.len()],
     last_truth: Option<u64>,
     ended: bool,
 }
 
 impl Sink {
     fn handle<T: Message>(&mut self, m: &T) -> Result<()> {
-        *self.counts.entry(T::TOPIC.name).or_insert(0) += 1;
+        self.counts[topic_index(T::TOPIC)] += 1;
         if let Some(out) = self.mcap.as_mut() {
             out.message(m)?;
         }
@@ -351,7 +352,7 @@ fn record(
             &metadata(meta, config),
         )?),
         rrd: rrd::RrdOut::new(rec, ROOM)?,
-        counts: BTreeMap::new(),
+        counts: [0; TOPICS.len()],
         last_truth: None,
         ended: false,
     };
@@ -394,7 +395,12 @@ fn record(
         m.finish()?;
     }
     let report = serde_json::json!({
-        "counts": sink.counts,
+        "counts": TOPICS
+            .iter()
+            .zip(sink.counts)
+            .filter(|(_, n)| *n > 0)
+            .map(|(t, n)| (t.name, n))
+            .collect::<BTreeMap<_, _>>(),
         "lost": lost,
         "lost_total": lost.values().sum::<u64>(),
         "mcap_messages": messages,
@@ -456,7 +462,7 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
     let mut sink = Sink {
         mcap: None,
         rrd: rrd::RrdOut::new(rec, ROOM)?,
-        counts: BTreeMap::new(),
+        counts: [0; TOPICS.len()],
         last_truth: None,
         ended: false,
     };

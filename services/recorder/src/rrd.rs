@@ -6,7 +6,6 @@ use anyhow::{anyhow, Result};
 use ipc_types::schema::FieldKind;
 use ipc_types::*;
 use rerun::{RecordingStream, TimeColumn};
-use std::collections::HashMap;
 
 /// Rows buffered per topic before a column batch is sent (`QUAD_RRD_BATCH_ROWS` overrides).
 const BATCH_ROWS: usize = 250;
@@ -61,7 +60,8 @@ struct TopicCols {
 
 pub struct RrdOut {
     pub rec: RecordingStream,
-    topics: HashMap<&'static str, TopicCols>,
+    /// Column buffers per topic, indexed like [`TOPICS`].
+    topics: Vec<TopicCols>,
     trajectory: Vec<[f32; 3]>,
     estimate: Option<(AttitudeEst, Option<HeightEst>)>,
     last_motor: Option<MotorPwm>,
@@ -75,7 +75,7 @@ pub fn topic_entity(topic: &str) -> String {
 
 impl RrdOut {
     pub fn new(rec: RecordingStream, room: [f64; 3]) -> Result<RrdOut> {
-        let mut topics = HashMap::new();
+        let mut topics = Vec::new();
         for t in TOPICS.iter() {
             let mut series = Vec::new();
             let mut offset = 0;
@@ -93,14 +93,11 @@ impl RrdOut {
                 }
                 offset += len;
             }
-            topics.insert(
-                t.name,
-                TopicCols {
-                    times: Vec::new(),
-                    ticks: Vec::new(),
-                    series,
-                },
-            );
+            topics.push(TopicCols {
+                times: Vec::new(),
+                ticks: Vec::new(),
+                series,
+            });
         }
         let out = RrdOut {
             rec,
@@ -170,30 +167,33 @@ impl RrdOut {
 
     /// Adds one message's fields to its topic's columns.
     pub fn add<T: Message>(&mut self, m: &T) -> Result<()> {
-        let words = words_of(m);
+        let bytes = recording::as_bytes(m);
+        let word = |i: usize| u64::from_le_bytes(bytes[i * 8..i * 8 + 8].try_into().unwrap());
         let h = m.header();
-        let cols = self.topics.get_mut(T::TOPIC.name).expect("topic in table");
+        let index = topic_index(T::TOPIC);
+        let cols = &mut self.topics[index];
         cols.times.push(h.sim_time_ns as f64 * 1e-9);
         cols.ticks.push(h.tick as i64);
         for s in cols.series.iter_mut() {
-            for w in &words[s.offset..s.offset + s.len] {
+            for i in s.offset..s.offset + s.len {
+                let w = word(i);
                 let v = match s.kind {
-                    FieldKind::U64 | FieldKind::U64Array(_) => *w as f64,
-                    FieldKind::I64 | FieldKind::I64Array(_) => *w as i64 as f64,
-                    _ => f64::from_bits(*w),
+                    FieldKind::U64 | FieldKind::U64Array(_) => w as f64,
+                    FieldKind::I64 | FieldKind::I64Array(_) => w as i64 as f64,
+                    _ => f64::from_bits(w),
                 };
                 s.values.push(v);
             }
         }
         self.rows += 1;
         if cols.times.len() >= batch_rows() {
-            self.flush_topic(T::TOPIC.name)?;
+            self.flush_topic(index)?;
         }
         Ok(())
     }
 
-    fn flush_topic(&mut self, topic: &str) -> Result<()> {
-        let cols = self.topics.get_mut(topic).expect("topic in table");
+    fn flush_topic(&mut self, index: usize) -> Result<()> {
+        let cols = &mut self.topics[index];
         if cols.times.is_empty() {
             return Ok(());
         }
@@ -216,9 +216,8 @@ impl RrdOut {
     }
 
     pub fn flush_all(&mut self) -> Result<()> {
-        let names: Vec<&'static str> = self.topics.keys().copied().collect();
-        for t in names {
-            self.flush_topic(t)?;
+        for i in 0..self.topics.len() {
+            self.flush_topic(i)?;
         }
         Ok(())
     }
@@ -360,13 +359,6 @@ fn top_level_fields(t: &TopicSpec) -> Vec<(String, FieldKind, usize)> {
     }
     // single-word arrays stay arrays only if declared so; fine for naming
     out
-}
-
-fn words_of<T: Message>(m: &T) -> Vec<u64> {
-    recording::as_bytes(m)
-        .chunks_exact(8)
-        .map(|c| u64::from_le_bytes(c.try_into().unwrap()))
-        .collect()
 }
 
 impl RrdOut {

@@ -122,10 +122,13 @@ pub fn tf_message(time_ns: u64, poses: &[Pose]) -> Vec<u8> {
 /// Writes a run's MCAP file.
 pub struct McapOut {
     writer: mcap::Writer<BufWriter<std::fs::File>>,
-    channels: HashMap<&'static str, u16>,
-    /// Last log time per channel: log times never go backwards on a channel, even when several
-    /// publishers (lifecycle) interleave; the sender's stamp stays in `publish_time`.
-    last_log: HashMap<u16, u64>,
+    /// Channel id per topic, indexed like [`TOPICS`].
+    channels: Vec<u16>,
+    /// Last log time per channel id: log times never go backwards on a channel, even when
+    /// several publishers (lifecycle) interleave; the sender's stamp stays in `publish_time`.
+    last_log: Vec<u64>,
+    /// One message's CDR body, reused.
+    buf: Vec<u8>,
     tf: u16,
     seq: u32,
     bytes_since_flush: usize,
@@ -150,7 +153,7 @@ impl McapOut {
             .library("quadstack-recorder")
             .create(BufWriter::new(file))
             .map_err(|e| anyhow!("mcap: {e}"))?;
-        let mut channels = HashMap::new();
+        let mut channels = Vec::new();
         for t in TOPICS.iter() {
             let schema = writer
                 .add_schema(t.ros_name, "ros2msg", (t.ros2msg)().as_bytes())
@@ -161,7 +164,7 @@ impl McapOut {
             let ch = writer
                 .add_channel(schema, t.name, "cdr", &meta)
                 .map_err(|e| anyhow!("mcap channel: {e}"))?;
-            channels.insert(t.name, ch);
+            channels.push(ch);
         }
         let tf_schema = writer
             .add_schema(TF_SCHEMA_NAME, "ros2msg", TF_SCHEMA.as_bytes())
@@ -179,8 +182,9 @@ impl McapOut {
         }
         Ok(McapOut {
             writer,
+            last_log: vec![0; 1 + channels.iter().copied().max().unwrap_or(0).max(tf) as usize],
             channels,
-            last_log: HashMap::new(),
+            buf: Vec::new(),
             tf,
             seq: 0,
             bytes_since_flush: 0,
@@ -190,7 +194,7 @@ impl McapOut {
 
     fn write(&mut self, channel: u16, time_ns: u64, data: &[u8]) -> Result<()> {
         self.seq = self.seq.wrapping_add(1);
-        let last = self.last_log.entry(channel).or_insert(0);
+        let last = &mut self.last_log[channel as usize];
         *last = (*last).max(time_ns);
         let header = mcap::records::MessageHeader {
             channel_id: channel,
@@ -215,14 +219,14 @@ impl McapOut {
 
     /// Writes one message of the table.
     pub fn message<T: Message>(&mut self, m: &T) -> Result<()> {
-        let ch = *self
-            .channels
-            .get(T::TOPIC.name)
-            .ok_or_else(|| anyhow!("no channel {}", T::TOPIC.name))?;
-        let mut data = Vec::with_capacity(4 + std::mem::size_of::<T>());
+        let ch = self.channels[ipc_types::topic_index(T::TOPIC)];
+        let mut data = std::mem::take(&mut self.buf);
+        data.clear();
         data.extend_from_slice(&CDR_HEADER);
         data.extend_from_slice(as_bytes(m));
-        self.write(ch, m.header().sim_time_ns, &data)
+        let r = self.write(ch, m.header().sim_time_ns, &data);
+        self.buf = data;
+        r
     }
 
     /// Writes a TF message.
