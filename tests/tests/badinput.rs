@@ -281,7 +281,7 @@ fn constant(tag: &str, pwm: f64) -> Vec<u8> {
             vec!["constant".into(), format!("--pwm={pwm}")],
         )],
         observers: 1,
-        work_dir: std::env::temp_dir(),
+        work_dir: scratch(tag),
         pin_cpu: None,
         plant_args: ["--seed", "5", "--max-ticks", "600", "--observers", "1"]
             .map(String::from)
@@ -292,12 +292,14 @@ fn constant(tag: &str, pwm: f64) -> Vec<u8> {
     assert!(completed);
     assert_no_shm(&name);
     assert_eq!(obs.lost, 0);
-    assert!(
-        obs.trace.truth.len() > 200,
-        "{} ticks",
-        obs.trace.truth.len()
+    assert!(obs.ticks > 200, "{} ticks", obs.ticks);
+    // the monitor streams the ground truth to truth.bin in the work folder
+    let bytes = std::fs::read(spec.work_dir.join("truth.bin")).unwrap();
+    assert_eq!(
+        bytes.len() as u64,
+        obs.ticks * std::mem::size_of::<Truth>() as u64
     );
-    obs.trace.truth_bytes()
+    bytes
 }
 
 /// The plant clamps what it is sent: 300 PWM flies exactly like 255, −50 exactly like 0, and

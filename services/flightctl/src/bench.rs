@@ -194,6 +194,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     let bins = launcher::bin_dir();
     let ticks = if quick { 2_000 } else { 10_000 };
     let name = format!("bench-{}", std::process::id());
+    let scratch = std::env::temp_dir().join(format!("quad-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&scratch)?;
     let spec = PipelineSpec {
         pipeline: name.clone(),
         clock: Clock::Lockstep,
@@ -205,7 +207,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             vec!["constant".into(), "--pwm".into(), "0".into()],
         )],
         observers: 1,
-        work_dir: std::env::temp_dir(),
+        work_dir: scratch.clone(),
         pin_cpu: None,
         plant_args: [
             "--max-ticks",
@@ -231,7 +233,6 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     ));
 
     // full stack, multi-process, lockstep
-    let scratch = std::env::temp_dir().join(format!("quad-bench-{}", std::process::id()));
     const NO_SPIN: &[(&str, &str)] = &[("QUAD_SPIN_US", "0"), ("QUAD_SPIN_OBSERVER_US", "0")];
     const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
     let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 7] = [
