@@ -126,7 +126,7 @@ pub fn output_within(
                 limit.as_secs_f64()
             );
         }
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(Duration::from_millis(1));
     };
     std::process::Output {
         status,
@@ -380,10 +380,10 @@ pub fn wait_tick(name: &str, at_least: u64) {
         if t >= at_least {
             return;
         }
-        assert!(
-            t0.elapsed() < std::time::Duration::from_secs(90),
-            "pipeline {name} stuck at tick {t}"
-        );
+        if t0.elapsed() > Duration::from_secs(90) {
+            // what each process last reported, for the diagnosis
+            panic!("pipeline {name} stuck at tick {t}: {:?}", status(name));
+        }
         let remaining_ms = (at_least - t) * 2; // 500 Hz in real time; lockstep is faster
         std::thread::sleep(std::time::Duration::from_millis(
             (remaining_ms / 3).clamp(20, 500),

@@ -10,7 +10,9 @@ fn start(tag: &str, duration: &str) -> (String, std::path::PathBuf, Flight) {
 
 #[test]
 fn restarting_each_stage_mid_hover_keeps_flying() {
-    let (name, out, mut child) = start("restart-each", "30");
+    // 120 s of hover: a lockstep run goes at 20-55x real time, and the five restarts with
+    // their status polls must all happen before it lands (30 s was sometimes over first)
+    let (name, out, mut child) = start("restart-each", "120");
     wait_tick(&name, 2500); // airborne, hovering
     let mut t = tick(&name);
     for stage in ["sensors", "attitude", "heightflow", "controller", "mixer"] {

@@ -515,6 +515,10 @@ impl<T: Message> Pending<T> {
     pub fn front_tick(&self) -> Option<u64> {
         self.q.front().map(|m| m.header().tick)
     }
+    /// The newest queued tick.
+    pub fn back_tick(&self) -> Option<u64> {
+        self.q.back().map(|m| m.header().tick)
+    }
     pub fn pop(&mut self) -> Option<T> {
         let m = self.q.pop_front()?;
         self.taken = Some(m.header().tick);

@@ -486,10 +486,22 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         let n = att_in.drain_into(&mut att)? + height_in.drain_into(&mut height)?;
         if let Some(sh) = sh {
             if !sh.started() {
-                // the old instance's last height at `j` must be at hand too
-                let (a, h) = (att.front_tick(), height.front_tick());
-                let Some(s) =
-                    sh.start(|j| a.is_some_and(|f| f <= j + 1) && h.is_some_and(|f| f <= j))?
+                // the old instance's last height at `j` must be at hand too: the sample of the
+                // last tick <= j on which a height was due (the old instance's output of j can
+                // arrive after our drain of the heights: resuming then from an older height
+                // put the shadow 1e-6 off the old instance for good)
+                let (a, h, hb) = (att.front_tick(), height.front_tick(), height.back_tick());
+                let due = |j: u64| {
+                    (0..=j)
+                        .rev()
+                        .find(|t| HeightEst::TOPIC.due(*t))
+                        .unwrap_or(0)
+                };
+                let Some(s) = sh.start(|j| {
+                    a.is_some_and(|f| f <= j + 1)
+                        && h.is_some_and(|f| f <= j)
+                        && hb.is_some_and(|b| b >= due(j))
+                })?
                 else {
                     return Ok(Next::Continue);
                 };
