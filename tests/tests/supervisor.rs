@@ -16,12 +16,8 @@ fn restarting_each_stage_mid_hover_keeps_flying() {
     wait_tick(&name, 2500); // airborne, hovering
     let mut t = tick(&name);
     for stage in ["sensors", "attitude", "heightflow", "controller", "mixer"] {
-        let r = Command::new(bin_dir().join("flightctl"))
-            .args(["restart", stage, "--pipeline", &name])
-            .output()
-            .unwrap();
-        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-        // the pipeline moves on: the new instance took over
+        flightctl(&["restart", stage, "--pipeline", &name]); // bounded, fails on an error
+                                                             // the pipeline moves on: the new instance took over
         t += 500;
         wait_tick(&name, t);
     }

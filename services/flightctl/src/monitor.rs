@@ -101,9 +101,7 @@ pub fn run(
                 l.setpoint = Some(m);
             }
         }
-        while let Some(m) = cmd.take()? {
-            let _ = m; // counted for loss only
-        }
+        while cmd.take()?.is_some() {} // counted for loss only
         while let Some(m) = motor.take()? {
             if valid(&m) {
                 score.motor(&m);

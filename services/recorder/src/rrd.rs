@@ -7,19 +7,8 @@ use ipc_types::schema::FieldKind;
 use ipc_types::*;
 use rerun::{RecordingStream, TimeColumn};
 
-/// Rows buffered per topic before a column batch is sent (`QUAD_RRD_BATCH_ROWS` overrides).
+/// Rows buffered per topic before a column batch is sent.
 const BATCH_ROWS: usize = 250;
-
-fn batch_rows() -> usize {
-    static N: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *N.get_or_init(|| {
-        std::env::var("QUAD_RRD_BATCH_ROWS")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .filter(|n| *n > 0)
-            .unwrap_or(BATCH_ROWS)
-    })
-}
 /// The 3D scene is logged every this many ticks (50 Hz).
 const SCENE_EVERY: u64 = 10;
 const TRAJECTORY_POINTS: usize = 3000;
@@ -186,7 +175,7 @@ impl RrdOut {
             }
         }
         self.rows += 1;
-        if cols.times.len() >= batch_rows() {
+        if cols.times.len() >= BATCH_ROWS {
             self.flush_topic(index)?;
         }
         Ok(())
