@@ -11,7 +11,13 @@ use rerun::{RecordingStream, TimeColumn};
 const BATCH_ROWS: usize = 250;
 /// The 3D scene is logged every this many ticks (50 Hz).
 const SCENE_EVERY: u64 = 10;
-const TRAJECTORY_POINTS: usize = 3000;
+/// The trail of the true position: a point every `TRAIL_EVERY` ticks (10 Hz), the last
+/// `TRAIL_POINTS` of them (60 s), re-logged as one line strip every `TRAIL_LOG_EVERY` ticks
+/// (2 Hz). Re-logging a 3000-point strip at 5 Hz (180 kB/s of flight in the file) grew the
+/// recorder's heap ~5 kB per second of flight; this strip is 7 kB at 2 Hz.
+const TRAIL_EVERY: u64 = 50;
+const TRAIL_POINTS: usize = 600;
+const TRAIL_LOG_EVERY: u64 = 250;
 
 /// Component names of arrays of a known meaning.
 fn component_names(field: &str, n: usize) -> Vec<String> {
@@ -51,7 +57,7 @@ pub struct RrdOut {
     pub rec: RecordingStream,
     /// Column buffers per topic, indexed like [`TOPICS`].
     topics: Vec<TopicCols>,
-    trajectory: Vec<[f32; 3]>,
+    trajectory: std::collections::VecDeque<[f32; 3]>,
     estimate: Option<(AttitudeEst, Option<HeightEst>)>,
     last_motor: Option<MotorPwm>,
     pub rows: u64,
@@ -91,7 +97,7 @@ impl RrdOut {
         let out = RrdOut {
             rec,
             topics,
-            trajectory: Vec::new(),
+            trajectory: std::collections::VecDeque::with_capacity(TRAIL_POINTS + 1),
             estimate: None,
             last_motor: None,
             rows: 0,
@@ -242,15 +248,17 @@ impl RrdOut {
                 &rerun::Transform3D::from_translation_rotation(p, rot),
             )
             .map_err(|e| anyhow!("{e}"))?;
-        self.trajectory.push(p);
-        if self.trajectory.len() > TRAJECTORY_POINTS {
-            self.trajectory.remove(0);
+        if t.header.tick % TRAIL_EVERY == 0 {
+            self.trajectory.push_back(p);
+            if self.trajectory.len() > TRAIL_POINTS {
+                self.trajectory.pop_front();
+            }
         }
-        if t.header.tick % (SCENE_EVERY * 10) == 0 {
+        if t.header.tick % TRAIL_LOG_EVERY == 0 {
             self.rec
                 .log(
                     "world/trajectory",
-                    &rerun::LineStrips3D::new([self.trajectory.clone()])
+                    &rerun::LineStrips3D::new([self.trajectory.iter().copied()])
                         .with_colors([rerun::Color::from_rgb(255, 170, 0)]),
                 )
                 .map_err(|e| anyhow!("{e}"))?;

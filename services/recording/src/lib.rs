@@ -7,7 +7,7 @@
 //!   every field by name without our code.
 //! * Poses also go to `/tf` as `tf2_msgs/msg/TFMessage` (truth `base_link`, estimate
 //!   `base_link_est`, parent `world`), which Rerun turns into 3D transforms.
-//! * Log time = sim time. Chunked (≈ 0.25 s of data per chunk), zstd, each finished chunk
+//! * Log time = sim time. Chunked (≈ 0.3 s of data per chunk), zstd, each finished chunk
 //!   flushed to the file, so after kill -9 everything but the last chunk is readable.
 //! * Reading ([`read_messages`]) streams records and stops with a clear error at the first
 //!   corrupt or truncated record, keeping everything before it.
@@ -135,8 +135,10 @@ pub struct McapOut {
     pub messages: u64,
 }
 
-/// Chunk size: about a quarter second of the pipeline's data.
-pub const CHUNK_BYTES: usize = 128 * 1024;
+/// Chunk size: about 0.3 s of the pipeline's data (~1.75 MB/s before compression). The writer
+/// keeps one chunk-index entry (~150 B) per chunk for the file's summary until it closes: 128 KiB
+/// chunks (13 per second of flight) grew the recorder 2 kB/s, 512 KiB ones 0.5 kB/s.
+pub const CHUNK_BYTES: usize = 512 * 1024;
 
 /// Largest record or uncompressed chunk [`read_messages`] accepts: a bound against corrupt size
 /// fields (our chunks are ~[`CHUNK_BYTES`]).
