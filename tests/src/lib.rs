@@ -314,7 +314,10 @@ pub fn spawn_flightctl_with(args: &[&str], pipe_stderr: bool) -> Flight {
         .env("QUAD_CONFIG", repo_root().join("config"));
     if let Some(dir) = std::env::var_os("QUAD_TEST_LOG_DIR") {
         let name = pipeline.clone().unwrap_or_else(|| "run".into());
-        let f = std::fs::File::create(Path::new(&dir).join(format!("{name}.log"))).unwrap();
+        let path = Path::new(&dir).join(format!("{name}.log"));
+        std::fs::create_dir_all(&dir).expect("QUAD_TEST_LOG_DIR can be created");
+        let f = std::fs::File::create(&path)
+            .unwrap_or_else(|e| panic!("cannot create {}: {e}", path.display()));
         cmd.env("RUST_LOG", "info").stderr(f);
     } else if pipe_stderr {
         cmd.stderr(std::process::Stdio::piped());

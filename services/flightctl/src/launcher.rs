@@ -700,7 +700,9 @@ fn save_resume(dir: &Path, st: Stage, l: &monitor::Latest) -> Result<()> {
         Stage::Attitude => l.attitude.iter().try_for_each(|m| save(dir, st, m)),
         Stage::Heightflow => l.height.iter().try_for_each(|m| save(dir, st, m)),
         Stage::Controller => {
-            l.setpoint.iter().try_for_each(|m| save(dir, st, m))?;
+            l.controller_resume()
+                .iter()
+                .try_for_each(|m| save(dir, st, m))?;
             l.height.iter().try_for_each(|m| save(dir, st, m))
         }
         Stage::Mixer => l.motor.iter().try_for_each(|m| save(dir, st, m)),

@@ -17,13 +17,39 @@ pub struct Latest {
     pub imu: Option<ImuCal>,
     pub attitude: Option<AttitudeEst>,
     pub height: Option<HeightEst>,
-    pub setpoint: Option<Setpoint>,
+    /// The controller's newest setpoints (its state), newest last.
+    pub setpoints: std::collections::VecDeque<Setpoint>,
+    /// The tick of the controller's newest thrust/moments, the last output it sends per tick.
+    pub thrust_moments_tick: Option<u64>,
     pub motor: Option<MotorPwm>,
     pub truth_tick: u64,
     /// The plant's END sample was seen: the run finished (not interrupted).
     pub ended: bool,
     /// Last lifecycle event per stage index.
     pub status: std::collections::BTreeMap<u64, StageStatus>,
+}
+
+impl Latest {
+    /// Setpoints kept for [`Latest::controller_resume`].
+    pub const SETPOINTS: usize = 32;
+
+    /// The setpoint a restarted controller resumes from: that of the newest tick whose
+    /// thrust/moments (the controller's last output of a tick) went out. A controller killed
+    /// between its setpoint and its thrust/moments of tick k resumes after k − 1 and sends
+    /// k again (a repeat of the setpoint, which consumers drop); resuming after k would leave
+    /// the mixer waiting for thrust/moments of k, which nobody sends (a lockstep stall).
+    pub fn controller_resume(&self) -> Option<Setpoint> {
+        match self.thrust_moments_tick {
+            Some(t) => self
+                .setpoints
+                .iter()
+                .rev()
+                .find(|s| s.header.tick <= t)
+                .or(self.setpoints.front())
+                .copied(),
+            None => self.setpoints.back().copied(),
+        }
+    }
 }
 
 /// What the monitor saw.
@@ -68,6 +94,7 @@ pub fn run(
     let height = rt.subscriber::<HeightEst>(buf, 0)?;
     let sp = rt.subscriber::<Setpoint>(buf, 0)?;
     let cmd = rt.subscriber::<AttitudeCmd>(buf, 0)?;
+    let tm = rt.subscriber::<ThrustMoments>(buf, 0)?;
     let motor = rt.subscriber::<MotorPwm>(buf, 0)?;
     let imu = rt.subscriber::<ImuCal>(buf, 0)?;
     let life = rt.subscriber::<StageStatus>(buf, 0)?;
@@ -77,6 +104,7 @@ pub fn run(
     let mut score = Online::default();
     let mut last_ack = None;
     let mut last_truth: Option<u64> = None;
+    let mut batch = runtime::ObserverBatch::new(args.clock);
     // wake on truth only: every stage output of tick k is published before the truth of k + 1
     rt.run(&[&truth, &life], Duration::from_millis(50), |rt| {
         // stage outputs of a tick are published before the plant's next tick: drain them first.
@@ -98,10 +126,16 @@ pub fn run(
         while let Some(m) = sp.take()? {
             if valid(&m) {
                 score.setpoint(&m);
-                l.setpoint = Some(m);
+                l.setpoints.push_back(m);
+                if l.setpoints.len() > Latest::SETPOINTS {
+                    l.setpoints.pop_front();
+                }
             }
         }
         while cmd.take()?.is_some() {} // counted for loss only
+        while let Some(m) = tm.take()? {
+            l.thrust_moments_tick = Some(m.header.tick);
+        }
         while let Some(m) = motor.take()? {
             if valid(&m) {
                 score.motor(&m);
@@ -127,8 +161,10 @@ pub fn run(
                 last_truth = Some(m.header.tick);
             }
         }
+        let mut acked = None;
         if let Some(t) = last_truth {
             if last_ack != Some(t) {
+                acked = Some(t);
                 ack.publish(ObserverAck {
                     header: Header::at(t),
                     lost: 0,
@@ -140,11 +176,15 @@ pub fn run(
             l.ended = obs.ended;
         }
         drop(l);
+        if let Some(t) = acked {
+            batch.after(t);
+        }
         obs.lost = truth.lost()
             + att.lost()
             + height.lost()
             + sp.lost()
             + cmd.lost()
+            + tm.lost()
             + motor.lost()
             + imu.lost();
         Ok(
@@ -192,5 +232,38 @@ fn keep_event(obs: &mut Observed, m: StageStatus) {
     obs.lifecycle_events += 1;
     if m.event != lifecycle::HEARTBEAT {
         obs.lifecycle.push(m);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sp(tick: u64) -> Setpoint {
+        Setpoint {
+            header: Header::at(tick),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_controller_resumes_after_its_last_complete_tick() {
+        let mut l = Latest::default();
+        assert!(l.controller_resume().is_none());
+        for k in 1..=5 {
+            l.setpoints.push_back(sp(k));
+        }
+        // no thrust/moments seen yet: the newest setpoint
+        assert_eq!(l.controller_resume().unwrap().header.tick, 5);
+        // killed between the setpoint and the thrust/moments of tick 5
+        l.thrust_moments_tick = Some(4);
+        assert_eq!(l.controller_resume().unwrap().header.tick, 4);
+        // every output of tick 5 went out
+        l.thrust_moments_tick = Some(5);
+        assert_eq!(l.controller_resume().unwrap().header.tick, 5);
+        // the setpoint of the last complete tick was rejected (poisoned): the one before it
+        l.setpoints.retain(|s| s.header.tick != 4);
+        l.thrust_moments_tick = Some(4);
+        assert_eq!(l.controller_resume().unwrap().header.tick, 3);
     }
 }

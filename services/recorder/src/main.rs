@@ -362,6 +362,7 @@ fn record(
         .map(|t| t.wake())
         .collect();
     let mut last_ack = None;
+    let mut batch = runtime::ObserverBatch::new(common.clock);
     let cpu0 = cpu_seconds();
     rt.run(&wakers, Duration::from_millis(50), |rt| {
         for t in &taps {
@@ -375,6 +376,7 @@ fn record(
                 })?;
                 last_ack = Some(k);
                 rt.stepped(k);
+                batch.after(k);
             }
         }
         Ok(if sink.ended {

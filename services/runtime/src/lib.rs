@@ -1037,6 +1037,85 @@ pub mod pacing {
     }
 }
 
+/// Batching for observers (recorder, monitor) in lockstep: they wake on every truth sample, and
+/// a wake-up, drain and acknowledgement per tick cost more than the recording itself (~26 µs
+/// per tick in the recorder, mostly context switches). The plant may run
+/// [`OBSERVER_WINDOW`] ticks ahead of an observer, so an observer can instead sleep after each
+/// batch and take [`ObserverBatch::TARGET`] ticks at a time. The sleep adapts: it grows while a
+/// batch holds fewer ticks than the target and shrinks when the plant came close to the window
+/// (it may have waited for us). In real time the plant does not wait for observers: they sleep
+/// a fixed [`ObserverBatch::REAL_TIME_SLEEP_NS`] after each batch (5 ticks), so that they wake
+/// 100 times a second instead of 500 and leave the CPUs to the control chain; their subscriber
+/// buffers hold more than 2 × [`OBSERVER_WINDOW`] samples. `QUAD_OBSERVER_BATCH=0`: no batching.
+#[derive(Debug, Clone)]
+pub struct ObserverBatch {
+    enabled: bool,
+    clock: Clock,
+    sleep_ns: u64,
+    last_tick: Option<u64>,
+}
+
+impl ObserverBatch {
+    /// Ticks per batch aimed at: half the window, so the plant is never held up.
+    pub const TARGET: u64 = OBSERVER_WINDOW / 2;
+    const MIN_SLEEP_NS: u64 = 50_000;
+    const MAX_SLEEP_NS: u64 = 2_000_000;
+    /// Real time: the sleep after each batch.
+    pub const REAL_TIME_SLEEP_NS: u64 = 10_000_000;
+
+    /// Batching on, unless `QUAD_OBSERVER_BATCH=0`.
+    pub fn new(clock: Clock) -> ObserverBatch {
+        let off = std::env::var("QUAD_OBSERVER_BATCH").is_ok_and(|v| v == "0");
+        ObserverBatch {
+            enabled: !off,
+            clock,
+            sleep_ns: match clock {
+                Clock::Lockstep => 200_000,
+                _ => Self::REAL_TIME_SLEEP_NS,
+            },
+            last_tick: None,
+        }
+    }
+
+    /// The sleep the next batch will wait for, ns (0 when off).
+    pub fn sleep_ns(&self) -> u64 {
+        if self.enabled {
+            self.sleep_ns
+        } else {
+            0
+        }
+    }
+
+    /// Call after a batch is drained and acknowledged up to `tick`: adapts the sleep to the
+    /// ticks this batch held (lockstep), then sleeps.
+    pub fn after(&mut self, tick: u64) {
+        if !self.enabled {
+            return;
+        }
+        if self.clock != Clock::Lockstep {
+            pacing::sleep_until(pacing::now_ns() + self.sleep_ns);
+            return;
+        }
+        let n = self
+            .last_tick
+            .map(|l| tick.saturating_sub(l))
+            .unwrap_or(Self::TARGET);
+        self.last_tick = Some(tick);
+        self.sleep_ns = if n >= OBSERVER_WINDOW * 3 / 4 {
+            // the plant was at (or near) the end of its window: it may have waited for us
+            self.sleep_ns / 2
+        } else if n > 0 {
+            // aim at TARGET ticks, by at most a factor of 2 per batch
+            let want = self.sleep_ns as f64 * Self::TARGET as f64 / n as f64;
+            want.clamp(self.sleep_ns as f64 / 2.0, self.sleep_ns as f64 * 2.0) as u64
+        } else {
+            self.sleep_ns
+        }
+        .clamp(Self::MIN_SLEEP_NS, Self::MAX_SLEEP_NS);
+        pacing::sleep_until(pacing::now_ns() + self.sleep_ns);
+    }
+}
+
 /// Resume files: the last outputs of a stage, saved by the supervisor when the stage died, read
 /// by the new instance so that it continues where the old one stopped (state lives in outputs).
 pub mod resume {
