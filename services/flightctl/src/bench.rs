@@ -235,7 +235,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // full stack, multi-process, lockstep
     const NO_SPIN: &[(&str, &str)] = &[("QUAD_SPIN_US", "0"), ("QUAD_SPIN_OBSERVER_US", "0")];
     const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 7] = [
+    const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0")];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 9] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -247,6 +248,18 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             true,
             None,
             NO_SPIN,
+        ),
+        (
+            "lockstep full stack, recorder off, before: observers not batched",
+            false,
+            None,
+            UNBATCHED,
+        ),
+        (
+            "lockstep full stack, recorder on, before: observers not batched",
+            true,
+            None,
+            UNBATCHED,
         ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),
@@ -374,13 +387,19 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         .map(|(k, v)| format!("{k}={v}"))
         .collect::<Vec<_>>()
         .join(" ");
-    for (tuned, record) in [(false, false), (false, true), (true, false), (true, true)] {
-        let hover = if record && long && !tuned {
+    for (tuned, record, unbatched) in [
+        (false, false, false),
+        (false, true, true),
+        (false, true, false),
+        (true, false, false),
+        (true, true, false),
+    ] {
+        let hover = if record && long && !tuned && !unbatched {
             600.0
         } else {
             hover_rt
         };
-        let sample = record && !tuned;
+        let sample = record && !tuned && !unbatched;
         let sampler = sample.then(|| {
             memory::Sampler::start(
                 &name,
@@ -388,8 +407,17 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 std::time::Duration::from_secs(2),
             )
         });
-        let env: &[(&str, &str)] = if tuned { RT_TUNED } else { &[] };
-        let tag = format!("{}{}", if tuned { "tuned-" } else { "" }, record);
+        let env: &[(&str, &str)] = match (tuned, unbatched) {
+            (true, _) => RT_TUNED,
+            (false, true) => UNBATCHED,
+            _ => &[],
+        };
+        let tag = format!(
+            "{}{}{}",
+            if tuned { "tuned-" } else { "" },
+            if unbatched { "unbatched-" } else { "" },
+            record
+        );
         let r = with_env(env, || realtime(&rt_opts(record, hover), &tag));
         if let Some(s) = sampler {
             mem = Some((s.finish(), hover));
@@ -403,9 +431,14 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ];
         p99[record as usize] = p[1];
         let label = format!(
-            "real-time sensor→actuator, recorder {}{}",
+            "real-time sensor→actuator, recorder {}{}{}",
             if record { "on" } else { "off" },
-            if tuned { ", tuned" } else { "" }
+            if tuned { ", tuned" } else { "" },
+            if unbatched {
+                ", before: observers not batched"
+            } else {
+                ""
+            }
         );
         rows.push(row(
             &label,
@@ -433,8 +466,13 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
                 rows.push(row(
                     &format!(
-                        "recorder CPU, real time{}",
-                        if tuned { ", tuned" } else { "" }
+                        "recorder CPU, real time{}{}",
+                        if tuned { ", tuned" } else { "" },
+                        if unbatched {
+                            ", before: observers not batched"
+                        } else {
+                            ""
+                        }
                     ),
                     format!("{:.0} % of one core", 100.0 * cpu / s.wall_s),
                     &format!("{cpu:.2} s CPU in {:.1} s wall", s.wall_s),
