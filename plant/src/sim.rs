@@ -85,6 +85,11 @@ struct Deriv {
 /// The simulated world.
 pub struct Plant {
     pub profile: Profile,
+    /// exp(−t/τ) of the rotor lag for t = half and whole substep, τ = (up, down): constants of
+    /// the profile, computed once (they were 8 `exp` calls per substep).
+    lag: [[f64; 2]; 2],
+    /// exp(−dt/τ) of the gyro-bias Gauss–Markov walk per IMU sample.
+    gyro_decay: f64,
     opts: PlantOptions,
     rng: ChaCha8Rng,
     tick: u64,
@@ -170,8 +175,15 @@ impl Plant {
         if opts.rig != Rig::Free {
             body.p = Vector3::new(0.0, 0.0, 1.0);
         }
+        let h = ipc_types::TICK_S / SUBSTEPS as f64;
+        let m = &profile.motor;
+        let lag = [m.tau_up, m.tau_down].map(|tau| [(-(h / 2.0) / tau).exp(), (-h / tau).exp()]);
+        let gyro_decay =
+            (-(ipc_types::TICK_S / IMU_PER_TICK as f64) / profile.imu.gyro_bias_tau).exp();
         let mut plant = Plant {
             profile,
+            lag,
+            gyro_decay,
             opts,
             rng,
             tick: 0,
@@ -322,16 +334,16 @@ impl Plant {
         }
     }
 
-    /// Rotor speeds at time `t` into a substep (exact first-order lag towards `cmd`).
-    fn omega_at(&self, start: &[f64; 4], cmd: &[f64; 4], t: f64) -> [f64; 4] {
-        let m = &self.profile.motor;
+    /// Rotor speeds half (`at = 0`) or a whole (`at = 1`) substep in (exact first-order lag
+    /// towards `cmd`).
+    fn omega_at(&self, start: &[f64; 4], cmd: &[f64; 4], at: usize) -> [f64; 4] {
         std::array::from_fn(|i| {
-            let tau = if cmd[i] >= start[i] {
-                m.tau_up
+            let lag = if cmd[i] >= start[i] {
+                self.lag[0][at]
             } else {
-                m.tau_down
+                self.lag[1][at]
             };
-            cmd[i] + (start[i] - cmd[i]) * (-t / tau).exp()
+            cmd[i] + (start[i] - cmd[i]) * lag
         })
     }
 
@@ -364,8 +376,8 @@ impl Plant {
         let h = ipc_types::TICK_S / SUBSTEPS as f64;
         for sub in 0..SUBSTEPS {
             let om0 = self.omega;
-            let om_mid = self.omega_at(&om0, &cmd, h / 2.0);
-            let om1 = self.omega_at(&om0, &cmd, h);
+            let om_mid = self.omega_at(&om0, &cmd, 0);
+            let om1 = self.omega_at(&om0, &cmd, 1);
             match self.opts.rig {
                 Rig::Free => self.substep_free(&om0, &om_mid, &om1, h),
                 Rig::Stand => {}
@@ -533,7 +545,7 @@ impl Plant {
         if self.opts.noise {
             let dt = ipc_types::TICK_S / IMU_PER_TICK as f64;
             // Gauss–Markov walk on top of the constant turn-on offset
-            let decay = (-dt / imu.gyro_bias_tau).exp();
+            let decay = self.gyro_decay;
             for i in 0..3 {
                 self.gyro_walk[i] = self.gyro_walk[i] * decay
                     + imu.gyro_bias_walk * dt.sqrt() * gauss(&mut self.rng);

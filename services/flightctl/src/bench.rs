@@ -185,9 +185,25 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     let wall = t0.elapsed().as_secs_f64();
     let sim = tr.truth.len() as f64 * TICK_S;
     rows.push(row(
-        "in-process harness",
+        "in-process harness, before: keeping the whole trace",
         format!("{:.0}× real time", sim / wall),
-        &format!("{:.0} ticks/s, one core", tr.truth.len() as f64 / wall),
+        &format!(
+            "{:.0} ticks/s, one core (`harness::fly`, what the experiments' figures use)",
+            tr.truth.len() as f64 / wall
+        ),
+    ));
+    drop(tr);
+    let mut ticks = 0u64;
+    let t0 = Instant::now();
+    let _ = crate::harness::fly_scored(&spec, |_, _| ticks += 1);
+    let wall = t0.elapsed().as_secs_f64();
+    rows.push(row(
+        "in-process harness",
+        format!("{:.0}× real time", ticks as f64 * TICK_S / wall),
+        &format!(
+            "{:.0} ticks/s, one core (`harness::fly_scored`: scored as it flies, `flightctl sim`)",
+            ticks as f64 / wall
+        ),
     ));
 
     // lockstep: plant + constant test stage

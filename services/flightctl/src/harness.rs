@@ -67,14 +67,44 @@ pub struct RunSpec {
 
 /// Flies a mission in-process, calling `on_tick` for every tick; returns the full trace.
 pub fn fly(spec: &RunSpec, mut on_tick: impl FnMut(&Frame, &TickOut)) -> Trace {
+    let mut trace = Trace::default();
+    fly_with(spec, |f, o| {
+        on_tick(f, o);
+        trace.push_tick(f, o);
+    });
+    trace
+}
+
+/// Flies a mission in-process like [`fly`], but scores it as it flies ([`crate::trace::Online`],
+/// the monitor's scorer) instead of keeping the trace: for sweeps and `flightctl sim`, where a
+/// trace of every tick (~1.2 kB per tick) cost more than the flight (page faults and copies
+/// were a third of the harness's time). `on_tick` sees every tick as in [`fly`].
+pub fn fly_scored(
+    spec: &RunSpec,
+    mut on_tick: impl FnMut(&Frame, &TickOut),
+) -> crate::trace::Metrics {
+    let mut score = crate::trace::Online::default();
+    fly_with(spec, |f, o| {
+        on_tick(f, o);
+        score.attitude(&o.attitude);
+        if let Some(h) = &o.height {
+            score.height(h);
+        }
+        score.setpoint(&o.control.setpoint);
+        score.motor(&o.pwm);
+        score.truth(&f.truth);
+    });
+    score.finish()
+}
+
+/// The harness loop itself: plant and stack in pipeline order until the mission ends.
+fn fly_with(spec: &RunSpec, mut on_tick: impl FnMut(&Frame, &TickOut)) {
     let mut plant = Plant::new(spec.profile.clone(), spec.options);
     let mut stack = Stack::new(&spec.config);
-    let mut trace = Trace::default();
     loop {
         let frame = *plant.frame();
         let out = stack.step(&frame);
         on_tick(&frame, &out);
-        trace.push_tick(&frame, &out);
         if plant.ended()
             || out.pwm.flags & motor_flags::MISSION_DONE != 0
             || plant.tick() + 1 >= spec.max_ticks
@@ -83,5 +113,4 @@ pub fn fly(spec: &RunSpec, mut on_tick: impl FnMut(&Frame, &TickOut)) -> Trace {
         }
         plant.step(&out.pwm.pwm);
     }
-    trace
 }

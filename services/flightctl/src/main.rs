@@ -3,7 +3,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use flightctl::launcher::{self, RunOptions};
-use flightctl::{fly, RunSpec};
+use flightctl::RunSpec;
 use plant::{PlantOptions, Rig};
 use quad_config::StackConfig;
 use runtime::Clock;
@@ -383,12 +383,31 @@ fn run(cli: Cli) -> Result<()> {
                 config,
                 max_ticks: ((mission.duration + 60.0) / ipc_types::TICK_S) as u64,
             };
+            // the truth streams to its file as the run flies (no trace is kept)
+            let mut truth_file = match &truth_out {
+                Some(p) => Some(std::io::BufWriter::new(
+                    std::fs::File::create(p)
+                        .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", p.display()))?,
+                )),
+                None => None,
+            };
+            let mut write_err = None;
             let t0 = std::time::Instant::now();
-            let trace = fly(&spec, |_, _| {});
+            let m = flightctl::harness::fly_scored(&spec, |f, _| {
+                if let Some(w) = truth_file.as_mut() {
+                    use std::io::Write;
+                    if let Err(e) = w.write_all(&flightctl::trace::truth_record(&f.truth)) {
+                        write_err.get_or_insert(e);
+                    }
+                }
+            });
             let wall = t0.elapsed().as_secs_f64();
-            let m = trace.metrics();
-            if let Some(p) = truth_out {
-                std::fs::write(&p, trace.truth_bytes())?;
+            if let Some(mut w) = truth_file {
+                use std::io::Write;
+                w.flush()?;
+            }
+            if let (Some(e), Some(p)) = (write_err, &truth_out) {
+                anyhow::bail!("cannot write {}: {e}", p.display());
             }
             println!("{}", serde_json::to_string_pretty(&m)?);
             println!(

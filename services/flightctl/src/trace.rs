@@ -313,6 +313,32 @@ mod tests {
     }
 
     #[test]
+    fn the_scored_harness_gives_the_metrics_of_the_trace() {
+        let tr = flown();
+        let spec_metrics = {
+            let config = StackConfig::load_dir(&StackConfig::default_dir())
+                .unwrap()
+                .with_overrides(&["mission.hover_s=6".to_string()])
+                .unwrap();
+            let spec = RunSpec {
+                profile: plant::Profile::named("course").unwrap(),
+                options: PlantOptions {
+                    seed: 3,
+                    noise: true,
+                    rig: Rig::Free,
+                },
+                config,
+                max_ticks: 40_000,
+            };
+            let mut ticks = 0u64;
+            let m = crate::harness::fly_scored(&spec, |_, _| ticks += 1);
+            assert_eq!(ticks as usize, tr.truth.len());
+            m
+        };
+        assert_eq!(spec_metrics, tr.metrics());
+    }
+
+    #[test]
     fn online_scoring_in_arrival_order_equals_scoring_the_whole_trace() {
         let tr = flown();
         let whole = tr.metrics();
