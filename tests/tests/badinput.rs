@@ -315,3 +315,30 @@ fn plant_clamps_out_of_range_pwm_from_a_stage() {
     let zero = constant("pwm-0", 0.0);
     assert!(neg == zero, "-50 PWM must fly as 0");
 }
+
+/// A control command to a pipeline that is not running fails with a clear error (exit 1) and
+/// leaves nothing in /dev/shm (iceoryx2 would keep the domain's global management segment that
+/// the client's node created).
+#[test]
+fn a_command_to_a_pipeline_that_is_not_running_fails_clearly_and_leaves_no_file() {
+    let name = pipeline("ghost");
+    let files = || {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(&format!("{name}_")))
+            .collect::<Vec<_>>()
+    };
+    for cmd in [&["status"][..], &["restart", "attitude"]] {
+        let mut args = cmd.to_vec();
+        args.extend(["--pipeline", &name]);
+        let (ok, text) = run("flightctl", &args);
+        assert!(!ok, "{args:?} succeeded:\n{text}");
+        assert!(
+            text.contains("no supervisor answered") && text.contains(&name),
+            "{args:?}:\n{text}"
+        );
+        assert!(files().is_empty(), "{args:?} left {:?}", files());
+    }
+}

@@ -8,7 +8,9 @@
 //! bounded memory.
 //!
 //! The recorder is flat like the stages since its .rrd is written without footer (the footer's
-//! chunk manifest grew it by ~150 kB/s, RELIABILITY.md finding 9).
+//! chunk manifest grew it by ~150 kB/s), its 3D trail is short and logged at 2 Hz, and its MCAP
+//! chunks are 512 KiB (the writer's chunk index: ~1 kB per second of flight), RELIABILITY.md
+//! finding 9.
 //!
 //! Default: ~40 s (32 s hover), sampled every 2 s, windows of 8 s, looser margins. The issue's
 //! 10 minutes (590 s hover, sampled every 10 s, windows of 60 s) is `#[ignore]`:

@@ -112,6 +112,29 @@ pub fn sweep_shm(pipeline: &str) -> usize {
     removed
 }
 
+/// Removes a pipeline's global management segment when it is all that is left of the pipeline
+/// in /dev/shm (iceoryx2 creates it with the first node of a domain and never removes it): a
+/// control client asking a pipeline that is not running must not leave a file behind. Returns
+/// whether it swept.
+pub fn sweep_if_only_global_mgmt(pipeline: &str) -> bool {
+    let prefix = prefix_of(pipeline);
+    let Ok(rd) = std::fs::read_dir("/dev/shm") else {
+        return false;
+    };
+    let names: Vec<String> = rd
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(&prefix))
+        .collect();
+    if names.is_empty() || !names.iter().all(|n| n.ends_with(".global_mgmt")) {
+        return false;
+    }
+    if alive_nodes(pipeline).unwrap_or(1) > 0 {
+        return false;
+    }
+    sweep_shm(pipeline) > 0
+}
+
 /// Number of live nodes (processes) in a pipeline's domain.
 pub fn alive_nodes(pipeline: &str) -> Result<usize> {
     let config = domain_config(pipeline)?;
@@ -1225,6 +1248,20 @@ pub mod control {
 
     /// Sends one request to the supervisor of `pipeline` and waits for its answer.
     pub fn request(
+        pipeline: &str,
+        req: ControlRequest,
+        timeout: Duration,
+    ) -> Result<ControlResponse> {
+        let r = request_once(pipeline, req, timeout);
+        if r.is_err() {
+            // nothing answered: if the pipeline is not running, our node created its global
+            // management segment, which iceoryx2 leaves behind
+            super::sweep_if_only_global_mgmt(pipeline);
+        }
+        r
+    }
+
+    fn request_once(
         pipeline: &str,
         req: ControlRequest,
         timeout: Duration,
