@@ -293,13 +293,13 @@ mod tests {
     use plant::{PlantOptions, Rig};
     use quad_config::StackConfig;
 
-    /// A 6 s hover flown in-process, with every tick's samples.
-    fn flown() -> Trace {
+    /// A 6 s hover.
+    fn spec() -> RunSpec {
         let config = StackConfig::load_dir(&StackConfig::default_dir())
             .unwrap()
             .with_overrides(&["mission.hover_s=6".to_string()])
             .unwrap();
-        let spec = RunSpec {
+        RunSpec {
             profile: plant::Profile::named("course").unwrap(),
             options: PlantOptions {
                 seed: 3,
@@ -308,34 +308,21 @@ mod tests {
             },
             config,
             max_ticks: 40_000,
-        };
-        fly(&spec, |_, _| {})
+        }
+    }
+
+    /// The 6 s hover flown in-process, with every tick's samples.
+    fn flown() -> Trace {
+        fly(&spec(), |_, _| {})
     }
 
     #[test]
     fn the_scored_harness_gives_the_metrics_of_the_trace() {
         let tr = flown();
-        let spec_metrics = {
-            let config = StackConfig::load_dir(&StackConfig::default_dir())
-                .unwrap()
-                .with_overrides(&["mission.hover_s=6".to_string()])
-                .unwrap();
-            let spec = RunSpec {
-                profile: plant::Profile::named("course").unwrap(),
-                options: PlantOptions {
-                    seed: 3,
-                    noise: true,
-                    rig: Rig::Free,
-                },
-                config,
-                max_ticks: 40_000,
-            };
-            let mut ticks = 0u64;
-            let m = crate::harness::fly_scored(&spec, |_, _| ticks += 1);
-            assert_eq!(ticks as usize, tr.truth.len());
-            m
-        };
-        assert_eq!(spec_metrics, tr.metrics());
+        let mut ticks = 0u64;
+        let scored = crate::harness::fly_scored(&spec(), |_, _| ticks += 1);
+        assert_eq!(ticks as usize, tr.truth.len());
+        assert_eq!(scored, tr.metrics());
     }
 
     #[test]
