@@ -62,12 +62,6 @@ impl Trace {
         self.motor.push(o.pwm);
     }
 
-    /// The ground-truth trajectory as raw bytes (the message layout, with the transport fields
-    /// `instance_id` and `seq` zeroed), for bit-exact comparison of runs.
-    pub fn truth_bytes(&self) -> Vec<u8> {
-        self.truth.iter().flat_map(|t| truth_record(t)).collect()
-    }
-
     pub fn metrics(&self) -> Metrics {
         let mut o = Online::default();
         for a in &self.attitude {

@@ -1100,15 +1100,6 @@ impl ObserverBatch {
         }
     }
 
-    /// The sleep the next batch will wait for, ns (0 when off).
-    pub fn sleep_ns(&self) -> u64 {
-        if self.enabled {
-            self.sleep_ns
-        } else {
-            0
-        }
-    }
-
     /// Call after a batch is drained and acknowledged up to `tick`: adapts the sleep to the
     /// ticks this batch held (lockstep), then sleeps.
     pub fn after(&mut self, tick: u64) {
