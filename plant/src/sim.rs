@@ -9,9 +9,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-/// RK4 substeps per base tick (2 kHz integration).
+/// RK4 substeps per base tick: 2 kHz integration, as the reference asks ("fixed-step RK4 at
+/// 2 kHz or more"). Measured against 16× finer steps
+/// (`tests::integration_error_of_the_default_substeps`): over 1.5 s of an open-loop manoeuvre at
+/// up to 1.8 rad/s with the rotors lagging their commands, position within 2e-12 m and attitude
+/// within 5e-12 rad (2 substeps, 1 kHz: 3e-11 m, 9e-11 rad).
 pub const SUBSTEPS: usize = 4;
-/// IMU samples per base tick (1 kHz), taken at the end of every `SUBSTEPS / IMU_PER_TICK` substeps.
+/// IMU samples per base tick (1 kHz), taken at the end of every `substeps / IMU_PER_TICK` substeps.
 pub const IMU_PER_TICK: usize = 2;
 
 /// What holds the vehicle.
@@ -74,6 +78,16 @@ struct Body {
     w: Vector3<f64>,
 }
 
+/// The bits of a state and rotor speeds: the key of [`Plant::last_deriv`].
+fn state_key(b: &Body, om: &[f64; 4]) -> [u64; 17] {
+    let q = b.q.into_inner();
+    let v = [
+        b.p.x, b.p.y, b.p.z, b.v.x, b.v.y, b.v.z, q.w, q.i, q.j, q.k, b.w.x, b.w.y, b.w.z, om[0],
+        om[1], om[2], om[3],
+    ];
+    v.map(f64::to_bits)
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Deriv {
     dp: Vector3<f64>,
@@ -85,15 +99,27 @@ struct Deriv {
 /// The simulated world.
 pub struct Plant {
     pub profile: Profile,
+    /// RK4 substeps per tick (a multiple of [`IMU_PER_TICK`]).
+    substeps: usize,
     /// exp(−t/τ) of the rotor lag for t = half and whole substep, τ = (up, down): constants of
     /// the profile, computed once (they were 8 `exp` calls per substep).
     lag: [[f64; 2]; 2],
     /// exp(−dt/τ) of the gyro-bias Gauss–Markov walk per IMU sample.
     gyro_decay: f64,
+    /// Constants of the IMU noise, computed once: per axis, the variance of one sample's white
+    /// noise is `a + b·s̄²` (s̄ the mean of (Ω_r/Ω_hover)²), for the gyro and the accelerometer;
+    /// and the σ of the gyro walk's step.
+    gyro_var: [(f64, f64); 3],
+    accel_var: [(f64, f64); 3],
+    walk_sigma: f64,
     opts: PlantOptions,
     rng: ChaCha8Rng,
     tick: u64,
     body: Body,
+    /// The last derivative taken for the IMU (at the end of a substep): the state, the rotor
+    /// thrusts and the derivative. The next substep's first RK4 stage and the frame's rotor
+    /// thrusts are at the same state, bit for bit, and reuse it (2 of 10 derivatives a tick).
+    last_deriv: Option<([u64; 17], [f64; 4], Deriv)>,
     /// Pendulum deflection β and rate (pendulum rig only).
     beta: f64,
     beta_dot: f64,
@@ -118,7 +144,8 @@ pub struct Plant {
     imu_rot: Matrix3<f64>,
     tone_amp: [f64; 3],
     omega_mid: f64,
-    omega_max: f64,
+    /// 1 / (omega_max − omega_mid), for the high-throttle thrust loss.
+    inv_span: f64,
     last_frame: Frame,
     pub clamped_pwm: u64,
 }
@@ -145,6 +172,16 @@ pub fn euler_of(q: &UnitQuaternion<f64>) -> [f64; 3] {
 
 impl Plant {
     pub fn new(profile: Profile, opts: PlantOptions) -> Plant {
+        Plant::with_substeps(profile, opts, SUBSTEPS)
+    }
+
+    /// A plant integrating with `substeps` RK4 steps per tick (a multiple of [`IMU_PER_TICK`]);
+    /// [`Plant::new`] uses [`SUBSTEPS`]. For measuring the integration error.
+    pub fn with_substeps(profile: Profile, opts: PlantOptions, substeps: usize) -> Plant {
+        assert!(
+            substeps >= IMU_PER_TICK && substeps % IMU_PER_TICK == 0,
+            "substeps must be a multiple of {IMU_PER_TICK}"
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         let j = m3(profile.body.inertia);
         let jinv = j.try_inverse().expect("inertia is invertible");
@@ -175,19 +212,40 @@ impl Plant {
         if opts.rig != Rig::Free {
             body.p = Vector3::new(0.0, 0.0, 1.0);
         }
-        let h = ipc_types::TICK_S / SUBSTEPS as f64;
+        let h = ipc_types::TICK_S / substeps as f64;
         let m = &profile.motor;
         let lag = [m.tau_up, m.tau_down].map(|tau| [(-(h / 2.0) / tau).exp(), (-h / tau).exp()]);
         let gyro_decay =
             (-(ipc_types::TICK_S / IMU_PER_TICK as f64) / profile.imu.gyro_bias_tau).exp();
+        // white noise per sample: √2·(σ_off·n₁ + σ_vib·s̄·n₂) with n₁, n₂ independent standard
+        // normals, i.e. variance 2·(σ_off² + σ_vib²·s̄²), drawn as one normal (the √2: the
+        // stack sees the mean of 2 samples); the gyro's σ_vib is the broadband share only
+        let imu = &profile.imu;
+        let gyro_var = std::array::from_fn(|i| {
+            let vib2 = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
+            (
+                2.0 * imu.gyro_sigma_off.powi(2),
+                2.0 * (1.0 - imu.vibration_tonal_share) * vib2,
+            )
+        });
+        let accel_var = std::array::from_fn(|i| {
+            let vib2 = (imu.accel_sigma_hover[i].powi(2) - imu.accel_sigma_off.powi(2)).max(0.0);
+            (2.0 * imu.accel_sigma_off.powi(2), 2.0 * vib2)
+        });
+        let walk_sigma = imu.gyro_bias_walk * (ipc_types::TICK_S / IMU_PER_TICK as f64).sqrt();
         let mut plant = Plant {
             profile,
+            substeps,
             lag,
             gyro_decay,
+            gyro_var,
+            accel_var,
+            walk_sigma,
             opts,
             rng,
             tick: 0,
             body,
+            last_deriv: None,
             beta: 0.0,
             beta_dot: 0.0,
             omega: [0.0; 4],
@@ -208,7 +266,7 @@ impl Plant {
             imu_rot,
             tone_amp,
             omega_mid,
-            omega_max,
+            inv_span: 1.0 / (omega_max - omega_mid),
             last_frame: Frame::default(),
             clamped_pwm: 0,
         };
@@ -274,18 +332,22 @@ impl Plant {
         (m.battery_full_v + (m.battery_empty_v - m.battery_full_v) * frac) / m.battery_full_v
     }
 
-    fn rotor_thrust(&self, omega: f64, height: f64) -> f64 {
-        let m = &self.profile.motor;
+    /// Ground-effect thrust gain at a height (the same for every rotor).
+    fn ground_effect(&self, height: f64) -> f64 {
         let a = &self.profile.aero;
-        let s = ((omega - self.omega_mid) / (self.omega_max - self.omega_mid)).clamp(0.0, 1.0);
-        let loss = 1.0 - m.high_throttle_thrust_loss * s;
         let h = (height + a.rotor_height).max(a.rotor_radius);
-        let ge = if h < a.ground_effect_height {
+        if h < a.ground_effect_height {
             let f = |h: f64| (a.rotor_radius / (4.0 * h)).powi(2);
             (a.ground_effect_coeff * (f(h) - f(a.ground_effect_height))).min(a.ground_effect_max)
         } else {
             0.0
-        };
+        }
+    }
+
+    fn rotor_thrust(&self, omega: f64, ge: f64) -> f64 {
+        let m = &self.profile.motor;
+        let s = ((omega - self.omega_mid) * self.inv_span).clamp(0.0, 1.0);
+        let loss = 1.0 - m.high_throttle_thrust_loss * s;
         m.kappa * omega * omega * loss * (1.0 + ge)
     }
 
@@ -296,7 +358,8 @@ impl Plant {
         } else {
             10.0
         };
-        let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], h));
+        let ge = self.ground_effect(h);
+        let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], ge));
         let l = self.profile.body.arm_length;
         let k = self.profile.body.yaw_torque_ratio;
         let torque = Vector3::new(
@@ -312,17 +375,44 @@ impl Plant {
     }
 
     fn deriv(&self, b: &Body, om: &[f64; 4]) -> Deriv {
-        let (_, f_body, tau) = self.forces(b, om);
+        self.deriv_thrust(b, om).1
+    }
+
+    /// The derivative at the current state and rotor speeds, kept for the next use at the same
+    /// state ([`Plant::last_deriv`]); with the rotor thrusts.
+    fn deriv_here(&mut self) -> ([f64; 4], Deriv) {
+        let key = state_key(&self.body, &self.omega);
+        if let Some((k, t, d)) = &self.last_deriv {
+            if *k == key {
+                return (*t, *d);
+            }
+        }
+        let (t, d) = self.deriv_thrust(&self.body, &self.omega);
+        self.last_deriv = Some((key, t, d));
+        (t, d)
+    }
+
+    /// A derivative that was taken at exactly this state, if any.
+    fn cached_deriv(&self, b: &Body, om: &[f64; 4]) -> Option<Deriv> {
+        let (k, _, d) = self.last_deriv.as_ref()?;
+        (*k == state_key(b, om)).then_some(*d)
+    }
+
+    fn deriv_thrust(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Deriv) {
+        let (t, f_body, tau) = self.forces(b, om);
         let m = self.profile.body.mass;
         let dv = b.q.transform_vector(&f_body) / m - Vector3::new(0.0, 0.0, GRAVITY);
         let dw = self.jinv * (tau - b.w.cross(&(self.j * b.w)));
         let dq = b.q.into_inner() * Quaternion::new(0.0, b.w.x, b.w.y, b.w.z) * 0.5;
-        Deriv {
-            dp: b.v,
-            dv,
-            dq,
-            dw,
-        }
+        (
+            t,
+            Deriv {
+                dp: b.v,
+                dv,
+                dq,
+                dw,
+            },
+        )
     }
 
     fn advance(b: &Body, d: &Deriv, h: f64) -> Body {
@@ -373,8 +463,8 @@ impl Plant {
         } else {
             cmd
         };
-        let h = ipc_types::TICK_S / SUBSTEPS as f64;
-        for sub in 0..SUBSTEPS {
+        let h = ipc_types::TICK_S / self.substeps as f64;
+        for sub in 0..self.substeps {
             let om0 = self.omega;
             let om_mid = self.omega_at(&om0, &cmd, 0);
             let om1 = self.omega_at(&om0, &cmd, 1);
@@ -384,14 +474,18 @@ impl Plant {
                 Rig::Pendulum => self.substep_pendulum(&om0, &om_mid, &om1, h),
             }
             let mean_speed = (0..4).map(|i| 0.5 * (om0[i] + om1[i])).sum::<f64>() / 4.0;
-            self.mean_rotor_angle =
-                (self.mean_rotor_angle + mean_speed * h) % std::f64::consts::TAU;
+            // wrap to [0, 2π): for x in [2π, 4π), x − 2π is exact (Sterbenz), as fmod is
+            let mut angle = self.mean_rotor_angle + mean_speed * h;
+            while angle >= std::f64::consts::TAU {
+                angle -= std::f64::consts::TAU;
+            }
+            self.mean_rotor_angle = angle;
             self.omega = om1;
             if om1.iter().any(|o| *o > 0.0) {
                 self.motor_time += h;
             }
             self.integrate_flow(h);
-            if (sub + 1) % (SUBSTEPS / IMU_PER_TICK) == 0 {
+            if (sub + 1) % (self.substeps / IMU_PER_TICK) == 0 {
                 self.sample_imu();
             }
             if self.ended {
@@ -415,7 +509,9 @@ impl Plant {
             self.events |= truth_events::LIFTOFF;
         }
         let b = self.body;
-        let k1 = self.deriv(&b, om0);
+        let k1 = self
+            .cached_deriv(&b, om0)
+            .unwrap_or_else(|| self.deriv(&b, om0));
         let k2 = self.deriv(&Self::advance(&b, &k1, h / 2.0), om_mid);
         let k3 = self.deriv(&Self::advance(&b, &k2, h / 2.0), om_mid);
         let k4 = self.deriv(&Self::advance(&b, &k3, h), om1);
@@ -517,10 +613,10 @@ impl Plant {
     }
 
     /// True specific force in body axes (what an ideal accelerometer reads).
-    fn specific_force(&self) -> Vector3<f64> {
+    fn specific_force(&mut self) -> Vector3<f64> {
         let up = Vector3::new(0.0, 0.0, GRAVITY);
         let a_world = match self.opts.rig {
-            Rig::Free if !self.on_ground => self.deriv(&self.body, &self.omega).dv,
+            Rig::Free if !self.on_ground => self.deriv_here().1.dv,
             Rig::Pendulum => {
                 let l = self.profile.rig.pendulum_arm;
                 let (b, bd) = (self.beta, self.beta_dot);
@@ -539,50 +635,42 @@ impl Plant {
 
     /// One 1 kHz IMU sample, accumulated into the tick's mean.
     fn sample_imu(&mut self) {
-        let imu = self.profile.imu.clone();
-        let mut gyro = self.body.w;
         let mut acc = self.specific_force();
+        let imu = &self.profile.imu;
+        let mut gyro = self.body.w;
         if self.opts.noise {
-            let dt = ipc_types::TICK_S / IMU_PER_TICK as f64;
             // Gauss–Markov walk on top of the constant turn-on offset
             let decay = self.gyro_decay;
             for i in 0..3 {
-                self.gyro_walk[i] = self.gyro_walk[i] * decay
-                    + imu.gyro_bias_walk * dt.sqrt() * gauss(&mut self.rng);
+                self.gyro_walk[i] =
+                    self.gyro_walk[i] * decay + self.walk_sigma * gauss(&mut self.rng);
             }
             let s: [f64; 4] =
                 std::array::from_fn(|i| (self.omega[i] / imu.hover_rotor_speed).powi(2));
             let s_mean = s.iter().sum::<f64>() / 4.0;
-            const PHASE: [f64; 4] = [
-                0.0,
-                1.5707963267948966,
-                1.5707963267948966,
-                3.141592653589793,
-            ];
-            let root2 = std::f64::consts::SQRT_2;
+            let s_mean2 = s_mean * s_mean;
+            // the rotors' tones at the mean rotor angle θ with phase offsets 0, π/2, π/2, π
+            // (and +i rad per axis i): Σ s_r sin(θ + φ_r + i) = (s₀ − s₃) sin(θ + i) +
+            // (s₁ + s₂) cos(θ + i), with sin/cos(θ + i) by the angle-sum formulas: one sin_cos
+            // per sample instead of twelve sin
+            let (sin_a, cos_a) = (s[0] - s[3], s[1] + s[2]);
+            let (sin_t, cos_t) = self.mean_rotor_angle.sin_cos();
+            const SIN_I: [f64; 3] = [0.0, 0.8414709848078965, 0.9092974268256817];
+            const COS_I: [f64; 3] = [1.0, 0.5403023058681398, -0.4161468365471424];
             for i in 0..3 {
-                let vib2 = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
-                let broadband = ((1.0 - imu.vibration_tonal_share) * vib2).sqrt() * s_mean;
                 // one tone per rotor, amplitude ∝ Ω_r², at the rotors' mean angle with fixed
                 // phase offsets: the tonal variance is then the same in every run (independent
                 // rotor phases would make it depend on how the rotors happened to align)
-                let tone: f64 = (0..4)
-                    .map(|r| s[r] * (self.mean_rotor_angle + PHASE[r] + i as f64).sin())
-                    .sum::<f64>()
-                    * self.tone_amp[i];
+                let sn = sin_t * COS_I[i] + cos_t * SIN_I[i];
+                let cs = cos_t * COS_I[i] - sin_t * SIN_I[i];
+                let tone = (sin_a * sn + cos_a * cs) * self.tone_amp[i];
+                let (a, b) = self.gyro_var[i];
                 gyro[i] += self.gyro_bias[i]
                     + self.gyro_walk[i]
-                    + root2
-                        * (imu.gyro_sigma_off * gauss(&mut self.rng)
-                            + broadband * gauss(&mut self.rng))
+                    + (a + b * s_mean2).sqrt() * gauss(&mut self.rng)
                     + tone;
-                let avib = (imu.accel_sigma_hover[i].powi(2) - imu.accel_sigma_off.powi(2))
-                    .max(0.0)
-                    .sqrt();
-                acc[i] += imu.accel_bias[i]
-                    + root2
-                        * (imu.accel_sigma_off * gauss(&mut self.rng)
-                            + avib * s_mean * gauss(&mut self.rng));
+                let (a, b) = self.accel_var[i];
+                acc[i] += imu.accel_bias[i] + (a + b * s_mean2).sqrt() * gauss(&mut self.rng);
             }
         }
         let g = self.imu_rot * gyro;
@@ -637,7 +725,10 @@ impl Plant {
         self.imu_acc = ([0.0; 3], [0.0; 3], 0);
         let range = RANGE.due(tick).then(|| self.range_sample(hdr));
         let flow = FLOW.due(tick).then(|| self.flow_sample(hdr));
-        let (t, _, _) = self.forces(&self.body, &self.omega);
+        let t = match &self.last_deriv {
+            Some((k, t, _)) if *k == state_key(&self.body, &self.omega) => *t,
+            _ => self.forces(&self.body, &self.omega).0,
+        };
         let q = self.body.q;
         let truth = Truth {
             header: hdr,

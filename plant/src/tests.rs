@@ -344,3 +344,63 @@ fn malformed_profile_names_file_and_key() {
         .to_string();
     assert!(e.contains("kappa"), "{e}");
 }
+
+/// The integration error of the default substeps against a 16× finer reference, over 1.5 s of an
+/// open-loop manoeuvre that rolls and pitches the vehicle at up to ~1.8 rad/s while the rotors
+/// lag their commands (noise off, so the only difference is the integrator).
+#[test]
+fn integration_error_of_the_default_substeps() {
+    let opts = PlantOptions {
+        seed: 7,
+        noise: false,
+        rig: Rig::Free,
+    };
+    let mut coarse = Plant::new(Profile::course(), opts);
+    let mut fine = Plant::with_substeps(Profile::course(), opts, 16 * crate::sim::SUBSTEPS);
+    let hover = coarse.true_pwm_for(coarse.hover_omega());
+    let omega = [coarse.hover_omega(); 4];
+    for p in [&mut coarse, &mut fine] {
+        p.place([0.0, 0.0, 1.2], [0.0; 3], [0.0; 3], omega);
+    }
+    let (mut dp, mut dq, mut dw, mut max_rate) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for k in 0..750 {
+        let t = k as f64 * TICK_S;
+        let a = 6.0 * (2.0 * std::f64::consts::PI * 3.0 * t).cos();
+        let b = 6.0 * (2.0 * std::f64::consts::PI * 4.1 * t).cos();
+        let pwm = [hover + a + b, hover - a + b, hover - a - b, hover + a - b];
+        let (c, f) = (coarse.step(&pwm).truth, fine.step(&pwm).truth);
+        assert!(
+            !coarse.ended() && !fine.ended(),
+            "tick {k}: the manoeuvre hit the room at {:?}",
+            c.position
+        );
+        for i in 0..3 {
+            dp = dp.max((c.position[i] - f.position[i]).abs());
+            dw = dw.max((c.body_rates[i] - f.body_rates[i]).abs());
+            max_rate = max_rate.max(c.body_rates[i].abs());
+        }
+        // rotation angle between the two attitudes, 2·|q_c − q_f| for small angles (acos of
+        // the dot product would bottom out at ~1e-8 rad)
+        let sign = if (0..4)
+            .map(|i| c.quaternion[i] * f.quaternion[i])
+            .sum::<f64>()
+            < 0.0
+        {
+            -1.0
+        } else {
+            1.0
+        };
+        let d2: f64 = (0..4)
+            .map(|i| (c.quaternion[i] - sign * f.quaternion[i]).powi(2))
+            .sum();
+        dq = dq.max(2.0 * d2.sqrt());
+    }
+    eprintln!("max rate {max_rate:.2} rad/s; error: position {dp:.3e} m, attitude {dq:.3e} rad, rate {dw:.3e} rad/s");
+    assert!(
+        max_rate > 1.5,
+        "the manoeuvre is not aggressive: {max_rate} rad/s"
+    );
+    assert!(dp < 1e-9, "position error {dp} m");
+    assert!(dq < 1e-9, "attitude error {dq} rad");
+    assert!(dw < 1e-8, "rate error {dw} rad/s");
+}

@@ -75,8 +75,7 @@ impl Controller {
         let tick = att.header.tick;
         let m = self.cfg.gains.mission.clone();
         let hv = self.cfg.gains.hover.clone();
-        let v = self.cfg.vehicle.clone();
-        let g = v.gravity;
+        let g = self.cfg.vehicle.gravity;
         let h = self
             .height
             .filter(|h| self.secs(tick, h.header.tick) <= HEIGHT_STALE_S);
@@ -198,7 +197,7 @@ impl Controller {
         }
         let tilt_cos = (roll.cos() * pitch.cos()).max(0.7);
         let thrust = if flying {
-            v.mass * (g + acc[2]) / tilt_cos
+            self.cfg.vehicle.mass * (g + acc[2]) / tilt_cos
         } else {
             0.0
         };
@@ -217,7 +216,7 @@ impl Controller {
             rates_des[i] = err / ac.tau_angle[i];
             alpha[i] = (rates_des[i] - w[i]) / ac.tau_rate[i];
         }
-        let j = v.inertia;
+        let j = self.cfg.vehicle.inertia;
         let jw = [j[0] * w[0], j[1] * w[1], j[2] * w[2]];
         let cross = [
             w[1] * jw[2] - w[2] * jw[1],

@@ -147,7 +147,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     assert!(!p.ended(), "the plant must be flying while measured");
     let plant_us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
     rows.push(row(
-        "plant step (4 RK4 substeps, sensors)",
+        &format!(
+            "plant step ({} RK4 substeps, sensors)",
+            plant::sim::SUBSTEPS
+        ),
         format!("{plant_us:.2} µs/tick"),
         "noise on, at hover",
     ));
@@ -193,16 +196,30 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ),
     ));
     drop(tr);
-    let mut ticks = 0u64;
-    let t0 = Instant::now();
-    let _ = crate::harness::fly_scored(&spec, |_, _| ticks += 1);
-    let wall = t0.elapsed().as_secs_f64();
+    // the scored harness over a longer mission (a 35 s one takes ~20 ms: too short to time
+    // on a shared VM), best of three
+    let long_hover = if quick { 5.0 } else { 300.0 };
+    let long_spec = RunSpec {
+        config: cfg.with_overrides(&[format!("mission.hover_s={long_hover}")])?,
+        ..spec
+    };
+    let (mut ticks, mut wall) = (0u64, f64::INFINITY);
+    for _ in 0..3 {
+        let mut n = 0u64;
+        let t0 = Instant::now();
+        let _ = crate::harness::fly_scored(&long_spec, |_, _| n += 1);
+        let w = t0.elapsed().as_secs_f64();
+        if w < wall {
+            (ticks, wall) = (n, w);
+        }
+    }
     rows.push(row(
         "in-process harness",
         format!("{:.0}× real time", ticks as f64 * TICK_S / wall),
         &format!(
-            "{:.0} ticks/s, one core (`harness::fly_scored`: scored as it flies, `flightctl sim`)",
-            ticks as f64 / wall
+            "{:.0} ticks/s, one core (`harness::fly_scored`: scored as it flies, `flightctl sim`), {:.0} s sim, best of 3",
+            ticks as f64 / wall,
+            ticks as f64 * TICK_S
         ),
     ));
 
@@ -621,11 +638,13 @@ pub mod pingpong {
         let tx_ev = node
             .service_builder(&svc(tx)?)
             .event()
+            .event_id_max_value(0) // as the runtime's events
             .open_or_create()
             .map_err(|x| e(&x))?;
         let rx_ev = node
             .service_builder(&svc(rx)?)
             .event()
+            .event_id_max_value(0) // as the runtime's events
             .open_or_create()
             .map_err(|x| e(&x))?;
         Ok(Ports {

@@ -102,9 +102,9 @@ fn fly_with(spec: &RunSpec, mut on_tick: impl FnMut(&Frame, &TickOut)) {
     let mut plant = Plant::new(spec.profile.clone(), spec.options);
     let mut stack = Stack::new(&spec.config);
     loop {
-        let frame = *plant.frame();
-        let out = stack.step(&frame);
-        on_tick(&frame, &out);
+        let frame = plant.frame();
+        let out = stack.step(frame);
+        on_tick(frame, &out);
         if plant.ended()
             || out.pwm.flags & motor_flags::MISSION_DONE != 0
             || plant.tick() + 1 >= spec.max_ticks

@@ -5,7 +5,7 @@ use crate::harness::TickOut;
 use ipc_types::*;
 use plant::Frame;
 use serde::Serialize;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 
 #[derive(Debug, Default, Clone)]
 pub struct Trace {
@@ -92,6 +92,49 @@ pub fn truth_record(t: &Truth) -> Vec<u8> {
     as_bytes(&t).to_vec()
 }
 
+/// Samples by tick, in tick order: a map whose keys nearly always arrive in order (a restarted
+/// stage repeats a few ticks), so an ordered deque beats a `BTreeMap` (which was ~5 % of the
+/// in-process harness's time). Inserting an existing tick replaces its sample.
+#[derive(Debug)]
+struct TickMap<T>(VecDeque<(u64, T)>);
+
+impl<T> Default for TickMap<T> {
+    fn default() -> Self {
+        TickMap(VecDeque::new())
+    }
+}
+
+impl<T> TickMap<T> {
+    fn insert(&mut self, tick: u64, v: T) {
+        match self.0.back() {
+            Some((last, _)) if *last >= tick => {
+                match self.0.binary_search_by_key(&tick, |(k, _)| *k) {
+                    Ok(i) => self.0[i].1 = v,
+                    Err(i) => self.0.insert(i, (tick, v)),
+                }
+            }
+            _ => self.0.push_back((tick, v)),
+        }
+    }
+    fn get(&self, tick: u64) -> Option<&T> {
+        // the wanted tick is nearly always the oldest one kept
+        match self.0.front() {
+            Some((k, v)) if *k == tick => Some(v),
+            _ => self
+                .0
+                .binary_search_by_key(&tick, |(k, _)| *k)
+                .ok()
+                .map(|i| &self.0[i].1),
+        }
+    }
+    /// Drops every sample of a tick ≤ `tick`.
+    fn drop_upto(&mut self, tick: u64) {
+        while self.0.front().is_some_and(|(k, _)| *k <= tick) {
+            self.0.pop_front();
+        }
+    }
+}
+
 /// The run's metrics computed as the samples arrive, in bounded memory (the monitor of a
 /// multi-process run, however long it flies). Truth samples are scored [`Online::LAG`] ticks
 /// after they arrive, when the estimates and setpoints of their tick are in (a restarted stage
@@ -100,8 +143,8 @@ pub fn truth_record(t: &Truth) -> Vec<u8> {
 #[derive(Debug, Default)]
 pub struct Online {
     truth: VecDeque<Truth>,
-    attitude: BTreeMap<u64, AttitudeEst>,
-    setpoint: BTreeMap<u64, Setpoint>,
+    attitude: TickMap<AttitudeEst>,
+    setpoint: TickMap<Setpoint>,
     heights: VecDeque<HeightEst>,
     last_height: Option<HeightEst>,
     newest_height: Option<HeightEst>,
@@ -113,6 +156,7 @@ pub struct Online {
     n: usize,
     takeoff: Option<u64>,
     end_tick: u64,
+    min_tilt_cos: Option<f64>,
 }
 
 impl Online {
@@ -160,20 +204,8 @@ impl Online {
             let t = self.truth.pop_front().unwrap();
             self.score(&t);
             let tick = t.header.tick;
-            while self
-                .attitude
-                .first_key_value()
-                .is_some_and(|(k, _)| *k <= tick)
-            {
-                self.attitude.pop_first();
-            }
-            while self
-                .setpoint
-                .first_key_value()
-                .is_some_and(|(k, _)| *k <= tick)
-            {
-                self.setpoint.pop_first();
-            }
+            self.attitude.drop_upto(tick);
+            self.setpoint.drop_upto(tick);
         }
     }
 
@@ -204,15 +236,15 @@ impl Online {
         let dxy = ((t.position[0] - start[0]).powi(2) + (t.position[1] - start[1]).powi(2)).sqrt();
         m.max_horizontal_m = m.max_horizontal_m.max(dxy);
         if t.on_ground == 0 {
-            let tilt = (t.euler[0].cos() * t.euler[1].cos())
-                .clamp(-1.0, 1.0)
-                .acos()
-                .to_degrees();
-            m.max_tilt_deg = m.max_tilt_deg.max(tilt);
+            // cos(tilt) = R₃₃ = w² − x² − y² + z² (= cos roll · cos pitch); the largest tilt is
+            // the smallest cosine, turned into degrees once, in `finish`
+            let [w, x, y, z] = t.quaternion;
+            let cos_tilt = w * w - x * x - y * y + z * z;
+            self.min_tilt_cos = Some(self.min_tilt_cos.map_or(cos_tilt, |c| c.min(cos_tilt)));
         }
         let (Some(a), Some(sp)) = (
-            self.attitude.get(&t.header.tick),
-            self.setpoint.get(&t.header.tick),
+            self.attitude.get(t.header.tick),
+            self.setpoint.get(t.header.tick),
         ) else {
             return;
         };
@@ -253,6 +285,9 @@ impl Online {
         self.score_upto(u64::MAX);
         let n = self.n;
         let mut m = self.m;
+        if let Some(c) = self.min_tilt_cos {
+            m.max_tilt_deg = c.clamp(-1.0, 1.0).acos().to_degrees();
+        }
         let hover_ticks = n as f64;
         m.hover_s = hover_ticks * TICK_S;
         m.airborne_s = self
@@ -286,6 +321,24 @@ mod tests {
     use crate::harness::{fly, RunSpec};
     use plant::{PlantOptions, Rig};
     use quad_config::StackConfig;
+
+    #[test]
+    fn tick_map_keeps_tick_order_and_replaces_repeats() {
+        let mut m = TickMap::default();
+        for (t, v) in [(5, 'a'), (6, 'b'), (8, 'c'), (7, 'd'), (6, 'e'), (2, 'f')] {
+            m.insert(t, v);
+        }
+        let keys: Vec<u64> = m.0.iter().map(|(k, _)| *k).collect();
+        assert_eq!(keys, [2, 5, 6, 7, 8]);
+        assert_eq!(m.get(6), Some(&'e'));
+        assert_eq!(m.get(2), Some(&'f'));
+        assert_eq!(m.get(3), None);
+        m.drop_upto(6);
+        assert_eq!(m.get(6), None);
+        assert_eq!(m.get(7), Some(&'d'));
+        m.drop_upto(u64::MAX);
+        assert!(m.0.is_empty());
+    }
 
     /// A 6 s hover.
     fn spec() -> RunSpec {

@@ -701,6 +701,9 @@ impl Runtime {
         self.node
             .service_builder(&name)
             .event()
+            // only event id 0 is used; a listener's wait swaps every id's counter up to this
+            // maximum (iceoryx2's default 255: 256 atomic swaps, ~15 % of a stage's CPU)
+            .event_id_max_value(0)
             .max_notifiers(topic.max_publishers + 2)
             .max_listeners(topic.max_subscribers + 2)
             .max_nodes(topic.max_nodes + 4)
