@@ -368,6 +368,7 @@ fn record(
         for t in &taps {
             t.drain(&mut sink)?;
         }
+        sink.rrd.flush_stale(std::time::Instant::now())?;
         if let Some(k) = sink.last_truth {
             if last_ack != Some(k) {
                 ack.publish(ObserverAck {

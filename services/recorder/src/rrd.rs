@@ -7,8 +7,14 @@ use ipc_types::schema::FieldKind;
 use ipc_types::*;
 use rerun::{RecordingStream, TimeColumn};
 
-/// Rows buffered per topic before a column batch is sent.
-const BATCH_ROWS: usize = 250;
+/// Rows buffered per topic before a column batch is sent: every batch is a chunk per series
+/// (arrow arrays, its own encoding and lz4 pass), so bigger batches cost less per row — 1000
+/// rows instead of 250 cut the recorder's CPU by ~30 % (session 5: 2.9 → 2.0 s user CPU per
+/// 125 s lockstep flight; 4000 rows: no further gain).
+const BATCH_ROWS: usize = 1000;
+/// ...but a topic's rows wait at most this long (wall clock) for the live viewer: in real time
+/// a 500 Hz topic sends ~100 rows per batch, a 100 Hz one 20.
+const MAX_AGE: std::time::Duration = std::time::Duration::from_millis(200);
 /// The 3D scene is logged every this many ticks (50 Hz).
 const SCENE_EVERY: u64 = 10;
 /// The trail of the true position: a point every `TRAIL_EVERY` ticks (10 Hz), the last
@@ -48,6 +54,8 @@ struct Series {
 }
 
 struct TopicCols {
+    /// When the oldest buffered row came in.
+    since: Option<std::time::Instant>,
     times: Vec<f64>,
     ticks: Vec<i64>,
     series: Vec<Series>,
@@ -89,6 +97,7 @@ impl RrdOut {
                 offset += len;
             }
             topics.push(TopicCols {
+                since: None,
                 times: Vec::new(),
                 ticks: Vec::new(),
                 series,
@@ -167,6 +176,9 @@ impl RrdOut {
         let h = m.header();
         let index = topic_index(T::TOPIC);
         let cols = &mut self.topics[index];
+        if cols.since.is_none() {
+            cols.since = Some(std::time::Instant::now());
+        }
         cols.times.push(h.sim_time_ns as f64 * 1e-9);
         cols.ticks.push(h.tick as i64);
         for s in cols.series.iter_mut() {
@@ -189,6 +201,7 @@ impl RrdOut {
 
     fn flush_topic(&mut self, index: usize) -> Result<()> {
         let cols = &mut self.topics[index];
+        cols.since = None;
         if cols.times.is_empty() {
             return Ok(());
         }
@@ -206,6 +219,19 @@ impl RrdOut {
             self.rec
                 .send_columns(s.entity.as_str(), idx, col)
                 .map_err(|e| anyhow!("{e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Sends the topics whose oldest buffered row waited [`MAX_AGE`] (called after each drain).
+    pub fn flush_stale(&mut self, now: std::time::Instant) -> Result<()> {
+        for i in 0..self.topics.len() {
+            if self.topics[i]
+                .since
+                .is_some_and(|t| now.duration_since(t) >= MAX_AGE)
+            {
+                self.flush_topic(i)?;
+            }
         }
         Ok(())
     }
