@@ -24,6 +24,7 @@ fn bench_runs_and_reports_every_row() {
         "recorder on, before: no spin",
         "lockstep full stack, recorder off, before: observers not batched",
         "lockstep full stack, recorder on, before: observers not batched",
+        "lockstep full stack, recorder on, before: not split over the CPUs",
         "real-time sensor→actuator, recorder on, before: observers not batched",
         "recorder off, stages on CPU 0, observers on CPU 1",
         "recorder on, stages on CPU 0, observers on CPU 1",

@@ -266,10 +266,16 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     ));
 
     // full stack, multi-process, lockstep
-    const NO_SPIN: &[(&str, &str)] = &[("QUAD_SPIN_US", "0"), ("QUAD_SPIN_OBSERVER_US", "0")];
+    // the "before" rows re-create the earlier defaults, including no default CPU split
+    const NO_SPIN: &[(&str, &str)] = &[
+        ("QUAD_SPIN_US", "0"),
+        ("QUAD_SPIN_OBSERVER_US", "0"),
+        ("QUAD_PIN", "off"),
+    ];
     const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
-    const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0")];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 9] = [
+    const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
+    const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 10] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -293,6 +299,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             true,
             None,
             UNBATCHED,
+        ),
+        (
+            "lockstep full stack, recorder on, before: not split over the CPUs",
+            true,
+            None,
+            NOT_SPLIT,
         ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),

@@ -183,6 +183,10 @@ fn spawn(
         )
         .env("QUAD_CONFIG", &opts.config_dir)
         .env("QUAD_INSTANCE", instance.to_string());
+    if let Some((stages, observers)) = default_split(opts) {
+        cmd.env("QUAD_PIN_STAGES", stages.to_string())
+            .env("QUAD_PIN_OBSERVERS", observers.to_string());
+    }
     if opts.quiet {
         cmd.env(
             "RUST_LOG",
@@ -257,6 +261,10 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     // stale files of a crashed run of the same pipeline
     runtime::prepare_domain(&spec.pipeline)?;
     runtime::signals::install();
+    let split = default_split(spec); // before any pinning of this thread
+                                     // `--pin-cpu` pins this thread for the run only: a bench that flies several pipelines from
+                                     // one thread ran every later one on that CPU too (its real-time rows among them)
+    let _restore = AffinityGuard::save();
     if let Some(cpu) = spec.pin_cpu {
         pin_to(cpu); // the monitor thread inherits it
     }
@@ -274,6 +282,9 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         let stop = stop.clone();
         let latest = latest.clone();
         std::thread::spawn(move || {
+            if let Some((_, observers)) = split {
+                pin_to(observers);
+            }
             let r = monitor::run(&common, ready_tx, &stop, &latest, &truth_out);
             if r.as_ref().is_ok_and(|o| !o.ended) && !stop.load(Ordering::SeqCst) {
                 runtime::signals::request(); // the monitor's WaitSet saw SIGINT/SIGTERM
@@ -655,6 +666,79 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);
     Ok((observed, result?))
+}
+
+/// The CPUs this process may run on, as it started (before any pinning).
+fn allowed_cpus() -> &'static [usize] {
+    static CPUS: std::sync::OnceLock<Vec<usize>> = std::sync::OnceLock::new();
+    CPUS.get_or_init(|| unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return Vec::new();
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&c| libc::CPU_ISSET(c, &set))
+            .collect()
+    })
+}
+
+/// Default placement of a recording lockstep pipeline: plant and stages on one CPU, monitor and
+/// recorder on another (`QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS` in the children's environment).
+/// The lockstep stages hand each tick on in sequence, so one CPU serves them (they spin-yield to
+/// each other) while the recorder, which needs about half a core, works on the other instead of
+/// competing with spinning stages: +10 % (interleaved runs, session 5; bench rows "stages on CPU
+/// 0, observers on CPU 1": +9 % in session 4, +31 % in session 5). Without the recorder the
+/// stages are faster spread over both CPUs (−20 % pinned), so only a recording pipeline is
+/// split. The pair is chosen by the pipeline's name, so that parallel pipelines (tests) spread
+/// over the CPUs. Not used in real time, with `--pin-cpu`, when either variable is already set,
+/// with fewer than 2 CPUs, or with `QUAD_PIN=off`.
+fn default_split(opts: &PipelineSpec) -> Option<(usize, usize)> {
+    let recording = opts.stages.iter().any(|(st, _, _)| *st == Stage::Recorder);
+    if opts.clock != Clock::Lockstep || opts.pin_cpu.is_some() || !recording {
+        return None;
+    }
+    let set = |k: &str| std::env::var_os(k).is_some();
+    if set("QUAD_PIN_STAGES")
+        || set("QUAD_PIN_OBSERVERS")
+        || std::env::var("QUAD_PIN").is_ok_and(|v| v == "off")
+    {
+        return None;
+    }
+    let cpus = allowed_cpus();
+    if cpus.len() < 2 {
+        return None;
+    }
+    // FNV-1a of the name
+    let h = opts
+        .pipeline
+        .bytes()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
+    let a = (h % cpus.len() as u64) as usize;
+    Some((cpus[a], cpus[(a + 1) % cpus.len()]))
+}
+
+/// Restores the calling thread's CPU affinity when dropped.
+struct AffinityGuard(Option<libc::cpu_set_t>);
+
+impl AffinityGuard {
+    fn save() -> AffinityGuard {
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            let ok =
+                libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) == 0;
+            AffinityGuard(ok.then_some(set))
+        }
+    }
+}
+
+impl Drop for AffinityGuard {
+    fn drop(&mut self) {
+        if let Some(set) = &self.0 {
+            unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), set) };
+        }
+    }
 }
 
 /// Pins the calling thread (and what it forks) to one CPU.
