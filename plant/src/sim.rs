@@ -118,7 +118,7 @@ pub struct Plant {
     body: Body,
     /// The last derivative taken for the IMU (at the end of a substep): the state, the rotor
     /// thrusts and the derivative. The next substep's first RK4 stage and the frame's rotor
-    /// thrusts are at the same state, bit for bit, and reuse it (2 of 10 derivatives a tick).
+    /// thrusts are at the same state, bit for bit, and reuse it (2 of the 18 derivatives a tick).
     last_deriv: Option<([u64; 17], [f64; 4], Deriv)>,
     /// Pendulum deflection β and rate (pendulum rig only).
     beta: f64,

@@ -261,9 +261,10 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     // stale files of a crashed run of the same pipeline
     runtime::prepare_domain(&spec.pipeline)?;
     runtime::signals::install();
-    let split = default_split(spec); // before any pinning of this thread
-                                     // `--pin-cpu` pins this thread for the run only: a bench that flies several pipelines from
-                                     // one thread ran every later one on that CPU too (its real-time rows among them)
+    // (before any pinning of this thread)
+    let split = default_split(spec);
+    // `--pin-cpu` pins this thread for the run only: a bench that flies several pipelines from
+    // one thread ran every later one on that CPU too (its real-time rows among them)
     let _restore = AffinityGuard::save();
     if let Some(cpu) = spec.pin_cpu {
         pin_to(cpu); // the monitor thread inherits it
@@ -686,8 +687,8 @@ fn allowed_cpus() -> &'static [usize] {
 /// recorder on another (`QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS` in the children's environment).
 /// The lockstep stages hand each tick on in sequence, so one CPU serves them (they spin-yield to
 /// each other) while the recorder, which needs about half a core, works on the other instead of
-/// competing with spinning stages: +10 % (interleaved runs, session 5; bench rows "stages on CPU
-/// 0, observers on CPU 1": +9 % in session 4, +31 % in session 5). Without the recorder the
+/// competing with spinning stages: +15–24 % (interleaved runs, session 5; bench rows "stages on
+/// CPU 0, observers on CPU 1": +9 % in session 4, +31 % in session 5). Without the recorder the
 /// stages are faster spread over both CPUs (−20 % pinned), so only a recording pipeline is
 /// split. The pair is chosen by the pipeline's name, so that parallel pipelines (tests) spread
 /// over the CPUs. Not used in real time, with `--pin-cpu`, when either variable is already set,
