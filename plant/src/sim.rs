@@ -381,21 +381,18 @@ impl Plant {
     /// The derivative at the current state and rotor speeds, kept for the next use at the same
     /// state ([`Plant::last_deriv`]); with the rotor thrusts.
     fn deriv_here(&mut self) -> ([f64; 4], Deriv) {
-        let key = state_key(&self.body, &self.omega);
-        if let Some((k, t, d)) = &self.last_deriv {
-            if *k == key {
-                return (*t, *d);
-            }
+        if let Some(hit) = self.cached_deriv(&self.body, &self.omega) {
+            return hit;
         }
         let (t, d) = self.deriv_thrust(&self.body, &self.omega);
-        self.last_deriv = Some((key, t, d));
+        self.last_deriv = Some((state_key(&self.body, &self.omega), t, d));
         (t, d)
     }
 
-    /// A derivative that was taken at exactly this state, if any.
-    fn cached_deriv(&self, b: &Body, om: &[f64; 4]) -> Option<Deriv> {
-        let (k, _, d) = self.last_deriv.as_ref()?;
-        (*k == state_key(b, om)).then_some(*d)
+    /// The rotor thrusts and derivative last taken at exactly this state, if any.
+    fn cached_deriv(&self, b: &Body, om: &[f64; 4]) -> Option<([f64; 4], Deriv)> {
+        let (k, t, d) = self.last_deriv.as_ref()?;
+        (*k == state_key(b, om)).then_some((*t, *d))
     }
 
     fn deriv_thrust(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Deriv) {
@@ -509,9 +506,10 @@ impl Plant {
             self.events |= truth_events::LIFTOFF;
         }
         let b = self.body;
-        let k1 = self
-            .cached_deriv(&b, om0)
-            .unwrap_or_else(|| self.deriv(&b, om0));
+        let k1 = match self.cached_deriv(&b, om0) {
+            Some((_, d)) => d,
+            None => self.deriv(&b, om0),
+        };
         let k2 = self.deriv(&Self::advance(&b, &k1, h / 2.0), om_mid);
         let k3 = self.deriv(&Self::advance(&b, &k2, h / 2.0), om_mid);
         let k4 = self.deriv(&Self::advance(&b, &k3, h), om1);
@@ -725,9 +723,9 @@ impl Plant {
         self.imu_acc = ([0.0; 3], [0.0; 3], 0);
         let range = RANGE.due(tick).then(|| self.range_sample(hdr));
         let flow = FLOW.due(tick).then(|| self.flow_sample(hdr));
-        let t = match &self.last_deriv {
-            Some((k, t, _)) if *k == state_key(&self.body, &self.omega) => *t,
-            _ => self.forces(&self.body, &self.omega).0,
+        let t = match self.cached_deriv(&self.body, &self.omega) {
+            Some((t, _)) => t,
+            None => self.forces(&self.body, &self.omega).0,
         };
         let q = self.body.q;
         let truth = Truth {
