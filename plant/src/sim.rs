@@ -194,12 +194,14 @@ impl Plant {
         // Tonal vibration amplitude per axis so that, at hover, the tone carries
         // `vibration_tonal_share` of the vibration variance seen after the 2-sample mean.
         let imu = &profile.imu;
+        // gyro vibration variance per axis at hover (motors on minus off)
+        let gyro_vib2: [f64; 3] = std::array::from_fn(|i| {
+            (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0)
+        });
         let delta = ipc_types::TICK_S / IMU_PER_TICK as f64;
         let c2 = (imu.hover_rotor_speed * delta / 2.0).cos().powi(2);
-        let tone_amp = std::array::from_fn(|i| {
-            let vib = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
-            (imu.vibration_tonal_share * vib / (2.0 * c2.max(0.05))).sqrt()
-        });
+        let tone_amp =
+            gyro_vib2.map(|vib| (imu.vibration_tonal_share * vib / (2.0 * c2.max(0.05))).sqrt());
         let omega_mid = profile.omega_from_pwm(127.5);
         let omega_max = profile.omega_from_pwm(255.0);
         let r = &profile.room;
@@ -221,8 +223,7 @@ impl Plant {
         // normals, i.e. variance 2·(σ_off² + σ_vib²·s̄²), drawn as one normal (the √2: the
         // stack sees the mean of 2 samples); the gyro's σ_vib is the broadband share only
         let imu = &profile.imu;
-        let gyro_var = std::array::from_fn(|i| {
-            let vib2 = (imu.gyro_sigma_hover[i].powi(2) - imu.gyro_sigma_off.powi(2)).max(0.0);
+        let gyro_var = gyro_vib2.map(|vib2| {
             (
                 2.0 * imu.gyro_sigma_off.powi(2),
                 2.0 * (1.0 - imu.vibration_tonal_share) * vib2,
