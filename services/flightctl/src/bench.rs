@@ -171,48 +171,47 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         "sensors→mixer, one tick",
     ));
 
-    // harness: a whole mission
+    // harness: a whole mission, both variants over the same longer one (a 35 s mission takes
+    // ~20 ms: too short to time on a shared VM), best of three each
     let hover = if quick { 5.0 } else { 30.0 };
-    let spec = RunSpec {
+    let long_hover = if quick { 5.0 } else { 300.0 };
+    let long_spec = RunSpec {
         profile: crate::load_profile("course")?,
         options: PlantOptions {
             seed: 1,
             noise: true,
             rig: Rig::Free,
         },
-        config: cfg.with_overrides(&[format!("mission.hover_s={hover}")])?,
+        config: cfg.with_overrides(&[format!("mission.hover_s={long_hover}")])?,
         max_ticks: u64::MAX,
     };
-    let t0 = Instant::now();
-    let tr = fly(&spec, |_, _| {});
-    let wall = t0.elapsed().as_secs_f64();
-    let sim = tr.truth.len() as f64 * TICK_S;
+    let best_of_3 = |fly_once: &dyn Fn() -> u64| {
+        let (mut ticks, mut wall) = (0u64, f64::INFINITY);
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            let n = fly_once();
+            let w = t0.elapsed().as_secs_f64();
+            if w < wall {
+                (ticks, wall) = (n, w);
+            }
+        }
+        (ticks, wall)
+    };
+    let (ticks, wall) = best_of_3(&|| fly(&long_spec, |_, _| {}).truth.len() as u64);
     rows.push(row(
         "in-process harness, before: keeping the whole trace",
-        format!("{:.0}× real time", sim / wall),
+        format!("{:.0}× real time", ticks as f64 * TICK_S / wall),
         &format!(
-            "{:.0} ticks/s, one core (`harness::fly`, what the experiments' figures use)",
-            tr.truth.len() as f64 / wall
+            "{:.0} ticks/s, one core (`harness::fly`, what the experiments' figures use), {:.0} s sim, best of 3",
+            ticks as f64 / wall,
+            ticks as f64 * TICK_S
         ),
     ));
-    drop(tr);
-    // the scored harness over a longer mission (a 35 s one takes ~20 ms: too short to time
-    // on a shared VM), best of three
-    let long_hover = if quick { 5.0 } else { 300.0 };
-    let long_spec = RunSpec {
-        config: cfg.with_overrides(&[format!("mission.hover_s={long_hover}")])?,
-        ..spec
-    };
-    let (mut ticks, mut wall) = (0u64, f64::INFINITY);
-    for _ in 0..3 {
+    let (ticks, wall) = best_of_3(&|| {
         let mut n = 0u64;
-        let t0 = Instant::now();
         let _ = crate::harness::fly_scored(&long_spec, |_, _| n += 1);
-        let w = t0.elapsed().as_secs_f64();
-        if w < wall {
-            (ticks, wall) = (n, w);
-        }
-    }
+        n
+    });
     rows.push(row(
         "in-process harness",
         format!("{:.0}× real time", ticks as f64 * TICK_S / wall),
