@@ -30,6 +30,8 @@ fn bench_runs_and_reports_every_row() {
         "recorder on, stages on CPU 0, observers on CPU 1",
         "real-time sensor→actuator, recorder off, tuned",
         "real-time sensor→actuator, recorder on, tuned",
+        "real-time sensor→actuator, recorder off, tuned, before: anticipation 150 µs",
+        "real-time sensor→actuator, recorder on, tuned, before: anticipation 150 µs",
         "real-time sensor→actuator, recorder off",
         "real-time sensor→actuator, recorder on",
         "recorder throughput",

@@ -29,8 +29,11 @@ fn row(name: &str, value: String, note: &str) -> Row {
 
 /// The real-time tuning the bench compares with the defaults: stages sleep until shortly
 /// before their next input is due and poll for it, the plant polls for the command before it
-/// blocks, and the plant and stages run under SCHED_FIFO.
-pub const RT_TUNED: &[(&str, &str)] = &[("QUAD_RT_SPIN_US", "150"), ("QUAD_RT_PRIORITY", "10")];
+/// blocks, the plant and stages run under SCHED_FIFO, idle CPUs poll (see [`runtime::RT_TUNED`]).
+pub use runtime::RT_TUNED;
+/// Session 5's tuning, kept as a "before" row: a shorter anticipation and no CPU latency request.
+pub const RT_TUNED_BEFORE: &[(&str, &str)] =
+    &[("QUAD_RT_SPIN_US", "150"), ("QUAD_RT_PRIORITY", "10")];
 
 /// Runs `f` with the environment variables `vars` set (inherited by the processes it starts).
 fn with_env<T>(vars: &[(&str, &str)], f: impl FnOnce() -> T) -> T {
@@ -426,24 +429,40 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         };
     let mut p99 = [0.0; 2];
     let mut mem = None;
-    let tuned_note = RT_TUNED
-        .iter()
-        .map(|(k, v)| format!("{k}={v}"))
-        .collect::<Vec<_>>()
-        .join(" ");
-    for (tuned, record, unbatched) in [
-        (false, false, false),
-        (false, true, true),
-        (false, true, false),
-        (true, false, false),
-        (true, true, false),
-    ] {
-        let hover = if record && long && !tuned && !unbatched {
+    let note_of = |vars: &[(&str, &str)]| {
+        vars.iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    // (label suffix, environment, record): defaults first (their p99 is the on/off reference
+    // of the rows after them), then session 5's tuning, then the current one
+    let profiles: [(&str, &[(&str, &str)], bool); 7] = [
+        ("", &[], false),
+        (", before: observers not batched", UNBATCHED, true),
+        ("", &[], true),
+        (
+            ", tuned, before: anticipation 150 µs, no CPU latency request",
+            RT_TUNED_BEFORE,
+            false,
+        ),
+        (
+            ", tuned, before: anticipation 150 µs, no CPU latency request",
+            RT_TUNED_BEFORE,
+            true,
+        ),
+        (", tuned", RT_TUNED, false),
+        (", tuned", RT_TUNED, true),
+    ];
+    for (i, (suffix, env, record)) in profiles.into_iter().enumerate() {
+        let tuned = suffix.contains("tuned");
+        let plain = env.is_empty();
+        let hover = if record && long && plain {
             600.0
         } else {
             hover_rt
         };
-        let sample = record && !tuned && !unbatched;
+        let sample = record && plain;
         let sampler = sample.then(|| {
             memory::Sampler::start(
                 &name,
@@ -451,17 +470,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 std::time::Duration::from_secs(2),
             )
         });
-        let env: &[(&str, &str)] = match (tuned, unbatched) {
-            (true, _) => RT_TUNED,
-            (false, true) => UNBATCHED,
-            _ => &[],
-        };
-        let tag = format!(
-            "{}{}{}",
-            if tuned { "tuned-" } else { "" },
-            if unbatched { "unbatched-" } else { "" },
-            record
-        );
+        let tag = format!("{i}-{record}");
         let r = with_env(env, || realtime(&rt_opts(record, hover), &tag));
         if let Some(s) = sampler {
             mem = Some((s.finish(), hover));
@@ -473,16 +482,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             l["p99"].as_f64().unwrap_or(0.0),
             l["max"].as_f64().unwrap_or(0.0),
         ];
-        p99[record as usize] = p[1];
+        if !record {
+            p99[0] = p[1];
+        }
         let label = format!(
-            "real-time sensor→actuator, recorder {}{}{}",
+            "real-time sensor→actuator, recorder {}{suffix}",
             if record { "on" } else { "off" },
-            if tuned { ", tuned" } else { "" },
-            if unbatched {
-                ", before: observers not batched"
-            } else {
-                ""
-            }
         );
         rows.push(row(
             &label,
@@ -499,7 +504,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                     String::new()
                 },
                 if tuned {
-                    format!("; {tuned_note}")
+                    format!("; {}", note_of(env))
                 } else {
                     String::new()
                 }
@@ -509,15 +514,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             if let Some(r) = &s.recorder {
                 let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
                 rows.push(row(
-                    &format!(
-                        "recorder CPU, real time{}{}",
-                        if tuned { ", tuned" } else { "" },
-                        if unbatched {
-                            ", before: observers not batched"
-                        } else {
-                            ""
-                        }
-                    ),
+                    &format!("recorder CPU, real time{suffix}"),
                     format!("{:.0} % of one core", 100.0 * cpu / s.wall_s),
                     &format!("{cpu:.2} s CPU in {:.1} s wall", s.wall_s),
                 ));

@@ -266,6 +266,8 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     // `--pin-cpu` pins this thread for the run only: a bench that flies several pipelines from
     // one thread ran every later one on that CPU too (its real-time rows among them)
     let _restore = AffinityGuard::save();
+    // real time, `QUAD_RT_CPU_LATENCY_US`: held until the run ends
+    let _latency = runtime::CpuLatencyRequest::from_env(spec.clock);
     if let Some(cpu) = spec.pin_cpu {
         pin_to(cpu); // the monitor thread inherits it
     }

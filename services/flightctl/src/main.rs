@@ -57,6 +57,11 @@ enum Cmd {
         /// Pace by the wall clock instead of lockstep.
         #[arg(long)]
         realtime: bool,
+        /// With --realtime: the low-latency profile (stages anticipate their inputs, SCHED_FIFO,
+        /// idle CPUs poll; needs root for the last two). Sets QUAD_RT_SPIN_US=400,
+        /// QUAD_RT_PRIORITY=10 and QUAD_RT_CPU_LATENCY_US=0 where they are not set. Costs CPU.
+        #[arg(long, requires = "realtime")]
+        tuned: bool,
         /// Print less.
         #[arg(long)]
         quiet: bool,
@@ -192,11 +197,20 @@ fn run(cli: Cli) -> Result<()> {
             out,
             pipeline,
             realtime,
+            tuned,
             quiet,
             no_record,
             viewer,
             pin_cpu,
         } => {
+            if tuned {
+                // the processes of the pipeline inherit it
+                for (k, v) in runtime::RT_TUNED {
+                    if std::env::var_os(k).is_none() {
+                        std::env::set_var(k, v);
+                    }
+                }
+            }
             let opts = RunOptions {
                 pipeline,
                 clock: if realtime {

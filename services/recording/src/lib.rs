@@ -150,6 +150,9 @@ impl McapOut {
             .with_context(|| format!("cannot create {}", path.display()))?;
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            // zstd level 1 instead of the default 3: 12 % less recorder CPU per lockstep flight
+            // (1.76 → 1.55 s, interleaved runs), the file 0.06 % bigger (our f64 fields)
+            .compression_level(1)
             .chunk_size(Some(CHUNK_BYTES as u64))
             .profile("ros2")
             .library("quadstack-recorder")

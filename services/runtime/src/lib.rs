@@ -454,6 +454,80 @@ pub fn anticipation_ns(clock: Clock) -> u64 {
     }
 }
 
+/// The real-time tuning profile (`flightctl run --realtime --tuned`, the bench's "tuned" rows):
+/// each variable is applied only where the environment does not set it already.
+/// * `QUAD_RT_SPIN_US=400`: [`anticipation_ns`]; 400 µs because a timed sleep on the reference VM
+///   wakes 30–200 µs late (p50–p99, with the CPU latency request; 50–270 µs without): with 100–
+///   150 µs one tick in ~50 overran the anticipation and paid a full wake-up (p99 400–1600 µs),
+///   with 250 p99 was 210–230 µs, with 400 110–125 µs.
+/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages (see [`tune_thread`]).
+/// * `QUAD_RT_CPU_LATENCY_US=0`: [`CpuLatencyRequest`].
+pub const RT_TUNED: &[(&str, &str)] = &[
+    ("QUAD_RT_SPIN_US", "400"),
+    ("QUAD_RT_PRIORITY", "10"),
+    ("QUAD_RT_CPU_LATENCY_US", "0"),
+];
+
+/// A PM QoS request for a CPU wake-up latency (`/dev/cpu_dma_latency`), held while the value
+/// lives; the kernel drops it when the file closes (also when the process dies).
+/// `QUAD_RT_CPU_LATENCY_US=0` keeps idle CPUs polling instead of halting: on the reference VM
+/// (cpuidle driver `haltpoll`) a halted vCPU takes ~20 µs to wake, which every iceoryx2 event
+/// and every timed sleep pays — raw event ping-pong p50 23.8 → 4.8 µs, timed-sleep overshoot
+/// p50 51 → 28 µs. It costs power (idle CPUs spin), so it is opt-in, for real time only, and
+/// needs write access to the device (root); without it a warning says so and the run goes on.
+pub struct CpuLatencyRequest {
+    _file: std::fs::File,
+    pub us: i32,
+}
+
+impl CpuLatencyRequest {
+    pub const DEVICE: &'static str = "/dev/cpu_dma_latency";
+
+    /// The request asked for by `QUAD_RT_CPU_LATENCY_US` in real time (`None` otherwise, or when
+    /// the device cannot be written: logged).
+    pub fn from_env(clock: Clock) -> Option<CpuLatencyRequest> {
+        if clock != Clock::Realtime {
+            return None;
+        }
+        let v = std::env::var("QUAD_RT_CPU_LATENCY_US").ok()?;
+        let us = match Self::parse(&v) {
+            Some(us) => us,
+            None => {
+                tracing::warn!(
+                    "QUAD_RT_CPU_LATENCY_US=`{v}` is not a latency in µs (0 or more): ignored"
+                );
+                return None;
+            }
+        };
+        match Self::request(us) {
+            Ok(r) => {
+                tracing::info!("CPU latency request: {us} µs ({})", Self::DEVICE);
+                Some(r)
+            }
+            Err(e) => {
+                tracing::warn!(
+                    "cannot request a CPU latency of {us} µs from {}: {e} (needs root); \
+                     real-time wake-ups stay slow",
+                    Self::DEVICE
+                );
+                None
+            }
+        }
+    }
+
+    /// A latency in whole µs, 0 or more (the device takes an `i32`).
+    pub fn parse(v: &str) -> Option<i32> {
+        v.trim().parse::<i32>().ok().filter(|us| *us >= 0)
+    }
+
+    pub fn request(us: i32) -> std::io::Result<CpuLatencyRequest> {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new().write(true).open(Self::DEVICE)?;
+        f.write_all(&us.to_ne_bytes())?;
+        Ok(CpuLatencyRequest { _file: f, us })
+    }
+}
+
 /// Default spin before blocking in lockstep, µs.
 pub const SPIN_LOCKSTEP_US: u64 = 50;
 
@@ -1568,6 +1642,17 @@ mod tests {
             header: Header::at(tick),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn cpu_latency_values_are_whole_microseconds_not_below_zero() {
+        assert_eq!(CpuLatencyRequest::parse("0"), Some(0));
+        assert_eq!(CpuLatencyRequest::parse(" 20 "), Some(20));
+        assert_eq!(CpuLatencyRequest::parse("-1"), None);
+        assert_eq!(CpuLatencyRequest::parse("1.5"), None);
+        assert_eq!(CpuLatencyRequest::parse("fast"), None);
+        // outside real time nothing is requested, whatever the environment says
+        assert!(CpuLatencyRequest::from_env(Clock::Lockstep).is_none());
     }
 
     #[test]
