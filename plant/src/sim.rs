@@ -146,8 +146,28 @@ pub struct Plant {
     omega_mid: f64,
     /// 1 / (omega_max − omega_mid), for the high-throttle thrust loss.
     inv_span: f64,
+    /// 1 / mass.
+    inv_mass: f64,
     last_frame: Frame,
     pub clamped_pwm: u64,
+}
+
+/// `q / |q|` with one division (nalgebra's `new_normalize` divides each of the four
+/// components: 16 normalisations a tick made them ~10 % of the plant's time).
+fn normalized(q: Quaternion<f64>) -> UnitQuaternion<f64> {
+    let r = 1.0 / q.norm();
+    UnitQuaternion::new_unchecked(q * r)
+}
+
+/// Whether two state keys are equal, without a call to `memcmp` (4 % of the harness's time
+/// for these 136 bytes, 7 times a tick).
+fn same_key(a: &[u64; 17], b: &[u64; 17]) -> bool {
+    a.iter().zip(b).fold(0, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The world z component of the body z axis (cosine of the tilt): R₃₃ = 1 − 2(x² + y²).
+fn up_z(q: &UnitQuaternion<f64>) -> f64 {
+    1.0 - 2.0 * (q.i * q.i + q.j * q.j)
 }
 
 fn gauss(rng: &mut ChaCha8Rng) -> f64 {
@@ -184,6 +204,7 @@ impl Plant {
         );
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         let j = m3(profile.body.inertia);
+        let inv_mass = 1.0 / profile.body.mass;
         let jinv = j.try_inverse().expect("inertia is invertible");
         let imu_rot = m3(profile.imu.rotation);
         let gyro_bias = if opts.noise {
@@ -268,6 +289,7 @@ impl Plant {
             tone_amp,
             omega_mid,
             inv_span: 1.0 / (omega_max - omega_mid),
+            inv_mass,
             last_frame: Frame::default(),
             clamped_pwm: 0,
         };
@@ -393,13 +415,12 @@ impl Plant {
     /// The rotor thrusts and derivative last taken at exactly this state, if any.
     fn cached_deriv(&self, b: &Body, om: &[f64; 4]) -> Option<([f64; 4], Deriv)> {
         let (k, t, d) = self.last_deriv.as_ref()?;
-        (*k == state_key(b, om)).then_some((*t, *d))
+        same_key(k, &state_key(b, om)).then_some((*t, *d))
     }
 
     fn deriv_thrust(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Deriv) {
         let (t, f_body, tau) = self.forces(b, om);
-        let m = self.profile.body.mass;
-        let dv = b.q.transform_vector(&f_body) / m - Vector3::new(0.0, 0.0, GRAVITY);
+        let dv = b.q.transform_vector(&f_body) * self.inv_mass - Vector3::new(0.0, 0.0, GRAVITY);
         let dw = self.jinv * (tau - b.w.cross(&(self.j * b.w)));
         let dq = b.q.into_inner() * Quaternion::new(0.0, b.w.x, b.w.y, b.w.z) * 0.5;
         (
@@ -417,7 +438,7 @@ impl Plant {
         Body {
             p: b.p + d.dp * h,
             v: b.v + d.dv * h,
-            q: UnitQuaternion::new_normalize(b.q.into_inner() + d.dq * h),
+            q: normalized(b.q.into_inner() + d.dq * h),
             w: b.w + d.dw * h,
         }
     }
@@ -499,7 +520,7 @@ impl Plant {
         let weight = self.profile.body.mass * GRAVITY;
         if self.on_ground {
             let (t, _, _) = self.forces(&self.body, om1);
-            let lift: f64 = t.iter().sum::<f64>() * self.body.q.transform_vector(&Vector3::z()).z;
+            let lift: f64 = t.iter().sum::<f64>() * up_z(&self.body.q);
             if lift <= weight {
                 return;
             }
@@ -521,7 +542,7 @@ impl Plant {
         self.body = Body {
             p: b.p + comb(k1.dp, k2.dp, k3.dp, k4.dp),
             v: b.v + comb(k1.dv, k2.dv, k3.dv, k4.dv),
-            q: UnitQuaternion::new_normalize(b.q.into_inner() + dq),
+            q: normalized(b.q.into_inner() + dq),
             w: b.w + comb(k1.dw, k2.dw, k3.dw, k4.dw),
         };
         self.contact();
@@ -547,7 +568,7 @@ impl Plant {
         }
         if p.z < 0.0 {
             let speed = -v.z;
-            let up = self.body.q.transform_vector(&Vector3::z()).z;
+            let up = up_z(&self.body.q);
             let tilt = up.clamp(-1.0, 1.0).acos().to_degrees();
             self.impact_speed = speed;
             self.events |= truth_events::TOUCHDOWN;
@@ -693,7 +714,7 @@ impl Plant {
 
     /// True flow (σ1, σ2) in rad/s and whether the sensor tracks.
     fn true_flow(&self) -> ([f64; 2], bool) {
-        let up = self.body.q.transform_vector(&Vector3::z()).z;
+        let up = up_z(&self.body.q);
         let fl = &self.profile.flow;
         let height = if self.opts.rig == Rig::Free {
             self.body.p.z
@@ -764,7 +785,7 @@ impl Plant {
 
     fn range_sample(&mut self, header: Header) -> Range {
         let rs = self.profile.range.clone();
-        let up = self.body.q.transform_vector(&Vector3::z()).z;
+        let up = up_z(&self.body.q);
         let height = if self.opts.rig == Rig::Free {
             self.body.p.z
         } else {

@@ -132,6 +132,10 @@ fn lockstep(
     let mut observed: HashMap<u64, u64> = HashMap::new();
     let mut required = cli.observers;
     let mut blocked_since: Option<std::time::Instant> = None;
+    // ticks at which the plant had its command but waited for an observer (the recorder or the
+    // monitor) to catch up: how much the observers hold the pipeline back
+    let mut held: u64 = 0;
+    let mut held_for = Duration::ZERO;
     let mut published = false;
     let mut finished = false;
     let mut pending: Option<MotorPwm> = None;
@@ -173,6 +177,9 @@ fn lockstep(
             let next = plant.tick() + 1;
             if !observers_ok(&observed, required, next) {
                 // an observer that stops acknowledging for 2 s is gone (killed): fly on without it
+                if blocked_since.is_none() {
+                    held += 1;
+                }
                 let since = *blocked_since.get_or_insert_with(std::time::Instant::now);
                 if since.elapsed() > Duration::from_secs(2) {
                     let before = observed.len();
@@ -183,7 +190,9 @@ fn lockstep(
                 }
                 return Ok(Next::Continue);
             }
-            blocked_since = None;
+            if let Some(t) = blocked_since.take() {
+                held_for += t.elapsed();
+            }
             pending = None;
             if done(plant, Some(&cmd), cli.max_ticks) {
                 outs.truth.publish(Truth { events: plant.frame().truth.events | truth_events::END, ..plant.frame().truth })?;
@@ -202,9 +211,10 @@ fn lockstep(
         Ok(Next::Continue)
     })?;
     tracing::info!(
-        "plant: lockstep run ended at tick {} ({:.3} s sim)",
+        "plant: lockstep run ended at tick {} ({:.3} s sim); held up by observers at {held} ticks for {:.3} s",
         plant.tick(),
-        plant.tick() as f64 * TICK_S
+        plant.tick() as f64 * TICK_S,
+        held_for.as_secs_f64()
     );
     Ok(())
 }

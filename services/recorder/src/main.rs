@@ -4,6 +4,7 @@
 //! the recording has every sample (sequence gaps are counted). `recorder convert` regenerates
 //! the .rrd of a run from its MCAP.
 
+mod mcap_worker;
 mod rrd;
 
 use anyhow::{anyhow, Context, Result};
@@ -196,7 +197,9 @@ fn close(rrd: rrd::RrdOut) {
 
 /// Where every message goes.
 struct Sink {
-    mcap: Option<McapOut>,
+    /// The MCAP writer's thread, and the batch of this drain for it.
+    mcap: Option<mcap_worker::McapWorker>,
+    batch: mcap_worker::Batch,
     rrd: rrd::RrdOut,
     /// Messages per topic, indexed like [`TOPICS`].
     counts: [u64; TOPICS.len()],
@@ -206,9 +209,11 @@ struct Sink {
 
 impl Sink {
     fn handle<T: Message>(&mut self, m: &T) -> Result<()> {
-        self.counts[topic_index(T::TOPIC)] += 1;
-        if let Some(out) = self.mcap.as_mut() {
-            out.message(m)?;
+        let index = topic_index(T::TOPIC);
+        self.counts[index] += 1;
+        if self.mcap.is_some() {
+            self.batch
+                .message(index, m.header().sim_time_ns, recording::as_bytes(m));
         }
         self.rrd.add(m)?;
         let any = m as &dyn Any;
@@ -221,17 +226,14 @@ impl Sink {
             }
             self.last_truth = Some(t.header.tick);
             self.rrd.scene(t)?;
-            if let Some(out) = self.mcap.as_mut() {
-                if t.header.tick % 5 == 0 {
-                    out.tf(
-                        t.header.sim_time_ns,
-                        &[Pose {
-                            child: "base_link",
-                            translation: t.position,
-                            quaternion: t.quaternion,
-                        }],
-                    )?;
-                }
+            if self.mcap.is_some() && t.header.tick % 5 == 0 {
+                let time = t.header.sim_time_ns;
+                let pose = Pose {
+                    child: "base_link",
+                    translation: t.position,
+                    quaternion: t.quaternion,
+                };
+                self.batch.tf(time, &recording::tf_message(time, &[pose]));
             }
         } else if let Some(a) = any.downcast_ref::<AttitudeEst>() {
             self.rrd.estimate(a, None);
@@ -243,6 +245,15 @@ impl Sink {
             self.rrd.motor(mp);
         } else if let Some(s) = any.downcast_ref::<StageStatus>() {
             self.rrd.lifecycle(s)?;
+        }
+        Ok(())
+    }
+
+    /// Hands this drain's messages to the MCAP writer.
+    fn send_batch(&mut self) -> Result<()> {
+        if let Some(w) = self.mcap.as_mut() {
+            let next = w.batch();
+            w.send(std::mem::replace(&mut self.batch, next))?;
         }
         Ok(())
     }
@@ -347,10 +358,11 @@ fn record(
         .unwrap_or_else(|| "run".into());
     let rec = recording_stream(&out.join("run.rrd"), viewer, &id, false)?;
     let mut sink = Sink {
-        mcap: Some(McapOut::create(
+        mcap: Some(mcap_worker::McapWorker::start(McapOut::create(
             &out.join("run.mcap"),
             &metadata(meta, config),
-        )?),
+        )?)?),
+        batch: Default::default(),
         rrd: rrd::RrdOut::new(rec, ROOM)?,
         counts: [0; TOPICS.len()],
         last_truth: None,
@@ -368,6 +380,7 @@ fn record(
         for t in &taps {
             t.drain(&mut sink)?;
         }
+        sink.send_batch()?;
         sink.rrd.flush_stale(std::time::Instant::now())?;
         if let Some(k) = sink.last_truth {
             if last_ack != Some(k) {
@@ -391,12 +404,13 @@ fn record(
     for t in &taps {
         t.drain(&mut sink)?;
     }
+    sink.send_batch()?;
     let lost: BTreeMap<&str, u64> = taps.iter().map(|t| (t.topic(), t.lost())).collect();
     sink.rrd.flush_all()?;
-    let messages = sink.mcap.as_ref().map(|m| m.messages).unwrap_or(0);
-    if let Some(m) = sink.mcap.take() {
-        m.finish()?;
-    }
+    let messages = match sink.mcap.as_mut() {
+        Some(w) => w.finish()?,
+        None => 0,
+    };
     let report = serde_json::json!({
         "counts": TOPICS
             .iter()
@@ -464,6 +478,7 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
     let rec = recording_stream(&output, None, &id, true)?;
     let mut sink = Sink {
         mcap: None,
+        batch: Default::default(),
         rrd: rrd::RrdOut::new(rec, ROOM)?,
         counts: [0; TOPICS.len()],
         last_truth: None,

@@ -6,6 +6,7 @@ use anyhow::{anyhow, Result};
 use ipc_types::schema::FieldKind;
 use ipc_types::*;
 use rerun::{RecordingStream, TimeColumn};
+use std::thread::JoinHandle;
 
 /// Rows buffered per topic before a column batch is sent: every batch is a chunk per series
 /// (arrow arrays, its own encoding and lz4 pass), so bigger batches cost less per row — 1000
@@ -45,7 +46,7 @@ fn component_names(field: &str, n: usize) -> Vec<String> {
 }
 
 struct Series {
-    entity: String,
+    entity: std::sync::Arc<str>,
     /// word offset in the message and number of words
     offset: usize,
     len: usize,
@@ -61,10 +62,98 @@ struct TopicCols {
     series: Vec<Series>,
 }
 
+/// One topic's column batch, for the [`ColumnWorker`].
+struct ColumnJob {
+    times: Vec<f64>,
+    ticks: Vec<i64>,
+    /// (entity, components per row, values row-major)
+    series: Vec<(std::sync::Arc<str>, usize, Vec<f64>)>,
+}
+
+/// Builds and sends the column batches on a thread of its own. A batch of a 500 Hz topic is
+/// ~1 ms of arrow and chunk work per topic, and all of them fill up at the same tick: done on
+/// the recorder's main thread, the acknowledgements to the plant waited for it and the lockstep
+/// plant was held up ~250 times per 125 s flight, 0.4–0.5 s in all. The channel is bounded,
+/// so a worker that falls behind holds the main thread (and so the plant) back instead of
+/// buffering without limit.
+struct ColumnWorker {
+    tx: Option<crossbeam_channel::Sender<ColumnJob>>,
+    handle: Option<JoinHandle<Result<u64>>>,
+}
+
+impl ColumnWorker {
+    /// Batches in flight before the main thread waits.
+    const QUEUE: usize = 32;
+
+    fn start(rec: RecordingStream) -> Result<ColumnWorker> {
+        let (tx, rx) = crossbeam_channel::bounded::<ColumnJob>(Self::QUEUE);
+        let handle = std::thread::Builder::new()
+            .name("rrd-columns".into())
+            .spawn(move || -> Result<u64> {
+                let mut sent = 0u64;
+                for job in rx {
+                    for (entity, len, values) in job.series {
+                        let idx = [
+                            TimeColumn::new_duration_secs("sim_time", job.times.iter().copied()),
+                            TimeColumn::new_sequence("tick", job.ticks.iter().copied()),
+                        ];
+                        let col = rerun::Scalars::new(values)
+                            .columns(std::iter::repeat_n(len, job.times.len()))
+                            .map_err(|e| anyhow!("{entity}: {e}"))?;
+                        rec.send_columns(&*entity, idx, col)
+                            .map_err(|e| anyhow!("{entity}: {e}"))?;
+                        sent += 1;
+                    }
+                }
+                Ok(sent)
+            })?;
+        Ok(ColumnWorker {
+            tx: Some(tx),
+            handle: Some(handle),
+        })
+    }
+
+    fn send(&mut self, job: ColumnJob) -> Result<()> {
+        let tx = self
+            .tx
+            .as_ref()
+            .ok_or_else(|| anyhow!("column worker closed"))?;
+        if tx.send(job).is_err() {
+            // the worker ended early: its error says why
+            return Err(self
+                .finish()
+                .err()
+                .unwrap_or_else(|| anyhow!("column worker ended")));
+        }
+        Ok(())
+    }
+
+    /// Waits for every batch to be handed to Rerun; the worker's first error, if any.
+    fn finish(&mut self) -> Result<()> {
+        self.tx = None;
+        match self.handle.take() {
+            Some(h) => h
+                .join()
+                .map_err(|_| anyhow!("column worker panicked"))?
+                .map(|_| ()),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for ColumnWorker {
+    fn drop(&mut self) {
+        if let Err(e) = self.finish() {
+            tracing::warn!("rerun columns: {e}");
+        }
+    }
+}
+
 pub struct RrdOut {
     pub rec: RecordingStream,
     /// Column buffers per topic, indexed like [`TOPICS`].
     topics: Vec<TopicCols>,
+    columns: ColumnWorker,
     trajectory: std::collections::VecDeque<[f32; 3]>,
     estimate: Option<(AttitudeEst, Option<HeightEst>)>,
     last_motor: Option<MotorPwm>,
@@ -87,7 +176,7 @@ impl RrdOut {
                 // the header is the timeline; packed text is not a number to plot
                 if name != "header" && name != "text" {
                     series.push(Series {
-                        entity: format!("{}/{}", topic_entity(t.name), name),
+                        entity: format!("{}/{}", topic_entity(t.name), name).into(),
                         offset,
                         len,
                         kind,
@@ -104,6 +193,7 @@ impl RrdOut {
             });
         }
         let out = RrdOut {
+            columns: ColumnWorker::start(rec.clone())?,
             rec,
             topics,
             trajectory: std::collections::VecDeque::with_capacity(TRAIL_POINTS + 1),
@@ -205,22 +295,20 @@ impl RrdOut {
         if cols.times.is_empty() {
             return Ok(());
         }
-        let times = std::mem::take(&mut cols.times);
-        let ticks = std::mem::take(&mut cols.ticks);
-        for s in cols.series.iter_mut() {
-            let values = std::mem::take(&mut s.values);
-            let idx = [
-                TimeColumn::new_duration_secs("sim_time", times.iter().copied()),
-                TimeColumn::new_sequence("tick", ticks.iter().copied()),
-            ];
-            let col = rerun::Scalars::new(values)
-                .columns(std::iter::repeat_n(s.len, times.len()))
-                .map_err(|e| anyhow!("{e}"))?;
-            self.rec
-                .send_columns(s.entity.as_str(), idx, col)
-                .map_err(|e| anyhow!("{e}"))?;
-        }
-        Ok(())
+        let job = ColumnJob {
+            times: std::mem::replace(&mut cols.times, Vec::with_capacity(BATCH_ROWS)),
+            ticks: std::mem::replace(&mut cols.ticks, Vec::with_capacity(BATCH_ROWS)),
+            series: cols
+                .series
+                .iter_mut()
+                .map(|s| {
+                    let values =
+                        std::mem::replace(&mut s.values, Vec::with_capacity(BATCH_ROWS * s.len));
+                    (s.entity.clone(), s.len, values)
+                })
+                .collect(),
+        };
+        self.columns.send(job)
     }
 
     /// Sends the topics whose oldest buffered row waited [`MAX_AGE`] (called after each drain).
@@ -236,11 +324,12 @@ impl RrdOut {
         Ok(())
     }
 
+    /// Sends every buffered row and waits until the worker has handed them all to Rerun.
     pub fn flush_all(&mut self) -> Result<()> {
         for i in 0..self.topics.len() {
             self.flush_topic(i)?;
         }
-        Ok(())
+        self.columns.finish()
     }
 
     fn at(&self, h: &Header) {

@@ -224,21 +224,37 @@ impl McapOut {
 
     /// Writes one message of the table.
     pub fn message<T: Message>(&mut self, m: &T) -> Result<()> {
-        let ch = self.channels[ipc_types::topic_index(T::TOPIC)];
+        self.message_bytes(
+            ipc_types::topic_index(T::TOPIC),
+            m.header().sim_time_ns,
+            as_bytes(m),
+        )
+    }
+
+    /// Writes the bytes of one message of topic `TOPICS[topic]` (as [`as_bytes`] gives them).
+    pub fn message_bytes(&mut self, topic: usize, time_ns: u64, payload: &[u8]) -> Result<()> {
+        let ch = *self
+            .channels
+            .get(topic)
+            .ok_or_else(|| anyhow!("mcap: no topic #{topic}"))?;
         let mut data = std::mem::take(&mut self.buf);
         data.clear();
         data.extend_from_slice(&CDR_HEADER);
-        data.extend_from_slice(as_bytes(m));
-        let r = self.write(ch, m.header().sim_time_ns, &data);
+        data.extend_from_slice(payload);
+        let r = self.write(ch, time_ns, &data);
         self.buf = data;
         r
     }
 
     /// Writes a TF message.
     pub fn tf(&mut self, time_ns: u64, poses: &[Pose]) -> Result<()> {
-        let data = tf_message(time_ns, poses);
+        self.tf_bytes(time_ns, &tf_message(time_ns, poses))
+    }
+
+    /// Writes a TF message encoded by [`tf_message`].
+    pub fn tf_bytes(&mut self, time_ns: u64, data: &[u8]) -> Result<()> {
         let ch = self.tf;
-        self.write(ch, time_ns, &data)
+        self.write(ch, time_ns, data)
     }
 
     pub fn finish(mut self) -> Result<()> {
