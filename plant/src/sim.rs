@@ -706,9 +706,9 @@ impl Plant {
     /// Integrates the true optical flow over a substep (in counts).
     fn integrate_flow(&mut self, h: f64) {
         let (sig, _) = self.true_flow();
-        let c = self.profile.flow.rad_per_count;
+        let counts_per_rad = h / self.profile.flow.rad_per_count;
         for i in 0..2 {
-            self.flow_acc[i] += sig[i] * h / c;
+            self.flow_acc[i] += sig[i] * counts_per_rad;
         }
     }
 
@@ -724,11 +724,12 @@ impl Plant {
         if height < fl.min_height || up < 0.3 {
             return ([0.0; 2], false);
         }
-        let delta = height / up;
+        // 1 / δ, δ = height / cos(tilt) the distance along the body axis (one division)
+        let inv_delta = up / height;
         let vb = self.body.q.inverse_transform_vector(&self.body.v);
         let w = self.body.w;
-        let s1 = (w.y - vb.x / delta).clamp(-fl.saturation, fl.saturation);
-        let s2 = (-w.x - vb.y / delta).clamp(-fl.saturation, fl.saturation);
+        let s1 = (w.y - vb.x * inv_delta).clamp(-fl.saturation, fl.saturation);
+        let s2 = (-w.x - vb.y * inv_delta).clamp(-fl.saturation, fl.saturation);
         ([s1, s2], true)
     }
 
