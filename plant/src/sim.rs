@@ -88,6 +88,13 @@ fn state_key(b: &Body, om: &[f64; 4]) -> [u64; 17] {
     v.map(f64::to_bits)
 }
 
+/// Rotor thrusts and the body torque they make.
+#[derive(Debug, Clone, Copy)]
+struct Rotors {
+    t: [f64; 4],
+    torque: Vector3<f64>,
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Deriv {
     dp: Vector3<f64>,
@@ -141,6 +148,8 @@ pub struct Plant {
     imu_acc: ([f64; 3], [f64; 3], usize),
     jinv: Matrix3<f64>,
     j: Matrix3<f64>,
+    /// (J, J⁻¹) as diagonals when the inertia has no products of inertia.
+    j_diag: Option<(Vector3<f64>, Vector3<f64>)>,
     imu_rot: Matrix3<f64>,
     tone_amp: [f64; 3],
     omega_mid: f64,
@@ -205,6 +214,12 @@ impl Plant {
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         let j = m3(profile.body.inertia);
         let inv_mass = 1.0 / profile.body.mass;
+        let j_diag = (0..3)
+            .all(|r| (0..3).all(|c| r == c || j[(r, c)] == 0.0))
+            .then(|| {
+                let d = j.diagonal();
+                (d, d.map(|x| 1.0 / x))
+            });
         let jinv = j.try_inverse().expect("inertia is invertible");
         let imu_rot = m3(profile.imu.rotation);
         let gyro_bias = if opts.noise {
@@ -285,6 +300,7 @@ impl Plant {
             imu_acc: ([0.0; 3], [0.0; 3], 0),
             jinv,
             j,
+            j_diag,
             imu_rot,
             tone_amp,
             omega_mid,
@@ -299,6 +315,12 @@ impl Plant {
         plant.sample_imu();
         plant.last_frame = plant.make_frame();
         plant
+    }
+
+    /// Tests: the general 3×3 inertia path even for a diagonal inertia.
+    #[cfg(test)]
+    pub(crate) fn use_general_inertia(&mut self) {
+        self.j_diag = None;
     }
 
     pub fn tick(&self) -> u64 {
@@ -376,12 +398,23 @@ impl Plant {
 
     /// Rotor thrusts, body force and body torque for a state and rotor speeds.
     fn forces(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
+        self.forces_with(b, om, &self.rotor_forces(om, self.ge_at(b)))
+    }
+
+    /// The ground-effect gain at a state.
+    fn ge_at(&self, b: &Body) -> f64 {
         let h = if self.opts.rig == Rig::Free {
             b.p.z
         } else {
             10.0
         };
-        let ge = self.ground_effect(h);
+        self.ground_effect(h)
+    }
+
+    /// Rotor thrusts and the body torque they make, at rotor speeds `om` and ground-effect gain
+    /// `ge` (RK4's 2nd and 3rd stages share them when `ge` is the same, e.g. 0 out of ground
+    /// effect).
+    fn rotor_forces(&self, om: &[f64; 4], ge: f64) -> Rotors {
         let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], ge));
         let l = self.profile.body.arm_length;
         let k = self.profile.body.yaw_torque_ratio;
@@ -390,7 +423,27 @@ impl Plant {
             l * (-t[0] - t[1] + t[2] + t[3]),
             k * (t[0] - t[1] + t[2] - t[3]),
         );
-        let v_body = b.q.inverse_transform_vector(&b.v);
+        Rotors { t, torque }
+    }
+
+    /// Rotor thrusts, body force and body torque for a state, rotor speeds and their rotor forces.
+    fn forces_with(
+        &self,
+        b: &Body,
+        om: &[f64; 4],
+        r: &Rotors,
+    ) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
+        self.forces_body(&b.q.inverse_transform_vector(&b.v), om, r)
+    }
+
+    /// The same with the velocity in the body frame given.
+    fn forces_body(
+        &self,
+        v_body: &Vector3<f64>,
+        om: &[f64; 4],
+        r: &Rotors,
+    ) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
+        let (t, torque) = (r.t, r.torque);
         let sum_om: f64 = om.iter().sum();
         let drag = -v3(self.profile.aero.drag).component_mul(&v_body) * sum_om;
         let force = Vector3::new(0.0, 0.0, t.iter().sum()) + drag;
@@ -419,9 +472,19 @@ impl Plant {
     }
 
     fn deriv_thrust(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Deriv) {
-        let (t, f_body, tau) = self.forces(b, om);
-        let dv = b.q.transform_vector(&f_body) * self.inv_mass - Vector3::new(0.0, 0.0, GRAVITY);
-        let dw = self.jinv * (tau - b.w.cross(&(self.j * b.w)));
+        self.deriv_rotors(b, om, &self.rotor_forces(om, self.ge_at(b)))
+    }
+
+    fn deriv_rotors(&self, b: &Body, om: &[f64; 4], r: &Rotors) -> ([f64; 4], Deriv) {
+        // one rotation matrix for both rotations (body → world force, world → body velocity)
+        let rot = b.q.to_rotation_matrix();
+        let (t, f_body, tau) = self.forces_body(&rot.inverse_transform_vector(&b.v), om, r);
+        let dv = (rot * f_body) * self.inv_mass - Vector3::new(0.0, 0.0, GRAVITY);
+        let dw = match &self.j_diag {
+            // a diagonal inertia (the course vehicle): 6 products instead of two 3×3 ones
+            Some((j, jinv)) => jinv.component_mul(&(tau - b.w.cross(&j.component_mul(&b.w)))),
+            None => self.jinv * (tau - b.w.cross(&(self.j * b.w))),
+        };
         let dq = b.q.into_inner() * Quaternion::new(0.0, b.w.x, b.w.y, b.w.z) * 0.5;
         (
             t,
@@ -532,8 +595,19 @@ impl Plant {
             Some((_, d)) => d,
             None => self.deriv(&b, om0),
         };
-        let k2 = self.deriv(&Self::advance(&b, &k1, h / 2.0), om_mid);
-        let k3 = self.deriv(&Self::advance(&b, &k2, h / 2.0), om_mid);
+        let b2 = Self::advance(&b, &k1, h / 2.0);
+        let ge2 = self.ge_at(&b2);
+        let r2 = self.rotor_forces(om_mid, ge2);
+        let k2 = self.deriv_rotors(&b2, om_mid, &r2).1;
+        let b3 = Self::advance(&b, &k2, h / 2.0);
+        let ge3 = self.ge_at(&b3);
+        // the same rotor speeds: the same thrusts unless the ground effect differs
+        let r3 = if ge3.to_bits() == ge2.to_bits() {
+            r2
+        } else {
+            self.rotor_forces(om_mid, ge3)
+        };
+        let k3 = self.deriv_rotors(&b3, om_mid, &r3).1;
         let k4 = self.deriv(&Self::advance(&b, &k3, h), om1);
         let comb = |a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>, d: Vector3<f64>| {
             (a + b * 2.0 + c * 2.0 + d) * (h / 6.0)

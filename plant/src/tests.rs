@@ -404,3 +404,43 @@ fn integration_error_of_the_default_substeps() {
     assert!(dq < 1e-9, "attitude error {dq} rad");
     assert!(dw < 1e-8, "rate error {dw} rad/s");
 }
+
+/// The diagonal-inertia shortcut of the rigid body's derivative (the course vehicle) follows the
+/// general 3×3 path to rounding over an aggressive manoeuvre.
+#[test]
+fn diagonal_inertia_shortcut_matches_the_general_path() {
+    let opts = PlantOptions {
+        seed: 7,
+        noise: false,
+        rig: Rig::Free,
+    };
+    let mut fast = Plant::new(Profile::course(), opts);
+    let mut general = Plant::new(Profile::course(), opts);
+    general.use_general_inertia();
+    let hover = fast.true_pwm_for(fast.hover_omega());
+    let omega = [fast.hover_omega(); 4];
+    for p in [&mut fast, &mut general] {
+        p.place([0.0, 0.0, 1.2], [0.0; 3], [0.0; 3], omega);
+    }
+    let (mut dp, mut dw, mut max_rate) = (0.0f64, 0.0f64, 0.0f64);
+    for k in 0..750 {
+        let t = k as f64 * TICK_S;
+        let a = 6.0 * (2.0 * std::f64::consts::PI * 3.0 * t).cos();
+        let b = 6.0 * (2.0 * std::f64::consts::PI * 4.1 * t).cos();
+        let pwm = [hover + a + b, hover - a + b, hover - a - b, hover + a - b];
+        let (f, g) = (fast.step(&pwm).truth, general.step(&pwm).truth);
+        for i in 0..3 {
+            dp = dp.max((f.position[i] - g.position[i]).abs());
+            dw = dw.max((f.body_rates[i] - g.body_rates[i]).abs());
+            max_rate = max_rate.max(f.body_rates[i].abs());
+        }
+    }
+    assert!(
+        max_rate > 1.5,
+        "the manoeuvre is not aggressive: {max_rate} rad/s"
+    );
+    assert!(
+        dp < 1e-12 && dw < 1e-10,
+        "position {dp:e} m, rate {dw:e} rad/s apart"
+    );
+}

@@ -959,6 +959,12 @@ pub mod memory {
         pub fn start(pipeline: &str, every: Duration, settle: Duration) -> Sampler {
             let stop = Arc::new(AtomicBool::new(false));
             let pipeline = pipeline.to_string();
+            // this process (it hosts the monitor) ran the bench's earlier rows, the harness
+            // keeping a whole 306 s trace among them: reset its peak RSS so that VmHWM is this
+            // run's (Linux: "5" to clear_refs)
+            if let Err(e) = std::fs::write("/proc/self/clear_refs", "5") {
+                tracing::warn!("cannot reset this process's peak RSS: {e}");
+            }
             let s = stop.clone();
             let handle = std::thread::spawn(move || {
                 let mut r = Report::default();
