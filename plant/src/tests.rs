@@ -345,6 +345,25 @@ fn malformed_profile_names_file_and_key() {
     assert!(e.contains("kappa"), "{e}");
 }
 
+/// Places the plants at 1.2 m, at rest, rotors at hover speed; the hover PWM.
+fn place_at_hover<const N: usize>(plants: [&mut Plant; N]) -> f64 {
+    let hover = plants[0].true_pwm_for(plants[0].hover_omega());
+    let omega = [plants[0].hover_omega(); 4];
+    for p in plants {
+        p.place([0.0, 0.0, 1.2], [0.0; 3], [0.0; 3], omega);
+    }
+    hover
+}
+
+/// Tick `k` of an open-loop roll-and-pitch manoeuvre about `hover` (two tones, 3 and 4.1 Hz:
+/// body rates beyond 1.5 rad/s within 1.5 s).
+fn manoeuvre(hover: f64, k: u64) -> [f64; 4] {
+    let t = k as f64 * TICK_S;
+    let a = 6.0 * (2.0 * std::f64::consts::PI * 3.0 * t).cos();
+    let b = 6.0 * (2.0 * std::f64::consts::PI * 4.1 * t).cos();
+    [hover + a + b, hover - a + b, hover - a - b, hover + a - b]
+}
+
 /// The integration error of the default substeps against a 16× finer reference, over 1.5 s of an
 /// open-loop manoeuvre that rolls and pitches the vehicle at up to ~1.8 rad/s while the rotors
 /// lag their commands (noise off, so the only difference is the integrator).
@@ -357,17 +376,10 @@ fn integration_error_of_the_default_substeps() {
     };
     let mut coarse = Plant::new(Profile::course(), opts);
     let mut fine = Plant::with_substeps(Profile::course(), opts, 16 * crate::sim::SUBSTEPS);
-    let hover = coarse.true_pwm_for(coarse.hover_omega());
-    let omega = [coarse.hover_omega(); 4];
-    for p in [&mut coarse, &mut fine] {
-        p.place([0.0, 0.0, 1.2], [0.0; 3], [0.0; 3], omega);
-    }
+    let hover = place_at_hover([&mut coarse, &mut fine]);
     let (mut dp, mut dq, mut dw, mut max_rate) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     for k in 0..750 {
-        let t = k as f64 * TICK_S;
-        let a = 6.0 * (2.0 * std::f64::consts::PI * 3.0 * t).cos();
-        let b = 6.0 * (2.0 * std::f64::consts::PI * 4.1 * t).cos();
-        let pwm = [hover + a + b, hover - a + b, hover - a - b, hover + a - b];
+        let pwm = manoeuvre(hover, k);
         let (c, f) = (coarse.step(&pwm).truth, fine.step(&pwm).truth);
         assert!(
             !coarse.ended() && !fine.ended(),
@@ -417,17 +429,10 @@ fn diagonal_inertia_shortcut_matches_the_general_path() {
     let mut fast = Plant::new(Profile::course(), opts);
     let mut general = Plant::new(Profile::course(), opts);
     general.use_general_inertia();
-    let hover = fast.true_pwm_for(fast.hover_omega());
-    let omega = [fast.hover_omega(); 4];
-    for p in [&mut fast, &mut general] {
-        p.place([0.0, 0.0, 1.2], [0.0; 3], [0.0; 3], omega);
-    }
+    let hover = place_at_hover([&mut fast, &mut general]);
     let (mut dp, mut dw, mut max_rate) = (0.0f64, 0.0f64, 0.0f64);
     for k in 0..750 {
-        let t = k as f64 * TICK_S;
-        let a = 6.0 * (2.0 * std::f64::consts::PI * 3.0 * t).cos();
-        let b = 6.0 * (2.0 * std::f64::consts::PI * 4.1 * t).cos();
-        let pwm = [hover + a + b, hover - a + b, hover - a - b, hover + a - b];
+        let pwm = manoeuvre(hover, k);
         let (f, g) = (fast.step(&pwm).truth, general.step(&pwm).truth);
         for i in 0..3 {
             dp = dp.max((f.position[i] - g.position[i]).abs());

@@ -6,6 +6,7 @@
 
 mod mcap_worker;
 mod rrd;
+mod worker;
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Parser, Subcommand};

@@ -2,13 +2,11 @@
 //! chunk: it compresses it and writes it to the file, ~2.4 ms each, 175 times per 125 s
 //! lockstep flight (0.42 s in all). Done on the recorder's main thread, the acknowledgements
 //! to the plant waited for it, and the lockstep plant was held up ~220 times (0.36 s). The main
-//! thread now copies each drain's messages into one [`Batch`] and hands it over; the channel
-//! is bounded, so a writer that falls behind holds the main thread (and so the plant) back
-//! instead of buffering without limit.
+//! thread now copies each drain's messages into one [`Batch`] and hands it to a [`Worker`].
 
-use anyhow::{anyhow, Result};
+use crate::worker::Worker;
+use anyhow::Result;
 use recording::McapOut;
-use std::thread::JoinHandle;
 
 /// What one entry of a batch is.
 #[derive(Debug, Clone, Copy)]
@@ -44,8 +42,7 @@ impl Batch {
 }
 
 pub struct McapWorker {
-    tx: Option<crossbeam_channel::Sender<Batch>>,
-    handle: Option<JoinHandle<Result<u64>>>,
+    worker: Worker<Batch>,
     /// Batches come back for reuse (no allocation per drain).
     spare: crossbeam_channel::Receiver<Batch>,
 }
@@ -55,11 +52,11 @@ impl McapWorker {
     const QUEUE: usize = 64;
 
     pub fn start(mut out: McapOut) -> Result<McapWorker> {
-        let (tx, rx) = crossbeam_channel::bounded::<Batch>(Self::QUEUE);
         let (spare_tx, spare) = crossbeam_channel::bounded::<Batch>(Self::QUEUE);
-        let handle = std::thread::Builder::new()
-            .name("mcap-writer".into())
-            .spawn(move || -> Result<u64> {
+        let worker = Worker::start(
+            "mcap-writer",
+            Self::QUEUE,
+            move |rx: crossbeam_channel::Receiver<Batch>| {
                 for mut batch in rx {
                     for &(kind, time_ns, a, b) in &batch.items {
                         let bytes = &batch.data[a..b];
@@ -75,12 +72,9 @@ impl McapWorker {
                 let n = out.messages;
                 out.finish()?;
                 Ok(n)
-            })?;
-        Ok(McapWorker {
-            tx: Some(tx),
-            handle: Some(handle),
-            spare,
-        })
+            },
+        )?;
+        Ok(McapWorker { worker, spare })
     }
 
     /// An empty batch to fill.
@@ -93,26 +87,11 @@ impl McapWorker {
         if batch.is_empty() {
             return Ok(());
         }
-        let tx = self
-            .tx
-            .as_ref()
-            .ok_or_else(|| anyhow!("mcap writer closed"))?;
-        if tx.send(batch).is_err() {
-            // the writer ended early: its error says why
-            return Err(self
-                .finish()
-                .err()
-                .unwrap_or_else(|| anyhow!("mcap writer ended")));
-        }
-        Ok(())
+        self.worker.send(batch)
     }
 
     /// Writes what is queued, finishes the file; the number of messages written.
     pub fn finish(&mut self) -> Result<u64> {
-        self.tx = None;
-        match self.handle.take() {
-            Some(h) => h.join().map_err(|_| anyhow!("mcap writer panicked"))?,
-            None => Err(anyhow!("mcap writer already finished")),
-        }
+        self.worker.finish()
     }
 }

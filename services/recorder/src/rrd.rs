@@ -2,11 +2,11 @@
 //! entity), batched into columns (`send_columns`: ~30× cheaper than per-row logging), plus the 3D
 //! scene (room, true and estimated pose, trajectory, thrust arrows) and lifecycle text logs.
 
+use crate::worker::Worker;
 use anyhow::{anyhow, Result};
 use ipc_types::schema::FieldKind;
 use ipc_types::*;
 use rerun::{RecordingStream, TimeColumn};
-use std::thread::JoinHandle;
 
 /// Rows buffered per topic before a column batch is sent: every batch is a chunk per series
 /// (arrow arrays, its own encoding and lz4 pass), so bigger batches cost less per row — 1000
@@ -62,7 +62,7 @@ struct TopicCols {
     series: Vec<Series>,
 }
 
-/// One topic's column batch, for the [`ColumnWorker`].
+/// One topic's column batch, for the column worker.
 struct ColumnJob {
     times: Vec<f64>,
     ticks: Vec<i64>,
@@ -70,90 +70,41 @@ struct ColumnJob {
     series: Vec<(std::sync::Arc<str>, usize, Vec<f64>)>,
 }
 
-/// Builds and sends the column batches on a thread of its own. A batch of a 500 Hz topic is
-/// ~1 ms of arrow and chunk work per topic, and all of them fill up at the same tick: done on
-/// the recorder's main thread, the acknowledgements to the plant waited for it and the lockstep
-/// plant was held up ~250 times per 125 s flight, 0.4–0.5 s in all. The channel is bounded,
-/// so a worker that falls behind holds the main thread (and so the plant) back instead of
-/// buffering without limit.
-struct ColumnWorker {
-    tx: Option<crossbeam_channel::Sender<ColumnJob>>,
-    handle: Option<JoinHandle<Result<u64>>>,
-}
-
-impl ColumnWorker {
-    /// Batches in flight before the main thread waits.
-    const QUEUE: usize = 32;
-
-    fn start(rec: RecordingStream) -> Result<ColumnWorker> {
-        let (tx, rx) = crossbeam_channel::bounded::<ColumnJob>(Self::QUEUE);
-        let handle = std::thread::Builder::new()
-            .name("rrd-columns".into())
-            .spawn(move || -> Result<u64> {
-                let mut sent = 0u64;
-                for job in rx {
-                    for (entity, len, values) in job.series {
-                        let idx = [
-                            TimeColumn::new_duration_secs("sim_time", job.times.iter().copied()),
-                            TimeColumn::new_sequence("tick", job.ticks.iter().copied()),
-                        ];
-                        let col = rerun::Scalars::new(values)
-                            .columns(std::iter::repeat_n(len, job.times.len()))
-                            .map_err(|e| anyhow!("{entity}: {e}"))?;
-                        rec.send_columns(&*entity, idx, col)
-                            .map_err(|e| anyhow!("{entity}: {e}"))?;
-                        sent += 1;
-                    }
+/// Builds and sends the column batches on a thread of its own ([`Worker`]), so that the
+/// recorder's main thread, whose acknowledgements the lockstep plant waits for, does no arrow
+/// or chunk work (a batch of a 500 Hz topic is ~1 ms of it, and all of them fill up at the same
+/// tick). With the MCAP writer on its thread too (`mcap_worker.rs`, the larger share of the
+/// hold-ups) the plant was held up 0.12–0.16 s instead of 0.30–0.51 s per 125 s flight.
+fn column_worker(rec: RecordingStream) -> Result<Worker<ColumnJob>> {
+    Worker::start(
+        "rrd-columns",
+        32,
+        move |rx: crossbeam_channel::Receiver<ColumnJob>| {
+            let mut sent = 0u64;
+            for job in rx {
+                for (entity, len, values) in job.series {
+                    let idx = [
+                        TimeColumn::new_duration_secs("sim_time", job.times.iter().copied()),
+                        TimeColumn::new_sequence("tick", job.ticks.iter().copied()),
+                    ];
+                    let col = rerun::Scalars::new(values)
+                        .columns(std::iter::repeat_n(len, job.times.len()))
+                        .map_err(|e| anyhow!("{entity}: {e}"))?;
+                    rec.send_columns(&*entity, idx, col)
+                        .map_err(|e| anyhow!("{entity}: {e}"))?;
+                    sent += 1;
                 }
-                Ok(sent)
-            })?;
-        Ok(ColumnWorker {
-            tx: Some(tx),
-            handle: Some(handle),
-        })
-    }
-
-    fn send(&mut self, job: ColumnJob) -> Result<()> {
-        let tx = self
-            .tx
-            .as_ref()
-            .ok_or_else(|| anyhow!("column worker closed"))?;
-        if tx.send(job).is_err() {
-            // the worker ended early: its error says why
-            return Err(self
-                .finish()
-                .err()
-                .unwrap_or_else(|| anyhow!("column worker ended")));
-        }
-        Ok(())
-    }
-
-    /// Waits for every batch to be handed to Rerun; the worker's first error, if any.
-    fn finish(&mut self) -> Result<()> {
-        self.tx = None;
-        match self.handle.take() {
-            Some(h) => h
-                .join()
-                .map_err(|_| anyhow!("column worker panicked"))?
-                .map(|_| ()),
-            None => Ok(()),
-        }
-    }
-}
-
-impl Drop for ColumnWorker {
-    fn drop(&mut self) {
-        if let Err(e) = self.finish() {
-            tracing::warn!("rerun columns: {e}");
-        }
-    }
+            }
+            Ok(sent)
+        },
+    )
 }
 
 pub struct RrdOut {
     pub rec: RecordingStream,
     /// Column buffers per topic, indexed like [`TOPICS`].
     topics: Vec<TopicCols>,
-    columns: ColumnWorker,
+    columns: Worker<ColumnJob>,
     trajectory: std::collections::VecDeque<[f32; 3]>,
     estimate: Option<(AttitudeEst, Option<HeightEst>)>,
     last_motor: Option<MotorPwm>,
@@ -193,7 +144,7 @@ impl RrdOut {
             });
         }
         let out = RrdOut {
-            columns: ColumnWorker::start(rec.clone())?,
+            columns: column_worker(rec.clone())?,
             rec,
             topics,
             trajectory: std::collections::VecDeque::with_capacity(TRAIL_POINTS + 1),
@@ -329,7 +280,7 @@ impl RrdOut {
         for i in 0..self.topics.len() {
             self.flush_topic(i)?;
         }
-        self.columns.finish()
+        self.columns.finish().map(|_| ())
     }
 
     fn at(&self, h: &Header) {
