@@ -48,8 +48,10 @@ pub struct McapWorker {
 }
 
 impl McapWorker {
-    /// Batches in flight before the main thread waits.
-    const QUEUE: usize = 64;
+    /// Batches in flight before the main thread waits: a chunk's 2.4 ms is ~2 batches in lockstep
+    /// at 40× (~30 ticks a drain). Also what a kill -9 can lose beyond the unfinished chunk, so
+    /// it is kept small.
+    const QUEUE: usize = 8;
 
     pub fn start(mut out: McapOut) -> Result<McapWorker> {
         let (spare_tx, spare) = crossbeam_channel::bounded::<Batch>(Self::QUEUE);

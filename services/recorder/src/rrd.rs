@@ -78,7 +78,8 @@ struct ColumnJob {
 fn column_worker(rec: RecordingStream) -> Result<Worker<ColumnJob>> {
     Worker::start(
         "rrd-columns",
-        32,
+        // the ~10 topics of 500 Hz fill their batches at the same tick
+        16,
         move |rx: crossbeam_channel::Receiver<ColumnJob>| {
             let mut sent = 0u64;
             for job in rx {
