@@ -345,6 +345,15 @@ fn malformed_profile_names_file_and_key() {
     assert!(e.contains("kappa"), "{e}");
 }
 
+/// The free rig with every noise source off (seed 7).
+fn free_without_noise() -> PlantOptions {
+    PlantOptions {
+        seed: 7,
+        noise: false,
+        rig: Rig::Free,
+    }
+}
+
 /// Places the plants at 1.2 m, at rest, rotors at hover speed; the hover PWM.
 fn place_at_hover<const N: usize>(plants: [&mut Plant; N]) -> f64 {
     let hover = plants[0].true_pwm_for(plants[0].hover_omega());
@@ -369,11 +378,7 @@ fn manoeuvre(hover: f64, k: u64) -> [f64; 4] {
 /// lag their commands (noise off, so the only difference is the integrator).
 #[test]
 fn integration_error_of_the_default_substeps() {
-    let opts = PlantOptions {
-        seed: 7,
-        noise: false,
-        rig: Rig::Free,
-    };
+    let opts = free_without_noise();
     let mut coarse = Plant::new(Profile::course(), opts);
     let mut fine = Plant::with_substeps(Profile::course(), opts, 16 * crate::sim::SUBSTEPS);
     let hover = place_at_hover([&mut coarse, &mut fine]);
@@ -421,11 +426,7 @@ fn integration_error_of_the_default_substeps() {
 /// general 3×3 path to rounding over an aggressive manoeuvre.
 #[test]
 fn diagonal_inertia_shortcut_matches_the_general_path() {
-    let opts = PlantOptions {
-        seed: 7,
-        noise: false,
-        rig: Rig::Free,
-    };
+    let opts = free_without_noise();
     let mut fast = Plant::new(Profile::course(), opts);
     let mut general = Plant::new(Profile::course(), opts);
     general.use_general_inertia();
