@@ -162,7 +162,7 @@ pub struct Plant {
 }
 
 /// `q / |q|` with one division (nalgebra's `new_normalize` divides each of the four
-/// components: 16 normalisations a tick made them ~10 % of the plant's time).
+/// components, and the plant normalises 16 times a tick).
 fn normalized(q: Quaternion<f64>) -> UnitQuaternion<f64> {
     let r = 1.0 / q.norm();
     UnitQuaternion::new_unchecked(q * r)
@@ -398,7 +398,8 @@ impl Plant {
 
     /// Rotor thrusts, body force and body torque for a state and rotor speeds.
     fn forces(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
-        self.forces_with(b, om, &self.rotor_forces(om, self.ge_at(b)))
+        let r = self.rotor_forces(om, self.ge_at(b));
+        self.forces_body(&b.q.inverse_transform_vector(&b.v), om, &r)
     }
 
     /// The ground-effect gain at a state.
@@ -426,17 +427,8 @@ impl Plant {
         Rotors { t, torque }
     }
 
-    /// Rotor thrusts, body force and body torque for a state, rotor speeds and their rotor forces.
-    fn forces_with(
-        &self,
-        b: &Body,
-        om: &[f64; 4],
-        r: &Rotors,
-    ) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
-        self.forces_body(&b.q.inverse_transform_vector(&b.v), om, r)
-    }
-
-    /// The same with the velocity in the body frame given.
+    /// Rotor thrusts, body force and body torque for the velocity in the body frame, the rotor
+    /// speeds and their rotor forces.
     fn forces_body(
         &self,
         v_body: &Vector3<f64>,

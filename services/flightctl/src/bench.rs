@@ -455,7 +455,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         (", tuned", RT_TUNED, true),
     ];
     for (i, (suffix, env, record)) in profiles.into_iter().enumerate() {
-        let tuned = suffix.contains("tuned");
+        let tuned = env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
         let plain = env.is_empty();
         let hover = if record && long && plain {
             600.0
