@@ -994,9 +994,13 @@ impl Runtime {
             }
             let r = waitset
                 .wait_and_process_once_with_timeout(
-                    |_id| {
-                        for i in inputs {
-                            let _ = i.listener().try_wait(|_| {});
+                    |id| {
+                        // empty only the listener that fired (a system call each): the others
+                        // have nothing to read, and the callback runs once per fired listener
+                        for (i, g) in inputs.iter().zip(&guards) {
+                            if id.has_event_from(g) {
+                                let _ = i.listener().try_wait(|_| {});
+                            }
                         }
                         CallbackProgression::Continue
                     },
