@@ -41,6 +41,11 @@ struct Cli {
     /// tick k received, p50/p99/max) and the late/missed counts to this JSON file at exit.
     #[arg(long, env = "QUAD_PLANT_STATS")]
     stats: Option<std::path::PathBuf>,
+    /// Real time: write every tick's sensor→actuator latency to this CSV file at exit
+    /// (`tick,published_ns,latency_us`: when its IMU went out, CLOCK_MONOTONIC, and the
+    /// latency, empty for a missed tick), to see when the tail happens.
+    #[arg(long, env = "QUAD_PLANT_LATENCY_CSV")]
+    latency_csv: Option<std::path::PathBuf>,
 }
 
 struct Outs {
@@ -236,6 +241,9 @@ fn realtime(
     let (mut late, mut missed) = (0u64, 0u64);
     // sensor→actuator latency: IMU of tick k published → the command of tick k received
     let mut latency = Latency::default();
+    // (published at, CLOCK_MONOTONIC ns; latency µs) per tick, with --latency-csv
+    let mut per_tick: Option<Vec<(u64, Option<u32>)>> =
+        cli.latency_csv.as_ref().map(|_| Vec::new());
     let spin = runtime::anticipation_ns(Clock::Realtime);
     outs.publish(plant.frame(), false)?;
     let mut published_at = now_ns();
@@ -245,11 +253,14 @@ fn realtime(
         // wait for the command of tick k until the tick's deadline, stamping its arrival; the
         // plant still applies it at the deadline (paced by absolute sleeps)
         let mut fresh = false;
+        let mut lat_us = None;
         loop {
             while let Some(m) = motor.take()? {
                 if m.header.tick == k {
                     if !fresh {
-                        latency.push(now_ns().saturating_sub(published_at));
+                        let ns = now_ns().saturating_sub(published_at);
+                        latency.push(ns);
+                        lat_us = Some((ns / 1000).min(u32::MAX as u64) as u32);
                     }
                     fresh = true;
                 } else if m.header.tick + 1 == k {
@@ -287,6 +298,9 @@ fn realtime(
         if !fresh {
             missed += 1;
         }
+        if let Some(v) = per_tick.as_mut() {
+            v.push((published_at, lat_us));
+        }
         if done(plant, Some(&cmd), cli.max_ticks) {
             break;
         }
@@ -313,6 +327,18 @@ fn realtime(
             latency.n()
         );
         if let Err(e) = std::fs::write(path, json) {
+            tracing::warn!("plant: cannot write {}: {e}", path.display());
+        }
+    }
+    if let (Some(path), Some(v)) = (&cli.latency_csv, &per_tick) {
+        let mut csv = String::from("tick,published_ns,latency_us\n");
+        for (k, (at, us)) in v.iter().enumerate() {
+            match us {
+                Some(us) => csv.push_str(&format!("{k},{at},{us}\n")),
+                None => csv.push_str(&format!("{k},{at},\n")),
+            }
+        }
+        if let Err(e) = std::fs::write(path, csv) {
             tracing::warn!("plant: cannot write {}: {e}", path.display());
         }
     }

@@ -471,7 +471,9 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             )
         });
         let tag = format!("{i}-{record}");
+        let steal0 = steal_ms();
         let r = with_env(env, || realtime(&rt_opts(record, hover), &tag));
+        let steal = steal_ms().zip(steal0).map(|(b, a)| b.saturating_sub(a));
         if let Some(s) = sampler {
             mem = Some((s.finish(), hover));
         }
@@ -493,11 +495,14 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             &label,
             fmt3(p),
             &format!(
-                "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}",
+                "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}",
                 l["n"],
                 j["ticks"],
                 j["late"],
                 j["missed"],
+                steal
+                    .map(|ms| format!("; host steal {ms} ms"))
+                    .unwrap_or_default(),
                 if record {
                     format!("; p99 on/off = {:.2}", p[1] / p99[0].max(1e-9))
                 } else {
@@ -1084,4 +1089,15 @@ fn operate(pipeline: &str, scratch: &Path, restart: Stage, swap: Stage) -> Resul
     let r = control::request(pipeline, req, Duration::from_secs(3))?;
     anyhow::ensure!(r.ok != 0, "swap refused: {}", r.text());
     Ok(restart_ms)
+}
+
+/// CPU time the hypervisor took from this machine's CPUs so far (the `steal` column of
+/// /proc/stat, all CPUs), ms: a real-time row's tail is the host's when this grows by as much
+/// as the tail is long.
+fn steal_ms() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu = stat.lines().find(|l| l.starts_with("cpu "))?;
+    let ticks: u64 = cpu.split_whitespace().nth(8)?.parse().ok()?;
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+    Some(ticks * 1000 / hz)
 }

@@ -531,6 +531,47 @@ impl CpuLatencyRequest {
 /// Default spin before blocking in lockstep, µs.
 pub const SPIN_LOCKSTEP_US: u64 = 50;
 
+/// Real time: when a stage's primary input of a tick is due, from the plant's schedule rather
+/// than from the last arrival. The plant publishes tick k at t0 + k·TICK (absolute sleeps), and
+/// the chain can only add delay, so the smallest `arrival − tick·TICK` seen is when an on-time
+/// sample arrives. Predicting from the last arrival instead (session 6) made one late sample
+/// (a stall upstream) shift every later wake-up: the stage slept through the next arrivals and
+/// walked back ~1 ms a tick, turning a stall of one tick into 5–8 ticks over 250 µs. The minimum
+/// is taken over the current and the previous [`Schedule::EPOCH`] observations, so that a
+/// schedule that moved later (a restarted plant) is followed within two epochs; one that moved
+/// earlier is followed at once.
+#[derive(Debug, Default, Clone)]
+pub struct Schedule {
+    /// min(arrival − tick·TICK) of the previous epoch and of this one so far
+    base: Option<i128>,
+    epoch_min: Option<i128>,
+    epoch_n: u32,
+}
+
+impl Schedule {
+    pub const EPOCH: u32 = 64;
+
+    /// The primary input of `tick` arrived at `at_ns` (found then; later than its arrival when
+    /// found late, which the minimum ignores).
+    pub fn observe(&mut self, at_ns: u64, tick: u64) {
+        let off = at_ns as i128 - tick as i128 * TICK_NS as i128;
+        let min = |a: Option<i128>| Some(a.map_or(off, |m| m.min(off)));
+        self.epoch_min = min(self.epoch_min);
+        self.base = min(self.base);
+        self.epoch_n += 1;
+        if self.epoch_n == Self::EPOCH {
+            self.base = self.epoch_min.take();
+            self.epoch_n = 0;
+        }
+    }
+
+    /// When the primary input of `tick` is due (none before the first observation).
+    pub fn due(&self, tick: u64) -> Option<u64> {
+        self.base
+            .map(|b| (b + tick as i128 * TICK_NS as i128).max(0) as u64)
+    }
+}
+
 /// Polls `inputs` for up to `budget_ns`, yielding between polls; true once one has a sample.
 fn spin_for_input(inputs: &[&dyn Wake], budget_ns: u64) -> bool {
     if budget_ns == 0 {
@@ -954,26 +995,27 @@ impl Runtime {
             return Ok(false);
         }
         let spin = spin_budget_ns(self.clock, self.stage);
-        let lead = anticipation_ns(self.clock);
-        // real time: when the primary input (the first) last arrived; the next one is due a
-        // tick later
-        let mut primary_at: Option<u64> = None;
-        let mut early: Option<u64> = None;
+        // observers wake in batches (ObserverBatch); only the control chain anticipates
+        let observer = matches!(
+            self.stage,
+            Stage::Monitor | Stage::Recorder | Stage::Supervisor
+        );
+        let lead = if observer {
+            0
+        } else {
+            anticipation_ns(self.clock)
+        };
+        let mut schedule = Schedule::default();
         let primary_pending =
             |lead: u64| lead > 0 && inputs.first().and_then(|i| i.pending()) == Some(true);
         loop {
             let mut found = spin_for_input(inputs, spin);
             if !found && lead > 0 {
-                if let (Some(t), Some(first)) = (primary_at, inputs.first()) {
+                if let Some(next) = schedule.due(self.last_tick + 1) {
                     // sleep (hrtimer, µs) until shortly before the primary's next sample is
                     // due, then poll for it
-                    let next = t + TICK_NS;
                     if pacing::now_ns() + lead < next {
                         pacing::sleep_until(next - lead);
-                        if first.pending() == Some(true) {
-                            // it came while we slept: we are late, wake earlier next time
-                            early = Some(pacing::now_ns().saturating_sub(2 * lead));
-                        }
                     }
                     let now = pacing::now_ns();
                     found = spin_for_input(inputs, (next + lead).saturating_sub(now).max(1));
@@ -984,11 +1026,13 @@ impl Runtime {
                 if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
                     return Ok(true);
                 }
-                if primary_pending(lead) {
-                    primary_at = Some(early.take().unwrap_or_else(pacing::now_ns));
-                }
+                let (primary, at, before) =
+                    (primary_pending(lead), pacing::now_ns(), self.last_tick);
                 if body(self)? == Next::Stop {
                     return Ok(false);
+                }
+                if primary && self.last_tick > before {
+                    schedule.observe(at, self.last_tick);
                 }
                 continue;
             }
@@ -1010,12 +1054,13 @@ impl Runtime {
             match r {
                 WaitSetRunResult::TerminationRequest => return Ok(true),
                 _ => {
-                    early = None;
-                    if primary_pending(lead) {
-                        primary_at = Some(pacing::now_ns());
-                    }
+                    let (primary, at, before) =
+                        (primary_pending(lead), pacing::now_ns(), self.last_tick);
                     if body(self)? == Next::Stop {
                         return Ok(false);
+                    }
+                    if primary && self.last_tick > before {
+                        schedule.observe(at, self.last_tick);
                     }
                 }
             }
@@ -1690,5 +1735,39 @@ mod tests {
         assert!(matches!(q.join(5, Clock::Lockstep), Join::Ready(Some(m)) if m.header.tick == 5));
         assert!(matches!(q.join(6, Clock::Lockstep), Join::Wait));
         assert!(matches!(q.join(7, Clock::Lockstep), Join::Ready(Some(_))));
+    }
+
+    #[test]
+    fn a_late_sample_does_not_move_the_schedule() {
+        let t0 = 1_000_000_000u64;
+        let on_time = |k: u64| t0 + k * TICK_NS + 30_000;
+        let mut s = Schedule::default();
+        assert_eq!(s.due(1), None);
+        for k in 0..10 {
+            s.observe(on_time(k), k);
+        }
+        assert_eq!(s.due(10), Some(on_time(10)));
+        // a stall: tick 10 found 8 ms late, 11–13 in the burst after it
+        for k in 10..14 {
+            s.observe(t0 + 14 * TICK_NS + 50_000, k);
+        }
+        assert_eq!(s.due(14), Some(on_time(14)), "still the plant's schedule");
+        // a faster chain is followed at once
+        s.observe(on_time(14) - 10_000, 14);
+        assert_eq!(s.due(15), Some(on_time(15) - 10_000));
+    }
+
+    #[test]
+    fn a_schedule_that_moved_later_is_followed_within_two_epochs() {
+        let mut s = Schedule::default();
+        let n = Schedule::EPOCH as u64;
+        for k in 0..n {
+            s.observe(k * TICK_NS, k);
+        }
+        // the plant restarted 0.5 ms later in its tick
+        for k in n..3 * n {
+            s.observe(k * TICK_NS + 500_000, k);
+        }
+        assert_eq!(s.due(3 * n), Some(3 * n * TICK_NS + 500_000));
     }
 }
