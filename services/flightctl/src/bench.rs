@@ -277,7 +277,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
     const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 10] = [
+    const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 11] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -307,6 +308,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             true,
             None,
             NOT_SPLIT,
+        ),
+        (
+            "lockstep full stack, recorder on, before: writer threads at nice 0",
+            true,
+            None,
+            WRITERS_NICE_0,
         ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),

@@ -374,6 +374,11 @@ fn record(
         .filter(|t| t.topic() == TRUTH.name || t.topic() == STAGE_STATUS.name)
         .map(|t| t.wake())
         .collect();
+    let nice = writer_nice();
+    if nice > 0 {
+        let n = lower_other_threads(nice);
+        tracing::debug!("recorder: {n} writer threads at nice {nice}");
+    }
     let mut last_ack = None;
     let mut batch = runtime::ObserverBatch::new(common.clock);
     let cpu0 = cpu_seconds();
@@ -437,29 +442,48 @@ fn record(
 
 /// CPU time of this process (user + system), s.
 fn cpu_seconds() -> f64 {
-    let mut ru: libc_rusage::rusage = unsafe { std::mem::zeroed() };
-    unsafe { libc_rusage::getrusage(0, &mut ru) };
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
     ru.ru_utime.tv_sec as f64
         + ru.ru_utime.tv_usec as f64 * 1e-6
         + ru.ru_stime.tv_sec as f64
         + ru.ru_stime.tv_usec as f64 * 1e-6
 }
 
-mod libc_rusage {
-    #[repr(C)]
-    pub struct timeval {
-        pub tv_sec: i64,
-        pub tv_usec: i64,
+/// Nice value of the writer threads (MCAP, Rerun columns, and the Rerun SDK's own batcher and
+/// file writer): `QUAD_RECORDER_WRITER_NICE`, default [`WRITER_NICE`]; 0 leaves them alone.
+fn writer_nice() -> i32 {
+    std::env::var("QUAD_RECORDER_WRITER_NICE")
+        .ok()
+        .and_then(|v| v.parse::<i32>().ok())
+        .unwrap_or(WRITER_NICE)
+        .clamp(0, 19)
+}
+
+/// The writers compress and write behind bounded queues and can wait; the main thread, whose
+/// acknowledgements the lockstep plant waits for, and the pipeline's stages cannot. At nice 10
+/// the writers yield the CPU to them: lockstep with the recorder 4.0–4.2 → 3.7–3.8 s wall per
+/// 125 s flight (interleaved, session 7).
+const WRITER_NICE: i32 = 10;
+
+/// Lowers every thread of this process but the calling (main) one to `nice`; returns how many.
+fn lower_other_threads(nice: i32) -> usize {
+    let me = unsafe { libc::syscall(libc::SYS_gettid) } as i64;
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
+    let mut n = 0;
+    for t in tasks.flatten() {
+        let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i64>().ok()) else {
+            continue;
+        };
+        if tid != me
+            && unsafe { libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice) } == 0
+        {
+            n += 1;
+        }
     }
-    #[repr(C)]
-    pub struct rusage {
-        pub ru_utime: timeval,
-        pub ru_stime: timeval,
-        pub rest: [i64; 14],
-    }
-    extern "C" {
-        pub fn getrusage(who: i32, usage: *mut rusage) -> i32;
-    }
+    n
 }
 
 fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
