@@ -436,7 +436,7 @@ fn tune_thread(stage: Stage, clock: Clock) {
     }
 }
 
-/// Real time: how long before its next input is due (a tick after the last one) a stage stops
+/// Real time: how long before its next input is due ([`Schedule`]) a stage stops
 /// sleeping and polls for it, and how long after it keeps polling before it blocks in the
 /// WaitSet (`QUAD_RT_SPIN_US`, default 0: off). The wake-up of a sleeping process (tens of µs
 /// on a VM, more under load) then happens before the data arrives instead of after it.
