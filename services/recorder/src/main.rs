@@ -374,7 +374,14 @@ fn record(
         .filter(|t| t.topic() == TRUTH.name || t.topic() == STAGE_STATUS.name)
         .map(|t| t.wake())
         .collect();
-    let nice = writer_nice();
+    // in lockstep only: there the plant waits for the acknowledgements; in real time it does
+    // not, and lower writers only let their queues (and the heap) run deeper (the 10-minute
+    // real-time soak's recorder grew 25.9 → 28.2 MB with them, over its 3 % + 1 MB bound)
+    let nice = if common.clock == runtime::Clock::Lockstep {
+        writer_nice()
+    } else {
+        0
+    };
     if nice > 0 {
         let n = lower_other_threads(nice);
         tracing::debug!("recorder: {n} writer threads at nice {nice}");
@@ -451,7 +458,8 @@ fn cpu_seconds() -> f64 {
 }
 
 /// Nice value of the writer threads (MCAP, Rerun columns, and the Rerun SDK's own batcher and
-/// file writer): `QUAD_RECORDER_WRITER_NICE`, default [`WRITER_NICE`]; 0 leaves them alone.
+/// file writer) in lockstep: `QUAD_RECORDER_WRITER_NICE`, default [`WRITER_NICE`]; 0 leaves
+/// them alone.
 fn writer_nice() -> i32 {
     std::env::var("QUAD_RECORDER_WRITER_NICE")
         .ok()

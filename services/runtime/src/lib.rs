@@ -1031,7 +1031,8 @@ impl Runtime {
                 if body(self)? == Next::Stop {
                     return Ok(false);
                 }
-                if primary && self.last_tick > before {
+                // one tick stepped: `at` is its arrival (a backlog's newest may have come later)
+                if primary && self.last_tick == before + 1 {
                     schedule.observe(at, self.last_tick);
                 }
                 continue;
@@ -1059,7 +1060,7 @@ impl Runtime {
                     if body(self)? == Next::Stop {
                         return Ok(false);
                     }
-                    if primary && self.last_tick > before {
+                    if primary && self.last_tick == before + 1 {
                         schedule.observe(at, self.last_tick);
                     }
                 }
