@@ -373,12 +373,18 @@ impl<T: Message> Wake for Input<T> {
     }
 }
 
+/// The processes that watch the pipeline (monitor, recorder, supervisor) rather than fly it: they
+/// wake in batches, never run under SCHED_FIFO and are pinned with the observers.
+fn is_observer(stage: Stage) -> bool {
+    matches!(stage, Stage::Monitor | Stage::Recorder | Stage::Supervisor)
+}
+
 /// How long the WaitSet loop polls its inputs (yielding the CPU between polls) before it
 /// blocks: `QUAD_SPIN_US`, by default [`SPIN_LOCKSTEP_US`] in lockstep and 0 in real time.
 /// While a consumer finds its input by polling, it leaves the event pending, so the producer's
 /// `notify` costs no system call and nobody sleeps or is woken.
 pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
-    let observer = matches!(stage, Stage::Monitor | Stage::Recorder | Stage::Supervisor);
+    let observer = is_observer(stage);
     let default = match clock {
         Clock::Lockstep => SPIN_LOCKSTEP_US,
         _ => 0,
@@ -400,7 +406,7 @@ pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
 /// recorder to one CPU; `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under SCHED_FIFO
 /// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies).
 fn tune_thread(stage: Stage, clock: Clock) {
-    let observer = matches!(stage, Stage::Monitor | Stage::Recorder | Stage::Supervisor);
+    let observer = is_observer(stage);
     let var = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<i32>().ok());
     let pin = if observer {
         var("QUAD_PIN_OBSERVERS")
@@ -996,11 +1002,7 @@ impl Runtime {
         }
         let spin = spin_budget_ns(self.clock, self.stage);
         // observers wake in batches (ObserverBatch); only the control chain anticipates
-        let observer = matches!(
-            self.stage,
-            Stage::Monitor | Stage::Recorder | Stage::Supervisor
-        );
-        let lead = if observer {
+        let lead = if is_observer(self.stage) {
             0
         } else {
             anticipation_ns(self.clock)
