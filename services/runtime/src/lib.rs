@@ -1028,13 +1028,13 @@ impl Runtime {
                 if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
                     return Ok(true);
                 }
-                let (primary, at, before) =
-                    (primary_pending(lead), pacing::now_ns(), self.last_tick);
+                // (no clock read unless anticipating: lockstep's hot path)
+                let (at, before) = (primary_pending(lead).then(pacing::now_ns), self.last_tick);
                 if body(self)? == Next::Stop {
                     return Ok(false);
                 }
                 // one tick stepped: `at` is its arrival (a backlog's newest may have come later)
-                if primary && self.last_tick == before + 1 {
+                if let Some(at) = at.filter(|_| self.last_tick == before + 1) {
                     schedule.observe(at, self.last_tick);
                 }
                 continue;
@@ -1057,12 +1057,11 @@ impl Runtime {
             match r {
                 WaitSetRunResult::TerminationRequest => return Ok(true),
                 _ => {
-                    let (primary, at, before) =
-                        (primary_pending(lead), pacing::now_ns(), self.last_tick);
+                    let (at, before) = (primary_pending(lead).then(pacing::now_ns), self.last_tick);
                     if body(self)? == Next::Stop {
                         return Ok(false);
                     }
-                    if primary && self.last_tick == before + 1 {
+                    if let Some(at) = at.filter(|_| self.last_tick == before + 1) {
                         schedule.observe(at, self.last_tick);
                     }
                 }
