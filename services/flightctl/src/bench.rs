@@ -88,13 +88,22 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     let trips = if quick { 2_000 } else { 20_000 };
     // interleaved in rounds, so that load changes hit all three alike
     let (mut ev, mut poll, mut stage, mut spun) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut bell, mut belled) = (Vec::new(), Vec::new());
+    // the stages' placement in the recording split: one CPU, doorbells, no spin
+    const ONE_CPU: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0")];
     for _ in 0..4 {
-        ev.extend(pingpong::raw(trips / 4, false)?);
-        poll.extend(pingpong::raw(trips / 4, true)?);
+        ev.extend(pingpong::raw(trips / 4, pingpong::Mode::Event)?);
+        poll.extend(pingpong::raw(trips / 4, pingpong::Mode::Poll)?);
+        bell.extend(pingpong::raw(trips / 4, pingpong::Mode::Bell)?);
         stage.extend(with_env(NO_SPIN, || pingpong::stage_runtime(trips / 4))?);
         spun.extend(pingpong::stage_runtime(trips / 4)?);
+        belled.extend(with_env(ONE_CPU, || pingpong::stage_runtime(trips / 4))?);
     }
     let spun = percentiles_us(&mut spun, true);
+    let (bell, belled) = (
+        percentiles_us(&mut bell, true),
+        percentiles_us(&mut belled, true),
+    );
     let (ev, poll, stage) = (
         percentiles_us(&mut ev, true),
         percentiles_us(&mut poll, true),
@@ -108,10 +117,17 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     ));
     rows.push(row("raw iceoryx2 ping-pong, busy-poll", fmt3(poll), &note));
     rows.push(row(
+        "raw ping-pong, iceoryx2 samples + futex doorbell, one CPU",
+        fmt3(bell),
+        &format!(
+            "{note}; both sides on CPU 0 (SCHED_BATCH), as the recording split places the stages"
+        ),
+    ));
+    rows.push(row(
         "per hop through the stage runtime",
         fmt3(stage),
         &format!(
-            "same wake mechanism (QUAD_SPIN_US=0): Output::publish → Runtime::run wake → quad-stage constant steps and answers; {:.2}× raw p50, {:.2}× raw p99",
+            "same wake mechanism (QUAD_SPIN_US=0 QUAD_BELLS=0): Output::publish → Runtime::run wake → quad-stage constant steps and answers; {:.2}× raw p50, {:.2}× raw p99",
             stage[0] / ev[0],
             stage[1] / ev[1]
         ),
@@ -120,10 +136,19 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         "per hop through the stage runtime, spin before block",
         fmt3(spun),
         &format!(
-            "lockstep default: polls its inputs (yielding) up to {} µs before the WaitSet; {:.2}× raw event p50, {:.2}× raw busy-poll p50",
+            "lockstep default on 2 CPUs: polls its inputs (yielding) up to {} µs, then sleeps on the doorbells; {:.2}× raw event p50, {:.2}× raw busy-poll p50",
             runtime::SPIN_LOCKSTEP_US,
             spun[0] / ev[0],
             spun[0] / poll[0]
+        ),
+    ));
+    rows.push(row(
+        "per hop through the stage runtime, doorbells on one CPU",
+        fmt3(belled),
+        &format!(
+            "QUAD_PIN_STAGES=0 (the recording split): no spin, SCHED_BATCH, futex doorbells; {:.2}× raw doorbell p50, {:.2}× raw doorbell p99",
+            belled[0] / bell[0],
+            belled[1] / bell[1]
         ),
     ));
 
@@ -273,12 +298,19 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ("QUAD_SPIN_US", "0"),
         ("QUAD_SPIN_OBSERVER_US", "0"),
         ("QUAD_PIN", "off"),
+        ("QUAD_BELLS", "0"),
+    ];
+    const NO_BELLS: &[(&str, &str)] = &[("QUAD_BELLS", "0")];
+    const SPLIT_NO_BELLS: &[(&str, &str)] = &[
+        ("QUAD_PIN_STAGES", "0"),
+        ("QUAD_PIN_OBSERVERS", "1"),
+        ("QUAD_BELLS", "0"),
     ];
     const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
     const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
     const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 11] = [
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 13] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -315,6 +347,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             None,
             WRITERS_NICE_0,
         ),
+        (
+            "lockstep full stack, recorder on, before: no doorbells",
+            true,
+            None,
+            NO_BELLS,
+        ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),
         (
@@ -322,6 +360,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             true,
             Some(0),
             &[],
+        ),
+        (
+            "lockstep full stack, recorder off, stages on CPU 0, observers on CPU 1, before: no doorbells",
+            false,
+            None,
+            SPLIT_NO_BELLS,
         ),
         (
             "lockstep full stack, recorder off, stages on CPU 0, observers on CPU 1",
@@ -337,36 +381,68 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ),
     ];
     let hover_ls = if quick { hover } else { 120.0 };
-    for (label, record, pin_cpu, env) in lockstep_runs {
-        let opts = RunOptions {
-            pipeline: name.clone(),
-            clock: Clock::Lockstep,
-            seed: 1,
-            vehicle: "course".into(),
-            noise: true,
-            duration: hover_ls,
-            out: scratch.clone(),
-            config_dir: config_dir.to_path_buf(),
-            sets: vec![],
-            bin_dir: bins.clone(),
-            quiet: true,
-            record,
-            viewer: None,
-            pin_cpu,
-        };
-        let (dir, s) = with_env(env, || launcher::run(&opts))?;
+    // every row flown `rounds` times, the rows interleaved in each round (a load change hits
+    // them alike); each row reports its median run
+    let rounds = if quick { 1 } else { 3 };
+    struct Flight {
+        speed: f64,
+        sim_s: f64,
+        wall_s: f64,
+        lost: u64,
+        recorder: Option<serde_json::Value>,
+        rrd_bytes: Option<u64>,
+    }
+    let mut flights: Vec<Vec<Flight>> = lockstep_runs.iter().map(|_| Vec::new()).collect();
+    for _ in 0..rounds {
+        for (i, (_, record, pin_cpu, env)) in lockstep_runs.iter().enumerate() {
+            let opts = RunOptions {
+                pipeline: name.clone(),
+                clock: Clock::Lockstep,
+                seed: 1,
+                vehicle: "course".into(),
+                noise: true,
+                duration: hover_ls,
+                out: scratch.clone(),
+                config_dir: config_dir.to_path_buf(),
+                sets: vec![],
+                bin_dir: bins.clone(),
+                quiet: true,
+                record: *record,
+                viewer: None,
+                pin_cpu: *pin_cpu,
+            };
+            let (dir, s) = with_env(env, || launcher::run(&opts))?;
+            flights[i].push(Flight {
+                speed: s.speed,
+                sim_s: s.sim_s,
+                wall_s: s.wall_s,
+                lost: s.samples_lost,
+                recorder: s.recorder.clone(),
+                rrd_bytes: std::fs::metadata(dir.join("run.rrd")).ok().map(|m| m.len()),
+            });
+        }
+    }
+    for ((label, ..), mut runs) in lockstep_runs.iter().zip(flights) {
+        runs.sort_by(|a, b| a.speed.total_cmp(&b.speed));
+        let all: Vec<String> = runs.iter().map(|f| format!("{:.1}", f.speed)).collect();
+        let s = &runs[runs.len() / 2];
         rows.push(row(
             label,
             format!("{:.1}× real time", s.speed),
             &format!(
-                "{:.1} s sim in {:.1} s wall (incl. start-up, {:.0} µs per tick), {} samples lost",
+                "{:.1} s sim in {:.1} s wall (incl. start-up, {:.0} µs per tick), {} samples lost{}",
                 s.sim_s,
                 s.wall_s,
                 s.wall_s * 1e6 * TICK_S / s.sim_s.max(1e-9),
-                s.samples_lost
+                s.lost,
+                if runs.len() > 1 {
+                    format!("; median of {} interleaved runs ({}×)", runs.len(), all.join(", "))
+                } else {
+                    String::new()
+                }
             ),
         ));
-        if label == "lockstep full stack, recorder on" {
+        if *label == "lockstep full stack, recorder on" {
             if let Some(r) = &s.recorder {
                 let mcap = r["mcap_bytes"].as_f64().unwrap_or(0.0);
                 rows.push(row(
@@ -394,10 +470,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                     &format!("{cpu:.2} s CPU"),
                 ));
             }
-            if let Ok(m) = std::fs::metadata(dir.join("run.rrd")) {
+            if let Some(bytes) = s.rrd_bytes {
                 rows.push(row(
                     ".rrd size",
-                    format!("{:.0} kB per sim s", m.len() as f64 / 1e3 / s.sim_s),
+                    format!("{:.0} kB per sim s", bytes as f64 / 1e3 / s.sim_s),
                     "",
                 ));
             }
@@ -635,6 +711,34 @@ pub mod pingpong {
     /// The last sample of a run: the peer exits.
     const STOP: u64 = u64::MAX;
 
+    /// How a side waits for the other's sample.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Mode {
+        /// iceoryx2 event, listener in a WaitSet (what `Runtime::run` does without doorbells).
+        Event,
+        /// Busy-polling the subscriber.
+        Poll,
+        /// The runtime's futex doorbells (`runtime::bell`), both sides on CPU 0 under
+        /// SCHED_BATCH (the lockstep split's placement of the stages).
+        Bell,
+    }
+
+    /// Doorbell indices of the two directions.
+    const PING: usize = 0;
+    const PONG: usize = 1;
+
+    /// Pins the calling thread to CPU 0 under SCHED_BATCH (as the runtime places lockstep
+    /// stages that share a CPU).
+    fn pin_batch() {
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(0, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+            let p = libc::sched_param { sched_priority: 0 };
+            libc::sched_setscheduler(0, libc::SCHED_BATCH, &p);
+        }
+    }
+
     struct Ports {
         publisher: Publisher<ipc::Service, RawImu, ()>,
         subscriber: Subscriber<ipc::Service, RawImu, ()>,
@@ -683,24 +787,74 @@ pub mod pingpong {
             .map_err(|e| anyhow::anyhow!("{e:?}"))
     }
 
-    /// Sends `m`, and wakes the other side unless it busy-polls.
-    fn send(p: &Ports, m: RawImu, poll: bool) -> Result<()> {
-        p.publisher
-            .send_copy(m)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        if !poll {
-            p.notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    /// A side's way of waking the other and of waiting.
+    struct Side<'a> {
+        mode: Mode,
+        ports: &'a Ports,
+        ws: &'a WaitSet<ipc::Service>,
+        bells: Option<runtime::bell::Bells>,
+        /// (the bell this side rings, the bell it sleeps on)
+        tx: usize,
+        rx: usize,
+    }
+
+    impl Side<'_> {
+        /// Sends `m`, and wakes the other side unless it busy-polls.
+        fn send(&self, m: RawImu) -> Result<()> {
+            self.ports
+                .publisher
+                .send_copy(m)
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            match (&self.bells, self.mode) {
+                (Some(b), _) => b.ring(self.tx),
+                (None, Mode::Event) => {
+                    self.ports
+                        .notifier
+                        .notify()
+                        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                }
+                _ => {}
+            }
+            Ok(())
         }
-        Ok(())
+
+        /// The doorbell count before a drain.
+        fn snapshot(&self) -> runtime::bell::Snapshot {
+            match &self.bells {
+                Some(b) => b.snapshot(&[self.rx]),
+                None => Default::default(),
+            }
+        }
+
+        /// Waits for the next wake-up as `Runtime::run` does.
+        fn wait(&self, since: &runtime::bell::Snapshot, timeout: Duration) -> Result<()> {
+            match (&self.bells, self.mode) {
+                (Some(b), _) => {
+                    b.wait_since(&[self.rx], since, timeout.as_nanos() as u64);
+                    Ok(())
+                }
+                (None, Mode::Event) => wait(self.ws, self.ports, timeout),
+                _ => {
+                    std::hint::spin_loop();
+                    Ok(())
+                }
+            }
+        }
+    }
+
+    fn bells(pipeline: &str, mode: Mode) -> Result<Option<runtime::bell::Bells>> {
+        Ok(match mode {
+            Mode::Bell => {
+                pin_batch();
+                Some(runtime::bell::Bells::open(pipeline)?)
+            }
+            _ => None,
+        })
     }
 
     /// Waits for the next wake-up as `Runtime::run` does (WaitSet, events consumed in the
-    /// callback); busy-poll returns at once.
-    fn wait(ws: &WaitSet<ipc::Service>, p: &Ports, poll: bool, timeout: Duration) -> Result<()> {
-        if poll {
-            std::hint::spin_loop();
-            return Ok(());
-        }
+    /// callback).
+    fn wait(ws: &WaitSet<ipc::Service>, p: &Ports, timeout: Duration) -> Result<()> {
         ws.wait_and_process_once_with_timeout(
             |_| {
                 let _ = p.listener.try_wait(|_| {});
@@ -713,7 +867,7 @@ pub mod pingpong {
     }
 
     /// The echo side (`flightctl bench-peer`): answers every ping until the STOP sample.
-    pub fn pong(pipeline: &str, poll: bool) -> Result<()> {
+    pub fn pong(pipeline: &str, mode: Mode) -> Result<()> {
         let node = node(pipeline)?;
         let p = ports(&node, "bench/pong", "bench/ping")?;
         let ws = WaitSetBuilder::new()
@@ -722,8 +876,17 @@ pub mod pingpong {
         let _g = ws
             .attach_notification(&p.listener)
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let side = Side {
+            mode,
+            ports: &p,
+            ws: &ws,
+            bells: bells(pipeline, mode)?,
+            tx: PONG,
+            rx: PING,
+        };
         let t0 = std::time::Instant::now();
         loop {
+            let since = side.snapshot();
             while let Some(s) = p
                 .subscriber
                 .receive()
@@ -733,17 +896,23 @@ pub mod pingpong {
                 if m.header.tick == STOP {
                     return Ok(());
                 }
-                send(&p, m, poll)?;
+                side.send(m)?;
             }
             if t0.elapsed() > Duration::from_secs(120) {
                 anyhow::bail!("bench-peer: no STOP within 120 s");
             }
-            wait(&ws, &p, poll, Duration::from_millis(100))?;
+            side.wait(&since, Duration::from_millis(100))?;
         }
     }
 
-    /// Round trips (ns) of `n` pings to a `flightctl bench-peer` process.
-    pub fn raw(n: usize, poll: bool) -> Result<Vec<u64>> {
+    /// Round trips (ns) of `n` pings to a `flightctl bench-peer` process (this side on a
+    /// thread of its own: [`Mode::Bell`] pins it).
+    pub fn raw(n: usize, mode: Mode) -> Result<Vec<u64>> {
+        std::thread::scope(|s| s.spawn(|| raw_here(n, mode)).join())
+            .map_err(|_| anyhow::anyhow!("ping-pong thread panicked"))?
+    }
+
+    fn raw_here(n: usize, mode: Mode) -> Result<Vec<u64>> {
         let pipeline = format!("bench-pp-{}", std::process::id());
         runtime::sweep_shm(&pipeline);
         let node = node(&pipeline)?;
@@ -757,8 +926,17 @@ pub mod pingpong {
         let exe = std::env::current_exe()?;
         let mut child = std::process::Command::new(exe)
             .args(["bench-peer", "--pipeline", &pipeline])
-            .args(poll.then_some("--poll"))
+            .args((mode == Mode::Poll).then_some("--poll"))
+            .args((mode == Mode::Bell).then_some("--bell"))
             .spawn()?;
+        let side = Side {
+            mode,
+            ports: &p,
+            ws: &ws,
+            bells: bells(&pipeline, mode)?,
+            tx: PING,
+            rx: PONG,
+        };
         let warm = 200;
         let mut rtt = Vec::with_capacity(n);
         let res = (|| -> Result<()> {
@@ -767,8 +945,9 @@ pub mod pingpong {
                 let mut m = RawImu::default();
                 m.header.tick = i;
                 let mut t = now_ns();
-                send(&p, m, poll)?;
+                side.send(m)?;
                 'answer: loop {
+                    let since = side.snapshot();
                     while let Some(s) = p
                         .subscriber
                         .receive()
@@ -780,13 +959,13 @@ pub mod pingpong {
                     }
                     if i == 0 && now_ns() - t > 10_000_000 {
                         // the peer is not connected yet
-                        send(&p, m, poll)?;
+                        side.send(m)?;
                         t = now_ns();
                     }
                     if t_start.elapsed() > Duration::from_secs(60) {
                         anyhow::bail!("ping-pong: no answer");
                     }
-                    wait(&ws, &p, poll, Duration::from_millis(10))?;
+                    side.wait(&since, Duration::from_millis(10))?;
                 }
                 if i >= warm as u64 {
                     rtt.push(now_ns() - t);
@@ -796,8 +975,9 @@ pub mod pingpong {
         })();
         let mut m = RawImu::default();
         m.header.tick = STOP;
-        let _ = send(&p, m, poll);
+        let _ = side.send(m);
         let _ = child.wait();
+        drop(side);
         drop(_g);
         drop(ws);
         drop(p);
@@ -810,6 +990,12 @@ pub mod pingpong {
     /// with `Output::publish` and waits in `Runtime::run`; `quad-stage constant` (the shell of
     /// a one-input stage, `single` + `drive`) answers with a motor command.
     pub fn stage_runtime(n: usize) -> Result<Vec<u64>> {
+        // on a thread of its own: the runtime places (pins) the thread that creates it
+        std::thread::scope(|s| s.spawn(|| stage_runtime_here(n)).join())
+            .map_err(|_| anyhow::anyhow!("ping-pong thread panicked"))?
+    }
+
+    fn stage_runtime_here(n: usize) -> Result<Vec<u64>> {
         use runtime::{CommonArgs, Next, Runtime};
         let pipeline = format!("bench-rt-{}", std::process::id());
         runtime::sweep_shm(&pipeline);

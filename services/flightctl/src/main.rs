@@ -159,6 +159,9 @@ enum Cmd {
         /// Busy-poll instead of waking through an event in a WaitSet.
         #[arg(long)]
         poll: bool,
+        /// Wake through the runtime's futex doorbells, on CPU 0.
+        #[arg(long, conflicts_with = "poll")]
+        bell: bool,
     },
     /// Run the write-up's experiments (imu, identify, attitude, control, heightflow, hover,
     /// all): prints the numbers, writes figures and reports/REPORT.md. `experiment --help`.
@@ -382,7 +385,19 @@ fn run(cli: Cli) -> Result<()> {
             flightctl::bench::run(&dir, quick, long, write.as_deref())?;
             Ok(())
         }
-        Cmd::BenchPeer { pipeline, poll } => flightctl::bench::pingpong::pong(&pipeline, poll),
+        Cmd::BenchPeer {
+            pipeline,
+            poll,
+            bell,
+        } => {
+            use flightctl::bench::pingpong::Mode;
+            let mode = match (poll, bell) {
+                (true, _) => Mode::Poll,
+                (_, true) => Mode::Bell,
+                _ => Mode::Event,
+            };
+            flightctl::bench::pingpong::pong(&pipeline, mode)
+        }
         Cmd::Sim { mission, truth_out } => {
             let mut sets = mission.sets.clone();
             sets.push(format!("mission.hover_s={}", mission.duration));

@@ -15,6 +15,7 @@
 //!   `tracing` logs.
 
 use anyhow::{anyhow, Context, Result};
+pub mod bell;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -235,6 +236,8 @@ pub struct Output<T: Message> {
     /// After a hand-over at tick H: outputs of ticks before H are dropped (the old instance
     /// sent them; a shadow that was still behind at the hand-over steps them for its state).
     live_from: Option<u64>,
+    /// The topic's doorbell (lockstep), rung after every send.
+    bell: Option<(std::sync::Arc<bell::Bells>, usize)>,
 }
 
 /// Outputs a shadow instance keeps (more than the ticks between its step and the hand-over).
@@ -289,6 +292,9 @@ impl<T: Message> Output<T> {
         self.notifier
             .notify()
             .map_err(|e| anyhow!("{}: notify failed: {e:?}", T::TOPIC.name))?;
+        if let Some((b, topic)) = &self.bell {
+            b.ring(*topic);
+        }
         Ok(())
     }
     pub fn sent(&self) -> u64 {
@@ -311,6 +317,10 @@ pub trait Wake {
     /// Whether a sample is waiting, checked in shared memory without a system call (`None`:
     /// cannot tell; the loop then never spins on this input set).
     fn pending(&self) -> Option<bool> {
+        None
+    }
+    /// Index of the input's topic in [`TOPICS`] (its doorbell), if it is one.
+    fn topic(&self) -> Option<usize> {
         None
     }
 }
@@ -371,6 +381,9 @@ impl<T: Message> Wake for Input<T> {
     fn pending(&self) -> Option<bool> {
         Some(self.subscriber.has_samples().unwrap_or(false))
     }
+    fn topic(&self) -> Option<usize> {
+        Some(topic_index(T::TOPIC))
+    }
 }
 
 /// The processes that watch the pipeline (monitor, recorder, supervisor) rather than fly it: they
@@ -386,6 +399,9 @@ fn is_observer(stage: Stage) -> bool {
 pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
     let observer = is_observer(stage);
     let default = match clock {
+        // sharing one CPU, a stage that polls only takes the CPU from the one its input comes
+        // from; with doorbells the woken consumer runs next instead
+        Clock::Lockstep if !observer && stages_share_a_cpu() && bells_enabled() => 0,
         Clock::Lockstep => SPIN_LOCKSTEP_US,
         _ => 0,
     };
@@ -399,6 +415,30 @@ pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(default)
         * 1000
+}
+
+/// Whether the plant and stages are pinned to one CPU (`QUAD_PIN_STAGES`).
+fn stages_share_a_cpu() -> bool {
+    std::env::var("QUAD_PIN_STAGES").is_ok_and(|v| v.parse::<i32>().is_ok_and(|c| c >= 0))
+}
+
+/// Doorbells are on unless `QUAD_BELLS=0`.
+fn bells_enabled() -> bool {
+    std::env::var("QUAD_BELLS").map_or(true, |v| v != "0")
+}
+
+/// The pipeline's doorbells in lockstep, if enabled and the kernel has them.
+fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells>> {
+    if clock != Clock::Lockstep || !bells_enabled() {
+        return None;
+    }
+    match bell::Bells::open(pipeline) {
+        Ok(b) => Some(std::sync::Arc::new(b)),
+        Err(e) => {
+            tracing::debug!("no doorbells ({e:#}): waiting in the WaitSet");
+            None
+        }
+    }
 }
 
 /// Placement and priority of the calling thread, from the environment (all optional):
@@ -420,6 +460,14 @@ fn tune_thread(stage: Stage, clock: Clock) {
             if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
                 tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
             }
+        }
+    }
+    if clock == Clock::Lockstep && !observer && pin.is_some() && bells_enabled() {
+        // a woken SCHED_BATCH task does not preempt the one that woke it: the producer
+        // finishes its turn and sleeps, then the consumer runs (one switch per hop, not two)
+        let param = libc::sched_param { sched_priority: 0 };
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_BATCH, &param) } != 0 {
+            tracing::debug!("{}: cannot set SCHED_BATCH", stage.name());
         }
     }
     if clock == Clock::Realtime {
@@ -730,6 +778,8 @@ pub struct Runtime {
     rejected: u64,
     last_tick: u64,
     last_beat: Option<u64>,
+    /// The pipeline's doorbells, in lockstep ([`bell`]; `QUAD_BELLS=0`: none).
+    bells: Option<std::sync::Arc<bell::Bells>>,
 }
 
 impl Runtime {
@@ -768,6 +818,7 @@ impl Runtime {
             rejected: 0,
             last_tick: 0,
             last_beat: None,
+            bells: open_bells(&args.pipeline, args.clock),
         };
         rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
         Ok(rt)
@@ -851,6 +902,7 @@ impl Runtime {
             seq: 0,
             held: None,
             live_from: None,
+            bell: self.bells.clone().map(|b| (b, topic_index(T::TOPIC))),
         })
     }
 
@@ -996,6 +1048,20 @@ impl Runtime {
                     .map_err(|e| anyhow!("waitset attach: {e:?}"))?,
             );
         }
+        // lockstep stages sleep on their inputs' doorbells instead of the WaitSet
+        let bells = self
+            .bells
+            .clone()
+            .filter(|_| !is_observer(self.stage) && inputs.len() <= bell::MAX_WAIT);
+        let topics: Option<Vec<usize>> = bells
+            .as_ref()
+            .and_then(|_| inputs.iter().map(|i| i.topic()).collect());
+        // the bells' counts before each drain (see `bell`)
+        let snapshot = || match (&bells, &topics) {
+            (Some(b), Some(t)) => b.snapshot(t),
+            _ => bell::Snapshot::default(),
+        };
+        let mut since = snapshot();
         // inputs may already hold samples (history, or sent before we attached)
         if body(self)? == Next::Stop {
             return Ok(false);
@@ -1023,6 +1089,11 @@ impl Runtime {
                     found = spin_for_input(inputs, (next + lead).saturating_sub(now).max(1));
                 }
             }
+            if let (false, Some(b), Some(t)) = (found, &bells, &topics) {
+                // as after a WaitSet timeout, the body runs even when nothing came
+                let _ = b.wait_since(t, &since, timeout.as_nanos() as u64);
+                found = true;
+            }
             if found {
                 // (this consumes the request, as the WaitSet's own check does)
                 if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
@@ -1030,6 +1101,7 @@ impl Runtime {
                 }
                 // (no clock read unless anticipating: lockstep's hot path)
                 let (at, before) = (primary_pending(lead).then(pacing::now_ns), self.last_tick);
+                since = snapshot();
                 if body(self)? == Next::Stop {
                     return Ok(false);
                 }
@@ -1058,6 +1130,7 @@ impl Runtime {
                 WaitSetRunResult::TerminationRequest => return Ok(true),
                 _ => {
                     let (at, before) = (primary_pending(lead).then(pacing::now_ns), self.last_tick);
+                    since = snapshot();
                     if body(self)? == Next::Stop {
                         return Ok(false);
                     }
