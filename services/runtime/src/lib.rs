@@ -1095,7 +1095,9 @@ impl Runtime {
                 found = true;
             }
             if found {
-                // (this consumes the request, as the WaitSet's own check does)
+                // (this consumes the request, as the WaitSet's own check does). Checked on every
+                // turn: a signal that came while the body ran interrupts no later sleep, and
+                // the other stages' EXIT messages ring their lifecycle bell at shutdown
                 if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
                     return Ok(true);
                 }
