@@ -95,9 +95,13 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ev.extend(pingpong::raw(trips / 4, pingpong::Mode::Event)?);
         poll.extend(pingpong::raw(trips / 4, pingpong::Mode::Poll)?);
         bell.extend(pingpong::raw(trips / 4, pingpong::Mode::Bell)?);
-        stage.extend(with_env(NO_SPIN, || pingpong::stage_runtime(trips / 4))?);
-        spun.extend(pingpong::stage_runtime(trips / 4)?);
-        belled.extend(with_env(ONE_CPU, || pingpong::stage_runtime(trips / 4))?);
+        stage.extend(with_env(NO_SPIN, || {
+            pingpong::stage_runtime(trips / 4, true)
+        })?);
+        spun.extend(pingpong::stage_runtime(trips / 4, false)?);
+        belled.extend(with_env(ONE_CPU, || {
+            pingpong::stage_runtime(trips / 4, false)
+        })?);
     }
     let spun = percentiles_us(&mut spun, true);
     let (bell, belled) = (
@@ -109,7 +113,9 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         percentiles_us(&mut poll, true),
         percentiles_us(&mut stage, true),
     );
-    let note = format!("p50 / p99 / max of round trip / 2, {trips} round trips");
+    let note = format!(
+        "p50 / p99 / max of round trip / 2, {trips} round trips; the two sides on CPUs 0 and 1"
+    );
     rows.push(row(
         "raw iceoryx2 ping-pong, event + WaitSet",
         fmt3(ev),
@@ -120,7 +126,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         "raw ping-pong, iceoryx2 samples + futex doorbell, one CPU",
         fmt3(bell),
         &format!(
-            "{note}; both sides on CPU 0 (SCHED_BATCH), as the recording split places the stages"
+            "p50 / p99 / max of round trip / 2, {trips} round trips; both sides on CPU 0 (SCHED_BATCH), as the recording split places the stages"
         ),
     ));
     rows.push(row(
@@ -727,17 +733,29 @@ pub mod pingpong {
     const PING: usize = 0;
     const PONG: usize = 1;
 
+    /// Pins the calling thread to `cpu`.
+    pub fn pin(cpu: usize) {
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        }
+    }
+
     /// Pins the calling thread to CPU 0 under SCHED_BATCH (as the runtime places lockstep
     /// stages that share a CPU).
     fn pin_batch() {
+        pin(0);
         unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(0, &mut set);
-            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
             let p = libc::sched_param { sched_priority: 0 };
             libc::sched_setscheduler(0, libc::SCHED_BATCH, &p);
         }
     }
+
+    /// The two sides' CPUs of the event and busy-poll rows: one each, so that every run
+    /// measures the same (cross-CPU) path, whatever the scheduler would have chosen.
+    const PING_CPU: usize = 0;
+    const PONG_CPU: usize = 1;
 
     struct Ports {
         publisher: Publisher<ipc::Service, RawImu, ()>,
@@ -842,13 +860,17 @@ pub mod pingpong {
         }
     }
 
-    fn bells(pipeline: &str, mode: Mode) -> Result<Option<runtime::bell::Bells>> {
+    /// Places the calling side (`ping`: the bench's) and opens the doorbells in bell mode.
+    fn bells(pipeline: &str, mode: Mode, ping: bool) -> Result<Option<runtime::bell::Bells>> {
         Ok(match mode {
             Mode::Bell => {
                 pin_batch();
                 Some(runtime::bell::Bells::open(pipeline)?)
             }
-            _ => None,
+            _ => {
+                pin(if ping { PING_CPU } else { PONG_CPU });
+                None
+            }
         })
     }
 
@@ -880,7 +902,7 @@ pub mod pingpong {
             mode,
             ports: &p,
             ws: &ws,
-            bells: bells(pipeline, mode)?,
+            bells: bells(pipeline, mode, false)?,
             tx: PONG,
             rx: PING,
         };
@@ -933,7 +955,7 @@ pub mod pingpong {
             mode,
             ports: &p,
             ws: &ws,
-            bells: bells(&pipeline, mode)?,
+            bells: bells(&pipeline, mode, true)?,
             tx: PING,
             rx: PONG,
         };
@@ -989,22 +1011,27 @@ pub mod pingpong {
     /// Round trips (ns) through the stage runtime: this process publishes a raw IMU sample
     /// with `Output::publish` and waits in `Runtime::run`; `quad-stage constant` (the shell of
     /// a one-input stage, `single` + `drive`) answers with a motor command.
-    pub fn stage_runtime(n: usize) -> Result<Vec<u64>> {
+    /// `cross_cpu`: this side on CPU 0 and the stage on CPU 1 (the event row, as the raw one);
+    /// otherwise both are placed by the environment (`QUAD_PIN_STAGES`) or the scheduler.
+    pub fn stage_runtime(n: usize, cross_cpu: bool) -> Result<Vec<u64>> {
         // on a thread of its own: the runtime places (pins) the thread that creates it
-        std::thread::scope(|s| s.spawn(|| stage_runtime_here(n)).join())
+        std::thread::scope(|s| s.spawn(|| stage_runtime_here(n, cross_cpu)).join())
             .map_err(|_| anyhow::anyhow!("ping-pong thread panicked"))?
     }
 
-    fn stage_runtime_here(n: usize) -> Result<Vec<u64>> {
+    fn stage_runtime_here(n: usize, cross_cpu: bool) -> Result<Vec<u64>> {
         use runtime::{CommonArgs, Next, Runtime};
         let pipeline = format!("bench-rt-{}", std::process::id());
         runtime::sweep_shm(&pipeline);
-        let mut child = std::process::Command::new(launcher::bin_dir().join("quad-stage"))
-            .args(["constant", "--pwm", "0"])
+        let mut cmd = std::process::Command::new(launcher::bin_dir().join("quad-stage"));
+        cmd.args(["constant", "--pwm", "0"])
             .env("QUAD_PIPELINE", &pipeline)
             .env("QUAD_CLOCK", "lockstep")
-            .env("RUST_LOG", "warn")
-            .spawn()?;
+            .env("RUST_LOG", "warn");
+        if cross_cpu {
+            cmd.env("QUAD_PIN_STAGES", PONG_CPU.to_string());
+        }
+        let mut child = cmd.spawn()?;
         let warm = 200u64;
         let mut rtt = Vec::with_capacity(n);
         let res = (|| -> Result<()> {
@@ -1016,6 +1043,9 @@ pub mod pingpong {
                     instance: 0,
                 },
             )?;
+            if cross_cpu {
+                pin(PING_CPU);
+            }
             let mut imu = rt.publisher::<RawImu>()?;
             let motor = rt.subscriber::<MotorPwm>(16, 0)?;
             let (mut k, mut sent_at) = (0u64, 0u64);
