@@ -323,6 +323,33 @@ pub trait Wake {
     fn topic(&self) -> Option<usize> {
         None
     }
+    /// Whether a sample of this input can complete a step (default). A stage sleeping on
+    /// doorbells is woken only by those: see [`Passive`].
+    fn triggers(&self) -> bool {
+        true
+    }
+}
+
+/// An input that never completes a step on its own, because in lockstep its sample of a tick
+/// always comes before another input's (the plant's range and flow before the attitude
+/// estimate that the height/flow estimator steps on). Its doorbell does not wake the stage, which saves a
+/// turn that would find the tick incomplete; it is still drained on every step, and the
+/// WaitSet (real time, fallback) still wakes on it.
+pub struct Passive<'a>(pub &'a dyn Wake);
+
+impl Wake for Passive<'_> {
+    fn listener(&self) -> &Listener<ipc::Service> {
+        self.0.listener()
+    }
+    fn pending(&self) -> Option<bool> {
+        self.0.pending()
+    }
+    fn topic(&self) -> Option<usize> {
+        self.0.topic()
+    }
+    fn triggers(&self) -> bool {
+        false
+    }
 }
 
 /// The input side of a topic: a subscriber and the listener of its events.
@@ -1053,9 +1080,13 @@ impl Runtime {
             .bells
             .clone()
             .filter(|_| !is_observer(self.stage) && inputs.len() <= bell::MAX_WAIT);
+        let triggers: Vec<&dyn Wake> = match inputs.iter().filter(|i| i.triggers()).count() {
+            0 => inputs.to_vec(),
+            _ => inputs.iter().copied().filter(|i| i.triggers()).collect(),
+        };
         let topics: Option<Vec<usize>> = bells
             .as_ref()
-            .and_then(|_| inputs.iter().map(|i| i.topic()).collect());
+            .and_then(|_| triggers.iter().map(|i| i.topic()).collect());
         // the bells' counts before each drain (see `bell`)
         let snapshot = || match (&bells, &topics) {
             (Some(b), Some(t)) => b.snapshot(t),

@@ -7,7 +7,7 @@ use clap::Parser;
 use ipc_types::*;
 use quad_config::StackConfig;
 use runtime::swap::{Retire, Shadow};
-use runtime::{CommonArgs, Join, Next, Pending, Runtime, Wake};
+use runtime::{CommonArgs, Join, Next, Passive, Pending, Runtime, Wake};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -386,7 +386,8 @@ fn heightflow_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
     };
     let (mut att, mut range, mut flow) =
         (Pending::default(), Pending::default(), Pending::default());
-    let inputs: [&dyn Wake; 3] = [&att_in, &range_in, &flow_in];
+    // it steps on the attitude estimate: the plant's range and flow of a tick come before it
+    let inputs: [&dyn Wake; 3] = [&att_in, &Passive(&range_in), &Passive(&flow_in)];
     drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = att_in.drain_into(&mut att)?
             + range_in.drain_into(&mut range)?
