@@ -7,7 +7,10 @@
 //!   the same name to wake consumers; a stale binary gets an error naming the topic and both
 //!   layout versions;
 //! * a **WaitSet loop** ([`Runtime::run`]) that sleeps until an input's event arrives, consumes
-//!   the events and hands control to the stage, which drains its inputs fully;
+//!   the events and hands control to the stage, which drains its inputs fully; in lockstep the
+//!   plant and stages sleep on their inputs' futex **doorbells** instead ([`bell`]: the samples
+//!   still travel over iceoryx2), after a short poll when they have a CPU each, at once and
+//!   under SCHED_BATCH when they share one (the recording split);
 //! * the **lockstep join** ([`Pending`]): a stage with several inputs steps tick `k` only once
 //!   every input the rate table says is due at `k` has arrived;
 //! * **heartbeat and lifecycle** events on the lifecycle topic, **clean shutdown** on
@@ -332,9 +335,9 @@ pub trait Wake {
 
 /// An input that never completes a step on its own, because in lockstep its sample of a tick
 /// always comes before another input's (the plant's range and flow before the attitude
-/// estimate that the height/flow estimator steps on). Its doorbell does not wake the stage, which saves a
-/// turn that would find the tick incomplete; it is still drained on every step, and the
-/// WaitSet (real time, fallback) still wakes on it.
+/// estimate that the height/flow estimator steps on). Its doorbell does not wake the stage,
+/// which saves a turn that would find the tick incomplete; it is still drained on every step,
+/// and the WaitSet (real time, fallback) still wakes on it.
 pub struct Passive<'a>(pub &'a dyn Wake);
 
 impl Wake for Passive<'_> {
@@ -420,15 +423,16 @@ fn is_observer(stage: Stage) -> bool {
 }
 
 /// How long the WaitSet loop polls its inputs (yielding the CPU between polls) before it
-/// blocks: `QUAD_SPIN_US`, by default [`SPIN_LOCKSTEP_US`] in lockstep and 0 in real time.
+/// blocks: `QUAD_SPIN_US`, by default [`SPIN_LOCKSTEP_US`] in lockstep (0 for a stage with
+/// doorbells on the stages' shared CPU) and 0 in real time.
 /// While a consumer finds its input by polling, it leaves the event pending, so the producer's
 /// `notify` costs no system call and nobody sleeps or is woken.
-pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
+pub fn spin_budget_ns(clock: Clock, stage: Stage, doorbells: bool) -> u64 {
     let observer = is_observer(stage);
     let default = match clock {
         // sharing one CPU, a stage that polls only takes the CPU from the one its input comes
         // from; with doorbells the woken consumer runs next instead
-        Clock::Lockstep if !observer && stages_share_a_cpu() && bells_enabled() => 0,
+        Clock::Lockstep if !observer && stages_share_a_cpu() && doorbells => 0,
         Clock::Lockstep => SPIN_LOCKSTEP_US,
         _ => 0,
     };
@@ -443,6 +447,9 @@ pub fn spin_budget_ns(clock: Clock, stage: Stage) -> u64 {
         .unwrap_or(default)
         * 1000
 }
+
+/// The longest a stage sleeps on its doorbells before it looks at its inputs anyway.
+const BELL_SLEEP_MAX: Duration = Duration::from_millis(20);
 
 /// Whether the plant and stages are pinned to one CPU (`QUAD_PIN_STAGES`).
 fn stages_share_a_cpu() -> bool {
@@ -471,8 +478,9 @@ fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells
 /// Placement and priority of the calling thread, from the environment (all optional):
 /// `QUAD_PIN_STAGES=CPU` / `QUAD_PIN_OBSERVERS=CPU` pin the plant and stages / the monitor and
 /// recorder to one CPU; `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under SCHED_FIFO
-/// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies).
-fn tune_thread(stage: Stage, clock: Clock) {
+/// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies). Lockstep stages
+/// with doorbells that share a CPU run under SCHED_BATCH.
+fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     let observer = is_observer(stage);
     let var = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<i32>().ok());
     let pin = if observer {
@@ -489,7 +497,7 @@ fn tune_thread(stage: Stage, clock: Clock) {
             }
         }
     }
-    if clock == Clock::Lockstep && !observer && pin.is_some() && bells_enabled() {
+    if clock == Clock::Lockstep && !observer && stages_share_a_cpu() && doorbells {
         // a woken SCHED_BATCH task does not preempt the one that woke it: the producer
         // finishes its turn and sleeps, then the consumer runs (one switch per hop, not two)
         let param = libc::sched_param { sched_priority: 0 };
@@ -832,7 +840,8 @@ impl Runtime {
             })?;
         let _ = node.try_cleanup_dead_nodes();
         restrict_shm(&args.pipeline);
-        tune_thread(stage, args.clock);
+        let bells = open_bells(&args.pipeline, args.clock);
+        tune_thread(stage, args.clock, bells.is_some());
         let mut rt = Runtime {
             stage,
             pipeline: args.pipeline.clone(),
@@ -845,7 +854,7 @@ impl Runtime {
             rejected: 0,
             last_tick: 0,
             last_beat: None,
-            bells: open_bells(&args.pipeline, args.clock),
+            bells,
         };
         rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
         Ok(rt)
@@ -1076,16 +1085,14 @@ impl Runtime {
             );
         }
         // lockstep stages sleep on their inputs' doorbells instead of the WaitSet
-        let bells = self
-            .bells
-            .clone()
-            .filter(|_| !is_observer(self.stage) && inputs.len() <= bell::MAX_WAIT);
+        let bells = self.bells.clone().filter(|_| !is_observer(self.stage));
         let triggers: Vec<&dyn Wake> = match inputs.iter().filter(|i| i.triggers()).count() {
             0 => inputs.to_vec(),
             _ => inputs.iter().copied().filter(|i| i.triggers()).collect(),
         };
         let topics: Option<Vec<usize>> = bells
             .as_ref()
+            .filter(|_| triggers.len() <= bell::MAX_WAIT)
             .and_then(|_| triggers.iter().map(|i| i.topic()).collect());
         // the bells' counts before each drain (see `bell`)
         let snapshot = || match (&bells, &topics) {
@@ -1097,7 +1104,7 @@ impl Runtime {
         if body(self)? == Next::Stop {
             return Ok(false);
         }
-        let spin = spin_budget_ns(self.clock, self.stage);
+        let spin = spin_budget_ns(self.clock, self.stage, self.bells.is_some());
         // observers wake in batches (ObserverBatch); only the control chain anticipates
         let lead = if is_observer(self.stage) {
             0
@@ -1121,8 +1128,12 @@ impl Runtime {
                 }
             }
             if let (false, Some(b), Some(t)) = (found, &bells, &topics) {
-                // as after a WaitSet timeout, the body runs even when nothing came
-                let _ = b.wait_since(t, &since, timeout.as_nanos() as u64);
+                // as after a WaitSet timeout, the body runs even when nothing came; at most
+                // BELL_SLEEP_MAX, so that a publisher that does not ring (a process started
+                // with QUAD_BELLS=0, a binary from before the doorbells) slows the chain
+                // instead of stalling it
+                let max = timeout.min(BELL_SLEEP_MAX).as_nanos() as u64;
+                let _ = b.wait_since(t, &since, max);
                 found = true;
             }
             if found {
