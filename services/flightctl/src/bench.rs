@@ -81,6 +81,9 @@ pub fn machine() -> String {
 
 pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
+    // the load average as the run starts (at its end the bench's own processes are gone)
+    let machine = format!("{} at the start", machine());
+    let started = Instant::now();
     let cfg = StackConfig::load_dir(config_dir)?;
     let n = if quick { 5_000 } else { 50_000 };
 
@@ -675,11 +678,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     for r in &rows {
         table.push_str(&format!("| {} | {} | {} |\n", r.name, r.value, r.note));
     }
-    println!("machine: {}\n\n{table}", machine());
+    let took = started.elapsed().as_secs();
+    let wall = format!("{} min {} s", took / 60, took % 60);
+    println!("machine: {machine}; bench {wall}\n\n{table}");
     if let Some(path) = out {
         let text = format!(
-            "# Benchmarks\n\nMeasured by `flightctl bench` (release build) on: {}.\n\n{table}\n",
-            machine()
+            "# Benchmarks\n\nMeasured by `flightctl bench` (release build, {wall}) on: {machine}.\n\n{table}\n"
         );
         std::fs::write(path, text)?;
     }
