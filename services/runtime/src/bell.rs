@@ -42,6 +42,17 @@ pub struct Bells {
 unsafe impl Send for Bells {}
 unsafe impl Sync for Bells {}
 
+impl Drop for Bells {
+    fn drop(&mut self) {
+        unsafe {
+            libc::munmap(
+                self.base as *mut libc::c_void,
+                self.len * std::mem::size_of::<Bell>(),
+            );
+        }
+    }
+}
+
 /// How a wait ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rung {
@@ -197,10 +208,7 @@ pub struct Snapshot([u32; MAX_WAIT]);
 /// Inputs a stage can sleep on at once (futex_waitv allows 128).
 pub const MAX_WAIT: usize = 8;
 
-#[cfg(target_arch = "x86_64")]
-const SYS_FUTEX_WAITV: libc::c_long = 449;
-#[cfg(target_arch = "aarch64")]
-const SYS_FUTEX_WAITV: libc::c_long = 449;
+const SYS_FUTEX_WAITV: libc::c_long = libc::SYS_futex_waitv;
 const FUTEX2_SIZE_U32: u32 = 0x02;
 
 #[repr(C)]
