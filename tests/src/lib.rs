@@ -50,10 +50,16 @@ pub fn scratch(tag: &str) -> PathBuf {
 /// Runs `flightctl` with args; panics with its output on failure, or when it has not finished
 /// within [`COMMAND_LIMIT`] (a pipeline that stalls must fail the test, never hang it).
 pub fn flightctl(args: &[&str]) -> String {
+    flightctl_env(args, &[])
+}
+
+/// [`flightctl`] with extra environment variables (inherited by the processes it starts).
+pub fn flightctl_env(args: &[&str], env: &[(&str, &str)]) -> String {
     let mut cmd = Command::new(bin_dir().join("flightctl"));
     cmd.args(args)
         .env("RUST_LOG", "warn")
-        .env("QUAD_CONFIG", repo_root().join("config"));
+        .env("QUAD_CONFIG", repo_root().join("config"))
+        .envs(env.iter().copied());
     let limit = limit_for(args);
     let out = output_within(&mut cmd, limit, pipeline_arg(args).as_deref());
     let text = format!(
@@ -289,9 +295,18 @@ pub fn start_run(tag: &str, extra: &[&str]) -> (String, PathBuf, Flight) {
 /// Flies `flightctl run` with `extra` arguments in its own pipeline and scratch folder; returns
 /// the run folder and its summary, after checking the pipeline left no shared memory.
 pub fn fly_run(tag: &str, extra: &[&str]) -> (PathBuf, serde_json::Value) {
+    fly_run_env(tag, extra, &[])
+}
+
+/// [`fly_run`] with extra environment variables.
+pub fn fly_run_env(
+    tag: &str,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> (PathBuf, serde_json::Value) {
     let (name, out, args) = run_args(tag, extra);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    flightctl(&args);
+    flightctl_env(&args, env);
     assert_no_shm(&name);
     let dir = run_dir(&out);
     let s = summary(&dir);

@@ -1,5 +1,6 @@
 //! End to end: the whole stack as separate processes, lockstep, noise on, 60 s hover for a fixed
-//! list of seeds; and the in-process harness is bit-identical to the multi-process run.
+//! list of seeds; and the in-process harness is bit-identical to the multi-process run, however
+//! the lockstep processes wake each other.
 
 use integration_tests::*;
 
@@ -72,4 +73,26 @@ fn harness_is_bit_identical_to_multi_process() {
     let hp = std::fs::read(&h).unwrap();
     assert_eq!(mp.len(), hp.len(), "same number of ticks");
     assert!(mp == hp, "harness and multi-process trajectories differ");
+}
+
+/// The lockstep trajectory does not depend on how the processes wake each other: doorbells on
+/// the recording split's shared CPU (no spin, SCHED_BATCH; the default), the iceoryx2 WaitSet
+/// (`QUAD_BELLS=0`), and doorbells after a spin on both CPUs (`QUAD_PIN=off`).
+#[test]
+fn wake_mechanisms_give_the_same_trajectory() {
+    let truth = |tag: &str, env: &[(&str, &str)]| {
+        let (dir, s) = fly_run_env(tag, &["--duration", "3", "--seed", "9"], env);
+        assert_eq!(s["completed"], true, "{tag}");
+        assert_eq!(s["samples_lost"], 0, "{tag}");
+        std::fs::read(dir.join("truth.bin")).unwrap()
+    };
+    let bells = truth("wake-bells", &[]);
+    let waitset = truth("wake-waitset", &[("QUAD_BELLS", "0")]);
+    let spread = truth("wake-spread", &[("QUAD_PIN", "off")]);
+    assert!(bells.len() > 1000 * std::mem::size_of::<ipc_types::Truth>());
+    assert!(
+        bells == waitset,
+        "doorbells and WaitSet trajectories differ"
+    );
+    assert!(bells == spread, "one-CPU and two-CPU trajectories differ");
 }
