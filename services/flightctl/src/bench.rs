@@ -737,19 +737,10 @@ pub mod pingpong {
     const PING: usize = 0;
     const PONG: usize = 1;
 
-    /// Pins the calling thread to `cpu`.
-    pub fn pin(cpu: usize) {
-        unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(cpu, &mut set);
-            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
-        }
-    }
-
     /// Pins the calling thread to CPU 0 under SCHED_BATCH (as the runtime places lockstep
     /// stages that share a CPU).
     fn pin_batch() {
-        pin(0);
+        launcher::pin_to(0);
         unsafe {
             let p = libc::sched_param { sched_priority: 0 };
             libc::sched_setscheduler(0, libc::SCHED_BATCH, &p);
@@ -872,7 +863,7 @@ pub mod pingpong {
                 Some(runtime::bell::Bells::open(pipeline)?)
             }
             _ => {
-                pin(if ping { PING_CPU } else { PONG_CPU });
+                launcher::pin_to(if ping { PING_CPU } else { PONG_CPU });
                 None
             }
         })
@@ -1048,7 +1039,7 @@ pub mod pingpong {
                 },
             )?;
             if cross_cpu {
-                pin(PING_CPU);
+                launcher::pin_to(PING_CPU);
             }
             let mut imu = rt.publisher::<RawImu>()?;
             let motor = rt.subscriber::<MotorPwm>(16, 0)?;

@@ -1086,10 +1086,11 @@ impl Runtime {
         }
         // lockstep stages sleep on their inputs' doorbells instead of the WaitSet
         let bells = self.bells.clone().filter(|_| !is_observer(self.stage));
-        let triggers: Vec<&dyn Wake> = match inputs.iter().filter(|i| i.triggers()).count() {
-            0 => inputs.to_vec(),
-            _ => inputs.iter().copied().filter(|i| i.triggers()).collect(),
-        };
+        let mut triggers: Vec<&dyn Wake> =
+            inputs.iter().copied().filter(|i| i.triggers()).collect();
+        if triggers.is_empty() {
+            triggers = inputs.to_vec();
+        }
         let topics: Option<Vec<usize>> = bells
             .as_ref()
             .filter(|_| triggers.len() <= bell::MAX_WAIT)
