@@ -226,12 +226,18 @@ pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
 
-/// Asserts that a pipeline left no shared memory behind.
+/// Asserts that a pipeline left no shared memory and no iceoryx2 management file behind.
 pub fn assert_no_shm(pipeline: &str) {
     let left = runtime::shm_files(pipeline);
     assert!(
         left.is_empty(),
         "pipeline {pipeline} left /dev/shm files: {left:?}"
+    );
+    let left = runtime::root_files(pipeline);
+    assert!(
+        left.is_empty(),
+        "pipeline {pipeline} left iceoryx2 files in {}: {left:?}",
+        runtime::iox_root().display()
     );
 }
 

@@ -2,8 +2,9 @@
 //! recorder, different seeds) without seeing each other's data — each one's ground truth is
 //! bit-identical to the in-process harness run of its own seed, and the two differ — and the
 //! shared-memory files of a pipeline are not accessible to other users: every file of its
-//! prefix in /dev/shm is owner-only (rw-------), and nothing of it under /tmp/iceoryx2 is
-//! writable by group or others.
+//! prefix in /dev/shm is owner-only (rw-------), and iceoryx2's management files (node and
+//! service descriptions, under `runtime::iox_root()`, a directory in /dev/shm) sit in a
+//! directory only the owner can enter and are not writable by group or others.
 //!
 //! iceoryx2 0.10 creates the domain's `…global_mgmt` segment rw-rw-rw- (hard-coded, no setting);
 //! the runtime makes it owner-only once its node exists (`runtime::restrict_shm`). The files
@@ -18,7 +19,8 @@ use std::time::{Duration, Instant};
 
 const HOVER_S: &str = "12";
 
-/// Mode bits of every entry of `pipeline` in /dev/shm and /tmp/iceoryx2 (recursively).
+/// Mode bits of every entry of `pipeline` in /dev/shm (recursively, iceoryx2's root among
+/// them).
 fn modes(pipeline: &str, into: &mut BTreeMap<PathBuf, u32>) {
     let prefix = runtime::prefix_of(pipeline);
     fn visit(dir: &Path, prefix: &str, inside: bool, into: &mut BTreeMap<PathBuf, u32>) {
@@ -37,7 +39,6 @@ fn modes(pipeline: &str, into: &mut BTreeMap<PathBuf, u32>) {
         }
     }
     visit(Path::new("/dev/shm"), &prefix, false, into);
-    visit(Path::new("/tmp/iceoryx2"), &prefix, false, into);
 }
 
 #[test]
@@ -120,11 +121,16 @@ fn two_pipelines_fly_side_by_side_unseen_and_owner_only() {
     }
     assert!(truths[0] != truths[1], "different seeds must differ");
 
-    // permissions: every /dev/shm file owner-only; nothing under /tmp/iceoryx2 group/other-writable
+    // permissions: every shared-memory file owner-only; iceoryx2's root owner-only, nothing in
+    // it group/other-writable
+    let root = runtime::iox_root();
+    assert!(root.starts_with("/dev/shm"), "{}", root.display());
+    let root_mode = std::fs::metadata(&root).unwrap().mode() & 0o777;
+    assert_eq!(root_mode, 0o700, "{}: {root_mode:o}", root.display());
     for i in 0..2 {
         let shm: Vec<_> = seen[i]
             .iter()
-            .filter(|(p, _)| p.starts_with("/dev/shm"))
+            .filter(|(p, _)| !p.starts_with(&root))
             .collect();
         assert!(
             shm.len() > 10,
@@ -149,15 +155,22 @@ fn two_pipelines_fly_side_by_side_unseen_and_owner_only() {
         );
         let writable: Vec<_> = seen[i]
             .iter()
-            .filter(|(p, m)| p.starts_with("/tmp/iceoryx2") && *m & 0o022 != 0)
+            .filter(|(p, m)| p.starts_with(&root) && *m & 0o022 != 0)
             .collect();
         assert!(
+            seen[i].len() > shm.len(),
+            "{}: no entry of it seen under {}",
+            names[i],
+            root.display()
+        );
+        assert!(
             writable.is_empty(),
-            "{}: /tmp/iceoryx2 entries writable by group/others: {writable:?}",
-            names[i]
+            "{}: entries under {} writable by group/others: {writable:?}",
+            names[i],
+            root.display()
         );
         eprintln!(
-            "isolation {}: {} /dev/shm files and {} /tmp/iceoryx2 entries seen, all owner-only",
+            "isolation {}: {} /dev/shm files and {} iceoryx2 root entries seen, all owner-only",
             names[i],
             shm.len(),
             seen[i].len() - shm.len()

@@ -83,7 +83,7 @@ pub fn fly_scored(
     spec: &RunSpec,
     mut on_tick: impl FnMut(&Frame, &TickOut),
 ) -> crate::trace::Metrics {
-    let mut score = crate::trace::Online::default();
+    let mut score = crate::trace::Online::in_order();
     fly_with(spec, |f, o| {
         on_tick(f, o);
         score.attitude(&o.attitude);

@@ -58,6 +58,10 @@ pub struct Summary {
     pub layout_version: u64,
     pub started_unix_s: f64,
     pub wall_s: f64,
+    /// Of `wall_s`: from the start to the plant's spawn (the monitor, the stages and the
+    /// recorder started), and from the plant's end to the last process reaped.
+    pub startup_s: f64,
+    pub shutdown_s: f64,
     pub sim_s: f64,
     /// Sim seconds per wall second.
     pub speed: f64,
@@ -258,6 +262,8 @@ pub struct PipelineSpec {
 /// the monitor saw and whether the run completed (false on Ctrl-C).
 pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     runtime::check_pipeline_name(&spec.pipeline)?;
+    let t_start = Instant::now();
+    let mut plant_spawned: Option<Instant> = None;
     // stale files of a crashed run of the same pipeline
     runtime::prepare_domain(&spec.pipeline)?;
     runtime::signals::install();
@@ -314,6 +320,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             procs.push(p);
         }
         wait_started(&life, &mut procs, spec.stages.len())?;
+        plant_spawned = Some(Instant::now());
         procs.push(spawn(
             spec,
             "plant",
@@ -625,10 +632,11 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             std::thread::sleep(Duration::from_millis(2));
         }
     })();
+    let plant_done = Instant::now();
     // give the monitor the last samples, then stop everything
     let deadline = Instant::now() + Duration::from_secs(3);
     while !mon.is_finished() && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(5));
+        std::thread::sleep(Duration::from_millis(1));
     }
     stop.store(true, Ordering::SeqCst);
     for p in procs.iter_mut().filter(|p| !p.observer) {
@@ -637,7 +645,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     let deadline = Instant::now() + Duration::from_secs(3);
     for p in procs.iter_mut().filter(|p| !p.observer) {
         while p.poll().is_none() && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(5));
+            std::thread::sleep(Duration::from_millis(1));
         }
         p.kill();
     }
@@ -650,7 +658,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     let deadline = Instant::now() + Duration::from_secs(60);
     for p in procs.iter_mut().filter(|p| p.observer) {
         while p.poll().is_none() && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(10));
+            std::thread::sleep(Duration::from_millis(1));
         }
         if p.poll().is_none() {
             p.terminate();
@@ -665,9 +673,11 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         .collect();
     observed.swaps = swaps;
     observed.failed_swaps = failed_swaps;
+    observed.startup_s = plant_spawned.map_or(0.0, |t| (t - t_start).as_secs_f64());
     drop(life);
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);
+    observed.shutdown_s = plant_done.elapsed().as_secs_f64();
     Ok((observed, result?))
 }
 
@@ -1020,6 +1030,8 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         layout_version: LAYOUT_VERSION,
         started_unix_s: started.as_secs_f64(),
         wall_s: wall,
+        startup_s: observed.startup_s,
+        shutdown_s: observed.shutdown_s,
         sim_s,
         speed: if wall > 0.0 { sim_s / wall } else { 0.0 },
         samples_lost: observed.lost + rec_lost,

@@ -70,6 +70,10 @@ pub struct Observed {
     /// Hot swaps done by the supervisor, and the ones that failed: (stage, why).
     pub swaps: Vec<crate::launcher::SwapRecord>,
     pub failed_swaps: Vec<(String, String)>,
+    /// Set by the launcher: seconds from its start to the plant's spawn, and from the plant's
+    /// end to the last process reaped.
+    pub startup_s: f64,
+    pub shutdown_s: f64,
 }
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.
@@ -195,25 +199,39 @@ pub fn run(
             },
         )
     })?;
-    // the stage outputs of the last tick may still be in flight
-    std::thread::sleep(Duration::from_millis(20));
-    while let Some(m) = att.take()? {
-        if valid(&m) {
-            score.attitude(&m);
+    // the stage outputs of the last tick may still be in flight: drain until the mixer's
+    // command of the last truth tick is in (the chain's last output: every other output of
+    // the tick was sent before it), for at most END_GRACE (a stage that is down)
+    let end_wait = std::time::Instant::now();
+    let mut last_motor = latest.lock().unwrap().motor.map(|m| m.header.tick);
+    loop {
+        while let Some(m) = att.take()? {
+            if valid(&m) {
+                score.attitude(&m);
+            }
         }
-    }
-    while let Some(m) = sp.take()? {
-        if valid(&m) {
-            score.setpoint(&m);
+        while let Some(m) = sp.take()? {
+            if valid(&m) {
+                score.setpoint(&m);
+            }
         }
-    }
-    while let Some(m) = motor.take()? {
-        if valid(&m) {
-            score.motor(&m);
+        while let Some(m) = motor.take()? {
+            if valid(&m) {
+                score.motor(&m);
+                last_motor = Some(m.header.tick);
+            }
         }
-    }
-    while let Some(m) = life.take()? {
-        keep_event(&mut obs, m);
+        while let Some(m) = life.take()? {
+            keep_event(&mut obs, m);
+        }
+        let complete = match (last_truth, last_motor) {
+            (Some(t), Some(m)) => m >= t,
+            _ => false,
+        };
+        if complete || end_wait.elapsed() >= runtime::END_GRACE {
+            break;
+        }
+        std::thread::sleep(Duration::from_micros(200));
     }
     truth_file
         .flush()

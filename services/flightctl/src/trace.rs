@@ -157,11 +157,24 @@ pub struct Online {
     takeoff: Option<u64>,
     end_tick: u64,
     min_tilt_cos: Option<f64>,
+    /// Every tick's estimates and setpoint come before its truth ([`Online::in_order`]).
+    in_order: bool,
 }
 
 impl Online {
     /// Ticks between a truth sample's arrival and its scoring.
     pub const LAG: u64 = 256;
+
+    /// A scorer for samples that arrive in pipeline order, every tick's estimates, height and
+    /// setpoint before its truth (the in-process harness): a truth sample is scored as it
+    /// arrives instead of [`Online::LAG`] ticks later (the same metrics, without keeping 256
+    /// truth samples in flight).
+    pub fn in_order() -> Online {
+        Online {
+            in_order: true,
+            ..Default::default()
+        }
+    }
 
     pub fn attitude(&mut self, a: &AttitudeEst) {
         self.attitude.insert(a.header.tick, *a);
@@ -188,6 +201,12 @@ impl Online {
             return false;
         }
         self.newest_truth_tick = Some(t.header.tick);
+        if self.in_order && self.truth.is_empty() {
+            self.score(t);
+            self.attitude.drop_upto(t.header.tick);
+            self.setpoint.drop_upto(t.header.tick);
+            return true;
+        }
         self.truth.push_back(*t);
         if let Some(upto) = t.header.tick.checked_sub(Self::LAG) {
             self.score_upto(upto);

@@ -205,6 +205,8 @@ struct Sink {
     /// Messages per topic, indexed like [`TOPICS`].
     counts: [u64; TOPICS.len()],
     last_truth: Option<u64>,
+    /// Tick of the newest motor command (the chain's last output).
+    last_motor: Option<u64>,
     ended: bool,
 }
 
@@ -244,6 +246,10 @@ impl Sink {
             }
         } else if let Some(mp) = any.downcast_ref::<MotorPwm>() {
             self.rrd.motor(mp);
+            self.last_motor = Some(
+                self.last_motor
+                    .map_or(mp.header.tick, |l| l.max(mp.header.tick)),
+            );
         } else if let Some(s) = any.downcast_ref::<StageStatus>() {
             self.rrd.lifecycle(s)?;
         }
@@ -367,6 +373,7 @@ fn record(
         rrd: rrd::RrdOut::new(rec, ROOM)?,
         counts: [0; TOPICS.len()],
         last_truth: None,
+        last_motor: None,
         ended: false,
     };
     let wakers: Vec<&dyn Wake> = taps
@@ -412,10 +419,21 @@ fn record(
             Next::Continue
         })
     })?;
-    // what is still in flight after the END
-    std::thread::sleep(Duration::from_millis(20));
-    for t in &taps {
-        t.drain(&mut sink)?;
+    // what is still in flight after the END: drain until the mixer's command of the last
+    // truth tick is in (the chain's last output), for at most END_GRACE (a stage that is down)
+    let end_wait = std::time::Instant::now();
+    loop {
+        for t in &taps {
+            t.drain(&mut sink)?;
+        }
+        let complete = match (sink.last_truth, sink.last_motor) {
+            (Some(t), Some(m)) => m >= t,
+            _ => false,
+        };
+        if complete || end_wait.elapsed() >= runtime::END_GRACE {
+            break;
+        }
+        std::thread::sleep(Duration::from_micros(200));
     }
     sink.send_batch()?;
     let lost: BTreeMap<&str, u64> = taps.iter().map(|t| (t.topic(), t.lost())).collect();
@@ -515,6 +533,7 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
         rrd: rrd::RrdOut::new(rec, ROOM)?,
         counts: [0; TOPICS.len()],
         last_truth: None,
+        last_motor: None,
         ended: false,
     };
     // a damaged file may hold records that read but do not decode: skip them, say how many

@@ -75,12 +75,42 @@ pub fn prefix_of(pipeline: &str) -> String {
     format!("{pipeline}_")
 }
 
-/// iceoryx2 configuration of a pipeline's domain.
+/// Where iceoryx2 keeps its management files (node and service descriptions, a few per process
+/// and topic): `$QUAD_IOX_ROOT`, else `/dev/shm/quadstack-iceoryx2-<uid>/` — on tmpfs next to the
+/// shared memory, one owner-only directory per user. iceoryx2's default, `/tmp/iceoryx2/`, is
+/// on the disk here: its directories only ever grow (ext4), and a lockstep run spent ~50 ms
+/// more starting its processes there (session 9).
+pub fn iox_root() -> std::path::PathBuf {
+    match std::env::var_os("QUAD_IOX_ROOT") {
+        Some(r) if !r.is_empty() => r.into(),
+        _ => format!("/dev/shm/quadstack-iceoryx2-{}", unsafe { libc::geteuid() }).into(),
+    }
+}
+
+/// iceoryx2 configuration of a pipeline's domain: its prefix and the management root
+/// ([`iox_root`], created owner-only if missing).
 pub fn domain_config(pipeline: &str) -> Result<Config> {
     check_pipeline_name(pipeline)?;
     let mut config = Config::default();
     config.global.prefix = FileName::new(prefix_of(pipeline).as_bytes())
         .map_err(|e| anyhow!("invalid pipeline prefix for `{pipeline}`: {e:?}"))?;
+    let root = iox_root();
+    if !root.is_dir() {
+        use std::os::unix::fs::DirBuilderExt;
+        match std::fs::DirBuilder::new().mode(0o700).create(&root) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+            Err(e) => anyhow::bail!("cannot create iceoryx2's root {}: {e}", root.display()),
+        }
+    }
+    // iceoryx2 joins its subdirectories to the root as a string: it must end with '/'
+    let mut bytes = root.as_os_str().as_encoded_bytes().to_vec();
+    if bytes.last() != Some(&b'/') {
+        bytes.push(b'/');
+    }
+    config.global.set_root_path(
+        &Path::new(&bytes).map_err(|e| anyhow!("iceoryx2 root {}: {e:?}", root.display()))?,
+    );
     Ok(config)
 }
 
@@ -112,6 +142,11 @@ pub fn sweep_shm(pipeline: &str) -> usize {
         }
     };
     visit(std::path::Path::new("/dev/shm"));
+    let root = iox_root();
+    if !root.starts_with("/dev/shm") {
+        visit(&root);
+    }
+    // iceoryx2's default root, used before session 9
     visit(std::path::Path::new("/tmp/iceoryx2"));
     removed
 }
@@ -183,6 +218,26 @@ pub fn shm_files(pipeline: &str) -> Vec<String> {
                 .collect()
         })
         .unwrap_or_default()
+}
+
+/// A pipeline's entries under iceoryx2's root ([`iox_root`]: node and service descriptions),
+/// as paths relative to it (for leak checks).
+pub fn root_files(pipeline: &str) -> Vec<String> {
+    let prefix = prefix_of(pipeline);
+    let root = iox_root();
+    let mut found = Vec::new();
+    let mut stack = vec![root.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                found.push(p.strip_prefix(&root).unwrap_or(&p).display().to_string());
+            } else if p.is_dir() {
+                stack.push(p);
+            }
+        }
+    }
+    found
 }
 
 /// Makes a pipeline's files in /dev/shm that this user owns owner-only (0600). iceoryx2 0.10
@@ -1305,6 +1360,11 @@ pub mod pacing {
         }
     }
 }
+
+/// How long an observer waits after the plant's END for the last tick's stage outputs (it
+/// stops as soon as the mixer's command of that tick is in; this bounds the wait when a stage
+/// is down).
+pub const END_GRACE: Duration = Duration::from_millis(20);
 
 /// Batching for observers (recorder, monitor) in lockstep: they wake on every truth sample, and
 /// a wake-up, drain and acknowledgement per tick cost more than the recording itself (~26 µs
