@@ -111,6 +111,15 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     config.global.set_root_path(
         &Path::new(&bytes).map_err(|e| anyhow!("iceoryx2 root {}: {e:?}", root.display()))?,
     );
+    // dead nodes are cleaned once per process, explicitly: by `Runtime::new` right after its
+    // node exists (before any service is opened: a restarted stage's dead predecessor goes
+    // first) and by the launcher's `prepare_domain`. iceoryx2's own cleanups list the nodes
+    // again on node creation, on every service open (28 per stage) and on node drop — each
+    // node state it builds formats the whole config — and were most of a stage's start-up
+    // (~60 M instructions, callgrind) and ~2 ms of its exit (session 9).
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
     Ok(config)
 }
 
