@@ -78,16 +78,6 @@ struct Body {
     w: Vector3<f64>,
 }
 
-/// The bits of a state and rotor speeds: the key of [`Plant::last_deriv`].
-fn state_key(b: &Body, om: &[f64; 4]) -> [u64; 17] {
-    let q = b.q.into_inner();
-    let v = [
-        b.p.x, b.p.y, b.p.z, b.v.x, b.v.y, b.v.z, q.w, q.i, q.j, q.k, b.w.x, b.w.y, b.w.z, om[0],
-        om[1], om[2], om[3],
-    ];
-    v.map(f64::to_bits)
-}
-
 /// Rotor thrusts and the body torque they make.
 #[derive(Debug, Clone, Copy)]
 struct Rotors {
@@ -123,10 +113,15 @@ pub struct Plant {
     rng: ChaCha8Rng,
     tick: u64,
     body: Body,
-    /// The last derivative taken for the IMU (at the end of a substep): the state, the rotor
-    /// thrusts and the derivative. The next substep's first RK4 stage and the frame's rotor
-    /// thrusts are at the same state, bit for bit, and reuse it (2 of the 18 derivatives a tick).
-    last_deriv: Option<([u64; 17], [f64; 4], Deriv)>,
+    /// The derivative taken for the IMU at the end of a substep, with the rotor thrusts: valid
+    /// for the current state (`body`, `omega`), cleared whenever either changes. The next
+    /// substep's first RK4 stage and the frame's rotor thrusts are at that state and reuse it
+    /// (2 of the 18 derivatives a tick). (It was keyed by the state's 17 values, compared 7
+    /// times a tick: 2.6 % of the harness's instructions.)
+    last_deriv: Option<([f64; 4], Deriv)>,
+    /// Tests: take every derivative afresh (the cache must not change a bit of the flight).
+    #[cfg(test)]
+    pub(crate) no_deriv_cache: bool,
     /// Pendulum deflection β and rate (pendulum rig only).
     beta: f64,
     beta_dot: f64,
@@ -161,17 +156,32 @@ pub struct Plant {
     pub clamped_pwm: u64,
 }
 
+/// The rotation (body → world) of a quaternion of any non-zero length, `q/|q|`, without the
+/// square root: R = I + s·[…] with s = 2/|q|² (for a unit quaternion, nalgebra's formula).
+pub(crate) fn rotation_of(q: &Quaternion<f64>) -> Matrix3<f64> {
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    let s = 2.0 / (w * w + x * x + y * y + z * z);
+    let (xx, yy, zz) = (x * x, y * y, z * z);
+    let (xy, xz, yz) = (x * y, x * z, y * z);
+    let (wx, wy, wz) = (w * x, w * y, w * z);
+    Matrix3::new(
+        1.0 - s * (yy + zz),
+        s * (xy - wz),
+        s * (xz + wy),
+        s * (xy + wz),
+        1.0 - s * (xx + zz),
+        s * (yz - wx),
+        s * (xz - wy),
+        s * (yz + wx),
+        1.0 - s * (xx + yy),
+    )
+}
+
 /// `q / |q|` with one division (nalgebra's `new_normalize` divides each of the four
-/// components, and the plant normalises 16 times a tick).
+/// components; the plant normalises each substep's result).
 fn normalized(q: Quaternion<f64>) -> UnitQuaternion<f64> {
     let r = 1.0 / q.norm();
     UnitQuaternion::new_unchecked(q * r)
-}
-
-/// Whether two state keys are equal, without a call to `memcmp` (4 % of the harness's time
-/// for these 136 bytes, 7 times a tick).
-fn same_key(a: &[u64; 17], b: &[u64; 17]) -> bool {
-    a.iter().zip(b).fold(0, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// The world z component of the body z axis (cosine of the tilt): R₃₃ = 1 − 2(x² + y²).
@@ -283,6 +293,8 @@ impl Plant {
             tick: 0,
             body,
             last_deriv: None,
+            #[cfg(test)]
+            no_deriv_cache: false,
             beta: 0.0,
             beta_dot: 0.0,
             omega: [0.0; 4],
@@ -321,6 +333,7 @@ impl Plant {
     #[cfg(test)]
     pub(crate) fn use_general_inertia(&mut self) {
         self.j_diag = None;
+        self.last_deriv = None;
     }
 
     pub fn tick(&self) -> u64 {
@@ -352,6 +365,7 @@ impl Plant {
             w: Vector3::zeros(),
         };
         self.omega = omega;
+        self.last_deriv = None;
         self.on_ground = self.opts.rig == Rig::Free && position[2] <= 0.0;
         self.last_frame = self.make_frame();
     }
@@ -449,18 +463,21 @@ impl Plant {
     /// The derivative at the current state and rotor speeds, kept for the next use at the same
     /// state ([`Plant::last_deriv`]); with the rotor thrusts.
     fn deriv_here(&mut self) -> ([f64; 4], Deriv) {
-        if let Some(hit) = self.cached_deriv(&self.body, &self.omega) {
+        if let Some(hit) = self.cached_deriv() {
             return hit;
         }
         let (t, d) = self.deriv_thrust(&self.body, &self.omega);
-        self.last_deriv = Some((state_key(&self.body, &self.omega), t, d));
+        self.last_deriv = Some((t, d));
         (t, d)
     }
 
-    /// The rotor thrusts and derivative last taken at exactly this state, if any.
-    fn cached_deriv(&self, b: &Body, om: &[f64; 4]) -> Option<([f64; 4], Deriv)> {
-        let (k, t, d) = self.last_deriv.as_ref()?;
-        same_key(k, &state_key(b, om)).then_some((*t, *d))
+    /// The rotor thrusts and derivative at the current state, if taken since it last changed.
+    fn cached_deriv(&self) -> Option<([f64; 4], Deriv)> {
+        #[cfg(test)]
+        if self.no_deriv_cache {
+            return None;
+        }
+        self.last_deriv
     }
 
     fn deriv_thrust(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Deriv) {
@@ -468,9 +485,10 @@ impl Plant {
     }
 
     fn deriv_rotors(&self, b: &Body, om: &[f64; 4], r: &Rotors) -> ([f64; 4], Deriv) {
-        // one rotation matrix for both rotations (body → world force, world → body velocity)
-        let rot = b.q.to_rotation_matrix();
-        let (t, f_body, tau) = self.forces_body(&rot.inverse_transform_vector(&b.v), om, r);
+        // one rotation matrix for both rotations (body → world force, world → body velocity);
+        // exact for the RK4 stages' quaternions too, which are not normalised ([`Plant::stage`])
+        let rot = rotation_of(b.q.quaternion());
+        let (t, f_body, tau) = self.forces_body(&rot.tr_mul(&b.v), om, r);
         let dv = (rot * f_body) * self.inv_mass - Vector3::new(0.0, 0.0, GRAVITY);
         let dw = match &self.j_diag {
             // a diagonal inertia (the course vehicle): 6 products instead of two 3×3 ones
@@ -489,11 +507,16 @@ impl Plant {
         )
     }
 
-    fn advance(b: &Body, d: &Deriv, h: f64) -> Body {
+    /// An RK4 stage's state, `b + h·d`. Its quaternion is left as it is, off unit length by
+    /// O((h·ω)²) (the quaternion ODE is linear in q; [`rotation_of`] is exact for any length):
+    /// only the substep's result is renormalised. (Normalising each of the 12 stages a tick put
+    /// a square root and a division on the chain of every stage's derivative: 5 % of the
+    /// harness, session 9.)
+    fn stage(b: &Body, d: &Deriv, h: f64) -> Body {
         Body {
             p: b.p + d.dp * h,
             v: b.v + d.dv * h,
-            q: normalized(b.q.into_inner() + d.dq * h),
+            q: UnitQuaternion::new_unchecked(b.q.into_inner() + d.dq * h),
             w: b.w + d.dw * h,
         }
     }
@@ -554,7 +577,9 @@ impl Plant {
                 angle -= std::f64::consts::TAU;
             }
             self.mean_rotor_angle = angle;
+            // the state moved (the body above, the rotors here): the cached derivative is stale
             self.omega = om1;
+            self.last_deriv = None;
             if om1.iter().any(|o| *o > 0.0) {
                 self.motor_time += h;
             }
@@ -583,15 +608,16 @@ impl Plant {
             self.events |= truth_events::LIFTOFF;
         }
         let b = self.body;
-        let k1 = match self.cached_deriv(&b, om0) {
+        // (`b`, `om0`) is the current state: the IMU's derivative at it, when it took one
+        let k1 = match self.cached_deriv() {
             Some((_, d)) => d,
             None => self.deriv(&b, om0),
         };
-        let b2 = Self::advance(&b, &k1, h / 2.0);
+        let b2 = Self::stage(&b, &k1, h / 2.0);
         let ge2 = self.ge_at(&b2);
         let r2 = self.rotor_forces(om_mid, ge2);
         let k2 = self.deriv_rotors(&b2, om_mid, &r2).1;
-        let b3 = Self::advance(&b, &k2, h / 2.0);
+        let b3 = Self::stage(&b, &k2, h / 2.0);
         let ge3 = self.ge_at(&b3);
         // the same rotor speeds: the same thrusts unless the ground effect differs
         let r3 = if ge3.to_bits() == ge2.to_bits() {
@@ -600,7 +626,7 @@ impl Plant {
             self.rotor_forces(om_mid, ge3)
         };
         let k3 = self.deriv_rotors(&b3, om_mid, &r3).1;
-        let k4 = self.deriv(&Self::advance(&b, &k3, h), om1);
+        let k4 = self.deriv(&Self::stage(&b, &k3, h), om1);
         let comb = |a: Vector3<f64>, b: Vector3<f64>, c: Vector3<f64>, d: Vector3<f64>| {
             (a + b * 2.0 + c * 2.0 + d) * (h / 6.0)
         };
@@ -812,7 +838,7 @@ impl Plant {
         self.imu_acc = ([0.0; 3], [0.0; 3], 0);
         let range = RANGE.due(tick).then(|| self.range_sample(hdr));
         let flow = FLOW.due(tick).then(|| self.flow_sample(hdr));
-        let t = match self.cached_deriv(&self.body, &self.omega) {
+        let t = match self.cached_deriv() {
             Some((t, _)) => t,
             None => self.forces(&self.body, &self.omega).0,
         };

@@ -450,3 +450,59 @@ fn diagonal_inertia_shortcut_matches_the_general_path() {
         "position {dp:e} m, rate {dw:e} rad/s apart"
     );
 }
+
+/// The derivative kept from the IMU sample for the next substep and the frame
+/// (`Plant::last_deriv`) changes no bit of a flight: noise on, from the floor through lift-off,
+/// an aggressive manoeuvre, motors off and the touchdown, every frame equals the one of a plant
+/// that takes every derivative afresh.
+#[test]
+fn the_derivative_cache_changes_no_bit_of_a_flight() {
+    let opts = PlantOptions {
+        seed: 11,
+        noise: true,
+        rig: Rig::Free,
+    };
+    let mut cached = Plant::new(Profile::course(), opts);
+    let mut fresh = Plant::new(Profile::course(), opts);
+    fresh.no_deriv_cache = true;
+    let hover = cached.true_pwm_for(cached.hover_omega());
+    let (mut airborne, mut touchdowns) = (0, 0);
+    for k in 0..2000u64 {
+        let pwm = match k {
+            0..=199 => [hover * 1.15; 4],
+            200..=949 => manoeuvre(hover, k),
+            950..=1099 => [hover; 4],
+            _ => [0.0; 4],
+        };
+        let (a, b) = (*cached.step(&pwm), *fresh.step(&pwm));
+        assert_eq!(format!("{a:?}"), format!("{b:?}"), "tick {k}");
+        airborne += (a.truth.on_ground == 0) as usize;
+        touchdowns += (a.truth.events & truth_events::TOUCHDOWN != 0) as usize;
+        if cached.ended() {
+            break;
+        }
+    }
+    assert!(airborne > 500, "the vehicle flew {airborne} ticks");
+    assert!(touchdowns > 0, "no touchdown");
+}
+
+/// The RK4 stages' rotation: exact for a quaternion of any length (the stages' are off unit
+/// length), nalgebra's rotation for a unit one.
+#[test]
+fn rotation_of_any_length_quaternion_is_its_unit_rotation() {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    let u = UnitQuaternion::from_euler_angles(0.3, -1.1, 2.5);
+    let v = Vector3::new(0.7, -0.2, 1.9);
+    for scale in [1.0, 1.0 + 1e-6, 0.5, 3.0] {
+        let q: Quaternion<f64> = u.into_inner() * scale;
+        let r = crate::sim::rotation_of(&q);
+        assert!(
+            (r * v - u * v).norm() < 1e-14,
+            "scale {scale}: {:?} vs {:?}",
+            r * v,
+            u * v
+        );
+        assert!((r.tr_mul(&v) - u.inverse_transform_vector(&v)).norm() < 1e-14);
+        assert!((r.transpose() * r - nalgebra::Matrix3::identity()).norm() < 1e-14);
+    }
+}
