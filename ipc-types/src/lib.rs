@@ -549,9 +549,13 @@ pub struct ObserverAck {
 }
 message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 
-/// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Smaller than
-/// every observed topic's subscriber buffer, so no sample is ever overwritten.
-pub const OBSERVER_WINDOW: u64 = 64;
+/// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
+/// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 256), so no
+/// sample is ever overwritten. 120 rather than 64 (session 9): the recorder's bursts (a chunk
+/// flushed, a batch encoded) held the plant up less often, lockstep with the recorder 5-13 %
+/// faster in interleaved runs; the shared memory is the same (segments are sized by
+/// `max_buffer`).
+pub const OBSERVER_WINDOW: u64 = 120;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).
 pub const LAYOUT_VERSION: u64 = 1;
