@@ -144,10 +144,10 @@ fn lockstep(
     let mut published = false;
     let mut finished = false;
     let mut pending: Option<MotorPwm> = None;
+    let window = runtime::observer_window();
     let observers_ok = |observed: &HashMap<u64, u64>, required: usize, tick: u64| {
-        tick < OBSERVER_WINDOW
-            || (observed.len() >= required
-                && observed.values().all(|a| a + OBSERVER_WINDOW >= tick))
+        tick < window
+            || (observed.len() >= required && observed.values().all(|a| a + window >= tick))
     };
     rt.run(&[motor, acks], Duration::from_millis(200), |rt| {
         while let Some(a) = acks.take()? {
@@ -188,7 +188,7 @@ fn lockstep(
                 let since = *blocked_since.get_or_insert_with(std::time::Instant::now);
                 if since.elapsed() > Duration::from_secs(2) {
                     let before = observed.len();
-                    observed.retain(|_, a| *a + OBSERVER_WINDOW >= next);
+                    observed.retain(|_, a| *a + window >= next);
                     required = required.saturating_sub(before - observed.len()).min(observed.len());
                     tracing::warn!("plant: an observer stopped acknowledging at tick {next}; continuing without it");
                     blocked_since = None;

@@ -319,7 +319,14 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
     const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 13] = [
+    // session 9's changes undone: iceoryx2's files on the disk with its own dead-node cleanups,
+    // and the plant 64 ticks ahead of the observers at most
+    const SESSION_8: &[(&str, &str)] = &[
+        ("QUAD_IOX_ROOT", "/tmp/iceoryx2/"),
+        ("QUAD_IOX_CLEANUP", "iceoryx2"),
+        ("QUAD_OBSERVER_WINDOW", "64"),
+    ];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 14] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -362,6 +369,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             None,
             NO_BELLS,
         ),
+        (
+            "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, window 64",
+            true,
+            None,
+            SESSION_8,
+        ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),
         (
@@ -397,6 +410,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         speed: f64,
         sim_s: f64,
         wall_s: f64,
+        startup_s: f64,
+        shutdown_s: f64,
         lost: u64,
         recorder: Option<serde_json::Value>,
         rrd_bytes: Option<u64>,
@@ -425,6 +440,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 speed: s.speed,
                 sim_s: s.sim_s,
                 wall_s: s.wall_s,
+                startup_s: s.startup_s,
+                shutdown_s: s.shutdown_s,
                 lost: s.samples_lost,
                 recorder: s.recorder.clone(),
                 rrd_bytes: std::fs::metadata(dir.join("run.rrd")).ok().map(|m| m.len()),
@@ -439,9 +456,11 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             label,
             format!("{:.1}× real time", s.speed),
             &format!(
-                "{:.1} s sim in {:.1} s wall (incl. start-up, {:.0} µs per tick), {} samples lost{}",
+                "{:.1} s sim in {:.2} s wall (incl. start-up {:.0} ms and shutdown {:.0} ms; {:.0} µs per tick), {} samples lost{}",
                 s.sim_s,
                 s.wall_s,
+                s.startup_s * 1e3,
+                s.shutdown_s * 1e3,
                 s.wall_s * 1e6 * TICK_S / s.sim_s.max(1e-9),
                 s.lost,
                 if runs.len() > 1 {

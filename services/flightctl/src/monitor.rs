@@ -92,7 +92,7 @@ pub fn run(
             .with_context(|| format!("cannot create {}", truth_out.display()))?,
     );
     let mut rt = Runtime::new(Stage::Monitor, args)?;
-    let buf = 2 * OBSERVER_WINDOW as usize + 8;
+    let buf = runtime::observer_buffer();
     let truth = rt.subscriber::<Truth>(buf, 0)?;
     let att = rt.subscriber::<AttitudeEst>(buf, 0)?;
     let height = rt.subscriber::<HeightEst>(buf, 0)?;

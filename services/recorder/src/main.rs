@@ -301,7 +301,7 @@ impl<T: Message> AnyTap for Tap<T> {
 }
 
 fn taps(rt: &Runtime) -> Result<Vec<Box<dyn AnyTap>>> {
-    let buf = 2 * OBSERVER_WINDOW as usize + 8;
+    let buf = runtime::observer_buffer();
     // the truth last: every stage output of tick k is out before the truth of tick k + 1
     Ok(vec![
         Box::new(Tap(rt.subscriber::<RawImu>(buf, 0)?)),

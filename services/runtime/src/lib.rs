@@ -117,9 +117,12 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     // again on node creation, on every service open (28 per stage) and on node drop — each
     // node state it builds formats the whole config — and were most of a stage's start-up
     // (~60 M instructions, callgrind) and ~2 ms of its exit (session 9).
-    config.global.node.cleanup_dead_nodes_on_creation = false;
-    config.global.node.cleanup_dead_nodes_on_destruction = false;
-    config.global.service.cleanup_dead_nodes_on_open = false;
+    // (`QUAD_IOX_CLEANUP=iceoryx2` keeps iceoryx2's: the bench's "before" row)
+    if std::env::var("QUAD_IOX_CLEANUP").map_or(true, |v| v != "iceoryx2") {
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_destruction = false;
+        config.global.service.cleanup_dead_nodes_on_open = false;
+    }
     Ok(config)
 }
 
@@ -1375,27 +1378,42 @@ pub mod pacing {
 /// is down).
 pub const END_GRACE: Duration = Duration::from_millis(20);
 
+/// How far the plant may run ahead of the slowest observer in lockstep, in ticks:
+/// [`OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 124, so that an observer's buffer of
+/// [`observer_buffer`] samples fits every topic's `max_buffer`; the bench's "before" rows). The
+/// plant and the observers must agree: the launcher passes its environment to all of them.
+pub fn observer_window() -> u64 {
+    std::env::var("QUAD_OBSERVER_WINDOW")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+        .map_or(OBSERVER_WINDOW, |w| w.clamp(8, 124))
+}
+
+/// An observer's subscriber buffer: twice the window and a margin, so no sample is overwritten.
+pub fn observer_buffer() -> usize {
+    2 * observer_window() as usize + 8
+}
+
 /// Batching for observers (recorder, monitor) in lockstep: they wake on every truth sample, and
 /// a wake-up, drain and acknowledgement per tick cost more than the recording itself (~26 µs
 /// per tick in the recorder, mostly context switches). The plant may run
-/// [`OBSERVER_WINDOW`] ticks ahead of an observer, so an observer can instead sleep after each
-/// batch and take [`ObserverBatch::TARGET`] ticks at a time. The sleep adapts: it grows while a
+/// [`observer_window`] ticks ahead of an observer, so an observer can instead sleep after each
+/// batch and take half the window at a time. The sleep adapts: it grows while a
 /// batch holds fewer ticks than the target and shrinks when the plant came close to the window
 /// (it may have waited for us). In real time the plant does not wait for observers: they sleep
 /// a fixed [`ObserverBatch::REAL_TIME_SLEEP_NS`] after each batch (5 ticks), so that they wake
 /// 100 times a second instead of 500 and leave the CPUs to the control chain; their subscriber
-/// buffers hold more than 2 × [`OBSERVER_WINDOW`] samples. `QUAD_OBSERVER_BATCH=0`: no batching.
+/// buffers hold more than 2 × [`observer_window`] samples. `QUAD_OBSERVER_BATCH=0`: no batching.
 #[derive(Debug, Clone)]
 pub struct ObserverBatch {
     enabled: bool,
     clock: Clock,
+    window: u64,
     sleep_ns: u64,
     last_tick: Option<u64>,
 }
 
 impl ObserverBatch {
-    /// Ticks per batch aimed at: half the window, so the plant is never held up.
-    pub const TARGET: u64 = OBSERVER_WINDOW / 2;
     const MIN_SLEEP_NS: u64 = 50_000;
     const MAX_SLEEP_NS: u64 = 2_000_000;
     /// Real time: the sleep after each batch.
@@ -1407,6 +1425,7 @@ impl ObserverBatch {
         ObserverBatch {
             enabled: !off,
             clock,
+            window: observer_window(),
             sleep_ns: match clock {
                 Clock::Lockstep => 200_000,
                 _ => Self::REAL_TIME_SLEEP_NS,
@@ -1425,17 +1444,19 @@ impl ObserverBatch {
             pacing::sleep_until(pacing::now_ns() + self.sleep_ns);
             return;
         }
+        // ticks per batch aimed at: half the window, so the plant is never held up
+        let target = self.window / 2;
         let n = self
             .last_tick
             .map(|l| tick.saturating_sub(l))
-            .unwrap_or(Self::TARGET);
+            .unwrap_or(target);
         self.last_tick = Some(tick);
-        self.sleep_ns = if n >= OBSERVER_WINDOW * 3 / 4 {
+        self.sleep_ns = if n >= self.window * 3 / 4 {
             // the plant was at (or near) the end of its window: it may have waited for us
             self.sleep_ns / 2
         } else if n > 0 {
-            // aim at TARGET ticks, by at most a factor of 2 per batch
-            let want = self.sleep_ns as f64 * Self::TARGET as f64 / n as f64;
+            // aim at the target, by at most a factor of 2 per batch
+            let want = self.sleep_ns as f64 * target as f64 / n as f64;
             want.clamp(self.sleep_ns as f64 / 2.0, self.sleep_ns as f64 * 2.0) as u64
         } else {
             self.sleep_ns
