@@ -551,11 +551,11 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 
 /// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 256), so no
-/// sample is ever overwritten. 120 rather than 64 (session 9): the recorder's bursts (a chunk
-/// flushed, a batch encoded) held the plant up less often, lockstep with the recorder 5-13 %
-/// faster in interleaved runs; the shared memory is the same (segments are sized by
-/// `max_buffer`).
-pub const OBSERVER_WINDOW: u64 = 120;
+/// sample is ever overwritten. (Session 9 tried 96 and 120, `QUAD_OBSERVER_WINDOW`: lockstep with
+/// the recorder 3-13 % faster, but 3 of ~75 runs stalled 2 s at the window's first tick — the
+/// recorder had not seen the first ~120 truth samples of some topics and the plant waited for
+/// its first acknowledgement until its 2 s give-up; cause not isolated, so 64 stays.)
+pub const OBSERVER_WINDOW: u64 = 64;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).
 pub const LAYOUT_VERSION: u64 = 1;
