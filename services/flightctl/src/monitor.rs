@@ -202,9 +202,8 @@ pub fn run(
     // the stage outputs of the last tick may still be in flight: drain until the mixer's
     // command of the last truth tick is in (the chain's last output: every other output of
     // the tick was sent before it), for at most END_GRACE (a stage that is down)
-    let end_wait = std::time::Instant::now();
     let mut last_motor = latest.lock().unwrap().motor.map(|m| m.header.tick);
-    loop {
+    runtime::drain_until_complete(|| {
         while let Some(m) = att.take()? {
             if valid(&m) {
                 score.attitude(&m);
@@ -224,15 +223,8 @@ pub fn run(
         while let Some(m) = life.take()? {
             keep_event(&mut obs, m);
         }
-        let complete = match (last_truth, last_motor) {
-            (Some(t), Some(m)) => m >= t,
-            _ => false,
-        };
-        if complete || end_wait.elapsed() >= runtime::END_GRACE {
-            break;
-        }
-        std::thread::sleep(Duration::from_micros(200));
-    }
+        Ok(matches!((last_truth, last_motor), (Some(t), Some(m)) if m >= t))
+    })?;
     truth_file
         .flush()
         .with_context(|| format!("cannot write {}", truth_out.display()))?;

@@ -421,20 +421,12 @@ fn record(
     })?;
     // what is still in flight after the END: drain until the mixer's command of the last
     // truth tick is in (the chain's last output), for at most END_GRACE (a stage that is down)
-    let end_wait = std::time::Instant::now();
-    loop {
+    runtime::drain_until_complete(|| {
         for t in &taps {
             t.drain(&mut sink)?;
         }
-        let complete = match (sink.last_truth, sink.last_motor) {
-            (Some(t), Some(m)) => m >= t,
-            _ => false,
-        };
-        if complete || end_wait.elapsed() >= runtime::END_GRACE {
-            break;
-        }
-        std::thread::sleep(Duration::from_micros(200));
-    }
+        Ok(matches!((sink.last_truth, sink.last_motor), (Some(t), Some(m)) if m >= t))
+    })?;
     sink.send_batch()?;
     let lost: BTreeMap<&str, u64> = taps.iter().map(|t| (t.topic(), t.lost())).collect();
     sink.rrd.flush_all()?;

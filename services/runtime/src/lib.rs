@@ -126,40 +126,45 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     Ok(config)
 }
 
-/// Removes every shared-memory and service file a pipeline left behind (after a crash or at the
-/// end of a run). Returns the number of files removed.
-pub fn sweep_shm(pipeline: &str) -> usize {
-    let prefix = prefix_of(pipeline);
-    let mut removed = 0;
-    let mut visit = |dir: &std::path::Path| {
-        let mut stack = vec![dir.to_path_buf()];
-        while let Some(d) = stack.pop() {
-            let Ok(rd) = std::fs::read_dir(&d) else {
-                continue;
-            };
-            for e in rd.flatten() {
-                let p = e.path();
-                let name = e.file_name().to_string_lossy().into_owned();
-                if p.is_dir() && !name.starts_with(&prefix) {
-                    stack.push(p);
-                } else if name.starts_with(&prefix) {
-                    let r = if p.is_dir() {
-                        std::fs::remove_dir_all(&p)
-                    } else {
-                        std::fs::remove_file(&p)
-                    };
-                    removed += r.is_ok() as usize;
-                }
+/// The entries of `dir` and its subdirectories whose names start with `prefix` (a matching
+/// directory is returned, not entered).
+fn prefixed_entries(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {
+    let mut found = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(p);
+            } else if p.is_dir() {
+                stack.push(p);
             }
         }
-    };
-    visit(std::path::Path::new("/dev/shm"));
-    let root = iox_root();
-    if !root.starts_with("/dev/shm") {
-        visit(&root);
     }
-    // iceoryx2's default root, used before session 9
-    visit(std::path::Path::new("/tmp/iceoryx2"));
+    found
+}
+
+/// Removes every shared-memory and service file a pipeline left behind (after a crash or at the
+/// end of a run): in /dev/shm (iceoryx2's root among it, [`iox_root`]), in the root if it is
+/// elsewhere, and in iceoryx2's default root (used before session 9). Returns the number of
+/// files removed.
+pub fn sweep_shm(pipeline: &str) -> usize {
+    let prefix = prefix_of(pipeline);
+    let root = iox_root();
+    let mut dirs = vec![std::path::PathBuf::from("/dev/shm")];
+    if !root.starts_with("/dev/shm") {
+        dirs.push(root);
+    }
+    dirs.push("/tmp/iceoryx2".into());
+    let mut removed = 0;
+    for p in dirs.iter().flat_map(|d| prefixed_entries(d, &prefix)) {
+        let r = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        removed += r.is_ok() as usize;
+    }
     removed
 }
 
@@ -235,21 +240,11 @@ pub fn shm_files(pipeline: &str) -> Vec<String> {
 /// A pipeline's entries under iceoryx2's root ([`iox_root`]: node and service descriptions),
 /// as paths relative to it (for leak checks).
 pub fn root_files(pipeline: &str) -> Vec<String> {
-    let prefix = prefix_of(pipeline);
     let root = iox_root();
-    let mut found = Vec::new();
-    let mut stack = vec![root.clone()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            let p = e.path();
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                found.push(p.strip_prefix(&root).unwrap_or(&p).display().to_string());
-            } else if p.is_dir() {
-                stack.push(p);
-            }
-        }
-    }
-    found
+    prefixed_entries(&root, &prefix_of(pipeline))
+        .iter()
+        .map(|p| p.strip_prefix(&root).unwrap_or(p).display().to_string())
+        .collect()
 }
 
 /// Makes a pipeline's files in /dev/shm that this user owns owner-only (0600). iceoryx2 0.10
@@ -1377,6 +1372,16 @@ pub mod pacing {
 /// stops as soon as the mixer's command of that tick is in; this bounds the wait when a stage
 /// is down).
 pub const END_GRACE: Duration = Duration::from_millis(20);
+
+/// An observer after the plant's END: calls `drain` (which takes what came and says whether the
+/// last tick is complete) every 200 µs until it returns true or [`END_GRACE`] has passed.
+pub fn drain_until_complete(mut drain: impl FnMut() -> Result<bool>) -> Result<()> {
+    let start = std::time::Instant::now();
+    while !drain()? && start.elapsed() < END_GRACE {
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    Ok(())
+}
 
 /// How far the plant may run ahead of the slowest observer in lockstep, in ticks:
 /// [`OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 124, so that an observer's buffer of
