@@ -552,9 +552,9 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 /// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 256), so no
 /// sample is ever overwritten. (Session 9 tried 96 and 120, `QUAD_OBSERVER_WINDOW`: lockstep with
-/// the recorder 3-13 % faster, but 3 of ~75 runs stalled 2 s at the window's first tick — the
-/// recorder had not seen the first ~120 truth samples of some topics and the plant waited for
-/// its first acknowledgement until its 2 s give-up; cause not isolated, so 64 stays.)
+/// the recorder 3-13 % faster, but 3 of ~75 runs stalled 2 s at the window's first tick: the
+/// launcher could start the plant before the recorder — fixed, `launcher::wait_started`; 60
+/// runs at 120 were clean after it. Raising the default is left for a measured bench run.)
 pub const OBSERVER_WINDOW: u64 = 64;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).

@@ -303,3 +303,77 @@ fn streams_live_to_a_running_viewer_server() {
         ],
     );
 }
+
+/// A recorder that is slow to start still records every tick from the first: the launcher
+/// starts the plant only once every process it spawned has announced START (counted by pid).
+/// A launcher that did not wait for the recorder fails this at once (the recorder here starts
+/// 0.3 s late). The race fixed in session 9 — the monitor's own START (it runs in the launcher)
+/// standing in for the recorder's, so that the plant flew while the recorder was still opening
+/// its topics and the lockstep plant could wait 2 s for its first acknowledgement — depended on
+/// the scheduler: it hit 2 of 5 manual runs with this wrapper, none of these rounds in two tries.
+#[test]
+fn a_slow_starting_recorder_misses_no_tick() {
+    use std::os::unix::fs::PermissionsExt;
+    let real = bin_dir();
+    let dir = scratch("slow-recorder");
+    // flightctl starts the binaries next to itself: a copy, with a recorder that starts 0.3 s late
+    let bins = dir.join("bin");
+    std::fs::create_dir_all(&bins).unwrap();
+    for b in ["flightctl", "plant", "quad-stage"] {
+        std::fs::copy(real.join(b), bins.join(b)).unwrap();
+    }
+    let wrapper = bins.join("recorder");
+    std::fs::write(
+        &wrapper,
+        format!(
+            "#!/bin/sh\nsleep 0.3\nexec '{}' \"$@\"\n",
+            real.join("recorder").display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&wrapper, std::fs::Permissions::from_mode(0o755)).unwrap();
+    for round in 0..6 {
+        let name = pipeline(&format!("slowrec{round}"));
+        let out = dir.join(format!("run{round}"));
+        let status = Command::new(bins.join("flightctl"))
+            .args([
+                "run",
+                "--pipeline",
+                &name,
+                "--duration",
+                "3",
+                "--quiet",
+                "--out",
+            ])
+            .arg(&out)
+            .env("RUST_LOG", "warn")
+            .env("QUAD_CONFIG", repo_root().join("config"))
+            .status()
+            .unwrap();
+        assert!(status.success(), "round {round}: flightctl run failed");
+        assert_no_shm(&name);
+        let run = run_dir(&out);
+        let ticks = summary(&run)["metrics"]["ticks"].as_u64().unwrap();
+        let rec: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("recorder.json")).unwrap())
+                .unwrap();
+        assert!(ticks > 1000, "round {round}: {ticks} ticks");
+        // every topic the chain publishes each tick, from tick 0 (the truth once more: END)
+        for topic in [
+            "quad/raw_imu",
+            "quad/imu",
+            "quad/attitude",
+            "quad/setpoint",
+            "quad/attitude_cmd",
+            "quad/thrust_moments",
+            "quad/motor_pwm",
+            "quad/truth",
+        ] {
+            let n = rec["counts"][topic].as_u64().unwrap();
+            assert!(
+                n >= ticks,
+                "round {round}: the recorder has {n} samples of {topic} for {ticks} ticks"
+            );
+        }
+    }
+}

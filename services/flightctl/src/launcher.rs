@@ -319,7 +319,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             p.stage = Some((*st, program.clone(), args.clone()));
             procs.push(p);
         }
-        wait_started(&life, &mut procs, spec.stages.len())?;
+        wait_started(&life, &mut procs)?;
         plant_spawned = Some(Instant::now());
         procs.push(spawn(
             spec,
@@ -1055,14 +1055,20 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     Ok((dir, summary))
 }
 
-/// Waits until every stage announced START on the lifecycle topic.
-fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc], n: usize) -> Result<()> {
-    let mut started = std::collections::HashSet::new();
+/// Waits until every process spawned so far (`procs`: the stages and the recorder) announced
+/// START on the lifecycle topic. A START counts by its pid: the monitor, in this process,
+/// announces one too, and counting distinct stages let it stand in for the last spawned one —
+/// the plant then started while the recorder was still opening its topics, and the recorder
+/// missed the first ticks of the topics it opened last (session 9: in lockstep with a larger
+/// observer window it stalled the run 2 s, at 64 the first ticks were silently not recorded).
+fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc]) -> Result<()> {
+    let mut waiting: std::collections::HashSet<u64> =
+        procs.iter().map(|p| p.child.id() as u64).collect();
     let deadline = Instant::now() + Duration::from_secs(20);
-    while started.len() < n {
+    while !waiting.is_empty() {
         while let Some(m) = life.take()? {
             if m.event == lifecycle::START {
-                started.insert(m.stage);
+                waiting.remove(&m.pid);
             }
         }
         for p in procs.iter_mut() {
@@ -1071,10 +1077,12 @@ fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc], n: usize
             }
         }
         if Instant::now() > deadline {
-            bail!(
-                "stages did not start within 20 s ({} of {n})",
-                started.len()
-            );
+            let late: Vec<&str> = procs
+                .iter()
+                .filter(|p| waiting.contains(&(p.child.id() as u64)))
+                .map(|p| p.name.as_str())
+                .collect();
+            bail!("stages did not start within 20 s: {}", late.join(", "));
         }
         if runtime::signals::terminated() {
             bail!("interrupted");
