@@ -551,11 +551,12 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 
 /// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 256), so no
-/// sample is ever overwritten. (Session 9 tried 96 and 120, `QUAD_OBSERVER_WINDOW`: lockstep with
-/// the recorder 3-13 % faster, but 3 of ~75 runs stalled 2 s at the window's first tick: the
-/// launcher could start the plant before the recorder — fixed, `launcher::wait_started`; 60
-/// runs at 120 were clean after it. Raising the default is left for a measured bench run.)
-pub const OBSERVER_WINDOW: u64 = 64;
+/// sample is ever overwritten. 120 since session 9 (64 before; `QUAD_OBSERVER_WINDOW` sets
+/// another): the recorder's bursts hold the plant up less often, lockstep with the recorder
+/// 3-13 % faster in interleaved runs, the shared memory the same (segments are sized by
+/// `max_buffer`). (Its first trial stalled 3 of ~75 runs 2 s at the window's first tick: the
+/// launcher could start the plant before the recorder — fixed in `launcher::wait_started`.)
+pub const OBSERVER_WINDOW: u64 = 120;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).
 pub const LAYOUT_VERSION: u64 = 1;

@@ -23,7 +23,7 @@ fn bench_runs_and_reports_every_row() {
         "raw ping-pong, iceoryx2 samples + futex doorbell, one CPU",
         "per hop through the stage runtime, doorbells on one CPU",
         "lockstep full stack, recorder on, before: no doorbells",
-        "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups",
+        "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, window 64",
         "observers on CPU 1, before: no doorbells",
         "recorder off, before: no spin",
         "recorder on, before: no spin",

@@ -319,11 +319,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
     const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
-    // session 9's start-up changes undone: iceoryx2's files on the disk, its own dead-node
-    // cleanups
+    // session 9's changes undone: iceoryx2's files on the disk with its own dead-node cleanups,
+    // and the plant 64 ticks ahead of the observers at most
     const SESSION_8: &[(&str, &str)] = &[
         ("QUAD_IOX_ROOT", "/tmp/iceoryx2/"),
         ("QUAD_IOX_CLEANUP", "iceoryx2"),
+        ("QUAD_OBSERVER_WINDOW", "64"),
     ];
     let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 14] = [
         (
@@ -369,7 +370,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             NO_BELLS,
         ),
         (
-            "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups",
+            "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, window 64",
             true,
             None,
             SESSION_8,
