@@ -164,6 +164,13 @@ pub fn sweep_shm(pipeline: &str) -> usize {
             std::fs::remove_file(&p)
         };
         removed += r.is_ok() as usize;
+        // a node's directory (`<root>/nodes/<node id>/`) is named by its id, not the prefix:
+        // remove it once its files are gone (`remove_dir` leaves a non-empty one alone)
+        if let Some(parent) = p.parent() {
+            if parent.parent().and_then(|g| g.file_name()) == Some("nodes".as_ref()) {
+                let _ = std::fs::remove_dir(parent);
+            }
+        }
     }
     removed
 }
