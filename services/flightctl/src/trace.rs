@@ -202,9 +202,7 @@ impl Online {
         }
         self.newest_truth_tick = Some(t.header.tick);
         if self.in_order && self.truth.is_empty() {
-            self.score(t);
-            self.attitude.drop_upto(t.header.tick);
-            self.setpoint.drop_upto(t.header.tick);
+            self.score_and_drop(t);
             return true;
         }
         self.truth.push_back(*t);
@@ -221,11 +219,15 @@ impl Online {
     fn score_upto(&mut self, upto: u64) {
         while self.truth.front().is_some_and(|t| t.header.tick <= upto) {
             let t = self.truth.pop_front().unwrap();
-            self.score(&t);
-            let tick = t.header.tick;
-            self.attitude.drop_upto(tick);
-            self.setpoint.drop_upto(tick);
+            self.score_and_drop(&t);
         }
+    }
+
+    /// Scores one truth sample, then drops the estimates and setpoints up to its tick.
+    fn score_and_drop(&mut self, t: &Truth) {
+        self.score(t);
+        self.attitude.drop_upto(t.header.tick);
+        self.setpoint.drop_upto(t.header.tick);
     }
 
     fn score(&mut self, t: &Truth) {
