@@ -123,7 +123,30 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
         config.global.node.cleanup_dead_nodes_on_destruction = false;
         config.global.service.cleanup_dead_nodes_on_open = false;
     }
+    config.defaults.publish_subscribe.subscriber_expired_connection_buffer =
+        expired_connection_buffer();
     Ok(config)
+}
+
+/// Connections of publishers that went away with samples still queued, which a subscriber
+/// keeps until it has read them: iceoryx2's default is 128, and every `receive` and every
+/// `has_samples` walks all of those slots plus one per possible publisher — 130 slots for a
+/// topic with two publishers, ~940 instructions per `receive` call (callgrind, session 10),
+/// most of a lockstep stage's receive cost. A topic has at most `max_publishers` writers alive
+/// (16 on the lifecycle topic, 2 elsewhere), and our subscribers copy every sample out at once
+/// (no borrows outlive a `take`), so that many expired connections at once cover every
+/// publisher of a topic dying with data queued. `QUAD_IOX_EXPIRED_BUFFER` sets it (2..=1024;
+/// 128 restores iceoryx2's default, for the bench's "before" row).
+pub fn expired_connection_buffer() -> usize {
+    let widest = ipc_types::TOPICS
+        .iter()
+        .map(|t| t.max_publishers)
+        .max()
+        .unwrap_or(2);
+    std::env::var("QUAD_IOX_EXPIRED_BUFFER")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .map_or(widest, |n| n.clamp(2, 1024))
 }
 
 /// The entries of `dir` and its subdirectories whose names start with `prefix` (a matching
