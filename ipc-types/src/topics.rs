@@ -109,7 +109,7 @@ const fn topic<T: Message>(name: &'static str, divider: u64, writer: Stage) -> T
         divider,
         writer,
         history: RESUME_HISTORY,
-        max_buffer: 256,
+        max_buffer: 512,
         max_publishers: 2,
         max_subscribers: 10,
         max_nodes: 16,

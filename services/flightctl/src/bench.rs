@@ -319,14 +319,21 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
     const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
-    // session 9's changes undone: iceoryx2's files on the disk with its own dead-node cleanups,
-    // and the plant 64 ticks ahead of the observers at most
+    // sessions 9 and 10's changes undone: iceoryx2's files on the disk with its own dead-node
+    // cleanups, its 128 expired connections per subscriber, and the plant 64 ticks ahead of the
+    // observers at most
     const SESSION_8: &[(&str, &str)] = &[
         ("QUAD_IOX_ROOT", "/tmp/iceoryx2/"),
         ("QUAD_IOX_CLEANUP", "iceoryx2"),
+        ("QUAD_IOX_EXPIRED_BUFFER", "128"),
         ("QUAD_OBSERVER_WINDOW", "64"),
     ];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 14] = [
+    // session 10's changes undone: 128 expired connections per subscriber, window 120
+    const SESSION_9: &[(&str, &str)] = &[
+        ("QUAD_IOX_EXPIRED_BUFFER", "128"),
+        ("QUAD_OBSERVER_WINDOW", "120"),
+    ];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 15] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -370,10 +377,16 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             NO_BELLS,
         ),
         (
-            "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, window 64",
+            "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, 128 expired connections, window 64",
             true,
             None,
             SESSION_8,
+        ),
+        (
+            "lockstep full stack, recorder on, before: 128 expired connections, window 120",
+            true,
+            None,
+            SESSION_9,
         ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),

@@ -123,8 +123,10 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
         config.global.node.cleanup_dead_nodes_on_destruction = false;
         config.global.service.cleanup_dead_nodes_on_open = false;
     }
-    config.defaults.publish_subscribe.subscriber_expired_connection_buffer =
-        expired_connection_buffer();
+    config
+        .defaults
+        .publish_subscribe
+        .subscriber_expired_connection_buffer = expired_connection_buffer();
     Ok(config)
 }
 
@@ -1414,14 +1416,14 @@ pub fn drain_until_complete(mut drain: impl FnMut() -> Result<bool>) -> Result<(
 }
 
 /// How far the plant may run ahead of the slowest observer in lockstep, in ticks:
-/// [`OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 124, so that an observer's buffer of
+/// [`OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 252, so that an observer's buffer of
 /// [`observer_buffer`] samples fits every topic's `max_buffer`; the bench's "before" rows). The
 /// plant and the observers must agree: the launcher passes its environment to all of them.
 pub fn observer_window() -> u64 {
     std::env::var("QUAD_OBSERVER_WINDOW")
         .ok()
         .and_then(|v| v.parse::<u64>().ok())
-        .map_or(OBSERVER_WINDOW, |w| w.clamp(8, 124))
+        .map_or(OBSERVER_WINDOW, |w| w.clamp(8, 252))
 }
 
 /// An observer's subscriber buffer: twice the window and a margin, so no sample is overwritten.
