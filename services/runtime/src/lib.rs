@@ -1940,6 +1940,41 @@ mod tests {
         }
     }
 
+    /// With the expired-connection buffer cut from iceoryx2's 128 to [`expired_connection_buffer`],
+    /// samples of publishers that went away before they were read are still delivered — here
+    /// from more departed publishers than the topic has publisher slots (a stage restarted
+    /// twice, or swapped, before its consumer woke up).
+    #[test]
+    fn samples_of_publishers_that_went_away_are_still_read() {
+        let pipeline = format!("expired-{}", std::process::id());
+        let args = |instance| CommonArgs {
+            pipeline: pipeline.clone(),
+            clock: Clock::Lockstep,
+            instance,
+        };
+        let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
+        let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
+        let departed = ipc_types::IMU.max_publishers as u64 + 2;
+        for p in 0..departed {
+            let tx = Runtime::new(Stage::Sensors, &args(10 + p)).unwrap();
+            let mut out = tx.publisher::<ImuCal>().unwrap();
+            // the subscriber connects without reading (`has_samples` updates its connections),
+            // then the samples are sent and the publisher goes away before any is read
+            let _ = input.pending();
+            for k in 0..2 {
+                out.publish(at(2 * p + k)).unwrap();
+            }
+        }
+        let mut ticks = Vec::new();
+        while let Some(m) = input.take().unwrap() {
+            ticks.push(m.header.tick);
+        }
+        drop((input, rx));
+        sweep_shm(&pipeline);
+        assert_eq!(ticks, (0..2 * departed).collect::<Vec<_>>());
+        assert!(expired_connection_buffer() as u64 >= departed);
+    }
+
     #[test]
     fn cpu_latency_values_are_whole_microseconds_not_below_zero() {
         assert_eq!(CpuLatencyRequest::parse("0"), Some(0));
