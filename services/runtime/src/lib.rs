@@ -987,6 +987,25 @@ impl Runtime {
                             self.pipeline
                         )
                     }
+                    // the topic's QoS (ipc-types' TopicSpec) differs from the running pipeline's
+                    E::PublishSubscribeOpenError(
+                        q @ (O::DoesNotSupportRequestedMinBufferSize
+                        | O::DoesNotSupportRequestedMinHistorySize
+                        | O::DoesNotSupportRequestedAmountOfPublishers
+                        | O::DoesNotSupportRequestedAmountOfSubscribers
+                        | O::DoesNotSupportRequestedAmountOfNodes),
+                    ) => anyhow!(
+                        "topic {}: QoS mismatch ({q:?}): this binary asks for buffer {}, history {}, \
+                         {} publishers, {} subscribers, {} nodes, which the running pipeline `{}` \
+                         was not created with; rebuild this stage against the same ipc-types",
+                        spec.name,
+                        spec.max_buffer,
+                        spec.history,
+                        spec.max_publishers,
+                        spec.max_subscribers,
+                        spec.max_nodes,
+                        self.pipeline
+                    ),
                     e => anyhow!("topic {}: cannot open: {e:?}", spec.name),
                 }
             })
@@ -1973,6 +1992,46 @@ mod tests {
         sweep_shm(&pipeline);
         assert_eq!(ticks, (0..2 * departed).collect::<Vec<_>>());
         assert!(expired_connection_buffer() as u64 >= departed);
+    }
+
+    /// A stage built against other topic QoS than the running pipeline's (here a pipeline
+    /// whose IMU topic was created with half the buffer) gets a clear error, not iceoryx2's
+    /// variant name alone.
+    #[test]
+    fn a_topic_of_other_qos_fails_with_a_clear_error() {
+        let pipeline = format!("qos-{}", std::process::id());
+        let config = domain_config(&pipeline).unwrap();
+        let node = NodeBuilder::new()
+            .config(&config)
+            .create::<ipc::Service>()
+            .unwrap();
+        let spec = &ipc_types::IMU;
+        let name: ServiceName = spec.name.try_into().unwrap();
+        let old = node
+            .service_builder(&name)
+            .publish_subscribe::<ImuCal>()
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.max_buffer / 2)
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .max_nodes(spec.max_nodes)
+            .create()
+            .unwrap();
+        let args = CommonArgs {
+            pipeline: pipeline.clone(),
+            clock: Clock::Lockstep,
+            instance: 1,
+        };
+        let rt = Runtime::new(Stage::Sensors, &args).unwrap();
+        let err = match rt.publisher::<ImuCal>() {
+            Ok(_) => None,
+            Err(e) => Some(format!("{e:#}")),
+        };
+        drop((rt, old, node));
+        sweep_shm(&pipeline);
+        let err = err.expect("a publisher on a topic of other QoS must fail");
+        assert!(err.contains("QoS mismatch"), "{err}");
+        assert!(err.contains(spec.name) && err.contains("rebuild"), "{err}");
     }
 
     #[test]
