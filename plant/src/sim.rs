@@ -145,6 +145,9 @@ pub struct Plant {
     j: Matrix3<f64>,
     /// (J, J⁻¹) as diagonals when the inertia has no products of inertia.
     j_diag: Option<(Vector3<f64>, Vector3<f64>)>,
+    /// (K_xy, K_z − K_xy) when the rotor drag K is the same along body x and y (every profile
+    /// here, and the reference's): the derivative's shortcut for the drag in world axes.
+    drag_axisym: Option<(f64, f64)>,
     imu_rot: Matrix3<f64>,
     tone_amp: [f64; 3],
     omega_mid: f64,
@@ -177,10 +180,18 @@ pub(crate) fn rotation_of(q: &Quaternion<f64>) -> Matrix3<f64> {
     )
 }
 
-/// `q / |q|` with one division (nalgebra's `new_normalize` divides each of the four
-/// components; the plant normalises each substep's result).
-fn normalized(q: Quaternion<f64>) -> UnitQuaternion<f64> {
-    let r = 1.0 / q.norm();
+/// `q / |q|`. A substep's result is off unit length by rounding only (RK4's own drift of the
+/// norm is O((h·ω)⁶)), and for |q|² = 1 + e with |e| < 1e-6, 1/|q| = 1 − e/2 + 3e²/8 − 5e³/16 …
+/// is exact to rounding without the cubic term (< 4e-19): no square root and division, which
+/// the attitude's chain waited on every substep (~8 % of the plant's time). Otherwise (a state
+/// set from outside) the exact formula.
+pub(crate) fn normalized(q: Quaternion<f64>) -> UnitQuaternion<f64> {
+    let e = q.norm_squared() - 1.0;
+    let r = if e.abs() < 1e-6 {
+        1.0 - e * (0.5 - 0.375 * e)
+    } else {
+        1.0 / (1.0 + e).sqrt()
+    };
     UnitQuaternion::new_unchecked(q * r)
 }
 
@@ -203,10 +214,27 @@ fn m3(a: [[f64; 3]; 3]) -> Matrix3<f64> {
     ])
 }
 
-/// ZYX Euler angles (roll, pitch, yaw) of a body→world rotation.
+/// ZYX Euler angles (roll, pitch, yaw) of a body→world rotation: nalgebra's
+/// `euler_angles` (same branches, same angles to rounding), from the quaternion's entries of
+/// the rotation matrix without building it, and without its `cos(pitch)` and four divisions
+/// (they scale both arguments of each `atan2` by the same positive number). Every tick's truth
+/// carries them: 2.5 % of the harness's instructions went here.
 pub fn euler_of(q: &UnitQuaternion<f64>) -> [f64; 3] {
-    let (r, p, y) = q.euler_angles();
-    [r, p, y]
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    let r20 = 2.0 * (x * z - w * y);
+    if r20.abs() < 1.0 {
+        let roll = (2.0 * (y * z + w * x)).atan2(1.0 - 2.0 * (x * x + y * y));
+        let yaw = (2.0 * (x * y + w * z)).atan2(1.0 - 2.0 * (y * y + z * z));
+        [roll, -r20.asin(), yaw]
+    } else {
+        // gimbal lock: pitch ±90°, the roll takes the whole heading (nalgebra's convention)
+        let (r01, r02) = (2.0 * (x * y - w * z), 2.0 * (x * z + w * y));
+        if r20 <= -1.0 {
+            [r01.atan2(r02), std::f64::consts::FRAC_PI_2, 0.0]
+        } else {
+            [-r01.atan2(-r02), -std::f64::consts::FRAC_PI_2, 0.0]
+        }
+    }
 }
 
 impl Plant {
@@ -231,6 +259,8 @@ impl Plant {
                 (d, d.map(|x| 1.0 / x))
             });
         let jinv = j.try_inverse().expect("inertia is invertible");
+        let k = profile.aero.drag;
+        let drag_axisym = (k[0] == k[1]).then_some((k[0], k[2] - k[0]));
         let imu_rot = m3(profile.imu.rotation);
         let gyro_bias = if opts.noise {
             Vector3::from_fn(|_, _| gauss(&mut rng) * profile.imu.gyro_bias_sigma)
@@ -313,6 +343,7 @@ impl Plant {
             jinv,
             j,
             j_diag,
+            drag_axisym,
             imu_rot,
             tone_amp,
             omega_mid,
@@ -325,7 +356,7 @@ impl Plant {
             plant.body.q = plant.pendulum_attitude();
         }
         plant.sample_imu();
-        plant.last_frame = plant.make_frame();
+        plant.make_frame();
         plant
     }
 
@@ -333,6 +364,13 @@ impl Plant {
     #[cfg(test)]
     pub(crate) fn use_general_inertia(&mut self) {
         self.j_diag = None;
+        self.last_deriv = None;
+    }
+
+    /// Tests: the general drag path even for a drag that is the same along body x and y.
+    #[cfg(test)]
+    pub(crate) fn use_general_drag(&mut self) {
+        self.drag_axisym = None;
         self.last_deriv = None;
     }
 
@@ -367,7 +405,7 @@ impl Plant {
         self.omega = omega;
         self.last_deriv = None;
         self.on_ground = self.opts.rig == Rig::Free && position[2] <= 0.0;
-        self.last_frame = self.make_frame();
+        self.make_frame();
     }
 
     /// Rotor speed that holds the weight with all four rotors equal (out of ground effect).
@@ -429,6 +467,7 @@ impl Plant {
     /// Rotor thrusts and the body torque they make, at rotor speeds `om` and ground-effect gain
     /// `ge` (RK4's 2nd and 3rd stages share them when `ge` is the same, e.g. 0 out of ground
     /// effect).
+    #[inline(always)]
     fn rotor_forces(&self, om: &[f64; 4], ge: f64) -> Rotors {
         let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], ge));
         let l = self.profile.body.arm_length;
@@ -480,16 +519,35 @@ impl Plant {
         self.last_deriv
     }
 
+    #[inline(always)]
     fn deriv_thrust(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Deriv) {
         self.deriv_rotors(b, om, &self.rotor_forces(om, self.ge_at(b)))
     }
 
+    #[inline(always)]
     fn deriv_rotors(&self, b: &Body, om: &[f64; 4], r: &Rotors) -> ([f64; 4], Deriv) {
         // one rotation matrix for both rotations (body → world force, world → body velocity);
         // exact for the RK4 stages' quaternions too, which are not normalised ([`Plant::stage`])
         let rot = rotation_of(b.q.quaternion());
-        let (t, f_body, tau) = self.forces_body(&rot.tr_mul(&b.v), om, r);
-        let dv = (rot * f_body) * self.inv_mass - Vector3::new(0.0, 0.0, GRAVITY);
+        let (t, tau) = (r.t, r.torque);
+        let gravity = Vector3::new(0.0, 0.0, GRAVITY);
+        let dv = match self.drag_axisym {
+            // K = diag(a, a, c): the drag R·(−K·Rᵀv)·ΣΩ in world axes is −ΣΩ·(a·v + (c − a)·z·(z·v)),
+            // z = R·e_z the body's z axis (R·Rᵀ = I). The velocity's own chain through a stage is
+            // then one dot product; it was Rᵀv, the drag and R·f one after another, 16 stages a
+            // tick: the plant's critical path (the terms of the attitude alone are ready early).
+            Some((a, c_minus_a)) => {
+                let z = Vector3::new(rot[(0, 2)], rot[(1, 2)], rot[(2, 2)]);
+                let k = -om.iter().sum::<f64>() * self.inv_mass;
+                let thrust = z * (t.iter().sum::<f64>() * self.inv_mass) - gravity;
+                let along_z = z * (k * c_minus_a);
+                thrust + b.v * (k * a) + along_z * z.dot(&b.v)
+            }
+            None => {
+                let (_, f_body, _) = self.forces_body(&rot.tr_mul(&b.v), om, r);
+                (rot * f_body) * self.inv_mass - gravity
+            }
+        };
         let dw = match &self.j_diag {
             // a diagonal inertia (the course vehicle): 6 products instead of two 3×3 ones
             Some((j, jinv)) => jinv.component_mul(&(tau - b.w.cross(&j.component_mul(&b.w)))),
@@ -592,7 +650,7 @@ impl Plant {
             }
         }
         self.tick += 1;
-        self.last_frame = self.make_frame();
+        self.make_frame();
         &self.last_frame
     }
 
@@ -805,6 +863,7 @@ impl Plant {
     }
 
     /// True flow (σ1, σ2) in rad/s and whether the sensor tracks.
+    #[inline]
     fn true_flow(&self) -> ([f64; 2], bool) {
         let up = up_z(&self.body.q);
         let fl = &self.profile.flow;
@@ -825,7 +884,9 @@ impl Plant {
         ([s1, s2], true)
     }
 
-    fn make_frame(&mut self) -> Frame {
+    /// Makes the frame of the current tick in `last_frame` (in place: returning it cost a copy
+    /// of its 544 bytes a tick).
+    fn make_frame(&mut self) {
         let tick = self.tick;
         let hdr = Header::at(tick);
         let (sg, sa, n) = self.imu_acc;
@@ -867,13 +928,13 @@ impl Plant {
                 self.omega[i] + n
             }),
         });
-        Frame {
+        self.last_frame = Frame {
             imu,
             range,
             flow,
             truth,
             tacho,
-        }
+        };
     }
 
     fn range_sample(&mut self, header: Header) -> Range {

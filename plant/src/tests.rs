@@ -422,33 +422,48 @@ fn integration_error_of_the_default_substeps() {
     assert!(dw < 1e-8, "rate error {dw} rad/s");
 }
 
-/// The diagonal-inertia shortcut of the rigid body's derivative (the course vehicle) follows the
-/// general 3×3 path to rounding over an aggressive manoeuvre.
-#[test]
-fn diagonal_inertia_shortcut_matches_the_general_path() {
+/// A shortcut of the rigid body's derivative follows the general path (set by `general`) to
+/// rounding over an aggressive manoeuvre that flies at up to `min_speed` m/s.
+fn shortcut_matches_the_general_path(general_path: fn(&mut Plant), min_speed: f64) {
     let opts = free_without_noise();
     let mut fast = Plant::new(Profile::course(), opts);
     let mut general = Plant::new(Profile::course(), opts);
-    general.use_general_inertia();
+    general_path(&mut general);
     let hover = place_at_hover([&mut fast, &mut general]);
-    let (mut dp, mut dw, mut max_rate) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut dp, mut dv, mut dw) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut max_rate, mut max_speed) = (0.0f64, 0.0f64);
     for k in 0..750 {
         let pwm = manoeuvre(hover, k);
         let (f, g) = (fast.step(&pwm).truth, general.step(&pwm).truth);
         for i in 0..3 {
             dp = dp.max((f.position[i] - g.position[i]).abs());
+            dv = dv.max((f.velocity[i] - g.velocity[i]).abs());
             dw = dw.max((f.body_rates[i] - g.body_rates[i]).abs());
             max_rate = max_rate.max(f.body_rates[i].abs());
         }
+        max_speed = max_speed.max(f.velocity.iter().map(|v| v * v).sum::<f64>().sqrt());
     }
     assert!(
-        max_rate > 1.5,
-        "the manoeuvre is not aggressive: {max_rate} rad/s"
+        max_rate > 1.5 && max_speed > min_speed,
+        "the manoeuvre is not aggressive: {max_rate} rad/s, {max_speed} m/s"
     );
     assert!(
-        dp < 1e-12 && dw < 1e-10,
-        "position {dp:e} m, rate {dw:e} rad/s apart"
+        dp < 1e-12 && dv < 1e-12 && dw < 1e-10,
+        "position {dp:e} m, velocity {dv:e} m/s, rate {dw:e} rad/s apart"
     );
+}
+
+/// The diagonal-inertia shortcut (the course vehicle) follows the general 3×3 path.
+#[test]
+fn diagonal_inertia_shortcut_matches_the_general_path() {
+    shortcut_matches_the_general_path(Plant::use_general_inertia, 0.0);
+}
+
+/// The drag shortcut for K_x = K_y (every profile) follows R·(−K·Rᵀv)·ΣΩ, while the
+/// vehicle moves (the drag is then a sizeable share of the horizontal force).
+#[test]
+fn axisymmetric_drag_shortcut_matches_the_general_path() {
+    shortcut_matches_the_general_path(Plant::use_general_drag, 0.2);
 }
 
 /// The derivative kept from the IMU sample for the next substep and the frame
@@ -504,5 +519,79 @@ fn rotation_of_any_length_quaternion_is_its_unit_rotation() {
         );
         assert!((r.tr_mul(&v) - u.inverse_transform_vector(&v)).norm() < 1e-14);
         assert!((r.transpose() * r - nalgebra::Matrix3::identity()).norm() < 1e-14);
+    }
+}
+
+/// The truth's Euler angles, taken from the quaternion directly, are nalgebra's ZYX angles to
+/// rounding over the whole sphere of attitudes (the pitch alone at and next to gimbal lock).
+#[test]
+fn euler_of_matches_nalgebras_euler_angles() {
+    use nalgebra::UnitQuaternion;
+    let wrap = |a: f64| {
+        (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+    };
+    let mut checked = 0;
+    let half_pi = std::f64::consts::FRAC_PI_2;
+    let pitches = (-12..=12)
+        .map(|k| k as f64 * half_pi / 12.0)
+        .chain([half_pi - 1e-7, -half_pi + 1e-7]);
+    for pitch in pitches {
+        for roll in (-11..=11).map(|k| k as f64 * 0.28) {
+            for yaw in (-11..=11).map(|k| k as f64 * 0.28) {
+                let q = UnitQuaternion::from_euler_angles(roll, pitch, yaw);
+                let (r, p, y) = q.euler_angles();
+                let e = crate::sim::euler_of(&q);
+                // at (and within 1e-3 rad of) gimbal lock only roll ± yaw is defined, both from
+                // rounding-size entries: there the two agree on the pitch (to the asin's
+                // rounding near ±1)
+                let near_lock = pitch.abs() >= half_pi - 1e-3;
+                let tol = if near_lock { 1e-7 } else { 1e-12 };
+                assert!((e[1] - p).abs() < tol, "pitch {e:?} vs {:?}", (r, p, y));
+                if !near_lock {
+                    assert!(
+                        wrap(e[0] - r).abs() < tol && wrap(e[2] - y).abs() < tol,
+                        "{:?}: {e:?} vs {:?}",
+                        (roll, pitch, yaw),
+                        (r, p, y)
+                    );
+                    // and they give back the attitude
+                    let back = UnitQuaternion::from_euler_angles(e[0], e[1], e[2]);
+                    assert!(back.angle_to(&q) < 1e-12, "{:?}: {e:?}", (roll, pitch, yaw));
+                }
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, 27 * 23 * 23);
+}
+
+/// The substep's normalisation gives a unit quaternion to rounding, on both of its paths: near
+/// unit length (the series) and far from it (the exact formula).
+#[test]
+fn normalized_gives_unit_length_to_rounding() {
+    use nalgebra::{Quaternion, UnitQuaternion};
+    let u = UnitQuaternion::from_euler_angles(0.3, -1.1, 2.5).into_inner();
+    for scale in [
+        1.0,
+        1.0 + 2e-16,
+        1.0 - 3e-16,
+        1.0 + 1e-9,
+        1.0 - 4e-7,
+        1.0 + 4.9e-7,
+        0.5,
+        3.0,
+    ] {
+        let q: Quaternion<f64> = u * scale;
+        let n = crate::sim::normalized(q);
+        assert!(
+            (n.into_inner().norm() - 1.0).abs() <= 3.0 * f64::EPSILON,
+            "scale {scale}: |q| {}",
+            n.into_inner().norm()
+        );
+        // the direction is kept
+        assert!(
+            (n.into_inner() - u).norm() <= 4.0 * f64::EPSILON,
+            "scale {scale}"
+        );
     }
 }
