@@ -551,7 +551,6 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             let _ = std::fs::copy(&stats, dir.join("plant.json"));
             Ok((s, j))
         };
-    let mut p99 = [0.0; 2];
     let mut mem = None;
     let note_of = |vars: &[(&str, &str)]| {
         vars.iter()
@@ -559,94 +558,122 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             .collect::<Vec<_>>()
             .join(" ")
     };
-    // (label suffix, environment, record): defaults first (their p99 is the on/off reference
-    // of the rows after them), then session 5's tuning, then the current one
-    let profiles: [(&str, &[(&str, &str)], bool); 7] = [
-        ("", &[], false),
-        (", before: observers not batched", UNBATCHED, true),
-        ("", &[], true),
+    // (label suffix, environment, runs): defaults first, then session 5's tuning, then the
+    // current one; each profile flies recorder off then on (the off row is the on/off reference
+    // of the on row). The current tuning, whose p99s the goals judge, flies its pair
+    // `RT_TUNED_RUNS` times interleaved (off, on, off, on, …) and reports the run of median p99
+    // of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
+    // which hit either side (p99 on/off 0.57–1.72 in single-run tables).
+    let profiles: [(&str, &[(&str, &str)], usize); 4] = [
+        ("", &[], 1),
+        (", before: observers not batched", UNBATCHED, 1),
         (
             ", tuned, before: anticipation 150 µs, no CPU latency request",
             RT_TUNED_BEFORE,
-            false,
+            1,
         ),
-        (
-            ", tuned, before: anticipation 150 µs, no CPU latency request",
-            RT_TUNED_BEFORE,
-            true,
-        ),
-        (", tuned", RT_TUNED, false),
-        (", tuned", RT_TUNED, true),
+        (", tuned", RT_TUNED, if quick { 1 } else { RT_TUNED_RUNS }),
     ];
-    for (i, (suffix, env, record)) in profiles.into_iter().enumerate() {
+    // the unbatched profile has no recorder-off row of its own: the defaults' is its reference
+    let mut reference_p99 = 0.0;
+    for (i, (suffix, env, runs)) in profiles.into_iter().enumerate() {
         let tuned = env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
         let plain = env.is_empty();
-        let hover = if record && long && plain {
-            600.0
+        let sides: &[bool] = if env == UNBATCHED {
+            &[true]
         } else {
-            hover_rt
+            &[false, true]
         };
-        let sample = record && plain;
-        let sampler = sample.then(|| {
-            memory::Sampler::start(
-                &name,
-                std::time::Duration::from_millis(200),
-                std::time::Duration::from_secs(2),
-            )
-        });
-        let tag = format!("{i}-{record}");
-        let steal0 = steal_ms();
-        let r = with_env(env, || realtime(&rt_opts(record, hover), &tag));
-        let steal = steal_ms().zip(steal0).map(|(b, a)| b.saturating_sub(a));
-        if let Some(s) = sampler {
-            mem = Some((s.finish(), hover));
-        }
-        let (s, j) = r?;
-        let l = &j["sensor_to_actuator_us"];
-        let p = [
-            l["p50"].as_f64().unwrap_or(0.0),
-            l["p99"].as_f64().unwrap_or(0.0),
-            l["max"].as_f64().unwrap_or(0.0),
-        ];
-        if !record {
-            p99[0] = p[1];
-        }
-        let label = format!(
-            "real-time sensor→actuator, recorder {}{suffix}",
-            if record { "on" } else { "off" },
-        );
-        rows.push(row(
-            &label,
-            fmt3(p),
-            &format!(
-                "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}",
-                l["n"],
-                j["ticks"],
-                j["late"],
-                j["missed"],
-                steal
-                    .map(|ms| format!("; host steal {ms} ms"))
-                    .unwrap_or_default(),
-                if record {
-                    format!("; p99 on/off = {:.2}", p[1] / p99[0].max(1e-9))
+        let mut flown: [Vec<RtRun>; 2] = [vec![], vec![]];
+        for rep in 0..runs {
+            for &record in sides {
+                let hover = if record && long && plain {
+                    600.0
                 } else {
-                    String::new()
-                },
-                if tuned {
-                    format!("; {}", note_of(env))
-                } else {
-                    String::new()
+                    hover_rt
+                };
+                let sample = record && plain && rep == 0;
+                let sampler = sample.then(|| {
+                    memory::Sampler::start(
+                        &name,
+                        std::time::Duration::from_millis(200),
+                        std::time::Duration::from_secs(2),
+                    )
+                });
+                let tag = format!("{i}-{record}-{rep}");
+                let steal0 = steal_ms();
+                let r = with_env(env, || realtime(&rt_opts(record, hover), &tag));
+                let steal = steal_ms().zip(steal0).map(|(b, a)| b.saturating_sub(a));
+                if let Some(s) = sampler {
+                    mem = Some((s.finish(), hover));
                 }
-            ),
-        ));
-        if record {
-            if let Some(r) = &s.recorder {
-                let cpu = r["cpu_s"].as_f64().unwrap_or(0.0);
-                rows.push(row(
-                    &format!("recorder CPU, real time{suffix}"),
-                    format!("{:.0} % of one core", 100.0 * cpu / s.wall_s),
-                    &format!("{cpu:.2} s CPU in {:.1} s wall", s.wall_s),
-                ));
+                let (s, j) = r?;
+                flown[record as usize].push(RtRun {
+                    summary: s,
+                    plant: j,
+                    steal,
+                });
+            }
+        }
+        for &record in sides {
+            let all = &flown[record as usize];
+            let r = RtRun::median_p99(all);
+            let p = r.latency();
+            if !record {
+                reference_p99 = p[1];
+            }
+            let l = &r.plant["sensor_to_actuator_us"];
+            let label = format!(
+                "real-time sensor→actuator, recorder {}{suffix}",
+                if record { "on" } else { "off" },
+            );
+            let of_runs = if all.len() > 1 {
+                let p99s: Vec<String> = all
+                    .iter()
+                    .map(|r| format!("{:.0}", r.latency()[1]))
+                    .collect();
+                format!(
+                    "; median p99 of {} interleaved runs ({} µs)",
+                    all.len(),
+                    p99s.join(", ")
+                )
+            } else {
+                String::new()
+            };
+            rows.push(row(
+                &label,
+                fmt3(p),
+                &format!(
+                    "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}{}",
+                    l["n"],
+                    r.plant["ticks"],
+                    r.plant["late"],
+                    r.plant["missed"],
+                    r.steal
+                        .map(|ms| format!("; host steal {ms} ms"))
+                        .unwrap_or_default(),
+                    of_runs,
+                    if record {
+                        format!("; p99 on/off = {:.2}", p[1] / reference_p99.max(1e-9))
+                    } else {
+                        String::new()
+                    },
+                    if tuned {
+                        format!("; {}", note_of(env))
+                    } else {
+                        String::new()
+                    }
+                ),
+            ));
+            if record {
+                if let Some(rec) = &r.summary.recorder {
+                    let cpu = rec["cpu_s"].as_f64().unwrap_or(0.0);
+                    rows.push(row(
+                        &format!("recorder CPU, real time{suffix}"),
+                        format!("{:.0} % of one core", 100.0 * cpu / r.summary.wall_s),
+                        &format!("{cpu:.2} s CPU in {:.1} s wall", r.summary.wall_s),
+                    ));
+                }
             }
         }
     }
@@ -731,6 +758,32 @@ pub fn percentiles_us(v: &mut [u64], half: bool) -> [f64; 3] {
     let d = if half { 2e3 } else { 1e3 };
     let q = |p: f64| v[((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1] as f64 / d;
     [q(0.5), q(0.99), v[v.len() - 1] as f64 / d]
+}
+
+/// Runs of the current real-time tuning, recorder off and on each (interleaved).
+const RT_TUNED_RUNS: usize = 3;
+
+/// One real-time flight of the bench: the launcher's summary, the plant's latency statistics
+/// and the host's steal over it.
+struct RtRun {
+    summary: launcher::Summary,
+    plant: serde_json::Value,
+    steal: Option<u64>,
+}
+
+impl RtRun {
+    /// p50 / p99 / max sensor→actuator latency, µs.
+    fn latency(&self) -> [f64; 3] {
+        let l = &self.plant["sensor_to_actuator_us"];
+        ["p50", "p99", "max"].map(|k| l[k].as_f64().unwrap_or(0.0))
+    }
+
+    /// The run of median p99 (the upper one of an even count).
+    fn median_p99(runs: &[RtRun]) -> &RtRun {
+        let mut order: Vec<&RtRun> = runs.iter().collect();
+        order.sort_by(|a, b| a.latency()[1].total_cmp(&b.latency()[1]));
+        order[order.len() / 2]
+    }
 }
 
 fn fmt3(p: [f64; 3]) -> String {
