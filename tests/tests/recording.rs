@@ -377,3 +377,48 @@ fn a_slow_starting_recorder_misses_no_tick() {
         }
     }
 }
+
+#[test]
+fn a_real_time_recorder_under_sched_idle_loses_nothing_when_the_cpus_are_busy() {
+    // Two busy loops keep both CPUs runnable for the whole flight: a recorder left under
+    // SCHED_IDLE would get almost no CPU and lose thousands of samples (29,310 in a 21 s run);
+    // its watchdog must put it back under the normal policy in time.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let burners: Vec<_> = (0..2)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let out = scratch("rt-idle-busy");
+    let name = pipeline("rtidle");
+    flightctl(&[
+        "run",
+        "--realtime",
+        "--duration",
+        "6",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for b in burners {
+        b.join().unwrap();
+    }
+    let dir = run_dir(&out);
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
+    assert_eq!(rec["lost_total"], 0, "{rec}");
+    if rec["rt_idle"] == true {
+        // with the CPUs busy the main thread cannot keep up under SCHED_IDLE
+        assert_eq!(rec["rt_idle_returned"], true, "{rec}");
+    }
+    assert_no_shm(&name);
+}

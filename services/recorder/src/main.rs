@@ -7,6 +7,7 @@
 mod mcap_worker;
 mod rrd;
 mod worker;
+mod yielding;
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Parser, Subcommand};
@@ -393,10 +394,18 @@ fn record(
         let n = lower_other_threads(nice);
         tracing::debug!("recorder: {n} writer threads at nice {nice}");
     }
+    // real time: under SCHED_IDLE while it keeps up, back to normal for good once it falls
+    // behind (yielding.rs)
+    let watchdog = (common.clock != runtime::Clock::Lockstep && yielding::enabled())
+        .then(yielding::Watchdog::start)
+        .flatten();
     let mut last_ack = None;
     let mut batch = runtime::ObserverBatch::new(common.clock);
     let cpu0 = cpu_seconds();
     rt.run(&wakers, Duration::from_millis(50), |rt| {
+        if let Some(w) = &watchdog {
+            w.beat();
+        }
         for t in &taps {
             t.drain(&mut sink)?;
         }
@@ -422,12 +431,17 @@ fn record(
     // what is still in flight after the END: drain until the mixer's command of the last
     // truth tick is in (the chain's last output), for at most END_GRACE (a stage that is down)
     runtime::drain_until_complete(|| {
+        if let Some(w) = &watchdog {
+            w.beat();
+        }
         for t in &taps {
             t.drain(&mut sink)?;
         }
         Ok(matches!((sink.last_truth, sink.last_motor), (Some(t), Some(m)) if m >= t))
     })?;
     sink.send_batch()?;
+    let rt_idle = watchdog.is_some();
+    let rt_idle_returned = watchdog.map(|w| w.finish());
     let lost: BTreeMap<&str, u64> = taps.iter().map(|t| (t.topic(), t.lost())).collect();
     sink.rrd.flush_all()?;
     let messages = match sink.mcap.as_mut() {
@@ -447,6 +461,9 @@ fn record(
         "mcap_bytes": std::fs::metadata(out.join("run.mcap")).map(|m| m.len()).unwrap_or(0),
 
         "cpu_s": cpu_seconds() - cpu0,
+        // real time: whether it ran under SCHED_IDLE, and whether its watchdog put it back
+        "rt_idle": rt_idle,
+        "rt_idle_returned": rt_idle_returned,
         "last_tick": sink.last_truth,
     });
     close(sink.rrd);
