@@ -318,6 +318,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     const SPLIT: &[(&str, &str)] = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
     const UNBATCHED: &[(&str, &str)] = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
+    // real time: the recorder at the normal policy throughout (before session 13's item 38)
+    const RECORDER_RT_NORMAL: &[(&str, &str)] = &[("QUAD_RECORDER_RT_IDLE", "0")];
     const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
     // sessions 9 and 10's changes undone: iceoryx2's files on the disk with its own dead-node
     // cleanups, its 128 expired connections per subscriber, and the plant 64 ticks ahead of the
@@ -564,9 +566,14 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // `RT_TUNED_RUNS` times interleaved (off, on, off, on, …) and reports the run of median p99
     // of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
     // which hit either side (p99 on/off 0.57–1.72 in single-run tables).
-    let profiles: [(&str, &[(&str, &str)], usize); 4] = [
+    let profiles: [(&str, &[(&str, &str)], usize); 5] = [
         ("", &[], 1),
         (", before: observers not batched", UNBATCHED, 1),
+        (
+            ", before: recorder at the normal policy",
+            RECORDER_RT_NORMAL,
+            1,
+        ),
         (
             ", tuned, before: anticipation 150 µs, no CPU latency request",
             RT_TUNED_BEFORE,
@@ -574,12 +581,13 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ),
         (", tuned", RT_TUNED, if quick { 1 } else { RT_TUNED_RUNS }),
     ];
-    // the unbatched profile has no recorder-off row of its own: the defaults' is its reference
+    // the unbatched and normal-policy profiles have no recorder-off row of their own: the
+    // defaults' is their reference
     let mut reference_p99 = 0.0;
     for (i, (suffix, env, runs)) in profiles.into_iter().enumerate() {
         let tuned = env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
         let plain = env.is_empty();
-        let sides: &[bool] = if env == UNBATCHED {
+        let sides: &[bool] = if env == UNBATCHED || env == RECORDER_RT_NORMAL {
             &[true]
         } else {
             &[false, true]
