@@ -3,7 +3,7 @@
 //! In real time the chain wakes 500 times a second for a few tens of µs, and the recorder wakes
 //! every 10 ms to drain a batch, then compresses and writes behind its queues. At normal
 //! priority a recorder burst that holds the CPU when a stage wakes delays that tick by up to
-//! the scheduler's slice (the default profile's p99 with the recorder ~0.9–1.2 ms against
+//! the scheduler's slice (the default profile's p99 with the recorder ~0.9–1.7 ms against
 //! ~0.3 ms without it, BENCHMARKS.md). Under `SCHED_IDLE` every wake-up of a normal task
 //! preempts the recorder at once — but a SCHED_IDLE task gets almost no CPU while normal tasks
 //! are runnable, so on a busy machine it would fall behind and lose samples (a 21 s run with
