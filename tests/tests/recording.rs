@@ -395,24 +395,11 @@ fn a_real_time_recorder_under_sched_idle_loses_nothing_when_the_cpus_are_busy() 
             })
         })
         .collect();
-    let out = scratch("rt-idle-busy");
-    let name = pipeline("rtidle");
-    flightctl(&[
-        "run",
-        "--realtime",
-        "--duration",
-        "6",
-        "--pipeline",
-        &name,
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let (dir, _) = fly_run("rt-idle-busy", &["--realtime", "--duration", "6"]);
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     for b in burners {
         b.join().unwrap();
     }
-    let dir = run_dir(&out);
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
     assert_eq!(rec["lost_total"], 0, "{rec}");
@@ -420,5 +407,4 @@ fn a_real_time_recorder_under_sched_idle_loses_nothing_when_the_cpus_are_busy() 
         // with the CPUs busy the main thread cannot keep up under SCHED_IDLE
         assert_eq!(rec["rt_idle_returned"], true, "{rec}");
     }
-    assert_no_shm(&name);
 }

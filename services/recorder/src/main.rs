@@ -503,22 +503,14 @@ const WRITER_NICE: i32 = 10;
 
 /// Lowers every thread of this process but the calling (main) one to `nice`; returns how many.
 fn lower_other_threads(nice: i32) -> usize {
-    let me = unsafe { libc::syscall(libc::SYS_gettid) } as i64;
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return 0;
-    };
-    let mut n = 0;
-    for t in tasks.flatten() {
-        let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<i64>().ok()) else {
-            continue;
-        };
-        if tid != me
-            && unsafe { libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice) } == 0
-        {
-            n += 1;
-        }
-    }
-    n
+    let me = unsafe { libc::syscall(libc::SYS_gettid) } as i32;
+    yielding::threads()
+        .into_iter()
+        .filter(|&tid| {
+            tid != me
+                && unsafe { libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice) } == 0
+        })
+        .count()
 }
 
 fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {

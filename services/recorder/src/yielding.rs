@@ -128,15 +128,23 @@ pub fn can_return() -> bool {
         .unwrap_or(false)
 }
 
+/// The thread ids of this process (empty if /proc cannot be read).
+pub fn threads() -> Vec<i32> {
+    std::fs::read_dir("/proc/self/task")
+        .map(|tasks| {
+            tasks
+                .flatten()
+                .filter_map(|t| t.file_name().to_str().and_then(|s| s.parse().ok()))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
 /// Puts every thread of this process under `policy`; returns how many it set. Threads the
 /// process starts later inherit the policy of the thread that starts them.
 pub fn apply(policy: Policy) -> usize {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return 0;
-    };
-    tasks
-        .flatten()
-        .filter_map(|t| t.file_name().to_str().and_then(|s| s.parse::<i32>().ok()))
+    threads()
+        .into_iter()
         .filter(|&tid| set_thread(tid, policy))
         .count()
 }
