@@ -9,6 +9,19 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+/// The CPU-burning test runs alone: its two busy loops starve the lockstep runs of the tests
+/// beside it. With them, a lockstep recorder of another pipeline now and then saw none of the
+/// plant's topics for a whole run and the plant went on without it after 2 s (its last 504
+/// samples of each stage topic recorded, no truth), in about one of three runs of this file,
+/// with and without session 14's change; not reproduced with the busy loops outside the test
+/// harness (37 runs). RELIABILITY.md, open points.
+static CPUS: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+/// For every test but the CPU burner: runs beside the others.
+fn cpus_shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    CPUS.read().unwrap_or_else(|e| e.into_inner())
+}
+
 /// One recorded 60 s lockstep hover shared by the tests of this file.
 fn recorded_run() -> &'static (PathBuf, serde_json::Value) {
     static RUN: OnceLock<(PathBuf, serde_json::Value)> = OnceLock::new();
@@ -17,6 +30,7 @@ fn recorded_run() -> &'static (PathBuf, serde_json::Value) {
 
 #[test]
 fn zero_loss_in_a_60s_lockstep_run_with_everything_recorded() {
+    let _cpus = cpus_shared();
     let (dir, s) = recorded_run();
     assert_eq!(s["samples_lost"], 0, "{s}");
     assert_eq!(s["recorder"]["lost_total"], 0);
@@ -51,6 +65,7 @@ fn zero_loss_in_a_60s_lockstep_run_with_everything_recorded() {
 
 #[test]
 fn mcap_decodes_with_the_official_reader_and_converts_in_rerun() {
+    let _cpus = cpus_shared();
     let (dir, _) = recorded_run();
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
@@ -79,6 +94,7 @@ fn mcap_decodes_with_the_official_reader_and_converts_in_rerun() {
 
 #[test]
 fn rrd_verifies_and_holds_the_expected_entities() {
+    let _cpus = cpus_shared();
     let (dir, s) = recorded_run();
     let rrd = dir.join("run.rrd");
     let ticks = s["metrics"]["ticks"].as_u64().unwrap();
@@ -124,6 +140,7 @@ fn rrd_verifies_and_holds_the_expected_entities() {
 
 #[test]
 fn the_viewer_renders_the_default_layout() {
+    let _cpus = cpus_shared();
     let (dir, _) = recorded_run();
     let shot = dir.join("shot.png");
     check(
@@ -138,6 +155,7 @@ fn the_viewer_renders_the_default_layout() {
 
 #[test]
 fn replaying_the_attitude_estimator_is_bit_identical_and_a_new_rho_diverges() {
+    let _cpus = cpus_shared();
     let (dir, _) = recorded_run();
     let mcap = dir.join("run.mcap");
     for stage in [
@@ -186,6 +204,7 @@ fn replaying_the_attitude_estimator_is_bit_identical_and_a_new_rho_diverges() {
 
 #[test]
 fn convert_regenerates_a_valid_rrd() {
+    let _cpus = cpus_shared();
     let (dir, _) = recorded_run();
     let out = dir.join("converted.rrd");
     flightctl(&[
@@ -218,6 +237,7 @@ fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
 
 #[test]
 fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
+    let _cpus = cpus_shared();
     let out = scratch("kill-recorder");
     let name = pipeline("killrec");
     let mut child = spawn_flightctl(&[
@@ -250,6 +270,7 @@ fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
 
 #[test]
 fn streams_live_to_a_running_viewer_server() {
+    let _cpus = cpus_shared();
     // a gRPC server of the real rerun CLI that saves what it receives
     let rerun = python().parent().unwrap().join("rerun");
     let saved = scratch("live").join("live.rrd");
@@ -313,6 +334,7 @@ fn streams_live_to_a_running_viewer_server() {
 /// the scheduler: it hit 2 of 5 manual runs with this wrapper, none of these rounds in two tries.
 #[test]
 fn a_slow_starting_recorder_misses_no_tick() {
+    let _cpus = cpus_shared();
     use std::os::unix::fs::PermissionsExt;
     let real = bin_dir();
     let dir = scratch("slow-recorder");
@@ -380,6 +402,7 @@ fn a_slow_starting_recorder_misses_no_tick() {
 
 #[test]
 fn a_real_time_recorder_under_sched_idle_loses_nothing_when_the_cpus_are_busy() {
+    let _alone = CPUS.write().unwrap_or_else(|e| e.into_inner());
     // Two busy loops keep both CPUs runnable for the whole flight: a recorder left under
     // SCHED_IDLE would get almost no CPU and lose thousands of samples (29,310 in a 21 s run);
     // its watchdog must put it back under the normal policy in time.

@@ -245,6 +245,9 @@ fn realtime(
     let mut per_tick: Option<Vec<(u64, Option<u32>)>> =
         cli.latency_csv.as_ref().map(|_| Vec::new());
     let spin = runtime::anticipation_ns(Clock::Realtime);
+    // the plant sleeps on the mixer's doorbell (one futex wake per tick), or without doorbells
+    // (QUAD_BELLS=0, QUAD_RT_BELLS=0) on its iceoryx2 event
+    let bell_topic = [ipc_types::topic_index(&ipc_types::MOTOR_PWM)];
     outs.publish(plant.frame(), false)?;
     let mut published_at = now_ns();
     loop {
@@ -255,6 +258,8 @@ fn realtime(
         let mut fresh = false;
         let mut lat_us = None;
         loop {
+            // the mixer's doorbell count before the drain (no lost wake-up: see runtime::bell)
+            let since = rt.bells().map(|b| b.snapshot(&bell_topic));
             while let Some(m) = motor.take()? {
                 if m.header.tick == k {
                     if !fresh {
@@ -279,9 +284,16 @@ fn realtime(
                 }
                 continue;
             }
-            let _ = motor
-                .listener()
-                .timed_wait(|_| {}, Duration::from_nanos(deadline - now - 10_000));
+            match (rt.bells(), &since) {
+                (Some(b), Some(since)) => {
+                    let _ = b.wait_since(&bell_topic, since, deadline - now - 10_000);
+                }
+                _ => {
+                    let _ = motor
+                        .listener()
+                        .timed_wait(|_| {}, Duration::from_nanos(deadline - now - 10_000));
+                }
+            }
         }
         runtime::pacing::sleep_until(deadline);
         if runtime::signals::terminated() {

@@ -320,6 +320,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     const NOT_SPLIT: &[(&str, &str)] = &[("QUAD_PIN", "off")];
     // real time: the recorder at the normal policy throughout (before session 13's item 38)
     const RECORDER_RT_NORMAL: &[(&str, &str)] = &[("QUAD_RECORDER_RT_IDLE", "0")];
+    // real time: the stages and the plant wake in the WaitSet (before session 14's item 39)
+    const RT_NO_BELLS: &[(&str, &str)] = &[("QUAD_RT_BELLS", "0")];
     const WRITERS_NICE_0: &[(&str, &str)] = &[("QUAD_RECORDER_WRITER_NICE", "0")];
     // sessions 9 and 10's changes undone: iceoryx2's files on the disk with its own dead-node
     // cleanups, its 128 expired connections per subscriber, and the plant 64 ticks ahead of the
@@ -566,8 +568,9 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // `RT_TUNED_RUNS` times interleaved (off, on, off, on, …) and reports the run of median p99
     // of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
     // which hit either side (p99 on/off 0.57–1.72 in single-run tables).
-    let profiles: [(&str, &[(&str, &str)], usize); 5] = [
+    let profiles: [(&str, &[(&str, &str)], usize); 6] = [
         ("", &[], 1),
+        (", before: no doorbells in real time", RT_NO_BELLS, 1),
         (", before: observers not batched", UNBATCHED, 1),
         (
             ", before: recorder at the normal policy",
@@ -584,11 +587,15 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // the unbatched and normal-policy profiles have no recorder-off row of their own: the
     // defaults' is their reference
     let mut reference_p99 = 0.0;
+    let mut default_off: Option<[f64; 3]> = None;
     for (i, (suffix, env, runs)) in profiles.into_iter().enumerate() {
         let tuned = env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
         let plain = env.is_empty();
         let sides: &[bool] = if env == UNBATCHED || env == RECORDER_RT_NORMAL {
             &[true]
+        } else if env == RT_NO_BELLS {
+            // compared with the defaults' recorder-off row
+            &[false]
         } else {
             &[false, true]
         };
@@ -627,8 +634,19 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             let all = &flown[record as usize];
             let r = RtRun::median_p99(all);
             let p = r.latency();
-            if !record {
+            let vs_default = match (env == RT_NO_BELLS, default_off) {
+                (true, Some(d)) => format!(
+                    "; the defaults' (doorbells) p50 {:.2}×, p99 {:.2}× this",
+                    d[0] / p[0].max(1e-9),
+                    d[1] / p[1].max(1e-9)
+                ),
+                _ => String::new(),
+            };
+            if !record && env != RT_NO_BELLS {
                 reference_p99 = p[1];
+                if plain {
+                    default_off = Some(p);
+                }
             }
             let l = &r.plant["sensor_to_actuator_us"];
             let label = format!(
@@ -652,7 +670,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 &label,
                 fmt3(p),
                 &format!(
-                    "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}{}",
+                    "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}{}{}",
                     l["n"],
                     r.plant["ticks"],
                     r.plant["late"],
@@ -661,6 +679,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                         .map(|ms| format!("; host steal {ms} ms"))
                         .unwrap_or_default(),
                     of_runs,
+                    vs_default,
                     if record {
                         format!("; p99 on/off = {:.2}", p[1] / reference_p99.max(1e-9))
                     } else {

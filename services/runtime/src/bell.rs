@@ -1,9 +1,10 @@
 //! Doorbells: one futex word per topic, in a small shared-memory file of the pipeline
-//! (`/dev/shm/<prefix>quad_bells_v<LAYOUT_VERSION>`), the lockstep chain's wake-up.
+//! (`/dev/shm/<prefix>quad_bells_v<LAYOUT_VERSION>`), the control chain's wake-up (lockstep and
+//! real time; observers still wake in the WaitSet).
 //!
 //! The samples still travel over iceoryx2, and every publisher still notifies the topic's
 //! iceoryx2 event (observers and the fallback path wait on those in a WaitSet). A doorbell is
-//! only the cheaper way for a lockstep stage to sleep until one of its inputs has a sample:
+//! only the cheaper way for a stage of the control chain to sleep until one of its inputs has a sample:
 //! iceoryx2's event is a unix datagram per notification, read back by `recvfrom` after an
 //! `epoll_wait` on the listener's socket; the doorbell is an atomic counter and, only when a
 //! consumer sleeps on it, one `futex` wake (measured on this project's 2-vCPU VM, pipeline on one
@@ -202,7 +203,7 @@ impl Bells {
 }
 
 /// Bell counts of a wait set ([`Bells::snapshot`]).
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Snapshot([u32; MAX_WAIT]);
 
 /// Inputs a stage can sleep on at once (futex_waitv allows 128).

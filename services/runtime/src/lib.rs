@@ -7,10 +7,10 @@
 //!   the same name to wake consumers; a stale binary gets an error naming the topic and both
 //!   layout versions;
 //! * a **WaitSet loop** ([`Runtime::run`]) that sleeps until an input's event arrives, consumes
-//!   the events and hands control to the stage, which drains its inputs fully; in lockstep the
-//!   plant and stages sleep on their inputs' futex **doorbells** instead ([`bell`]: the samples
-//!   still travel over iceoryx2), after a short poll when they have a CPU each, at once and
-//!   under SCHED_BATCH when they share one (the recording split);
+//!   the events and hands control to the stage, which drains its inputs fully; the plant and
+//!   stages sleep on their inputs' futex **doorbells** instead ([`bell`]: the samples still
+//!   travel over iceoryx2), in lockstep after a short poll when they have a CPU each, at once
+//!   and under SCHED_BATCH when they share one (the recording split);
 //! * the **lockstep join** ([`Pending`]): a stage with several inputs steps tick `k` only once
 //!   every input the rate table says is due at `k` has arrived;
 //! * **heartbeat and lifecycle** events on the lifecycle topic, **clean shutdown** on
@@ -542,8 +542,15 @@ pub fn spin_budget_ns(clock: Clock, stage: Stage, doorbells: bool) -> u64 {
         * 1000
 }
 
-/// The longest a stage sleeps on its doorbells before it looks at its inputs anyway.
-const BELL_SLEEP_MAX: Duration = Duration::from_millis(20);
+/// The longest a stage sleeps on its doorbells before it looks at its inputs anyway: in
+/// lockstep 20 ms, in real time 5 ms (2.5 ticks), so that the input of a publisher that does
+/// not ring is at most that late instead of stalling the stage.
+fn bell_sleep_max(clock: Clock) -> Duration {
+    match clock {
+        Clock::Lockstep => Duration::from_millis(20),
+        _ => Duration::from_millis(5),
+    }
+}
 
 /// Whether the plant and stages are pinned to one CPU (`QUAD_PIN_STAGES`).
 fn stages_share_a_cpu() -> bool {
@@ -555,9 +562,17 @@ fn bells_enabled() -> bool {
     std::env::var("QUAD_BELLS").map_or(true, |v| v != "0")
 }
 
-/// The pipeline's doorbells in lockstep, if enabled and the kernel has them.
+/// Doorbells in real time too, unless `QUAD_RT_BELLS=0` (the bench's "before" row). A hop
+/// through the WaitSet is a datagram, an `epoll_wait` and a `recvfrom`; through a doorbell one
+/// `futex` wake: real-time sensor→actuator p50 ~160 vs ~210 µs and p99 ~475 vs ~620 µs on the
+/// AMD EPYC host (default profile, interleaved runs, session 14; BENCHMARKS.md item 39).
+fn rt_bells_enabled() -> bool {
+    std::env::var("QUAD_RT_BELLS").map_or(true, |v| v != "0")
+}
+
+/// The pipeline's doorbells, if enabled and the kernel has them.
 fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells>> {
-    if clock != Clock::Lockstep || !bells_enabled() {
+    if !bells_enabled() || (clock != Clock::Lockstep && !rt_bells_enabled()) {
         return None;
     }
     match bell::Bells::open(pipeline) {
@@ -907,7 +922,8 @@ pub struct Runtime {
     rejected: u64,
     last_tick: u64,
     last_beat: Option<u64>,
-    /// The pipeline's doorbells, in lockstep ([`bell`]; `QUAD_BELLS=0`: none).
+    /// The pipeline's doorbells ([`bell`]; `QUAD_BELLS=0`: none; `QUAD_RT_BELLS=0`: none in
+    /// real time).
     bells: Option<std::sync::Arc<bell::Bells>>,
 }
 
@@ -1197,7 +1213,7 @@ impl Runtime {
                     .map_err(|e| anyhow!("waitset attach: {e:?}"))?,
             );
         }
-        // lockstep stages sleep on their inputs' doorbells instead of the WaitSet
+        // the plant's stages sleep on their inputs' doorbells instead of the WaitSet
         let bells = self.bells.clone().filter(|_| !is_observer(self.stage));
         let mut triggers: Vec<&dyn Wake> =
             inputs.iter().copied().filter(|i| i.triggers()).collect();
@@ -1214,6 +1230,10 @@ impl Runtime {
             _ => bell::Snapshot::default(),
         };
         let mut since = snapshot();
+        // timeouts that found an input waiting without a ring: a publisher that does not ring
+        // (warned once, at the third: one sample can come silently, handed over as history)
+        const SILENT_WARN: u32 = 3;
+        let mut silent = 0u32;
         // inputs may already hold samples (history, or sent before we attached)
         if body(self)? == Next::Stop {
             return Ok(false);
@@ -1243,11 +1263,26 @@ impl Runtime {
             }
             if let (false, Some(b), Some(t)) = (found, &bells, &topics) {
                 // as after a WaitSet timeout, the body runs even when nothing came; at most
-                // BELL_SLEEP_MAX, so that a publisher that does not ring (a process started
+                // bell_sleep_max, so that a publisher that does not ring (a process started
                 // with QUAD_BELLS=0, a binary from before the doorbells) slows the chain
                 // instead of stalling it
-                let max = timeout.min(BELL_SLEEP_MAX).as_nanos() as u64;
-                let _ = b.wait_since(t, &since, max);
+                let max = timeout.min(bell_sleep_max(self.clock)).as_nanos() as u64;
+                if b.wait_since(t, &since, max) == bell::Rung::Timeout
+                    && silent < SILENT_WARN
+                    && triggers.iter().any(|i| i.pending() == Some(true))
+                    // (and still no ring: not one that came just after the timeout)
+                    && b.snapshot(t) == since
+                {
+                    silent += 1;
+                }
+                if silent == SILENT_WARN {
+                    silent += 1;
+                    tracing::warn!(
+                        "{}: an input arrived without ringing its doorbell (a publisher started with QUAD_BELLS=0 or QUAD_RT_BELLS=0, or built before the doorbells): its samples are read up to {} ms late",
+                        self.stage.name(),
+                        max / 1_000_000
+                    );
+                }
                 found = true;
             }
             if found {
@@ -1298,6 +1333,11 @@ impl Runtime {
                 }
             }
         }
+    }
+
+    /// The pipeline's doorbells, if this process uses them.
+    pub fn bells(&self) -> Option<&bell::Bells> {
+        self.bells.as_deref()
     }
 
     /// The tick of the last step (0 before the first).
