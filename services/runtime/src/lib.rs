@@ -564,8 +564,9 @@ fn bells_enabled() -> bool {
 
 /// Doorbells in real time too, unless `QUAD_RT_BELLS=0` (the bench's "before" row). A hop
 /// through the WaitSet is a datagram, an `epoll_wait` and a `recvfrom`; through a doorbell one
-/// `futex` wake: real-time sensor→actuator p50 ~160 vs ~210 µs and p99 ~475 vs ~620 µs on the
-/// AMD EPYC host (default profile, interleaved runs, session 14; BENCHMARKS.md item 39).
+/// `futex` wake: real-time sensor→actuator p50 ~165 vs ~220 µs and p99 ~540 vs ~790 µs on the
+/// AMD EPYC host (default profile, recorder on, medians of 6 + 6 interleaved runs, session 14;
+/// BENCHMARKS.md item 39).
 fn rt_bells_enabled() -> bool {
     std::env::var("QUAD_RT_BELLS").map_or(true, |v| v != "0")
 }
@@ -1213,7 +1214,8 @@ impl Runtime {
                     .map_err(|e| anyhow!("waitset attach: {e:?}"))?,
             );
         }
-        // the plant's stages sleep on their inputs' doorbells instead of the WaitSet
+        // the plant and the stages (not the observers) sleep on their inputs' doorbells
+        // instead of the WaitSet
         let bells = self.bells.clone().filter(|_| !is_observer(self.stage));
         let mut triggers: Vec<&dyn Wake> =
             inputs.iter().copied().filter(|i| i.triggers()).collect();
