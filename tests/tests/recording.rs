@@ -397,6 +397,8 @@ fn a_slow_starting_recorder_misses_no_tick() {
                 "round {round}: the recorder has {n} samples of {topic} for {ticks} ticks"
             );
         }
+        // samples overwritten before the recorder's first read count as lost (finding 18)
+        assert_eq!(rec["lost_total"], 0, "round {round}: {rec}");
     }
 }
 

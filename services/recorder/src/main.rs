@@ -279,22 +279,61 @@ trait AnyTap {
     fn topic(&self) -> &'static str;
 }
 
-struct Tap<T: Message>(Input<T>);
+/// A subscriber of one topic. Besides the sequence gaps its [`Input`] counts, it counts the
+/// samples a publisher sent before the first one read here: every publisher numbers its samples
+/// from 1, and the plant and stages only publish once the recorder has started, so a first
+/// sample numbered n means n − 1 were overwritten unread (a recorder held up at its start; the
+/// gap check, which compares a sample with the one before, cannot see them). The lifecycle
+/// topic is left out: its publishers (every process) may announce START before the recorder
+/// subscribes.
+struct Tap<T: Message> {
+    input: Input<T>,
+    start: std::cell::RefCell<StartGaps>,
+}
+
+impl<T: Message> Tap<T> {
+    fn new(input: Input<T>) -> Tap<T> {
+        Tap {
+            input,
+            start: Default::default(),
+        }
+    }
+}
+
+/// Samples each publisher (instance id) sent before the first one read: its first sequence
+/// number less one (publishers number from 1).
+#[derive(Debug, Default)]
+struct StartGaps {
+    seen: std::collections::HashSet<u64>,
+    missed: u64,
+}
+
+impl StartGaps {
+    fn see(&mut self, instance: u64, seq: u64) {
+        if self.seen.insert(instance) {
+            self.missed += seq.saturating_sub(1);
+        }
+    }
+}
 
 impl<T: Message> AnyTap for Tap<T> {
     fn drain(&self, sink: &mut Sink) -> Result<usize> {
         let mut n = 0;
-        while let Some(m) = self.0.take()? {
+        while let Some(m) = self.input.take()? {
+            if T::TOPIC.name != STAGE_STATUS.name {
+                let h = m.header();
+                self.start.borrow_mut().see(h.instance_id, h.seq);
+            }
             sink.handle(&m)?;
             n += 1;
         }
         Ok(n)
     }
     fn lost(&self) -> u64 {
-        self.0.lost()
+        self.input.lost() + self.start.borrow().missed
     }
     fn wake(&self) -> &dyn Wake {
-        &self.0
+        &self.input
     }
     fn topic(&self) -> &'static str {
         T::TOPIC.name
@@ -305,19 +344,19 @@ fn taps(rt: &Runtime) -> Result<Vec<Box<dyn AnyTap>>> {
     let buf = runtime::observer_buffer();
     // the truth last: every stage output of tick k is out before the truth of tick k + 1
     Ok(vec![
-        Box::new(Tap(rt.subscriber::<RawImu>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<Range>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<Flow>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<Tachometer>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<ImuCal>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<AttitudeEst>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<HeightEst>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<Setpoint>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<AttitudeCmd>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<ThrustMoments>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<MotorPwm>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<StageStatus>(buf, 0)?)),
-        Box::new(Tap(rt.subscriber::<Truth>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<RawImu>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<Range>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<Flow>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<Tachometer>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<ImuCal>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<AttitudeEst>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<HeightEst>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<Setpoint>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<AttitudeCmd>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<ThrustMoments>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<MotorPwm>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<StageStatus>(buf, 0)?)),
+        Box::new(Tap::new(rt.subscriber::<Truth>(buf, 0)?)),
     ])
 }
 
@@ -587,5 +626,26 @@ fn dispatch(sink: &mut Sink, m: &recording::Recorded) -> Result<Result<()>> {
         t if t == MOTOR_PWM.name => go::<MotorPwm>(sink, d),
         t if t == STAGE_STATUS.name => go::<StageStatus>(sink, d),
         _ => Ok(Ok(())), // /tf and observer acks: derived or infrastructure
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::StartGaps;
+
+    #[test]
+    fn samples_before_the_first_read_count_per_publisher() {
+        let mut g = StartGaps::default();
+        // read from the first sample on: nothing missed
+        g.see(7, 1);
+        g.see(7, 2);
+        assert_eq!(g.missed, 0);
+        // a second publisher (a restarted or swapped-in instance) read from its 4th sample
+        g.see(9, 4);
+        assert_eq!(g.missed, 3);
+        // later samples of a known publisher are the gap check's business, not this one's
+        g.see(9, 10);
+        g.see(7, 50);
+        assert_eq!(g.missed, 3);
     }
 }
