@@ -305,11 +305,17 @@ impl<T: Message> Tap<T> {
 #[derive(Debug, Default)]
 struct StartGaps {
     seen: std::collections::HashSet<u64>,
+    /// The last sample's publisher: almost every sample's (one publisher per topic), no lookup.
+    last: Option<u64>,
     missed: u64,
 }
 
 impl StartGaps {
     fn see(&mut self, instance: u64, seq: u64) {
+        if self.last == Some(instance) {
+            return;
+        }
+        self.last = Some(instance);
         if self.seen.insert(instance) {
             self.missed += seq.saturating_sub(1);
         }
@@ -646,6 +652,10 @@ mod tests {
         // later samples of a known publisher are the gap check's business, not this one's
         g.see(9, 10);
         g.see(7, 50);
+        g.see(9, 11);
         assert_eq!(g.missed, 3);
+        // a third one, after the others
+        g.see(11, 2);
+        assert_eq!(g.missed, 4);
     }
 }
