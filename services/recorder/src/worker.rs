@@ -2,11 +2,20 @@
 //! the main thread only drains, hands work over and acknowledges; a writer that falls behind
 //! fills the queue and so holds the main thread (and through the acknowledgements the plant)
 //! back, instead of buffering without limit. Its first error ends it and comes back from the
-//! next [`Worker::send`] or from [`Worker::finish`]; dropping a worker waits for it.
+//! next [`Worker::send`] or from [`Worker::finish`]; dropping a worker waits for it. A hand-over
+//! that waits [`STARVED`] for room means the writers are starved (in lockstep they run at nice
+//! 10, and CPU-bound work at nice 0 beside the pipeline can leave them almost nothing): they are
+//! put back at nice 0 for the rest of the run ([`crate::writers_starved`]).
 
 use anyhow::{anyhow, Result};
 use crossbeam_channel::{Receiver, Sender};
 use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// How long a hand-over waits for room before the writers count as starved. In flight the
+/// queues drain within milliseconds; the lockstep plant gives up on an observer that has not
+/// acknowledged for 2 s.
+pub const STARVED: Duration = Duration::from_millis(100);
 
 pub struct Worker<J: Send + 'static> {
     name: &'static str,
@@ -40,7 +49,15 @@ impl<J: Send + 'static> Worker<J> {
             .tx
             .as_ref()
             .ok_or_else(|| anyhow!("{name}: already finished"))?;
-        if tx.send(job).is_err() {
+        let sent = match tx.send_timeout(job, STARVED) {
+            Ok(()) => Ok(()),
+            Err(crossbeam_channel::SendTimeoutError::Timeout(job)) => {
+                crate::writers_starved();
+                tx.send(job).map_err(|_| ())
+            }
+            Err(crossbeam_channel::SendTimeoutError::Disconnected(_)) => Err(()),
+        };
+        if sent.is_err() {
             // the thread ended early: its error says why
             return Err(self
                 .finish()
