@@ -438,9 +438,9 @@ fn record(
     // lowered only where they can be put back (raising a priority needs CAP_SYS_NICE or an
     // RLIMIT_NICE that allows nice 0): a writer starved at nice 10 would hold the recorder
     // back until the plant gives up on it
-    if nice > 0 && can_renice_back(nice) {
+    if nice > 0 && yielding::can_renice_back(nice) {
         let n = lower_other_threads(nice);
-        WRITERS_NICE.store(nice, std::sync::atomic::Ordering::SeqCst);
+        WRITERS_LOWERED.store(true, std::sync::atomic::Ordering::SeqCst);
         tracing::debug!("recorder: {n} writer threads at nice {nice}");
     }
     // real time: under SCHED_IDLE while it keeps up, back to normal for good once it falls
@@ -552,8 +552,8 @@ fn writer_nice() -> i32 {
 /// 125 s flight (interleaved, session 7).
 const WRITER_NICE: i32 = 10;
 
-/// The nice value the writer threads run at (0: untouched), and whether they were put back.
-static WRITERS_NICE: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(0);
+/// Whether the writer threads were lowered (lockstep), and whether they were put back.
+static WRITERS_LOWERED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 static WRITERS_RENICED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Called by the main thread when a hand-over to a writer waited [`worker::STARVED`]: the
@@ -563,7 +563,7 @@ static WRITERS_RENICED: std::sync::atomic::AtomicBool = std::sync::atomic::Atomi
 /// finding 19). Puts every thread but the main one back at nice 0 for the rest of the run, once.
 pub(crate) fn writers_starved() {
     use std::sync::atomic::Ordering::SeqCst;
-    if WRITERS_NICE.load(SeqCst) == 0 || WRITERS_RENICED.swap(true, SeqCst) {
+    if !WRITERS_LOWERED.load(SeqCst) || WRITERS_RENICED.swap(true, SeqCst) {
         return;
     }
     let n = lower_other_threads(0);
@@ -571,17 +571,6 @@ pub(crate) fn writers_starved() {
         "recorder: the writers fell behind (a hand-over waited {} ms): {n} threads back at nice 0 for the rest of the run",
         worker::STARVED.as_millis()
     );
-}
-
-/// Whether a thread of this process lowered to `nice` can come back to 0 (probed on a thread
-/// of its own).
-fn can_renice_back(nice: i32) -> bool {
-    std::thread::spawn(move || {
-        let set = |n: i32| unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, n) } == 0;
-        set(nice) && set(0)
-    })
-    .join()
-    .unwrap_or(false)
 }
 
 /// Lowers every thread of this process but the calling (main) one to `nice`; returns how many.

@@ -123,9 +123,22 @@ pub fn set_thread(tid: i32, policy: Policy) -> bool {
 /// then ends; without it the recorder must not go idle (it could not recover from falling
 /// behind).
 pub fn can_return() -> bool {
-    std::thread::spawn(|| set_thread(0, Policy::Idle) && set_thread(0, Policy::Normal))
-        .join()
-        .unwrap_or(false)
+    probe(|| set_thread(0, Policy::Idle) && set_thread(0, Policy::Normal))
+}
+
+/// Whether a thread of this process lowered to `nice` can come back to nice 0 (the same
+/// privilege as [`can_return`]); tried on a thread of its own.
+pub fn can_renice_back(nice: i32) -> bool {
+    probe(move || {
+        let set = |n: i32| unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, n) } == 0;
+        set(nice) && set(0)
+    })
+}
+
+/// Runs `f` on a thread of its own (which then ends, taking any change of its own scheduling
+/// with it).
+fn probe(f: impl FnOnce() -> bool + Send + 'static) -> bool {
+    std::thread::spawn(f).join().unwrap_or(false)
 }
 
 /// The thread ids of this process (empty if /proc cannot be read).
