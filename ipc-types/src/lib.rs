@@ -484,7 +484,10 @@ pub mod lifecycle {
     pub const SWAP_FAILED: u64 = 7;
     /// The mixer's failsafe changed state (`text`: Hold, Descend or Stop).
     pub const FAILSAFE: u64 = 8;
-    pub const NAMES: [&str; 9] = [
+    /// The plant measured the lockstep hand-over on the stages' shared CPU (`text`:
+    /// `handover=sleep|yield sleep_tick_us=… yield_tick_us=…`; `runtime::handover`).
+    pub const HANDOVER: u64 = 9;
+    pub const NAMES: [&str; 10] = [
         "start",
         "heartbeat",
         "exit",
@@ -494,6 +497,7 @@ pub mod lifecycle {
         "swap_ready",
         "swap_failed",
         "failsafe",
+        "handover",
     ];
 }
 

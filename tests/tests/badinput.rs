@@ -342,3 +342,30 @@ fn a_command_to_a_pipeline_that_is_not_running_fails_clearly_and_leaves_no_file(
         assert!(files().is_empty(), "{args:?} left {:?}", files());
     }
 }
+
+#[test]
+fn an_unknown_hand_over_is_refused_before_anything_starts() {
+    let name = pipeline("badhandover");
+    let out = scratch("badhandover");
+    let o = Command::new(bin_dir().join("flightctl"))
+        .args(["run", "--duration", "1", "--pipeline", &name, "--out"])
+        .arg(&out)
+        .env("RUST_LOG", "warn")
+        .env("QUAD_CONFIG", repo_root().join("config"))
+        .env("QUAD_HANDOVER", "spin")
+        .output()
+        .expect("flightctl runs");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!o.status.success(), "{text}");
+    assert!(
+        text.contains("QUAD_HANDOVER=`spin`") && text.contains("auto, sleep or yield"),
+        "{text}"
+    );
+    assert!(!text.contains("panicked"), "{text}");
+    assert!(processes_of(&name).is_empty());
+    assert_no_shm(&name);
+}

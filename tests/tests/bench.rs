@@ -24,7 +24,7 @@ fn bench_runs_and_reports_every_row() {
         "per hop through the stage runtime, doorbells on one CPU",
         "lockstep full stack, recorder on, before: no doorbells",
         "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, 128 expired connections, window 64",
-        "lockstep full stack, recorder on, before: 128 expired connections, window 120",
+        "lockstep full stack, recorder on, before: the hand-over always by sleeping",
         "observers on CPU 1, before: no doorbells",
         "recorder off, before: no spin",
         "recorder on, before: no spin",

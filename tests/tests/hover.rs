@@ -75,24 +75,59 @@ fn harness_is_bit_identical_to_multi_process() {
     assert!(mp == hp, "harness and multi-process trajectories differ");
 }
 
-/// The lockstep trajectory does not depend on how the processes wake each other: doorbells on
-/// the recording split's shared CPU (no spin, SCHED_BATCH; the default), the iceoryx2 WaitSet
-/// (`QUAD_BELLS=0`), and doorbells after a spin on both CPUs (`QUAD_PIN=off`).
+/// The lockstep trajectory does not depend on how the processes wake each other: on the
+/// recording split's shared CPU the hand-over the plant measures (the default: it flies blocks
+/// with each hand-over and switches between them mid-run), always sleeping on the doorbells
+/// (SCHED_BATCH, no spin), always yielding first; the iceoryx2 WaitSet (`QUAD_BELLS=0`); and
+/// doorbells after a spin on both CPUs (`QUAD_PIN=off`).
 #[test]
 fn wake_mechanisms_give_the_same_trajectory() {
-    let truth = |tag: &str, env: &[(&str, &str)]| {
+    let split = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+    let flight = |tag: &str, env: &[(&str, &str)]| {
         let (dir, s) = fly_run_env(tag, &["--duration", "3", "--seed", "9"], env);
         assert_eq!(s["completed"], true, "{tag}");
         assert_eq!(s["samples_lost"], 0, "{tag}");
-        std::fs::read(dir.join("truth.bin")).unwrap()
+        (std::fs::read(dir.join("truth.bin")).unwrap(), s)
     };
-    let bells = truth("wake-bells", &[]);
-    let waitset = truth("wake-waitset", &[("QUAD_BELLS", "0")]);
-    let spread = truth("wake-spread", &[("QUAD_PIN", "off")]);
-    assert!(bells.len() > 1000 * std::mem::size_of::<ipc_types::Truth>());
+    let (measured, s) = flight("wake-bells", &[]);
+    if split {
+        // the measurement ran (after 500 ticks, four blocks of 250) and is reported
+        let h = &s["handover"];
+        assert_eq!(h["source"], "measured", "{h}");
+        assert!(h["measurements"].as_u64().unwrap() >= 1, "{h}");
+        for k in ["sleep_tick_us", "yield_tick_us"] {
+            assert!(h[k].as_f64().is_some_and(|us| us > 0.0), "{h}");
+        }
+        assert!(
+            ["sleep", "yield"].contains(&h["handover"].as_str().unwrap()),
+            "{h}"
+        );
+    }
+    let (sleep, s) = flight("wake-sleep", &[("QUAD_HANDOVER", "sleep")]);
+    if split {
+        assert_eq!(s["handover"]["handover"], "sleep");
+        assert_eq!(s["handover"]["source"], "QUAD_HANDOVER");
+    }
+    let (yielding, _) = flight("wake-yield", &[("QUAD_HANDOVER", "yield")]);
+    let (waitset, _) = flight("wake-waitset", &[("QUAD_BELLS", "0")]);
+    let (spread, s) = flight("wake-spread", &[("QUAD_PIN", "off")]);
+    // no shared CPU, nothing to choose
+    assert!(s["handover"].is_null(), "{}", s["handover"]);
+    assert!(measured.len() > 1000 * std::mem::size_of::<ipc_types::Truth>());
     assert!(
-        bells == waitset,
+        measured == sleep,
+        "measured and sleeping hand-overs' trajectories differ"
+    );
+    assert!(
+        measured == yielding,
+        "measured and yielding hand-overs' trajectories differ"
+    );
+    assert!(
+        measured == waitset,
         "doorbells and WaitSet trajectories differ"
     );
-    assert!(bells == spread, "one-CPU and two-CPU trajectories differ");
+    assert!(
+        measured == spread,
+        "one-CPU and two-CPU trajectories differ"
+    );
 }

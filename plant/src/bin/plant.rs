@@ -145,6 +145,10 @@ fn lockstep(
     let mut finished = false;
     let mut pending: Option<MotorPwm> = None;
     let window = runtime::observer_window();
+    // on the stages' shared CPU: measure the hand-over, and keep the faster (runtime::handover)
+    let mut tuner = rt
+        .follows_handover()
+        .then(runtime::handover::Tuner::default);
     let observers_ok = |observed: &HashMap<u64, u64>, required: usize, tick: u64| {
         tick < window
             || (observed.len() >= required && observed.values().all(|a| a + window >= tick))
@@ -206,6 +210,9 @@ fn lockstep(
             }
             plant.step(&cmd.pwm);
             rt.stepped(plant.tick());
+            if let Some(t) = tuner.as_mut() {
+                handover_turn(rt, t, plant.tick());
+            }
             let last = plant.ended();
             outs.publish(plant.frame(), last)?;
             if last {
@@ -222,6 +229,31 @@ fn lockstep(
         held_for.as_secs_f64()
     );
     Ok(())
+}
+
+/// A tick of the hand-over measurement: sets the hand-over the stages follow, and reports a
+/// measurement's outcome on the lifecycle topic (the launcher's summary, the recording's log).
+fn handover_turn(rt: &mut Runtime, t: &mut runtime::handover::Tuner, tick: u64) {
+    use runtime::handover::{report_text, Event};
+    let Some(e) = t.observe(tick, runtime::pacing::now_ns()) else {
+        return;
+    };
+    let Some(bells) = rt.bells() else {
+        return;
+    };
+    match e {
+        Event::Fly(h) => bells.set_handover(h),
+        Event::Measured(h, ns) => {
+            bells.set_handover(h);
+            let text = report_text(h, ns);
+            if t.measurements == 1 {
+                tracing::info!("plant: hand-over measured at tick {tick}: {text}");
+            } else {
+                tracing::debug!("plant: hand-over measured at tick {tick}: {text}");
+            }
+            rt.lifecycle(lifecycle::HANDOVER, 0, &text);
+        }
+    }
 }
 
 fn realtime(

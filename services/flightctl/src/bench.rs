@@ -332,11 +332,9 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ("QUAD_IOX_EXPIRED_BUFFER", "128"),
         ("QUAD_OBSERVER_WINDOW", "64"),
     ];
-    // session 10's changes undone: 128 expired connections per subscriber, window 120
-    const SESSION_9: &[(&str, &str)] = &[
-        ("QUAD_IOX_EXPIRED_BUFFER", "128"),
-        ("QUAD_OBSERVER_WINDOW", "120"),
-    ];
+    // on the recording split's shared CPU: always sleep on the doorbells (before session 15's
+    // item 40, the hand-over measured by the plant)
+    const SLEEP_HANDOVER: &[(&str, &str)] = &[("QUAD_HANDOVER", "sleep")];
     let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 15] = [
         (
             "lockstep full stack, recorder off, before: no spin",
@@ -387,10 +385,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             SESSION_8,
         ),
         (
-            "lockstep full stack, recorder on, before: 128 expired connections, window 120",
+            "lockstep full stack, recorder on, before: the hand-over always by sleeping",
             true,
             None,
-            SESSION_9,
+            SLEEP_HANDOVER,
         ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),
@@ -432,6 +430,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         lost: u64,
         recorder: Option<serde_json::Value>,
         rrd_bytes: Option<u64>,
+        handover: Option<launcher::HandoverReport>,
     }
     let mut flights: Vec<Vec<Flight>> = lockstep_runs.iter().map(|_| Vec::new()).collect();
     for _ in 0..rounds {
@@ -462,6 +461,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                 lost: s.samples_lost,
                 recorder: s.recorder.clone(),
                 rrd_bytes: std::fs::metadata(dir.join("run.rrd")).ok().map(|m| m.len()),
+                handover: s.handover.clone(),
             });
         }
     }
@@ -473,7 +473,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             label,
             format!("{:.1}× real time", s.speed),
             &format!(
-                "{:.1} s sim in {:.2} s wall (incl. start-up {:.0} ms and shutdown {:.0} ms; {:.0} µs per tick), {} samples lost{}",
+                "{:.1} s sim in {:.2} s wall (incl. start-up {:.0} ms and shutdown {:.0} ms; {:.0} µs per tick), {} samples lost{}{}",
                 s.sim_s,
                 s.wall_s,
                 s.startup_s * 1e3,
@@ -484,6 +484,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                     format!("; median of {} interleaved runs ({}×)", runs.len(), all.join(", "))
                 } else {
                     String::new()
+                },
+                match &s.handover {
+                    Some(h) => format!("; hand-over {}", h.text()),
+                    None => String::new(),
                 }
             ),
         ));

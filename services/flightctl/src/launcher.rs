@@ -78,7 +78,80 @@ pub struct Summary {
     pub swaps: Vec<SwapRecord>,
     /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording.
     pub recorder: Option<serde_json::Value>,
+    /// Lockstep with the stages on one CPU (the recording split): how they hand a tick on.
+    pub handover: Option<HandoverReport>,
     pub config: StackConfig,
+}
+
+/// The hand-over of a lockstep pipeline whose plant and stages share one CPU
+/// ([`runtime::handover`]): what was flown, and how it was chosen.
+#[derive(Debug, Clone, Serialize)]
+pub struct HandoverReport {
+    /// `sleep` (on the doorbells) or `yield` (poll, yielding the CPU, then sleep).
+    pub handover: String,
+    /// The CPU the stages share.
+    pub cpu: usize,
+    /// `measured` (by the plant, in the run), `QUAD_HANDOVER` (set by the user), or `not
+    /// measured` (a run too short for the measurement: sleep).
+    pub source: String,
+    /// The plant's last measurement: µs of wall time per tick with each hand-over.
+    pub sleep_tick_us: Option<f64>,
+    pub yield_tick_us: Option<f64>,
+    /// Measurements in the run (one after start-up, then every 50 s of sim).
+    pub measurements: usize,
+}
+
+impl HandoverReport {
+    /// One line for people.
+    pub fn text(&self) -> String {
+        match (self.sleep_tick_us, self.yield_tick_us) {
+            (Some(s), Some(y)) => format!(
+                "{} on CPU {} (measured: a tick {s:.1} µs sleeping on the doorbells, {y:.1} µs yielding)",
+                self.handover, self.cpu
+            ),
+            _ => format!("{} on CPU {} ({})", self.handover, self.cpu, self.source),
+        }
+    }
+}
+
+/// The CPU the plant and stages of a lockstep pipeline share with doorbells (`split`, or
+/// `QUAD_PIN_STAGES` set by the user), if they share one.
+fn shared_stage_cpu(spec: &PipelineSpec, split: Option<(usize, usize)>) -> Option<usize> {
+    if spec.clock != Clock::Lockstep || !runtime::bells_enabled() {
+        return None;
+    }
+    let pinned = std::env::var("QUAD_PIN_STAGES")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok());
+    split.map(|(stages, _)| stages).or(pinned)
+}
+
+/// What the run's hand-over was: from the plant's HANDOVER lifecycle events, or
+/// `QUAD_HANDOVER`.
+fn handover_report(
+    cpu: Option<usize>,
+    fixed: Option<runtime::handover::Handover>,
+    lifecycle: &[StageStatus],
+) -> Option<HandoverReport> {
+    let cpu = cpu?;
+    let measured: Vec<_> = lifecycle
+        .iter()
+        .filter(|e| e.stage == Stage::Plant as u64 && e.event == lifecycle::HANDOVER)
+        .filter_map(|e| runtime::handover::parse_report(&e.text()))
+        .collect();
+    let report = |h: &str, source: &str, s: Option<f64>, y: Option<f64>| HandoverReport {
+        handover: h.to_string(),
+        cpu,
+        source: source.to_string(),
+        sleep_tick_us: s,
+        yield_tick_us: y,
+        measurements: measured.len(),
+    };
+    Some(match (fixed, measured.last()) {
+        (Some(h), _) => report(h.name(), runtime::handover::VAR, None, None),
+        (None, Some((h, s, y))) => report(h.name(), "measured", Some(*s), Some(*y)),
+        (None, None) => report("sleep", "not measured: a short run", None, None),
+    })
 }
 
 /// Folder of the running executable (where cargo puts all our binaries).
@@ -170,6 +243,7 @@ impl Proc {
 
 fn spawn(
     opts: &PipelineSpec,
+    env: &[(&str, String)],
     name: &str,
     program: &Path,
     args: &[String],
@@ -186,11 +260,8 @@ fn spawn(
             },
         )
         .env("QUAD_CONFIG", &opts.config_dir)
-        .env("QUAD_INSTANCE", instance.to_string());
-    if let Some((stages, observers)) = default_split(opts) {
-        cmd.env("QUAD_PIN_STAGES", stages.to_string())
-            .env("QUAD_PIN_OBSERVERS", observers.to_string());
-    }
+        .env("QUAD_INSTANCE", instance.to_string())
+        .envs(env.iter().map(|(k, v)| (k, v)));
     if opts.quiet {
         cmd.env(
             "RUST_LOG",
@@ -269,6 +340,15 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     runtime::signals::install();
     // (before any pinning of this thread)
     let split = default_split(spec);
+    // (an unknown QUAD_HANDOVER: an error before anything starts)
+    let fixed_handover = runtime::handover::fixed()?;
+    let shared_cpu = shared_stage_cpu(spec, split);
+    // every process gets the same placement, restarted and swapped-in ones too
+    let mut child_env: Vec<(&str, String)> = Vec::new();
+    if let Some((stages, observers)) = split {
+        child_env.push(("QUAD_PIN_STAGES", stages.to_string()));
+        child_env.push(("QUAD_PIN_OBSERVERS", observers.to_string()));
+    }
     // `--pin-cpu` pins this thread for the run only: a bench that flies several pipelines from
     // one thread ran every later one on that CPU too (its real-time rows among them)
     let _restore = AffinityGuard::save();
@@ -315,7 +395,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     let mut shadow_texts: std::collections::HashMap<u64, String> = Default::default();
     let result = (|| -> Result<bool> {
         for (i, (st, program, args)) in spec.stages.iter().enumerate() {
-            let mut p = spawn(spec, st.name(), program, args, 100 + i as u64)?;
+            let mut p = spawn(spec, &child_env, st.name(), program, args, 100 + i as u64)?;
             p.stage = Some((*st, program.clone(), args.clone()));
             procs.push(p);
         }
@@ -323,6 +403,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         plant_spawned = Some(Instant::now());
         procs.push(spawn(
             spec,
+            &child_env,
             "plant",
             &spec.bin_dir.join("plant"),
             &spec.plant_args,
@@ -434,7 +515,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                 args.push("--shadow-of".into());
                 args.push(procs[i].instance.to_string());
                 let instance = 2000 + swaps.len() as u64 + procs.len() as u64;
-                let mut p = spawn(spec, st.name(), &program, &args, instance)?;
+                let mut p = spawn(spec, &child_env, st.name(), &program, &args, instance)?;
                 // what a later restart of the new instance starts with (no --shadow-of)
                 args.truncate(args.len() - 2);
                 p.stage = Some((st, program.clone(), args));
@@ -605,7 +686,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                 args.push("--resume".into());
                 args.push(spec.work_dir.display().to_string());
                 let instance = 1000 + restarts.len() as u64 + 1;
-                let mut p = spawn(spec, st.name(), &program, &args, instance)?;
+                let mut p = spawn(spec, &child_env, st.name(), &program, &args, instance)?;
                 p.stage = Some((st, program, procs[i].stage.as_ref().unwrap().2.clone()));
                 let pid = p.child.id();
                 procs[i].restarted = true;
@@ -674,6 +755,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     observed.swaps = swaps;
     observed.failed_swaps = failed_swaps;
     observed.startup_s = plant_spawned.map_or(0.0, |t| (t - t_start).as_secs_f64());
+    observed.handover = handover_report(shared_cpu, fixed_handover, &observed.lifecycle);
     drop(life);
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);
@@ -902,6 +984,8 @@ fn status_json(
 
 /// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
+    // (checked again by fly_pipeline; here before the run folder exists)
+    runtime::handover::fixed()?;
     let hover = format!("mission.hover_s={}", opts.duration);
     let cfg = StackConfig::load_dir(&opts.config_dir)?
         .with_overrides(&opts.sets)?
@@ -1043,6 +1127,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         restarts: observed.restarts.clone(),
         swaps: observed.swaps.clone(),
         recorder,
+        handover: observed.handover.clone(),
         config: cfg,
     };
     std::fs::write(
@@ -1125,4 +1210,7 @@ pub fn print_summary(dir: &Path, s: &Summary) {
         "speed        {:.1} s sim in {:.1} s wall ({:.0}x real time, {}), {} samples lost",
         s.sim_s, s.wall_s, s.speed, s.clock, s.samples_lost
     );
+    if let Some(h) = &s.handover {
+        println!("hand-over    {}", h.text());
+    }
 }

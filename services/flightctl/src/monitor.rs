@@ -74,6 +74,8 @@ pub struct Observed {
     /// end to the last process reaped.
     pub startup_s: f64,
     pub shutdown_s: f64,
+    /// Set by the launcher: the hand-over on the stages' shared CPU, when they share one.
+    pub handover: Option<crate::launcher::HandoverReport>,
 }
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.

@@ -24,7 +24,10 @@
 //! sweep of the pipeline's files removes it.
 
 use anyhow::{anyhow, Result};
-use std::sync::atomic::{AtomicU32, Ordering::SeqCst};
+use std::sync::atomic::{
+    AtomicU32,
+    Ordering::{Relaxed, SeqCst},
+};
 
 /// One topic's doorbell, on a cache line of its own.
 #[repr(C, align(64))]
@@ -33,7 +36,11 @@ pub struct Bell {
     waiters: AtomicU32,
 }
 
-/// The mapped doorbells of a pipeline, indexed like `ipc_types::TOPICS`.
+/// The slot after the topics' doorbells: a control word, not a bell (its `seq` holds the
+/// lockstep hand-over, [`Bells::handover`]).
+const CONTROL: usize = ipc_types::TOPICS.len();
+
+/// The mapped doorbells of a pipeline, indexed like `ipc_types::TOPICS`, and a control word.
 pub struct Bells {
     base: *const Bell,
     len: usize,
@@ -83,7 +90,7 @@ impl Bells {
         if !waitv_supported() {
             anyhow::bail!("futex_waitv is not supported by this kernel");
         }
-        let len = ipc_types::TOPICS.len();
+        let len = ipc_types::TOPICS.len() + 1;
         let bytes = len * std::mem::size_of::<Bell>();
         let p = path(pipeline);
         let f = std::fs::OpenOptions::new()
@@ -119,6 +126,17 @@ impl Bells {
             base: base as *const Bell,
             len,
         })
+    }
+
+    /// The lockstep hand-over on a shared CPU, as the plant measured it ([`crate::handover`];
+    /// sleep until it writes one).
+    pub fn handover(&self) -> crate::handover::Handover {
+        crate::handover::Handover::from_word(self.bell(CONTROL).seq.load(Relaxed))
+    }
+
+    /// Sets the hand-over every stage follows from its next wait on.
+    pub fn set_handover(&self, h: crate::handover::Handover) {
+        self.bell(CONTROL).seq.store(h.word(), Relaxed);
     }
 
     fn bell(&self, topic: usize) -> &Bell {

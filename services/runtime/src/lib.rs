@@ -19,6 +19,7 @@
 
 use anyhow::{anyhow, Context, Result};
 pub mod bell;
+pub mod handover;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -517,16 +518,25 @@ fn is_observer(stage: Stage) -> bool {
 }
 
 /// How long the WaitSet loop polls its inputs (yielding the CPU between polls) before it
-/// blocks: `QUAD_SPIN_US`, by default [`SPIN_LOCKSTEP_US`] in lockstep (0 for a stage with
-/// doorbells on the stages' shared CPU) and 0 in real time.
+/// blocks: `QUAD_SPIN_US`, by default [`SPIN_LOCKSTEP_US`] in lockstep (for a stage with
+/// doorbells on the stages' shared CPU: 0, or with `QUAD_HANDOVER=yield` [`SPIN_LOCKSTEP_US`];
+/// by default such a stage follows the plant's measurement instead, [`Runtime::follows_handover`])
+/// and 0 in real time.
 /// While a consumer finds its input by polling, it leaves the event pending, so the producer's
 /// `notify` costs no system call and nobody sleeps or is woken.
 pub fn spin_budget_ns(clock: Clock, stage: Stage, doorbells: bool) -> u64 {
     let observer = is_observer(stage);
     let default = match clock {
-        // sharing one CPU, a stage that polls only takes the CPU from the one its input comes
-        // from; with doorbells the woken consumer runs next instead
-        Clock::Lockstep if !observer && stages_share_a_cpu() && doorbells => 0,
+        // sharing one CPU, a stage that polls takes the CPU from the one its input comes from,
+        // and with doorbells the woken consumer runs next instead; but where a shared-memory
+        // futex wait and wake cost more than a switch by sched_yield, yielding is faster
+        // ([`handover`])
+        Clock::Lockstep if !observer && stages_share_a_cpu() && doorbells => {
+            match handover::fixed() {
+                Ok(Some(handover::Handover::Yield)) => SPIN_LOCKSTEP_US,
+                _ => 0,
+            }
+        }
         Clock::Lockstep => SPIN_LOCKSTEP_US,
         _ => 0,
     };
@@ -558,7 +568,7 @@ fn stages_share_a_cpu() -> bool {
 }
 
 /// Doorbells are on unless `QUAD_BELLS=0`.
-fn bells_enabled() -> bool {
+pub fn bells_enabled() -> bool {
     std::env::var("QUAD_BELLS").map_or(true, |v| v != "0")
 }
 
@@ -1241,6 +1251,8 @@ impl Runtime {
             return Ok(false);
         }
         let spin = spin_budget_ns(self.clock, self.stage, self.bells.is_some());
+        // on the shared CPU: the hand-over the plant measured, read at every wait
+        let follow = bells.clone().filter(|_| self.follows_handover());
         // observers wake in batches (ObserverBatch); only the control chain anticipates
         let lead = if is_observer(self.stage) {
             0
@@ -1251,6 +1263,13 @@ impl Runtime {
         let primary_pending =
             |lead: u64| lead > 0 && inputs.first().and_then(|i| i.pending()) == Some(true);
         loop {
+            let spin = match &follow {
+                Some(b) => match b.handover() {
+                    handover::Handover::Yield => SPIN_LOCKSTEP_US * 1000,
+                    handover::Handover::Sleep => 0,
+                },
+                None => spin,
+            };
             let mut found = spin_for_input(inputs, spin);
             if !found && lead > 0 {
                 if let Some(next) = schedule.due(self.last_tick + 1) {
@@ -1335,6 +1354,24 @@ impl Runtime {
                 }
             }
         }
+    }
+
+    /// Whether this process hands ticks on as the plant measures ([`handover`]): lockstep, the
+    /// plant or a stage on the stages' shared CPU with doorbells, and neither `QUAD_SPIN_US` nor
+    /// `QUAD_HANDOVER` (other than `auto`) set.
+    pub fn follows_handover(&self) -> bool {
+        self.clock == Clock::Lockstep
+            && !is_observer(self.stage)
+            && stages_share_a_cpu()
+            && self.bells.is_some()
+            && std::env::var_os("QUAD_SPIN_US").is_none()
+            && match handover::fixed() {
+                Ok(f) => f.is_none(),
+                Err(e) => {
+                    tracing::warn!("{e:#}: following the plant's measurement");
+                    true
+                }
+            }
     }
 
     /// The pipeline's doorbells, if this process uses them.
