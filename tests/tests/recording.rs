@@ -11,10 +11,12 @@ use std::time::{Duration, Instant};
 
 /// The CPU-burning test runs alone: its two busy loops starve the lockstep runs of the tests
 /// beside it. With them, a lockstep recorder of another pipeline now and then saw none of the
-/// plant's topics for a whole run and the plant went on without it after 2 s (its last 504
-/// samples of each stage topic recorded, no truth), in about one of three runs of this file,
-/// with and without session 14's change; not reproduced with the busy loops outside the test
-/// harness (37 runs). RELIABILITY.md, open points.
+/// plant's topics for a whole run (its last 504 samples of each stage topic recorded, no truth),
+/// in about one of three runs of this file: starved for more than 2 s, it was dropped by the
+/// plant, which finished the flight and took its samples with it. The plant now waits for an
+/// observer that is alive (RELIABILITY.md finding 20; `a_stalled_lockstep_recorder_...` below
+/// reproduces the old failure with SIGSTOP); the lock stays so that the burners only slow
+/// this one test.
 static CPUS: std::sync::RwLock<()> = std::sync::RwLock::new(());
 
 /// For every test but the CPU burner: runs beside the others.
@@ -332,6 +334,79 @@ fn streams_live_to_a_running_viewer_server() {
 /// standing in for the recorder's, so that the plant flew while the recorder was still opening
 /// its topics and the lockstep plant could wait 2 s for its first acknowledgement — depended on
 /// the scheduler: it hit 2 of 5 manual runs with this wrapper, none of these rounds in two tries.
+/// Starts a lockstep recording run and returns (pipeline, out, flight, recorder pid) once the
+/// plant is flying.
+fn lockstep_run_with_recorder(tag: &str, hover: &str) -> (String, PathBuf, Flight, i32) {
+    let out = scratch(tag);
+    let name = pipeline(tag);
+    let child = spawn_flightctl(&[
+        "run",
+        "--duration",
+        hover,
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let t0 = Instant::now();
+    let (mut rec, mut plant) = (None, None);
+    while (rec.is_none() || plant.is_none()) && t0.elapsed() < Duration::from_secs(30) {
+        rec = rec.or_else(|| pid_of(&name, "recorder"));
+        plant = plant.or_else(|| pid_of(&name, "plant"));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(plant.is_some(), "the plant started");
+    (name, out, child, rec.expect("recorder running"))
+}
+
+/// A lockstep recorder that stops coming round (SIGSTOP for 4 s: longer than the plant's 2 s
+/// grace) but is alive is waited for, and records every sample (RELIABILITY finding 20).
+#[test]
+fn a_stalled_lockstep_recorder_is_waited_for_and_loses_nothing() {
+    let _cpus = cpus_shared();
+    let (name, out, mut child, pid) = lockstep_run_with_recorder("stalledrec", "30");
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(4));
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    assert!(child.wait().unwrap().success());
+    assert_no_shm(&name);
+    let run = run_dir(&out);
+    let s = summary(&run);
+    assert_eq!(s["completed"], true);
+    let ticks = s["metrics"]["ticks"].as_u64().unwrap();
+    let rec = &s["recorder"];
+    // had the plant flown on without it, the stopped recorder's buffers would have been
+    // overwritten: samples lost
+    assert_eq!(rec["lost_total"], 0, "{rec}");
+    for topic in [
+        "quad/raw_imu",
+        "quad/attitude",
+        "quad/motor_pwm",
+        "quad/truth",
+    ] {
+        let n = rec["counts"][topic].as_u64().unwrap();
+        assert!(n >= ticks, "{n} samples of {topic} for {ticks} ticks");
+    }
+}
+
+/// A lockstep recorder killed mid-flight does not hold the run up: its process is gone, so the
+/// plant flies on without it after its 2 s grace.
+#[test]
+fn a_killed_lockstep_recorder_does_not_hold_the_run_up() {
+    let _cpus = cpus_shared();
+    let (name, out, mut child, pid) = lockstep_run_with_recorder("killedrec", "30");
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    assert!(
+        child.wait().unwrap().success(),
+        "the flight goes on without its recorder"
+    );
+    assert_no_shm(&name);
+    let s = summary(&run_dir(&out));
+    assert_eq!(s["completed"], true);
+    assert_eq!(s["metrics"]["landed"], true, "{}", s["metrics"]);
+}
+
 #[test]
 fn a_slow_starting_recorder_misses_no_tick() {
     let _cpus = cpus_shared();

@@ -120,6 +120,13 @@ fn run(cli: &Cli) -> Result<()> {
     }
 }
 
+/// How long the lockstep plant waits for an observer that stopped acknowledging before it
+/// checks whether the observer's process is still there.
+const OBSERVER_GRACE: Duration = Duration::from_secs(2);
+/// How long it waits for one that is alive but does not come round (a starved recorder loses
+/// nothing meanwhile; a hung one stops holding the run up).
+const OBSERVER_PATIENCE: Duration = Duration::from_secs(60);
+
 fn done(plant: &Plant, cmd: Option<&MotorPwm>, max_ticks: u64) -> bool {
     plant.ended()
         || cmd.is_some_and(|c| c.flags & motor_flags::MISSION_DONE != 0)
@@ -144,6 +151,10 @@ fn lockstep(
     let mut published = false;
     let mut finished = false;
     let mut pending: Option<MotorPwm> = None;
+    // the last liveness check of the observers holding the plant up, and the last warning (in
+    // tens of seconds of waiting) about one that is alive but behind
+    let mut last_liveness: Option<std::time::Instant> = None;
+    let mut slow_warned = 0u64;
     let window = runtime::observer_window();
     // on the stages' shared CPU: measure the hand-over, and keep the faster (runtime::handover)
     let mut tuner = rt
@@ -185,20 +196,51 @@ fn lockstep(
         if let Some(cmd) = pending {
             let next = plant.tick() + 1;
             if !observers_ok(&observed, required, next) {
-                // an observer that stops acknowledging for 2 s is gone (killed): fly on without it
                 if blocked_since.is_none() {
                     held += 1;
                 }
                 let since = *blocked_since.get_or_insert_with(std::time::Instant::now);
-                if since.elapsed() > Duration::from_secs(2) {
+                let waited = since.elapsed();
+                // after 2 s, once a second: an observer whose process is gone (killed) is
+                // dropped and the plant flies on without it; one that is alive but slow (starved
+                // of CPU) is waited for, up to OBSERVER_PATIENCE, so that it loses nothing
+                if waited > OBSERVER_GRACE && last_liveness.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+                    last_liveness = Some(std::time::Instant::now());
+                    let alive = match runtime::alive_observers(&cli.common.pipeline) {
+                        Ok(a) => a,
+                        Err(e) => {
+                            tracing::warn!("plant: {e:#}");
+                            Vec::new()
+                        }
+                    };
                     let before = observed.len();
-                    observed.retain(|_, a| *a + window >= next);
-                    required = required.saturating_sub(before - observed.len()).min(observed.len());
-                    tracing::warn!("plant: an observer stopped acknowledging at tick {next}; continuing without it");
-                    blocked_since = None;
+                    observed.retain(|i, a| *a + window >= next || alive.contains(i));
+                    let gone = before - observed.len();
+                    // observers that never acknowledged: as many as are alive and unseen
+                    let unseen = alive.iter().filter(|i| !observed.contains_key(i)).count();
+                    required = required.saturating_sub(gone).min(observed.len() + unseen);
+                    if gone > 0 {
+                        tracing::warn!("plant: {gone} observer(s) stopped acknowledging at tick {next} and their process is gone; continuing without them");
+                    }
+                    if observers_ok(&observed, required, next) {
+                        blocked_since = None;
+                        last_liveness = None;
+                    } else if waited > OBSERVER_PATIENCE {
+                        let before = observed.len();
+                        observed.retain(|_, a| *a + window >= next);
+                        required = required.saturating_sub(before - observed.len()).min(observed.len());
+                        tracing::warn!("plant: an observer alive but silent for {} s at tick {next}; continuing without it", waited.as_secs());
+                        blocked_since = None;
+                        last_liveness = None;
+                    } else if waited.as_secs() / 10 > slow_warned {
+                        slow_warned = waited.as_secs() / 10;
+                        tracing::warn!("plant: waiting {} s at tick {next} for an observer that is alive but behind", waited.as_secs());
+                    }
                 }
                 return Ok(Next::Continue);
             }
+            last_liveness = None;
+            slow_warned = 0;
             if let Some(t) = blocked_since.take() {
                 held_for += t.elapsed();
             }

@@ -238,6 +238,33 @@ pub fn alive_nodes(pipeline: &str) -> Result<usize> {
     Ok(n)
 }
 
+/// Instances of the observers (monitor, recorder) whose processes are alive in a pipeline's
+/// domain, from their iceoryx2 nodes (named `<stage>-<instance>`). A killed process's node is
+/// dead at once (iceoryx2's monitoring token goes with the process).
+pub fn alive_observers(pipeline: &str) -> Result<Vec<u64>> {
+    let config = domain_config(pipeline)?;
+    let observers = [Stage::Monitor.name(), Stage::Recorder.name()];
+    let mut found = Vec::new();
+    Node::<ipc::Service>::list(&config, |state| {
+        if let NodeState::Alive(view) = state {
+            use iceoryx2::node::NodeView;
+            if let Some(d) = view.details() {
+                let name = d.name().as_str();
+                if let Some((stage, instance)) = name.rsplit_once('-') {
+                    if observers.contains(&stage) {
+                        if let Ok(i) = instance.parse() {
+                            found.push(i);
+                        }
+                    }
+                }
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("listing nodes of `{pipeline}`: {e:?}"))?;
+    Ok(found)
+}
+
 /// Prepares a pipeline's domain for a new run: when no process of it is alive, removes every
 /// file a crashed run left; otherwise only the resources of dead nodes (iceoryx2's cleanup),
 /// so that a client talking to the domain meanwhile is not disturbed.
