@@ -206,32 +206,27 @@ fn lockstep(
                 // of CPU) is waited for, up to OBSERVER_PATIENCE, so that it loses nothing
                 if waited > OBSERVER_GRACE && last_liveness.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
                     last_liveness = Some(std::time::Instant::now());
-                    let alive = match runtime::alive_observers(&cli.common.pipeline) {
-                        Ok(a) => a,
-                        Err(e) => {
-                            tracing::warn!("plant: {e:#}");
-                            Vec::new()
+                    // (a failed listing proves nothing: waited for, as if alive)
+                    let alive = runtime::alive_observers(&cli.common.pipeline)
+                        .map_err(|e| tracing::warn!("plant: {e:#}"))
+                        .ok();
+                    if let Some(alive) = &alive {
+                        let before = observed.len();
+                        observed.retain(|i, a| *a + window >= next || alive.contains(i));
+                        let gone = before - observed.len();
+                        // observers that never acknowledged: as many as are alive and unseen
+                        let unseen = alive.iter().filter(|i| !observed.contains_key(i)).count();
+                        required = required.saturating_sub(gone).min(observed.len() + unseen);
+                        if gone > 0 {
+                            tracing::warn!("plant: {gone} observer(s) stopped acknowledging at tick {next} and their process is gone; continuing without them");
                         }
-                    };
-                    let before = observed.len();
-                    observed.retain(|i, a| *a + window >= next || alive.contains(i));
-                    let gone = before - observed.len();
-                    // observers that never acknowledged: as many as are alive and unseen
-                    let unseen = alive.iter().filter(|i| !observed.contains_key(i)).count();
-                    required = required.saturating_sub(gone).min(observed.len() + unseen);
-                    if gone > 0 {
-                        tracing::warn!("plant: {gone} observer(s) stopped acknowledging at tick {next} and their process is gone; continuing without them");
                     }
-                    if observers_ok(&observed, required, next) {
-                        blocked_since = None;
-                        last_liveness = None;
-                    } else if waited > OBSERVER_PATIENCE {
+                    // (once the plant may go on, the next turn adds the wait to `held_for`)
+                    if !observers_ok(&observed, required, next) && waited > OBSERVER_PATIENCE {
                         let before = observed.len();
                         observed.retain(|_, a| *a + window >= next);
                         required = required.saturating_sub(before - observed.len()).min(observed.len());
                         tracing::warn!("plant: an observer alive but silent for {} s at tick {next}; continuing without it", waited.as_secs());
-                        blocked_since = None;
-                        last_liveness = None;
                     } else if waited.as_secs() / 10 > slow_warned {
                         slow_warned = waited.as_secs() / 10;
                         tracing::warn!("plant: waiting {} s at tick {next} for an observer that is alive but behind", waited.as_secs());

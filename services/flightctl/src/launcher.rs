@@ -91,8 +91,8 @@ pub struct HandoverReport {
     pub handover: String,
     /// The CPU the stages share.
     pub cpu: usize,
-    /// `measured` (by the plant, in the run), `QUAD_HANDOVER` (set by the user), or `not
-    /// measured` (a run too short for the measurement: sleep).
+    /// `measured` (by the plant, in the run), `QUAD_HANDOVER` or `QUAD_SPIN_US` (set by the
+    /// user), or `not measured` (a run too short for the measurement, or no doorbells: sleep).
     pub source: String,
     /// The plant's last measurement: µs of wall time per tick with each hand-over.
     pub sleep_tick_us: Option<f64>,
@@ -147,10 +147,25 @@ fn handover_report(
         yield_tick_us: y,
         measurements: measured.len(),
     };
-    Some(match (fixed, measured.last()) {
-        (Some(h), _) => report(h.name(), runtime::handover::VAR, None, None),
-        (None, Some((h, s, y))) => report(h.name(), "measured", Some(*s), Some(*y)),
-        (None, None) => report("sleep", "not measured: a short run", None, None),
+    // QUAD_SPIN_US overrides both (every stage polls that long, and the plant measures nothing)
+    let spin_set = std::env::var("QUAD_SPIN_US")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok());
+    Some(match (spin_set, fixed, measured.last()) {
+        (Some(us), _, _) => report(
+            if us > 0 { "yield" } else { "sleep" },
+            "QUAD_SPIN_US",
+            None,
+            None,
+        ),
+        (None, Some(h), _) => report(h.name(), runtime::handover::VAR, None, None),
+        (None, None, Some((h, s, y))) => report(h.name(), "measured", Some(*s), Some(*y)),
+        (None, None, None) => report(
+            "sleep",
+            "not measured: a short run, or no doorbells",
+            None,
+            None,
+        ),
     })
 }
 
