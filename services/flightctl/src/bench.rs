@@ -419,8 +419,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     ];
     let hover_ls = if quick { hover } else { 120.0 };
     // every row flown `rounds` times, the rows interleaved in each round (a load change hits
-    // them alike); each row reports its median run
+    // them alike); each row reports its median run. The "before" rows of earlier sessions fly
+    // once (their comparisons are in those sessions' tables), so that the bench stays within
+    // its 10 minutes on a slow host; the latest change's "before" row flies every round.
     let rounds = if quick { 1 } else { 3 };
+    const LATEST_BEFORE: &str = "before: the hand-over always by sleeping";
+    let every_round = |label: &str| !label.contains(", before: ") || label.ends_with(LATEST_BEFORE);
     struct Flight {
         speed: f64,
         sim_s: f64,
@@ -433,8 +437,11 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         handover: Option<launcher::HandoverReport>,
     }
     let mut flights: Vec<Vec<Flight>> = lockstep_runs.iter().map(|_| Vec::new()).collect();
-    for _ in 0..rounds {
-        for (i, (_, record, pin_cpu, env)) in lockstep_runs.iter().enumerate() {
+    for round in 0..rounds {
+        for (i, (label, record, pin_cpu, env)) in lockstep_runs.iter().enumerate() {
+            if round > 0 && !every_round(label) {
+                continue;
+            }
             let opts = RunOptions {
                 pipeline: name.clone(),
                 clock: Clock::Lockstep,
