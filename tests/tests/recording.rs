@@ -240,26 +240,8 @@ fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
 #[test]
 fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
     let _cpus = cpus_shared();
-    let out = scratch("kill-recorder");
-    let name = pipeline("killrec");
-    let mut child = spawn_flightctl(&[
-        "run",
-        "--realtime",
-        "--duration",
-        "4",
-        "--pipeline",
-        &name,
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
-    let t0 = Instant::now();
-    let mut pid = None;
-    while pid.is_none() && t0.elapsed() < Duration::from_secs(20) {
-        pid = pid_of(&name, "recorder");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let pid = pid.expect("recorder running");
+    let (name, out, mut child, pid) =
+        start_run_with_recorder("killrec", &["--realtime", "--duration", "4"]);
     std::thread::sleep(Duration::from_secs(4));
     unsafe { libc::kill(pid, libc::SIGKILL) };
     let st = child.wait().unwrap();
@@ -334,21 +316,21 @@ fn streams_live_to_a_running_viewer_server() {
 /// standing in for the recorder's, so that the plant flew while the recorder was still opening
 /// its topics and the lockstep plant could wait 2 s for its first acknowledgement — depended on
 /// the scheduler: it hit 2 of 5 manual runs with this wrapper, none of these rounds in two tries.
-/// Starts a lockstep recording run and returns (pipeline, out, flight, recorder pid) once the
-/// plant is flying.
-fn lockstep_run_with_recorder(tag: &str, hover: &str) -> (String, PathBuf, Flight, i32) {
+/// Starts a recording run (`flightctl run` with `extra`) and returns (pipeline, out, flight,
+/// recorder pid) once the plant is flying.
+fn start_run_with_recorder(tag: &str, extra: &[&str]) -> (String, PathBuf, Flight, i32) {
     let out = scratch(tag);
     let name = pipeline(tag);
-    let child = spawn_flightctl(&[
-        "run",
-        "--duration",
-        hover,
+    let mut args = vec!["run"];
+    args.extend_from_slice(extra);
+    args.extend([
         "--pipeline",
         &name,
         "--out",
         out.to_str().unwrap(),
         "--quiet",
     ]);
+    let child = spawn_flightctl(&args);
     let t0 = Instant::now();
     let (mut rec, mut plant) = (None, None);
     while (rec.is_none() || plant.is_none()) && t0.elapsed() < Duration::from_secs(30) {
@@ -365,7 +347,7 @@ fn lockstep_run_with_recorder(tag: &str, hover: &str) -> (String, PathBuf, Fligh
 #[test]
 fn a_stalled_lockstep_recorder_is_waited_for_and_loses_nothing() {
     let _cpus = cpus_shared();
-    let (name, out, mut child, pid) = lockstep_run_with_recorder("stalledrec", "30");
+    let (name, out, mut child, pid) = start_run_with_recorder("stalledrec", &["--duration", "30"]);
     unsafe { libc::kill(pid, libc::SIGSTOP) };
     std::thread::sleep(Duration::from_secs(4));
     unsafe { libc::kill(pid, libc::SIGCONT) };
@@ -395,7 +377,7 @@ fn a_stalled_lockstep_recorder_is_waited_for_and_loses_nothing() {
 #[test]
 fn a_killed_lockstep_recorder_does_not_hold_the_run_up() {
     let _cpus = cpus_shared();
-    let (name, out, mut child, pid) = lockstep_run_with_recorder("killedrec", "30");
+    let (name, out, mut child, pid) = start_run_with_recorder("killedrec", &["--duration", "30"]);
     unsafe { libc::kill(pid, libc::SIGKILL) };
     assert!(
         child.wait().unwrap().success(),

@@ -272,6 +272,9 @@ fn lockstep(
 /// measurement's outcome on the lifecycle topic (the launcher's summary, the recording's log).
 fn handover_turn(rt: &mut Runtime, t: &mut runtime::handover::Tuner, tick: u64) {
     use runtime::handover::{report_text, Event};
+    if !t.due(tick) {
+        return;
+    }
     let Some(e) = t.observe(tick, runtime::pacing::now_ns()) else {
         return;
     };

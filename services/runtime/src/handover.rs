@@ -159,6 +159,15 @@ impl Tuner {
         self.flying
     }
 
+    /// Whether [`Tuner::observe`] has something to do at `tick` (a block starts or ends): the
+    /// plant reads the clock only then.
+    pub fn due(&self, tick: u64) -> bool {
+        match self.block {
+            None => tick >= self.next_measurement,
+            Some((_, t0, _)) => tick >= t0 + BLOCK,
+        }
+    }
+
     /// Called as tick `tick` starts, at wall time `now_ns`.
     pub fn observe(&mut self, tick: u64, now_ns: u64) -> Option<Event> {
         let order = [
@@ -313,6 +322,17 @@ mod tests {
             k += 1;
         }
         assert_eq!(t.chosen(), Handover::Sleep);
+    }
+
+    #[test]
+    fn due_says_when_observe_acts() {
+        let mut t = Tuner::default();
+        for k in 0..WARMUP + 5 * BLOCK {
+            let due = t.due(k);
+            let acted = t.observe(k, k * 50_000).is_some();
+            // every block boundary changes the hand-over or reports; nothing happens elsewhere
+            assert_eq!(due, acted, "tick {k}");
+        }
     }
 
     #[test]
