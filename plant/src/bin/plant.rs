@@ -367,6 +367,8 @@ fn realtime(
                 }
             }
         }
+        // the command is in (or late): the next tick's loans, before the sleep to its deadline
+        rt.prepare_outputs();
         runtime::pacing::sleep_until(deadline);
         if runtime::signals::terminated() {
             break;

@@ -31,9 +31,16 @@ fn row(name: &str, value: String, note: &str) -> Row {
 /// before their next input is due and poll for it, the plant polls for the command before it
 /// blocks, the plant and stages run under SCHED_FIFO, idle CPUs poll (see [`runtime::RT_TUNED`]).
 pub use runtime::RT_TUNED;
-/// Session 5's tuning, kept as a "before" row: a shorter anticipation and no CPU latency request.
-pub const RT_TUNED_BEFORE: &[(&str, &str)] =
-    &[("QUAD_RT_SPIN_US", "150"), ("QUAD_RT_PRIORITY", "10")];
+/// The tuning before session 16, kept as a "before" row: the chain left to the kernel's
+/// placement (no `QUAD_RT_PIN=chain`) and no samples loaned ahead (`QUAD_LOAN_AHEAD=0`).
+/// (Session 5's tuning, the row it replaces, is in session 15's table.)
+pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
+    ("QUAD_RT_SPIN_US", "400"),
+    ("QUAD_RT_PRIORITY", "10"),
+    ("QUAD_RT_CPU_LATENCY_US", "0"),
+    ("QUAD_RT_PIN", "off"),
+    ("QUAD_LOAN_AHEAD", "0"),
+];
 
 /// Runs `f` with the environment variables `vars` set (inherited by the processes it starts).
 fn with_env<T>(vars: &[(&str, &str)], f: impl FnOnce() -> T) -> T {
@@ -589,30 +596,35 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             1,
         ),
         (
-            ", tuned, before: anticipation 150 µs, no CPU latency request",
+            ", tuned, before: the chain not pinned, no loans ahead",
             RT_TUNED_BEFORE,
-            1,
+            if quick { 1 } else { RT_TUNED_RUNS },
         ),
         (", tuned", RT_TUNED, if quick { 1 } else { RT_TUNED_RUNS }),
     ];
     // the unbatched and normal-policy profiles have no recorder-off row of their own: the
     // defaults' is their reference
-    let mut reference_p99 = 0.0;
-    let mut default_off: Option<[f64; 3]> = None;
-    for (i, (suffix, env, runs)) in profiles.into_iter().enumerate() {
-        let tuned = env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
-        let plain = env.is_empty();
-        let sides: &[bool] = if env == UNBATCHED || env == RECORDER_RT_NORMAL {
+    let sides_of = |env: &[(&str, &str)]| -> &'static [bool] {
+        if env == UNBATCHED || env == RECORDER_RT_NORMAL {
             &[true]
         } else if env == RT_NO_BELLS {
             // compared with the defaults' recorder-off row
             &[false]
         } else {
             &[false, true]
-        };
-        let mut flown: [Vec<RtRun>; 2] = [vec![], vec![]];
-        for rep in 0..runs {
-            for &record in sides {
+        }
+    };
+    // flown round by round: a profile of several runs flies one pair a round, interleaved with
+    // the others that fly that round (the tuned profile and its "before" row alike)
+    let mut flown: Vec<[Vec<RtRun>; 2]> = profiles.iter().map(|_| [vec![], vec![]]).collect();
+    let rounds_rt = profiles.iter().map(|p| p.2).max().unwrap_or(1);
+    for rep in 0..rounds_rt {
+        for (i, (_, env, runs)) in profiles.iter().enumerate() {
+            if rep >= *runs {
+                continue;
+            }
+            let plain = env.is_empty();
+            for &record in sides_of(env) {
                 let hover = if record && long && plain {
                     600.0
                 } else {
@@ -634,13 +646,21 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
                     mem = Some((s.finish(), hover));
                 }
                 let (s, j) = r?;
-                flown[record as usize].push(RtRun {
+                flown[i][record as usize].push(RtRun {
                     summary: s,
                     plant: j,
                     steal,
                 });
             }
         }
+    }
+    let mut reference_p99 = 0.0;
+    let mut default_off: Option<[f64; 3]> = None;
+    for (i, (suffix, env, _)) in profiles.into_iter().enumerate() {
+        let tuned = env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
+        let plain = env.is_empty();
+        let sides = sides_of(env);
+        let flown = &flown[i];
         for &record in sides {
             let all = &flown[record as usize];
             let r = RtRun::median_p99(all);

@@ -58,8 +58,9 @@ enum Cmd {
         #[arg(long)]
         realtime: bool,
         /// With --realtime: the low-latency profile (stages anticipate their inputs, SCHED_FIFO,
-        /// idle CPUs poll; needs root for the last two). Sets QUAD_RT_SPIN_US=400,
-        /// QUAD_RT_PRIORITY=10 and QUAD_RT_CPU_LATENCY_US=0 where they are not set. Costs CPU.
+        /// idle CPUs poll, the chain dealt over the CPUs; root for SCHED_FIFO and the polling).
+        /// Sets QUAD_RT_SPIN_US=400, QUAD_RT_PRIORITY=10, QUAD_RT_CPU_LATENCY_US=0 and
+        /// QUAD_RT_PIN=chain where they are not set. Costs CPU.
         #[arg(long, requires = "realtime")]
         tuned: bool,
         /// Print less.

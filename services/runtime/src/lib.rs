@@ -352,7 +352,9 @@ pub fn init_logging() {
 
 /// The output side of a topic: a publisher and the notifier that wakes its consumers.
 pub struct Output<T: Message> {
-    publisher: Publisher<ipc::Service, T, ()>,
+    publisher: std::rc::Rc<Publisher<ipc::Service, T, ()>>,
+    /// A sample loaned ahead of the next send ([`Runtime::prepare_outputs`]), or none.
+    ready: std::rc::Rc<std::cell::RefCell<Option<Loaned<T>>>>,
     notifier: Notifier<ipc::Service>,
     instance: u64,
     seq: u64,
@@ -364,6 +366,16 @@ pub struct Output<T: Message> {
     /// The topic's doorbell (lockstep), rung after every send.
     bell: Option<(std::sync::Arc<bell::Bells>, usize)>,
 }
+
+/// Whether outputs loan their next sample ahead where the process has time to spare
+/// ([`Runtime::prepare_outputs`]), unless `QUAD_LOAN_AHEAD=0` (the bench's "before" row).
+fn loan_ahead() -> bool {
+    std::env::var("QUAD_LOAN_AHEAD").map_or(true, |v| v != "0")
+}
+
+/// A sample of `T` loaned from its publisher, not yet written.
+type Loaned<T> =
+    iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, std::mem::MaybeUninit<T>, ()>;
 
 /// Outputs a shadow instance keeps (more than the ticks between its step and the hand-over).
 const HELD_MAX: usize = 64;
@@ -411,8 +423,18 @@ impl<T: Message> Output<T> {
         let h = msg.header_mut();
         h.instance_id = self.instance;
         h.seq = self.seq;
-        self.publisher
-            .send_copy(msg)
+        // the sample loaned ahead (Runtime::prepare_outputs), or one loaned now
+        let ready = self.ready.borrow_mut().take();
+        let sample = match ready {
+            Some(s) => s,
+            None => self
+                .publisher
+                .loan_uninit()
+                .map_err(|e| anyhow!("{}: loan failed: {e:?}", T::TOPIC.name))?,
+        };
+        sample
+            .write_payload(msg)
+            .send()
             .map_err(|e| anyhow!("{}: send failed: {e:?}", T::TOPIC.name))?;
         self.notifier
             .notify()
@@ -635,6 +657,12 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     } else {
         var("QUAD_PIN_STAGES")
     };
+    // real time, tuned: the control chain round-robin over the CPUs (`QUAD_RT_PIN=chain`)
+    let pin = pin.or_else(|| {
+        (clock == Clock::Realtime && !observer && rt_pin_chain())
+            .then(|| chain_cpu(stage, &allowed_cpus()))
+            .flatten()
+    });
     if let Some(cpu) = pin.filter(|c| (0..1024).contains(c)) {
         unsafe {
             let mut set: libc::cpu_set_t = std::mem::zeroed();
@@ -672,6 +700,51 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     }
 }
 
+/// `QUAD_RT_PIN=chain` (the tuned real-time profile, [`RT_TUNED`]): each process of the control
+/// chain pins itself to a CPU by its place in the chain ([`chain_cpu`]). With every stage
+/// polling for its input (anticipation), the processes that share a CPU take turns at each
+/// `sched_yield`, and a stage whose input has come waits for the others' turns; with the chain
+/// laid over the CPUs in turn, most hops go to a process polling on the other CPU. Real-time
+/// sensor→actuator p50 / p99 66–72 / 126–164 µs left to the kernel's placement, 45–62 / 86–119
+/// µs so (AMD EPYC, 2 vCPUs, 3 + 3 interleaved runs, session 16). Not in the default profile:
+/// there the stages sleep, and a wake-up goes faster to whichever CPU is idle (p50 130–137 µs
+/// free, 151–177 pinned). Any other value than `chain` or `off` is warned about and ignored.
+fn rt_pin_chain() -> bool {
+    match std::env::var("QUAD_RT_PIN").as_deref() {
+        Ok("chain") => true,
+        Ok("off") | Err(_) => false,
+        Ok(v) => {
+            tracing::warn!("QUAD_RT_PIN=`{v}` is neither `chain` nor `off`: not pinned");
+            false
+        }
+    }
+}
+
+/// The CPU of a control-chain process in `cpus` (the CPUs it may run on): the chain's order
+/// (plant, sensors, attitude, heightflow, controller, mixer: `Stage`'s numbering) dealt over
+/// them in turn, so that on 2 CPUs each stage's consumer is on the other CPU (one hop of the
+/// chain's five in a tick without heights, attitude → controller, stays). None for an
+/// observer, or with fewer than 2 CPUs.
+pub fn chain_cpu(stage: Stage, cpus: &[usize]) -> Option<i32> {
+    if is_observer(stage) || cpus.len() < 2 {
+        return None;
+    }
+    Some(cpus[stage as usize % cpus.len()] as i32)
+}
+
+/// The CPUs this process may run on (its affinity mask).
+fn allowed_cpus() -> Vec<usize> {
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![];
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|c| libc::CPU_ISSET(*c, &set))
+            .collect()
+    }
+}
+
 /// Real time: how long before its next input is due ([`Schedule`]) a stage stops
 /// sleeping and polls for it, and how long after it keeps polling before it blocks in the
 /// WaitSet (`QUAD_RT_SPIN_US`, default 0: off). The wake-up of a sleeping process (tens of µs
@@ -698,10 +771,12 @@ pub fn anticipation_ns(clock: Clock) -> u64 {
 ///   with 250 p99 was 210–230 µs, with 400 110–125 µs.
 /// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages (see [`tune_thread`]).
 /// * `QUAD_RT_CPU_LATENCY_US=0`: [`CpuLatencyRequest`].
+/// * `QUAD_RT_PIN=chain`: [`rt_pin_chain`].
 pub const RT_TUNED: &[(&str, &str)] = &[
     ("QUAD_RT_SPIN_US", "400"),
     ("QUAD_RT_PRIORITY", "10"),
     ("QUAD_RT_CPU_LATENCY_US", "0"),
+    ("QUAD_RT_PIN", "chain"),
 ];
 
 /// A PM QoS request for a CPU wake-up latency (`/dev/cpu_dma_latency`), held while the value
@@ -963,6 +1038,8 @@ pub struct Runtime {
     /// The pipeline's doorbells ([`bell`]; `QUAD_BELLS=0`: none; `QUAD_RT_BELLS=0`: none in
     /// real time).
     bells: Option<std::sync::Arc<bell::Bells>>,
+    /// Loans a sample ahead for one of this process's outputs; false once the output is gone.
+    prepares: std::cell::RefCell<Vec<Box<dyn Fn() -> bool>>>,
 }
 
 impl Runtime {
@@ -1003,6 +1080,7 @@ impl Runtime {
             last_tick: 0,
             last_beat: None,
             bells,
+            prepares: Default::default(),
         };
         rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
         Ok(rt)
@@ -1098,8 +1176,26 @@ impl Runtime {
             .notifier_builder()
             .create()
             .map_err(|e| anyhow!("{}: cannot create notifier: {e:?}", T::TOPIC.name))?;
+        let publisher = std::rc::Rc::new(publisher);
+        let ready = std::rc::Rc::new(std::cell::RefCell::new(None));
+        let (p, r) = (
+            std::rc::Rc::downgrade(&publisher),
+            std::rc::Rc::downgrade(&ready),
+        );
+        self.prepares.borrow_mut().push(Box::new(move || {
+            let (Some(p), Some(r)) = (p.upgrade(), r.upgrade()) else {
+                return false;
+            };
+            let mut r = r.borrow_mut();
+            if r.is_none() {
+                // (a failed loan is left to the send, which reports it)
+                *r = p.loan_uninit().ok();
+            }
+            true
+        }));
         Ok(Output {
             publisher,
+            ready,
             notifier,
             instance: self.instance,
             seq: 0,
@@ -1304,6 +1400,8 @@ impl Runtime {
                     // due, then poll for it
                     if pacing::now_ns() + lead < next {
                         pacing::sleep_until(next - lead);
+                        // time to spare before the input: the next outputs' loans
+                        self.prepare_outputs();
                     }
                     let now = pacing::now_ns();
                     found = spin_for_input(inputs, (next + lead).saturating_sub(now).max(1));
@@ -1399,6 +1497,19 @@ impl Runtime {
                     true
                 }
             }
+    }
+
+    /// Loans a sample ahead for every output of this process that has none ready, so that the
+    /// next send skips the loan: for times when the process would only wait (real time: after
+    /// the anticipation's sleep, well before the input is due). A loan reclaims the samples its
+    /// subscribers released and allocates from the publisher's pool, shared memory the other
+    /// processes wrote since the last tick: ~2 µs a topic in real time on the AMD EPYC host,
+    /// 0.4 µs in lockstep, where it stays in the send (the CPU has no idle time to move it to).
+    pub fn prepare_outputs(&self) {
+        if !loan_ahead() {
+            return;
+        }
+        self.prepares.borrow_mut().retain(|prepare| prepare());
     }
 
     /// The pipeline's doorbells, if this process uses them.
@@ -2138,6 +2249,71 @@ mod tests {
         let err = err.expect("a publisher on a topic of other QoS must fail");
         assert!(err.contains("QoS mismatch"), "{err}");
         assert!(err.contains(spec.name) && err.contains("rebuild"), "{err}");
+    }
+
+    /// A sample loaned ahead is the one the next send uses: the subscriber gets every message
+    /// once and in order, whether or not a loan was ready, and an output dropped with a loan
+    /// outstanding leaves its runtime's list (and nothing behind in the pipeline).
+    #[test]
+    fn samples_loaned_ahead_carry_the_next_messages() {
+        let pipeline = format!("ahead-{}", std::process::id());
+        let args = |instance| CommonArgs {
+            pipeline: pipeline.clone(),
+            clock: Clock::Realtime,
+            instance,
+        };
+        let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
+        let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
+        let tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
+        let mut out = tx.publisher::<ImuCal>().unwrap();
+        let _ = input.pending();
+        // the lifecycle output and this one
+        assert_eq!(tx.prepares.borrow().len(), 2);
+        for k in 0..6 {
+            if k % 2 == 0 {
+                tx.prepare_outputs();
+                assert!(out.ready.borrow().is_some(), "a sample loaned ahead at {k}");
+            }
+            out.publish(at(k)).unwrap();
+            assert!(out.ready.borrow().is_none(), "the loan was used at {k}");
+        }
+        // twice in a row: still one loan, not two
+        tx.prepare_outputs();
+        tx.prepare_outputs();
+        let mut got = Vec::new();
+        while let Some(m) = input.take().unwrap() {
+            got.push((m.header.tick, m.header.seq));
+        }
+        drop(out);
+        tx.prepare_outputs();
+        let left = tx.prepares.borrow().len();
+        drop((input, rx, tx));
+        sweep_shm(&pipeline);
+        assert_eq!(got, (0..6).map(|k| (k, k + 1)).collect::<Vec<_>>());
+        assert_eq!(left, 1, "the dropped output leaves the list");
+    }
+
+    #[test]
+    fn the_chain_is_dealt_over_the_cpus_in_turn() {
+        let chain = [
+            Stage::Plant,
+            Stage::Sensors,
+            Stage::Attitude,
+            Stage::Heightflow,
+            Stage::Controller,
+            Stage::Mixer,
+        ];
+        let on = |cpus: &[usize]| chain.map(|s| chain_cpu(s, cpus));
+        // 2 CPUs: every stage's consumer on the other CPU (attitude → controller excepted)
+        assert_eq!(on(&[0, 1]), [0, 1, 0, 1, 0, 1].map(Some));
+        // the CPUs the process may use, not 0..n
+        assert_eq!(on(&[2, 5]), [2, 5, 2, 5, 2, 5].map(Some));
+        assert_eq!(on(&[0, 1, 2, 3]), [0, 1, 2, 3, 0, 1].map(Some));
+        // one CPU: nothing to deal; observers are never pinned so
+        assert_eq!(on(&[3]), [None; 6]);
+        for s in [Stage::Recorder, Stage::Monitor, Stage::Supervisor] {
+            assert_eq!(chain_cpu(s, &[0, 1]), None);
+        }
     }
 
     #[test]
