@@ -32,7 +32,6 @@ fn bench_runs_and_reports_every_row() {
         "lockstep full stack, recorder on, before: observers not batched",
         "lockstep full stack, recorder on, before: not split over the CPUs",
         "lockstep full stack, recorder on, before: writer threads at nice 0",
-        "real-time sensor→actuator, recorder on, before: observers not batched",
         "real-time sensor→actuator, recorder on, before: recorder at the normal policy",
         "real-time sensor→actuator, recorder off, before: no doorbells in real time",
         "recorder off, stages on CPU 0, observers on CPU 1",

@@ -580,16 +580,18 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             .collect::<Vec<_>>()
             .join(" ")
     };
-    // (label suffix, environment, runs): defaults first, then session 5's tuning, then the
-    // current one; each profile flies recorder off then on (the off row is the on/off reference
-    // of the on row). The current tuning, whose p99s the goals judge, flies its pair
-    // `RT_TUNED_RUNS` times interleaved (off, on, off, on, …) and reports the run of median p99
-    // of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
-    // which hit either side (p99 on/off 0.57–1.72 in single-run tables).
-    let profiles: [(&str, &[(&str, &str)], usize); 6] = [
+    // (label suffix, environment, runs): defaults first, then the tuning before session 16,
+    // then the current one; each profile flies recorder off then on (the off row is the on/off
+    // reference of the on row). The current tuning, whose p99s the goals judge, and the one
+    // before it fly their pairs `RT_TUNED_RUNS` times, interleaved round by round (off, on, …)
+    // and report the run of median p99 of each side: one 21 s run's p99 (its ~107th-slowest
+    // tick) follows the host's stalls, which hit either side (p99 on/off 0.57–1.72 in single-run
+    // tables). (Session 4's real-time "before: observers not batched" row, last in session 15's
+    // table, gave its 21 s to the tuned "before" row's extra runs; the lockstep rows still
+    // compare batching.)
+    let profiles: [(&str, &[(&str, &str)], usize); 5] = [
         ("", &[], 1),
         (", before: no doorbells in real time", RT_NO_BELLS, 1),
-        (", before: observers not batched", UNBATCHED, 1),
         (
             ", before: recorder at the normal policy",
             RECORDER_RT_NORMAL,
@@ -602,10 +604,9 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
         ),
         (", tuned", RT_TUNED, if quick { 1 } else { RT_TUNED_RUNS }),
     ];
-    // the unbatched and normal-policy profiles have no recorder-off row of their own: the
-    // defaults' is their reference
+    // the normal-policy profile has no recorder-off row of its own: the defaults' is its reference
     let sides_of = |env: &[(&str, &str)]| -> &'static [bool] {
-        if env == UNBATCHED || env == RECORDER_RT_NORMAL {
+        if env == RECORDER_RT_NORMAL {
             &[true]
         } else if env == RT_NO_BELLS {
             // compared with the defaults' recorder-off row
