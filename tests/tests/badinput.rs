@@ -350,6 +350,35 @@ fn a_command_to_a_pipeline_that_is_not_running_fails_clearly_and_leaves_no_file(
 }
 
 #[test]
+fn an_unknown_real_time_placement_is_refused_before_anything_starts() {
+    let name = pipeline("badrtpin");
+    let out = scratch("badrtpin");
+    let (ok, text) = run_env(
+        "flightctl",
+        &[
+            "run",
+            "--realtime",
+            "--duration",
+            "1",
+            "--pipeline",
+            &name,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &[("QUAD_RT_PIN", "spread")],
+    );
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("QUAD_RT_PIN=`spread`") && text.contains("chain or off"),
+        "{text}"
+    );
+    assert!(processes_of(&name).is_empty());
+    assert_no_shm(&name);
+    // nothing written either
+    assert!(std::fs::read_dir(&out).map_or(true, |d| d.count() == 0));
+}
+
+#[test]
 fn an_unknown_hand_over_is_refused_before_anything_starts() {
     let name = pipeline("badhandover");
     let out = scratch("badhandover");

@@ -367,8 +367,11 @@ fn realtime(
                 }
             }
         }
-        // the command is in (or late): the next tick's loans, before the sleep to its deadline
-        rt.prepare_outputs();
+        // anticipating (the tuned profile): the command is in (or late), so the next tick's
+        // loans, before the sleep to its deadline
+        if spin > 0 {
+            rt.prepare_outputs();
+        }
         runtime::pacing::sleep_until(deadline);
         if runtime::signals::terminated() {
             break;

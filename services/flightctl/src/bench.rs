@@ -28,12 +28,15 @@ fn row(name: &str, value: String, note: &str) -> Row {
 }
 
 /// The real-time tuning the bench compares with the defaults: stages sleep until shortly
-/// before their next input is due and poll for it, the plant polls for the command before it
-/// blocks, the plant and stages run under SCHED_FIFO, idle CPUs poll (see [`runtime::RT_TUNED`]).
+/// before their next input is due and poll for it (their outputs' samples loaned meanwhile), the
+/// plant polls for the command before it blocks, the plant and stages run under SCHED_FIFO dealt
+/// over the CPUs, idle CPUs poll (see [`runtime::RT_TUNED`]).
 pub use runtime::RT_TUNED;
-/// The tuning before session 16, kept as a "before" row: the chain left to the kernel's
-/// placement (no `QUAD_RT_PIN=chain`) and no samples loaned ahead (`QUAD_LOAN_AHEAD=0`).
-/// (Session 5's tuning, the row it replaces, is in session 15's table.)
+/// The tuning before session 16, kept as a "before" row: [`RT_TUNED`] with the chain left to
+/// the kernel's placement (`QUAD_RT_PIN=off`) and no samples loaned ahead
+/// (`QUAD_LOAN_AHEAD=0`), both at once (BENCHMARKS.md item 41 has each alone). A unit test
+/// keeps it [`RT_TUNED`] but for those two. (Session 5's tuning, the row it replaces, is in
+/// session 15's table.)
 pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
     ("QUAD_RT_SPIN_US", "400"),
     ("QUAD_RT_PRIORITY", "10"),
@@ -587,8 +590,8 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // and report the run of median p99 of each side: one 21 s run's p99 (its ~107th-slowest
     // tick) follows the host's stalls, which hit either side (p99 on/off 0.57–1.72 in single-run
     // tables). (Session 4's real-time "before: observers not batched" row, last in session 15's
-    // table, gave its 21 s to the tuned "before" row's extra runs; the lockstep rows still
-    // compare batching.)
+    // table, was dropped to keep the bench within its 10 minutes with the tuned "before" row's
+    // extra 4 runs: ~1 min longer net; the lockstep rows still compare batching.)
     let profiles: [(&str, &[(&str, &str)], usize); 5] = [
         ("", &[], 1),
         (", before: no doorbells in real time", RT_NO_BELLS, 1),
@@ -819,7 +822,8 @@ pub fn percentiles_us(v: &mut [u64], half: bool) -> [f64; 3] {
     [q(0.5), q(0.99), v[v.len() - 1] as f64 / d]
 }
 
-/// Runs of the current real-time tuning, recorder off and on each (interleaved).
+/// Runs of the current real-time tuning and of the one before it, recorder off and on each
+/// (interleaved, round by round).
 const RT_TUNED_RUNS: usize = 3;
 
 /// One real-time flight of the bench: the launcher's summary, the plant's latency statistics
@@ -1462,4 +1466,27 @@ fn steal_ms() -> Option<u64> {
     let ticks: u64 = cpu.split_whitespace().nth(8)?.parse().ok()?;
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
     Some(ticks * 1000 / hz)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tuned "before" row differs from the tuned profile in the two settings its label
+    /// names and nothing else, whatever the profile becomes.
+    #[test]
+    fn the_tuned_before_row_is_the_tuned_profile_but_for_its_two_changes() {
+        let changed = [("QUAD_RT_PIN", "off"), ("QUAD_LOAN_AHEAD", "0")];
+        let mut expected: Vec<(&str, &str)> = RT_TUNED
+            .iter()
+            .copied()
+            .filter(|(k, _)| !changed.iter().any(|(c, _)| c == k))
+            .chain(changed)
+            .collect();
+        let mut before = RT_TUNED_BEFORE.to_vec();
+        expected.sort();
+        before.sort();
+        assert_eq!(before, expected);
+        assert!(RT_TUNED.contains(&("QUAD_RT_PIN", "chain")));
+    }
 }

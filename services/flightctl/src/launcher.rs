@@ -781,15 +781,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
 /// The CPUs this process may run on, as it started (before any pinning).
 fn allowed_cpus() -> &'static [usize] {
     static CPUS: std::sync::OnceLock<Vec<usize>> = std::sync::OnceLock::new();
-    CPUS.get_or_init(|| unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
-            return Vec::new();
-        }
-        (0..libc::CPU_SETSIZE as usize)
-            .filter(|&c| libc::CPU_ISSET(c, &set))
-            .collect()
-    })
+    CPUS.get_or_init(runtime::allowed_cpus)
 }
 
 /// Default placement of a recording lockstep pipeline: plant and stages on one CPU, monitor and
@@ -1001,6 +993,7 @@ fn status_json(
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
     // (checked again by fly_pipeline; here before the run folder exists)
     runtime::handover::fixed()?;
+    runtime::rt_pin_chain()?;
     let hover = format!("mission.hover_s={}", opts.duration);
     let cfg = StackConfig::load_dir(&opts.config_dir)?
         .with_overrides(&opts.sets)?

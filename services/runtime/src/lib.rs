@@ -17,7 +17,7 @@
 //!   SIGINT/SIGTERM (the WaitSet returns a termination request), dead-node cleanup at start,
 //!   `tracing` logs.
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 pub mod bell;
 pub mod handover;
 use iceoryx2::port::listener::Listener;
@@ -352,9 +352,10 @@ pub fn init_logging() {
 
 /// The output side of a topic: a publisher and the notifier that wakes its consumers.
 pub struct Output<T: Message> {
-    publisher: std::rc::Rc<Publisher<ipc::Service, T, ()>>,
-    /// A sample loaned ahead of the next send ([`Runtime::prepare_outputs`]), or none.
+    /// A sample loaned ahead of the next send ([`Runtime::prepare_outputs`]), or none (before
+    /// the publisher: given back before the port closes).
     ready: std::rc::Rc<std::cell::RefCell<Option<Loaned<T>>>>,
+    publisher: std::rc::Rc<Publisher<ipc::Service, T, ()>>,
     notifier: Notifier<ipc::Service>,
     instance: u64,
     seq: u64,
@@ -368,7 +369,8 @@ pub struct Output<T: Message> {
 }
 
 /// Whether outputs loan their next sample ahead where the process has time to spare
-/// ([`Runtime::prepare_outputs`]), unless `QUAD_LOAN_AHEAD=0` (the bench's "before" row).
+/// ([`Runtime::prepare_outputs`]: real time with anticipation, `QUAD_RT_SPIN_US`, the tuned
+/// profile), unless `QUAD_LOAN_AHEAD=0` (the bench's "before" row).
 fn loan_ahead() -> bool {
     std::env::var("QUAD_LOAN_AHEAD").map_or(true, |v| v != "0")
 }
@@ -647,8 +649,10 @@ fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells
 /// Placement and priority of the calling thread, from the environment (all optional):
 /// `QUAD_PIN_STAGES=CPU` / `QUAD_PIN_OBSERVERS=CPU` pin the plant and stages / the monitor and
 /// recorder to one CPU; `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under SCHED_FIFO
-/// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies). Lockstep stages
-/// with doorbells that share a CPU run under SCHED_BATCH.
+/// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies), and then
+/// `QUAD_RT_PIN=chain` ([`rt_pin_chain`]) deals them over the CPUs unless `QUAD_PIN_STAGES`
+/// places them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn it off). Lockstep
+/// stages with doorbells that share a CPU run under SCHED_BATCH.
 fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     let observer = is_observer(stage);
     let var = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<i32>().ok());
@@ -657,11 +661,14 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     } else {
         var("QUAD_PIN_STAGES")
     };
-    // real time, tuned: the control chain round-robin over the CPUs (`QUAD_RT_PIN=chain`)
+    // real time under SCHED_FIFO: the chain dealt over the CPUs (`QUAD_RT_PIN=chain`)
+    let fifo = clock == Clock::Realtime && !observer && set_rt_priority(stage);
     let pin = pin.or_else(|| {
-        (clock == Clock::Realtime && !observer && rt_pin_chain())
-            .then(|| chain_cpu(stage, &allowed_cpus()))
-            .flatten()
+        let chain = fifo
+            && rt_pin_chain()
+                .map_err(|e| tracing::warn!("{}: {e:#}: not pinned", stage.name()))
+                .unwrap_or(false);
+        chain.then(|| chain_cpu(stage, &allowed_cpus())).flatten()
     });
     if let Some(cpu) = pin.filter(|c| (0..1024).contains(c)) {
         unsafe {
@@ -684,20 +691,30 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
         // absolute sleeps (pacing, anticipation) wake on time, not up to 50 µs late
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
     }
-    if let Some(prio) = var("QUAD_RT_PRIORITY").filter(|p| (1..=99).contains(p)) {
-        if clock == Clock::Realtime && !observer {
-            let param = libc::sched_param {
-                sched_priority: prio,
-            };
-            if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-                tracing::warn!(
-                    "{}: cannot set SCHED_FIFO priority {prio}: {}",
-                    stage.name(),
-                    std::io::Error::last_os_error()
-                );
-            }
-        }
+}
+
+/// `QUAD_RT_PRIORITY=N` (1–99): SCHED_FIFO at priority N for the calling thread. Whether it
+/// was set (a warning when it could not be: no CAP_SYS_NICE).
+fn set_rt_priority(stage: Stage) -> bool {
+    let Some(prio) = std::env::var("QUAD_RT_PRIORITY")
+        .ok()
+        .and_then(|v| v.parse::<i32>().ok())
+        .filter(|p| (1..=99).contains(p))
+    else {
+        return false;
+    };
+    let param = libc::sched_param {
+        sched_priority: prio,
+    };
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        tracing::warn!(
+            "{}: cannot set SCHED_FIFO priority {prio}: {}",
+            stage.name(),
+            std::io::Error::last_os_error()
+        );
+        return false;
     }
+    true
 }
 
 /// `QUAD_RT_PIN=chain` (the tuned real-time profile, [`RT_TUNED`]): each process of the control
@@ -708,15 +725,15 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
 /// sensor→actuator p50 / p99 66–72 / 126–164 µs left to the kernel's placement, 45–62 / 86–119
 /// µs so (AMD EPYC, 2 vCPUs, 3 + 3 interleaved runs, session 16). Not in the default profile:
 /// there the stages sleep, and a wake-up goes faster to whichever CPU is idle (p50 130–137 µs
-/// free, 151–177 pinned). Any other value than `chain` or `off` is warned about and ignored.
-fn rt_pin_chain() -> bool {
+/// free, 151–177 pinned). Only under SCHED_FIFO (`QUAD_RT_PRIORITY`, which needs root): the
+/// gain was measured there, where a polling stage's turn ends only at its `sched_yield`. Any
+/// other value than `chain` or `off` is an error (the launcher refuses it before anything
+/// starts; a stage started by hand warns and does not pin).
+pub fn rt_pin_chain() -> Result<bool> {
     match std::env::var("QUAD_RT_PIN").as_deref() {
-        Ok("chain") => true,
-        Ok("off") | Err(_) => false,
-        Ok(v) => {
-            tracing::warn!("QUAD_RT_PIN=`{v}` is neither `chain` nor `off`: not pinned");
-            false
-        }
+        Ok("chain") => Ok(true),
+        Ok("off") | Err(_) => Ok(false),
+        Ok(v) => bail!("QUAD_RT_PIN=`{v}`: expected chain or off"),
     }
 }
 
@@ -733,7 +750,7 @@ pub fn chain_cpu(stage: Stage, cpus: &[usize]) -> Option<i32> {
 }
 
 /// The CPUs this process may run on (its affinity mask).
-fn allowed_cpus() -> Vec<usize> {
+pub fn allowed_cpus() -> Vec<usize> {
     unsafe {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
@@ -1040,6 +1057,8 @@ pub struct Runtime {
     bells: Option<std::sync::Arc<bell::Bells>>,
     /// Loans a sample ahead for one of this process's outputs; false once the output is gone.
     prepares: std::cell::RefCell<Vec<Box<dyn Fn() -> bool>>>,
+    /// [`loan_ahead`], read once.
+    loan_ahead: bool,
 }
 
 impl Runtime {
@@ -1081,6 +1100,7 @@ impl Runtime {
             last_beat: None,
             bells,
             prepares: Default::default(),
+            loan_ahead: loan_ahead(),
         };
         rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
         Ok(rt)
@@ -1194,8 +1214,8 @@ impl Runtime {
             true
         }));
         Ok(Output {
-            publisher,
             ready,
+            publisher,
             notifier,
             instance: self.instance,
             seq: 0,
@@ -1400,8 +1420,11 @@ impl Runtime {
                     // due, then poll for it
                     if pacing::now_ns() + lead < next {
                         pacing::sleep_until(next - lead);
-                        // time to spare before the input: the next outputs' loans
-                        self.prepare_outputs();
+                        // time to spare before the input (unless the sleep overran into it):
+                        // the next outputs' loans
+                        if !inputs.iter().any(|i| i.pending() == Some(true)) {
+                            self.prepare_outputs();
+                        }
                     }
                     let now = pacing::now_ns();
                     found = spin_for_input(inputs, (next + lead).saturating_sub(now).max(1));
@@ -1506,7 +1529,7 @@ impl Runtime {
     /// processes wrote since the last tick: ~2 µs a topic in real time on the AMD EPYC host,
     /// 0.4 µs in lockstep, where it stays in the send (the CPU has no idle time to move it to).
     pub fn prepare_outputs(&self) {
-        if !loan_ahead() {
+        if !self.loan_ahead {
             return;
         }
         self.prepares.borrow_mut().retain(|prepare| prepare());
@@ -2257,14 +2280,17 @@ mod tests {
     #[test]
     fn samples_loaned_ahead_carry_the_next_messages() {
         let pipeline = format!("ahead-{}", std::process::id());
+        // (lockstep: no real-time placement or priority for the test's thread)
         let args = |instance| CommonArgs {
             pipeline: pipeline.clone(),
-            clock: Clock::Realtime,
+            clock: Clock::Lockstep,
             instance,
         };
         let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
         let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
-        let tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
+        let mut tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
+        // (whatever QUAD_LOAN_AHEAD says)
+        tx.loan_ahead = true;
         let mut out = tx.publisher::<ImuCal>().unwrap();
         let _ = input.pending();
         // the lifecycle output and this one
@@ -2277,9 +2303,24 @@ mod tests {
             out.publish(at(k)).unwrap();
             assert!(out.ready.borrow().is_none(), "the loan was used at {k}");
         }
-        // twice in a row: still one loan, not two
+        // twice in a row: still one loan, not two (of the publisher's two; a third fails)
         tx.prepare_outputs();
         tx.prepare_outputs();
+        let extra = out.publisher.loan_uninit();
+        assert!(extra.is_ok(), "one loan held ahead leaves one");
+        assert!(
+            out.publisher.loan_uninit().is_err(),
+            "a second loan held ahead would have left none"
+        );
+        drop(extra);
+        // held (a shadow) the messages wait with the loan; released, the loan carries the first
+        out.hold();
+        for k in 6..8 {
+            out.publish(at(k)).unwrap();
+        }
+        assert!(out.ready.borrow().is_some());
+        assert_eq!(out.release(6).unwrap(), 2);
+        assert!(out.ready.borrow().is_none());
         let mut got = Vec::new();
         while let Some(m) = input.take().unwrap() {
             got.push((m.header.tick, m.header.seq));
@@ -2289,7 +2330,7 @@ mod tests {
         let left = tx.prepares.borrow().len();
         drop((input, rx, tx));
         sweep_shm(&pipeline);
-        assert_eq!(got, (0..6).map(|k| (k, k + 1)).collect::<Vec<_>>());
+        assert_eq!(got, (0..8).map(|k| (k, k + 1)).collect::<Vec<_>>());
         assert_eq!(left, 1, "the dropped output leaves the list");
     }
 
