@@ -671,12 +671,8 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
         chain.then(|| chain_cpu(stage, &allowed_cpus())).flatten()
     });
     if let Some(cpu) = pin.filter(|c| (0..1024).contains(c)) {
-        unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(cpu as usize, &mut set);
-            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-                tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
-            }
+        if !set_affinity(&[cpu as usize]) {
+            tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
         }
     }
     if clock == Clock::Lockstep && !observer && stages_share_a_cpu() && doorbells {
@@ -690,6 +686,17 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     if clock == Clock::Realtime {
         // absolute sleeps (pacing, anticipation) wake on time, not up to 50 µs late
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+    }
+}
+
+/// Restricts the calling thread to `cpus`; whether the kernel took it.
+fn set_affinity(cpus: &[usize]) -> bool {
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in cpus.iter().filter(|c| **c < libc::CPU_SETSIZE as usize) {
+            libc::CPU_SET(*c, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
     }
 }
 
@@ -1405,7 +1412,15 @@ impl Runtime {
         let mut schedule = Schedule::default();
         let primary_pending =
             |lead: u64| lead > 0 && inputs.first().and_then(|i| i.pending()) == Some(true);
+        // bodies in a row that found an input at once and stepped nothing: an input the body
+        // does not take (a shell's bug) would make this loop busy without ever giving up the CPU,
+        // which under SCHED_FIFO on a pinned CPU starves the processes beside it; from the third
+        // such turn on, each gives the CPU up first
+        let mut idle_turns = 0u32;
         loop {
+            if idle_turns >= 3 {
+                std::thread::yield_now();
+            }
             let spin = match &follow {
                 Some(b) => match b.handover() {
                     handover::Handover::Yield => SPIN_LOCKSTEP_US * 1000,
@@ -1463,10 +1478,16 @@ impl Runtime {
                 }
                 // (no clock read unless anticipating: lockstep's hot path)
                 let (at, before) = (primary_pending(lead).then(pacing::now_ns), self.last_tick);
+                let steps = self.steps;
                 since = snapshot();
                 if body(self)? == Next::Stop {
                     return Ok(false);
                 }
+                idle_turns = if self.steps == steps {
+                    idle_turns.saturating_add(1)
+                } else {
+                    0
+                };
                 // one tick stepped: `at` is its arrival (a backlog's newest may have come later)
                 if let Some(at) = at.filter(|_| self.last_tick == before + 1) {
                     schedule.observe(at, self.last_tick);
@@ -2060,6 +2081,13 @@ pub mod swap {
                 if m.header().instance_id == self.old {
                     st.seen.push_back(m);
                 }
+            }
+            if !st.ready {
+                // nothing on the lifecycle topic concerns us before SWAP_READY (the old
+                // instance's answer comes after it): emptied, so that its heartbeats do not
+                // keep the run loop finding an input it never takes (a busy loop, which under
+                // SCHED_FIFO on a pinned CPU starved the old instance it waits for)
+                while self.life.take()?.is_some() {}
             }
             while st.seen.len() > 4 * S::TOPIC.max_buffer {
                 st.seen.pop_front();

@@ -146,7 +146,9 @@ fn drive<S: Message>(
     live.push(retire.waker());
     let mut terminated = false;
     if let Some(sh) = shadow {
-        let mut w = live.clone();
+        // (not the retire waker: a shadow retires only once live, and its lifecycle samples,
+        // read only then, would keep the shadow's loop finding an input it never takes)
+        let mut w = inputs.to_vec();
         w.extend(sh.wakers());
         terminated = rt.run_phase(&w, IDLE, |rt| body(rt, Some(sh)))?;
         if !terminated {
