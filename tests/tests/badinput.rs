@@ -349,57 +349,40 @@ fn a_command_to_a_pipeline_that_is_not_running_fails_clearly_and_leaves_no_file(
     }
 }
 
-#[test]
-fn an_unknown_real_time_placement_is_refused_before_anything_starts() {
-    let name = pipeline("badrtpin");
-    let out = scratch("badrtpin");
-    let (ok, text) = run_env(
-        "flightctl",
-        &[
-            "run",
-            "--realtime",
-            "--duration",
-            "1",
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &[("QUAD_RT_PIN", "spread")],
-    );
+/// `flightctl run` with `extra` arguments and an environment variable it must refuse before
+/// anything starts: it fails naming the variable and its value with `expected`, and leaves no
+/// process, no shared memory and no run folder.
+fn refused_before_anything_starts(tag: &str, extra: &[&str], var: (&str, &str), expected: &str) {
+    let name = pipeline(tag);
+    let out = scratch(tag);
+    let mut args = vec!["run", "--duration", "1", "--pipeline", &name];
+    args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    args.extend_from_slice(extra);
+    let (ok, text) = run_env("flightctl", &args, &[var]);
     assert!(!ok, "{text}");
-    assert!(
-        text.contains("QUAD_RT_PIN=`spread`") && text.contains("chain or off"),
-        "{text}"
-    );
+    let named = format!("{}=`{}`", var.0, var.1);
+    assert!(text.contains(&named) && text.contains(expected), "{text}");
     assert!(processes_of(&name).is_empty());
     assert_no_shm(&name);
-    // nothing written either
     assert!(std::fs::read_dir(&out).map_or(true, |d| d.count() == 0));
 }
 
 #[test]
+fn an_unknown_real_time_placement_is_refused_before_anything_starts() {
+    refused_before_anything_starts(
+        "badrtpin",
+        &["--realtime"],
+        ("QUAD_RT_PIN", "spread"),
+        "chain or off",
+    );
+}
+
+#[test]
 fn an_unknown_hand_over_is_refused_before_anything_starts() {
-    let name = pipeline("badhandover");
-    let out = scratch("badhandover");
-    let (ok, text) = run_env(
-        "flightctl",
-        &[
-            "run",
-            "--duration",
-            "1",
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &[("QUAD_HANDOVER", "spin")],
+    refused_before_anything_starts(
+        "badhandover",
+        &[],
+        ("QUAD_HANDOVER", "spin"),
+        "auto, sleep or yield",
     );
-    assert!(!ok, "{text}");
-    assert!(
-        text.contains("QUAD_HANDOVER=`spin`") && text.contains("auto, sleep or yield"),
-        "{text}"
-    );
-    assert!(processes_of(&name).is_empty());
-    assert_no_shm(&name);
 }

@@ -2227,6 +2227,15 @@ mod tests {
         }
     }
 
+    /// A lockstep process's arguments in the test pipeline `pipeline`.
+    fn lockstep_args(pipeline: &str, instance: u64) -> CommonArgs {
+        CommonArgs {
+            pipeline: pipeline.to_string(),
+            clock: Clock::Lockstep,
+            instance,
+        }
+    }
+
     /// With the expired-connection buffer cut from iceoryx2's 128 to [`expired_connection_buffer`],
     /// samples of publishers that went away before they were read are still delivered — here
     /// from more departed publishers than the topic has publisher slots (a stage restarted
@@ -2234,11 +2243,7 @@ mod tests {
     #[test]
     fn samples_of_publishers_that_went_away_are_still_read() {
         let pipeline = format!("expired-{}", std::process::id());
-        let args = |instance| CommonArgs {
-            pipeline: pipeline.clone(),
-            clock: Clock::Lockstep,
-            instance,
-        };
+        let args = |instance| lockstep_args(&pipeline, instance);
         let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
         let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
         let departed = ipc_types::IMU.max_publishers as u64 + 2;
@@ -2309,11 +2314,7 @@ mod tests {
     fn samples_loaned_ahead_carry_the_next_messages() {
         let pipeline = format!("ahead-{}", std::process::id());
         // (lockstep: no real-time placement or priority for the test's thread)
-        let args = |instance| CommonArgs {
-            pipeline: pipeline.clone(),
-            clock: Clock::Lockstep,
-            instance,
-        };
+        let args = |instance| lockstep_args(&pipeline, instance);
         let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
         let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
         let mut tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
