@@ -2365,14 +2365,9 @@ mod tests {
 
     #[test]
     fn the_chain_is_dealt_over_the_cpus_in_turn() {
-        let chain = [
-            Stage::Plant,
-            Stage::Sensors,
-            Stage::Attitude,
-            Stage::Heightflow,
-            Stage::Controller,
-            Stage::Mixer,
-        ];
+        // the control chain: plant, sensors, attitude, heightflow, controller, mixer
+        let chain: [Stage; 6] = Stage::ALL[..6].try_into().unwrap();
+        assert!(chain.iter().all(|s| !is_observer(*s)));
         let on = |cpus: &[usize]| chain.map(|s| chain_cpu(s, cpus));
         // 2 CPUs: every stage's consumer on the other CPU (attitude → controller excepted)
         assert_eq!(on(&[0, 1]), [0, 1, 0, 1, 0, 1].map(Some));
