@@ -307,6 +307,7 @@ fn realtime(
     use runtime::pacing::now_ns;
     use runtime::Wake;
     runtime::signals::install();
+    rt.enter_realtime();
     rt.lifecycle(lifecycle::START, 0, "realtime");
     let t0 = now_ns() + 1_000_000;
     let mut cmd = MotorPwm::default();

@@ -646,31 +646,13 @@ fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells
     }
 }
 
-/// Placement and priority of the calling thread, from the environment (all optional):
-/// `QUAD_PIN_STAGES=CPU` / `QUAD_PIN_OBSERVERS=CPU` pin the plant and stages / the monitor and
-/// recorder to one CPU; `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under SCHED_FIFO
-/// in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies), and then
-/// `QUAD_RT_PIN=chain` ([`rt_pin_chain`]) deals them over the CPUs unless `QUAD_PIN_STAGES`
-/// places them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn it off). Lockstep
-/// stages with doorbells that share a CPU run under SCHED_BATCH.
+/// Placement of the calling thread, from the environment (all optional), when the process
+/// starts: `QUAD_PIN_STAGES=CPU` / `QUAD_PIN_OBSERVERS=CPU` pin the plant and stages / the
+/// monitor and recorder to one CPU; lockstep stages with doorbells that share a CPU run under
+/// SCHED_BATCH. Real-time priority comes later, in [`go_realtime`].
 fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     let observer = is_observer(stage);
-    let var = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<i32>().ok());
-    let pin = if observer {
-        var("QUAD_PIN_OBSERVERS")
-    } else {
-        var("QUAD_PIN_STAGES")
-    };
-    // real time under SCHED_FIFO: the chain dealt over the CPUs (`QUAD_RT_PIN=chain`)
-    let fifo = clock == Clock::Realtime && !observer && set_rt_priority(stage);
-    let pin = pin.or_else(|| {
-        let chain = fifo
-            && rt_pin_chain()
-                .map_err(|e| tracing::warn!("{}: {e:#}: not pinned", stage.name()))
-                .unwrap_or(false);
-        chain.then(|| chain_cpu(stage, &allowed_cpus())).flatten()
-    });
-    if let Some(cpu) = pin.filter(|c| (0..1024).contains(c)) {
+    if let Some(cpu) = pinned_cpu(stage) {
         if !set_affinity(&[cpu as usize]) {
             tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
         }
@@ -687,6 +669,55 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
         // absolute sleeps (pacing, anticipation) wake on time, not up to 50 µs late
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
     }
+}
+
+/// `QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS`: the CPU the user placed this process on.
+fn pinned_cpu(stage: Stage) -> Option<i32> {
+    let var = if is_observer(stage) {
+        "QUAD_PIN_OBSERVERS"
+    } else {
+        "QUAD_PIN_STAGES"
+    };
+    std::env::var(var)
+        .ok()
+        .and_then(|v| v.parse::<i32>().ok())
+        .filter(|c| (0..1024).contains(c))
+}
+
+/// Real-time priority of the calling thread, taken when its loop starts rather than when the
+/// process does (RELIABILITY finding 22: a stage started in flight, a hot swap's shadow or a
+/// restart, opened its topics under SCHED_FIFO on a chain CPU and held that CPU from the
+/// chain for 4–6 ticks): `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under
+/// SCHED_FIFO in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies), and
+/// then `QUAD_RT_PIN=chain` ([`rt_pin_chain`]) deals them over the CPUs unless
+/// `QUAD_PIN_STAGES` placed them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn
+/// it off).
+fn go_realtime(stage: Stage, clock: Clock) {
+    if clock != Clock::Realtime || is_observer(stage) || !set_rt_priority(stage) {
+        return;
+    }
+    if pinned_cpu(stage).is_some() {
+        return;
+    }
+    let chain = rt_pin_chain()
+        .map_err(|e| tracing::warn!("{}: {e:#}: not pinned", stage.name()))
+        .unwrap_or(false);
+    if let Some(cpu) = chain.then(|| chain_cpu(stage, &allowed_cpus())).flatten() {
+        if !set_affinity(&[cpu as usize]) {
+            tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
+        }
+    }
+}
+
+/// Back to the normal scheduler once the loop is over, before the process closes its ports
+/// (RELIABILITY finding 22: an instance retiring in flight, a hot swap's old one, tore its
+/// node down under SCHED_FIFO on a chain CPU and cost the chain a tick).
+fn leave_realtime(stage: Stage, clock: Clock) {
+    if clock != Clock::Realtime || is_observer(stage) {
+        return;
+    }
+    let param = libc::sched_param { sched_priority: 0 };
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
 }
 
 /// Restricts the calling thread to `cpus`; whether the kernel took it.
@@ -793,7 +824,7 @@ pub fn anticipation_ns(clock: Clock) -> u64 {
 ///   wakes 30–200 µs late (p50–p99, with the CPU latency request; 50–270 µs without): with 100–
 ///   150 µs one tick in ~50 overran the anticipation and paid a full wake-up (p99 400–1600 µs),
 ///   with 250 p99 was 210–230 µs, with 400 110–125 µs.
-/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages (see [`tune_thread`]).
+/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages (see [`go_realtime`]).
 /// * `QUAD_RT_CPU_LATENCY_US=0`: [`CpuLatencyRequest`].
 /// * `QUAD_RT_PIN=chain`: [`rt_pin_chain`].
 pub const RT_TUNED: &[(&str, &str)] = &[
@@ -1066,6 +1097,8 @@ pub struct Runtime {
     prepares: std::cell::RefCell<Vec<Box<dyn Fn() -> bool>>>,
     /// [`loan_ahead`], read once.
     loan_ahead: bool,
+    /// Whether [`go_realtime`] is still to come (at the first loop's start).
+    realtime_due: bool,
 }
 
 impl Runtime {
@@ -1108,6 +1141,7 @@ impl Runtime {
             bells,
             prepares: Default::default(),
             loan_ahead: loan_ahead(),
+            realtime_due: true,
         };
         rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
         Ok(rt)
@@ -1335,6 +1369,17 @@ impl Runtime {
         self.finish(0)
     }
 
+    /// Takes the real-time priority (and the chain's CPU) that `QUAD_RT_PRIORITY` and
+    /// `QUAD_RT_PIN` ask for, once, as the process's loop starts ([`go_realtime`]): after its
+    /// topics are open, so that a stage started in flight opens them beside the chain instead
+    /// of ahead of it. [`Runtime::run_phase`] calls it; a loop of its own (the real-time plant)
+    /// calls it before its first tick.
+    pub fn enter_realtime(&mut self) {
+        if std::mem::take(&mut self.realtime_due) {
+            go_realtime(self.stage, self.clock);
+        }
+    }
+
     /// Publishes START (with the binary's path) and logs it.
     pub fn announce(&mut self) {
         self.lifecycle(
@@ -1417,6 +1462,7 @@ impl Runtime {
         // which under SCHED_FIFO on a pinned CPU starves the processes beside it; from the third
         // such turn on, each gives the CPU up first
         let mut idle_turns = 0u32;
+        self.enter_realtime();
         loop {
             if idle_turns >= 3 {
                 std::thread::yield_now();
@@ -1569,6 +1615,7 @@ impl Runtime {
     /// Publishes EXIT and logs the counts.
     pub fn finish(&mut self, status: i64) -> Result<()> {
         self.lifecycle(lifecycle::EXIT, status, "");
+        leave_realtime(self.stage, self.clock);
         tracing::info!(
             "{} exits after {} steps ({} inputs rejected)",
             self.stage.name(),

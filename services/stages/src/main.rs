@@ -410,6 +410,11 @@ fn heightflow_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         }
         if let Some(d) = done {
             att.drop_before(d + 1);
+            // and the range and flow samples the old instance has used (in real time a join
+            // takes the newest sample up to the tick: one of tick <= d, left from the topic's
+            // history, was applied a second time at d + 1, and the shadow was never in step)
+            range.drop_before(d + 1);
+            flow.drop_before(d + 1);
         }
         let e = est.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
