@@ -30,21 +30,18 @@ fn every_stage_swaps_under_the_tuned_real_time_profile() {
     assert_eq!(swaps.len(), 5, "{swaps:?}");
     for w in swaps {
         assert_ne!(w["old_pid"], w["new_pid"], "{w}");
-        // the shadow computed what the old instance did, tick by tick (RELIABILITY finding 23:
-        // heightflow's shadow reused a range or flow sample the old instance had used and was
-        // 0/50 in step). Not the controller: in real time its height comes from heightflow,
-        // which runs beside it on the same attitude estimate, so which tick's height a step
-        // finds is a race, in the old instance and in its shadow alike
-        if w["stage"] != "controller" {
-            let shadow = w["shadow"].as_str().unwrap();
-            let (same, n) = shadow
-                .split_once(" same")
-                .unwrap()
-                .0
-                .split_once('/')
-                .unwrap();
-            assert_eq!(same, n, "{w}");
-        }
+        // the shadow computed what the old instance did, tick by tick: heightflow's once reused
+        // a range or flow sample the old instance had used (RELIABILITY finding 23, 0/50), and
+        // the controller's found heightflow's height of a due tick or not, as the race between
+        // the two went (finding 24: 1-13/50 until it waited for a due height)
+        let shadow = w["shadow"].as_str().unwrap();
+        let (same, n) = shadow
+            .split_once(" same")
+            .unwrap()
+            .0
+            .split_once('/')
+            .unwrap();
+        assert_eq!(same, n, "{w}");
     }
     assert!(s["restarts"].as_array().unwrap().is_empty(), "{s}");
     assert_no_shm(&name);

@@ -1070,6 +1070,98 @@ pub enum Join<T> {
     Wait,
 }
 
+/// `QUAD_DUE_WAIT_US` (default 200, at most 1000; 0: off): how long, in real time, a stage
+/// waits for a secondary input's sample of a tick on which one is due ([`DueWait`]).
+pub fn due_wait_ns(clock: Clock) -> u64 {
+    match clock {
+        Clock::Lockstep => 0,
+        Clock::Realtime => {
+            std::env::var("QUAD_DUE_WAIT_US")
+                .ok()
+                .and_then(|v| v.parse::<u64>().ok())
+                .unwrap_or(200)
+                .min(1000)
+                * 1000
+        }
+    }
+}
+
+/// Real time: a short wait for a secondary input whose producer runs beside the stage on the
+/// same upstream sample (the controller's height: heightflow steps on the attitude estimate
+/// the controller steps on), so that a step finds the sample of its tick as lockstep's join
+/// does, instead of whichever the race left (RELIABILITY finding 24: the height of a due tick
+/// was not there yet on 53–56 % of the controller's height ticks). Bounded: after a wait that
+/// ran out (the producer is gone or behind), it does not wait again until the producer has
+/// sent something newer. Lockstep's join waits by itself: there this does nothing.
+pub struct DueWait {
+    budget_ns: u64,
+    /// The newest tick queued when a wait last ran out: no waiting until a newer one comes.
+    gave_up_at: Option<Option<u64>>,
+    waits: u64,
+    ran_out: u64,
+}
+
+impl DueWait {
+    pub fn new(clock: Clock) -> DueWait {
+        DueWait::with_budget(due_wait_ns(clock))
+    }
+
+    pub fn with_budget(budget_ns: u64) -> DueWait {
+        DueWait {
+            budget_ns,
+            gave_up_at: None,
+            waits: 0,
+            ran_out: 0,
+        }
+    }
+
+    /// Before the join of `tick`: if `input`'s sample of `tick` is due and not yet in `q`,
+    /// drains `input` into `q` until it comes or the budget runs out.
+    pub fn wait<T: Message>(
+        &mut self,
+        input: &Input<T>,
+        q: &mut Pending<T>,
+        tick: u64,
+    ) -> Result<()> {
+        let has = |q: &Pending<T>| q.back_tick().is_some_and(|b| b >= tick);
+        if self.budget_ns == 0 || !T::TOPIC.due(tick) || has(q) {
+            return Ok(());
+        }
+        if let Some(at) = self.gave_up_at {
+            input.drain_into(q)?;
+            if q.back_tick() <= at {
+                return Ok(()); // still nothing newer since the last wait ran out
+            }
+            self.gave_up_at = None;
+            if has(q) {
+                return Ok(());
+            }
+        }
+        self.waits += 1;
+        let until = pacing::now_ns() + self.budget_ns;
+        loop {
+            if input.pending() == Some(true) {
+                input.drain_into(q)?;
+                if has(q) {
+                    return Ok(());
+                }
+            }
+            if pacing::now_ns() >= until {
+                self.ran_out += 1;
+                self.gave_up_at = Some(q.back_tick());
+                return Ok(());
+            }
+            // (the producer may share this CPU)
+            std::thread::yield_now();
+        }
+    }
+
+    /// (waits begun, waits that ran out) so far.
+    pub fn counts(&self) -> (u64, u64) {
+        (self.waits, self.ran_out)
+    }
+}
+
 /// What the stage's body asks of the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Next {
@@ -2408,6 +2500,69 @@ mod tests {
         sweep_shm(&pipeline);
         assert_eq!(got, (0..8).map(|k| (k, k + 1)).collect::<Vec<_>>());
         assert_eq!(left, 1, "the dropped output leaves the list");
+    }
+
+    /// The real-time wait for a due secondary sample: none on a tick where nothing is due or
+    /// the sample is already queued; a sample that comes during the wait ends it; a wait that
+    /// runs out is not repeated until the producer sends something newer.
+    #[test]
+    fn a_due_sample_is_waited_for_a_while_and_a_silent_producer_only_once() {
+        use ipc_types::HeightEst;
+        let pipeline = format!("duewait-{}", std::process::id());
+        let h = |tick: u64| HeightEst {
+            header: Header::at(tick),
+            ..Default::default()
+        };
+        let rx = Runtime::new(Stage::Controller, &lockstep_args(&pipeline, 1)).unwrap();
+        let input = rx.subscriber::<HeightEst>(64, 0).unwrap();
+        let tx = Runtime::new(Stage::Heightflow, &lockstep_args(&pipeline, 2)).unwrap();
+        let mut out = tx.publisher::<HeightEst>().unwrap();
+        let _ = input.pending(); // connected
+        let mut q = Pending::default();
+        // off in lockstep (its join waits by itself)
+        assert_eq!(DueWait::new(Clock::Lockstep).budget_ns, 0);
+        let mut w = DueWait::with_budget(20_000_000_000);
+        assert!(HeightEst::TOPIC.due(10) && !HeightEst::TOPIC.due(11));
+        // nothing due at 11, and the sample of 10 already queued: no wait
+        w.wait(&input, &mut q, 11).unwrap();
+        out.publish(h(10)).unwrap();
+        input.drain_into(&mut q).unwrap();
+        w.wait(&input, &mut q, 10).unwrap();
+        assert_eq!(w.counts(), (0, 0));
+        // the sample of 15 comes during the wait (from another thread, after 50 ms)
+        let (go, ready) = std::sync::mpsc::channel::<()>();
+        let p = pipeline.clone();
+        let sender = std::thread::spawn(move || {
+            let tx = Runtime::new(Stage::Heightflow, &lockstep_args(&p, 3)).unwrap();
+            let mut out = tx.publisher::<HeightEst>().unwrap();
+            go.send(()).unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+            out.publish(h(15)).unwrap();
+            std::thread::sleep(Duration::from_millis(200)); // (read before the port goes)
+        });
+        ready.recv().unwrap();
+        w.wait(&input, &mut q, 15).unwrap();
+        let came = q.back_tick();
+        sender.join().unwrap();
+        assert_eq!(came, Some(15), "the wait ended with the sample of its tick");
+        assert_eq!(w.counts(), (1, 0));
+        // a silent producer: one wait runs out, the next due tick does not wait
+        let mut w = DueWait::with_budget(1_000_000);
+        w.wait(&input, &mut q, 20).unwrap();
+        assert_eq!(w.counts(), (1, 1));
+        w.wait(&input, &mut q, 25).unwrap();
+        assert_eq!(
+            w.counts(),
+            (1, 1),
+            "no second wait for a producer that ran out"
+        );
+        // it sends again (late): waiting resumes from the next due tick
+        out.publish(h(20)).unwrap();
+        w.wait(&input, &mut q, 30).unwrap();
+        assert_eq!(q.back_tick(), Some(20));
+        assert_eq!(w.counts(), (2, 2));
+        drop((input, out, rx, tx));
+        sweep_shm(&pipeline);
     }
 
     #[test]

@@ -489,8 +489,9 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
     };
     let mut last_good: Option<controller::Output> = None;
     let (mut att, mut height) = (Pending::default(), Pending::<HeightEst>::default());
+    let mut due = runtime::DueWait::new(rt.clock);
     let inputs: [&dyn Wake; 2] = [&att_in, &height_in];
-    drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
+    let r = drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = att_in.drain_into(&mut att)? + height_in.drain_into(&mut height)?;
         if let Some(sh) = sh {
             if !sh.started() {
@@ -529,6 +530,8 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         }
         let c = ctl.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
+            // real time: the height of a due tick, which heightflow computes beside us
+            due.wait(&height_in, &mut height, k)?;
             let Join::Ready(h) = height.join(k, rt.clock) else {
                 break;
             };
@@ -568,5 +571,10 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
             }
         }
         Ok(Next::Continue)
-    })
+    });
+    let (waits, ran_out) = due.counts();
+    if rt.clock == runtime::Clock::Realtime {
+        tracing::info!("controller: waited for a due height {waits} times ({ran_out} ran out)");
+    }
+    r
 }
