@@ -402,6 +402,9 @@ fn realtime(
         outs.publish(plant.frame(), false)?;
         published_at = now_ns();
     }
+    // the normal scheduler for what is left (files, the teardown): none of it at the priority
+    // of a chain that may still be stopping
+    rt.leave_realtime();
     // the END sample tells the observers that the run is over
     let t = plant.frame().truth;
     outs.truth.publish(Truth {

@@ -190,7 +190,7 @@ pub fn republish(path: &Path, args: &CommonArgs, realtime: bool) -> Result<u64> 
     if let Some(e) = &read.error {
         eprintln!("flightctl: warning: {e}; replaying what was readable");
     }
-    let rt = Runtime::new(Stage::Plant, args)?;
+    let mut rt = Runtime::new(Stage::Plant, args)?;
     struct Outs {
         raw: Output<RawImu>,
         range: Output<Range>,
@@ -221,6 +221,8 @@ pub fn republish(path: &Path, args: &CommonArgs, realtime: bool) -> Result<u64> 
     let t0 = runtime::pacing::now_ns();
     let first = read.messages.first().map(|m| m.log_time).unwrap_or(0);
     let mut n = 0;
+    // (a loop of its own: the real-time priority the plant would have, if asked for)
+    rt.enter_realtime();
     for m in &read.messages {
         if runtime::signals::terminated() {
             break;

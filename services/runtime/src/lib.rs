@@ -652,7 +652,7 @@ fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells
 /// SCHED_BATCH. Real-time priority comes later, in [`go_realtime`].
 fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     let observer = is_observer(stage);
-    if let Some(cpu) = pinned_cpu(stage) {
+    if let Some(cpu) = pinned_cpu(stage).filter(|c| (0..1024).contains(c)) {
         if !set_affinity(&[cpu as usize]) {
             tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
         }
@@ -671,17 +671,15 @@ fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
     }
 }
 
-/// `QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS`: the CPU the user placed this process on.
+/// `QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS`: the CPU the user placed this process on (any
+/// number: one out of range pins nothing, and still keeps the chain's placement off).
 fn pinned_cpu(stage: Stage) -> Option<i32> {
     let var = if is_observer(stage) {
         "QUAD_PIN_OBSERVERS"
     } else {
         "QUAD_PIN_STAGES"
     };
-    std::env::var(var)
-        .ok()
-        .and_then(|v| v.parse::<i32>().ok())
-        .filter(|c| (0..1024).contains(c))
+    std::env::var(var).ok().and_then(|v| v.parse::<i32>().ok())
 }
 
 /// Real-time priority of the calling thread, taken when its loop starts rather than when the
@@ -692,12 +690,13 @@ fn pinned_cpu(stage: Stage) -> Option<i32> {
 /// then `QUAD_RT_PIN=chain` ([`rt_pin_chain`]) deals them over the CPUs unless
 /// `QUAD_PIN_STAGES` placed them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn
 /// it off).
-fn go_realtime(stage: Stage, clock: Clock) {
+/// Whether SCHED_FIFO was taken.
+fn go_realtime(stage: Stage, clock: Clock) -> bool {
     if clock != Clock::Realtime || is_observer(stage) || !set_rt_priority(stage) {
-        return;
+        return false;
     }
     if pinned_cpu(stage).is_some() {
-        return;
+        return true;
     }
     let chain = rt_pin_chain()
         .map_err(|e| tracing::warn!("{}: {e:#}: not pinned", stage.name()))
@@ -707,17 +706,21 @@ fn go_realtime(stage: Stage, clock: Clock) {
             tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
         }
     }
+    true
 }
 
 /// Back to the normal scheduler once the loop is over, before the process closes its ports
 /// (RELIABILITY finding 22: an instance retiring in flight, a hot swap's old one, tore its
 /// node down under SCHED_FIFO on a chain CPU and cost the chain a tick).
-fn leave_realtime(stage: Stage, clock: Clock) {
-    if clock != Clock::Realtime || is_observer(stage) {
-        return;
-    }
+fn leave_realtime(stage: Stage) {
     let param = libc::sched_param { sched_priority: 0 };
-    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0 {
+        tracing::debug!(
+            "{}: cannot leave SCHED_FIFO: {}",
+            stage.name(),
+            std::io::Error::last_os_error()
+        );
+    }
 }
 
 /// Restricts the calling thread to `cpus`; whether the kernel took it.
@@ -1023,6 +1026,10 @@ impl<T: Message> Pending<T> {
     pub fn back_tick(&self) -> Option<u64> {
         self.q.back().map(|m| m.header().tick)
     }
+    /// The newest tick received: queued, or already taken out.
+    pub fn newest_tick(&self) -> Option<u64> {
+        self.back_tick().max(self.taken)
+    }
     pub fn pop(&mut self) -> Option<T> {
         let m = self.q.pop_front()?;
         self.taken = Some(m.header().tick);
@@ -1095,11 +1102,15 @@ pub fn due_wait_ns(clock: Clock) -> u64 {
 /// sent something newer. Lockstep's join waits by itself: there this does nothing.
 pub struct DueWait {
     budget_ns: u64,
-    /// The newest tick queued when a wait last ran out: no waiting until a newer one comes.
+    /// The newest tick received when a wait last ran out: no waiting until a newer one comes.
     gave_up_at: Option<Option<u64>>,
     waits: u64,
     ran_out: u64,
 }
+
+/// How long [`DueWait`] polls before it sleeps on the input's doorbell: a producer stepping on
+/// the other CPU is done within it; one that was asleep or shares our CPU gets it meanwhile.
+const DUE_SPIN_NS: u64 = 30_000;
 
 impl DueWait {
     pub fn new(clock: Clock) -> DueWait {
@@ -1116,43 +1127,59 @@ impl DueWait {
     }
 
     /// Before the join of `tick`: if `input`'s sample of `tick` is due and not yet in `q`,
-    /// drains `input` into `q` until it comes or the budget runs out.
+    /// drains `input` into `q` until it comes or the budget runs out: polling for
+    /// [`DUE_SPIN_NS`], then asleep on the input's doorbell (`rt`'s, if it has them).
     pub fn wait<T: Message>(
         &mut self,
+        rt: &Runtime,
         input: &Input<T>,
         q: &mut Pending<T>,
         tick: u64,
     ) -> Result<()> {
         let has = |q: &Pending<T>| q.back_tick().is_some_and(|b| b >= tick);
-        if self.budget_ns == 0 || !T::TOPIC.due(tick) || has(q) {
+        if self.budget_ns == 0 || !T::TOPIC.due(tick) {
             return Ok(());
         }
         if let Some(at) = self.gave_up_at {
             input.drain_into(q)?;
-            if q.back_tick() <= at {
-                return Ok(()); // still nothing newer since the last wait ran out
+            if !has(q) && q.newest_tick() <= at {
+                return Ok(()); // nothing newer since the last wait ran out
             }
             self.gave_up_at = None;
-            if has(q) {
-                return Ok(());
-            }
+        }
+        if has(q) {
+            return Ok(());
         }
         self.waits += 1;
-        let until = pacing::now_ns() + self.budget_ns;
+        let start = pacing::now_ns();
+        let (spin_until, until) = (
+            start + DUE_SPIN_NS.min(self.budget_ns),
+            start + self.budget_ns,
+        );
+        let topic = [topic_index(T::TOPIC)];
+        let bells = rt.bells().filter(|_| !is_observer(rt.stage));
         loop {
+            // (the doorbell's count before the drain: no lost wake-up, see `bell`)
+            let since = bells.map(|b| b.snapshot(&topic));
             if input.pending() == Some(true) {
                 input.drain_into(q)?;
                 if has(q) {
                     return Ok(());
                 }
             }
-            if pacing::now_ns() >= until {
+            let now = pacing::now_ns();
+            if now >= until {
                 self.ran_out += 1;
-                self.gave_up_at = Some(q.back_tick());
+                self.gave_up_at = Some(q.newest_tick());
                 return Ok(());
             }
-            // (the producer may share this CPU)
-            std::thread::yield_now();
+            match (bells, &since) {
+                (Some(b), Some(since)) if now >= spin_until => {
+                    let _ = b.wait_since(&topic, since, until - now);
+                }
+                // (the producer may share this CPU)
+                _ => std::thread::yield_now(),
+            }
         }
     }
 
@@ -1191,6 +1218,8 @@ pub struct Runtime {
     loan_ahead: bool,
     /// Whether [`go_realtime`] is still to come (at the first loop's start).
     realtime_due: bool,
+    /// Whether this thread is under SCHED_FIFO ([`go_realtime`] took it).
+    fifo: bool,
 }
 
 impl Runtime {
@@ -1234,6 +1263,7 @@ impl Runtime {
             prepares: Default::default(),
             loan_ahead: loan_ahead(),
             realtime_due: true,
+            fifo: false,
         };
         rt.lifecycle = Some(rt.publisher::<StageStatus>()?);
         Ok(rt)
@@ -1468,7 +1498,16 @@ impl Runtime {
     /// calls it before its first tick.
     pub fn enter_realtime(&mut self) {
         if std::mem::take(&mut self.realtime_due) {
-            go_realtime(self.stage, self.clock);
+            self.fifo = go_realtime(self.stage, self.clock);
+        }
+    }
+
+    /// Back to the normal scheduler once the loop is over, before the ports close
+    /// ([`leave_realtime`]): [`Runtime::finish`] calls it; a process that ends otherwise (the
+    /// real-time plant, a loop that failed) calls it itself. Nothing if it never took SCHED_FIFO.
+    pub fn leave_realtime(&mut self) {
+        if std::mem::take(&mut self.fifo) {
+            leave_realtime(self.stage);
         }
     }
 
@@ -1707,7 +1746,7 @@ impl Runtime {
     /// Publishes EXIT and logs the counts.
     pub fn finish(&mut self, status: i64) -> Result<()> {
         self.lifecycle(lifecycle::EXIT, status, "");
-        leave_realtime(self.stage, self.clock);
+        self.leave_realtime();
         tracing::info!(
             "{} exits after {} steps ({} inputs rejected)",
             self.stage.name(),
@@ -2524,10 +2563,10 @@ mod tests {
         let mut w = DueWait::with_budget(20_000_000_000);
         assert!(HeightEst::TOPIC.due(10) && !HeightEst::TOPIC.due(11));
         // nothing due at 11, and the sample of 10 already queued: no wait
-        w.wait(&input, &mut q, 11).unwrap();
+        w.wait(&rx, &input, &mut q, 11).unwrap();
         out.publish(h(10)).unwrap();
         input.drain_into(&mut q).unwrap();
-        w.wait(&input, &mut q, 10).unwrap();
+        w.wait(&rx, &input, &mut q, 10).unwrap();
         assert_eq!(w.counts(), (0, 0));
         // the sample of 15 comes during the wait (from another thread, after 50 ms)
         let (go, ready) = std::sync::mpsc::channel::<()>();
@@ -2541,26 +2580,37 @@ mod tests {
             std::thread::sleep(Duration::from_millis(200)); // (read before the port goes)
         });
         ready.recv().unwrap();
-        w.wait(&input, &mut q, 15).unwrap();
+        w.wait(&rx, &input, &mut q, 15).unwrap();
         let came = q.back_tick();
         sender.join().unwrap();
         assert_eq!(came, Some(15), "the wait ended with the sample of its tick");
         assert_eq!(w.counts(), (1, 0));
-        // a silent producer: one wait runs out, the next due tick does not wait
+        // a silent producer: one wait runs out, the next due tick does not wait (each tick
+        // joined as the controller does, which empties the queue)
+        q.join(15, Clock::Realtime);
         let mut w = DueWait::with_budget(1_000_000);
-        w.wait(&input, &mut q, 20).unwrap();
+        w.wait(&rx, &input, &mut q, 20).unwrap();
+        q.join(20, Clock::Realtime);
         assert_eq!(w.counts(), (1, 1));
-        w.wait(&input, &mut q, 25).unwrap();
+        // it sends again, late: the sample is joined at 21, and the next due tick waits again
+        out.publish(h(20)).unwrap();
+        input.drain_into(&mut q).unwrap();
+        assert!(matches!(q.join(21, Clock::Realtime), Join::Ready(Some(_))));
+        w.wait(&rx, &input, &mut q, 25).unwrap();
+        assert_eq!(w.counts(), (2, 2), "waiting again after a newer sample");
+        w.wait(&rx, &input, &mut q, 30).unwrap();
         assert_eq!(
             w.counts(),
-            (1, 1),
+            (2, 2),
             "no second wait for a producer that ran out"
         );
-        // it sends again (late): waiting resumes from the next due tick
-        out.publish(h(20)).unwrap();
-        w.wait(&input, &mut q, 30).unwrap();
-        assert_eq!(q.back_tick(), Some(20));
+        // on time again: no wait, and the next due tick waits
+        out.publish(h(35)).unwrap();
+        w.wait(&rx, &input, &mut q, 35).unwrap();
         assert_eq!(w.counts(), (2, 2));
+        q.join(35, Clock::Realtime);
+        w.wait(&rx, &input, &mut q, 40).unwrap();
+        assert_eq!(w.counts(), (3, 3));
         drop((input, out, rx, tx));
         sweep_shm(&pipeline);
     }

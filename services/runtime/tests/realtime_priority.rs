@@ -25,7 +25,7 @@ fn affinity() -> Vec<usize> {
 
 /// Whether this thread may take SCHED_FIFO at all (CAP_SYS_NICE); left as it was.
 fn may_take_fifo() -> bool {
-    let param = libc::sched_param { sched_priority: 1 };
+    let param = libc::sched_param { sched_priority: 5 }; // (what the test asks for)
     let ok = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0;
     let normal = libc::sched_param { sched_priority: 0 };
     unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &normal) };

@@ -134,7 +134,7 @@ fn last<T: Message>(dir: Option<&std::path::Path>, stage: Stage) -> Result<Optio
 /// Runs a stage's loop: as a shadow first when `shadow` is given (waking also on the old
 /// instance's output and the lifecycle topic) until it takes over, then live until SIGTERM or
 /// until a shadow of its own takes over. `body(rt, shadow)` drains the inputs and steps.
-fn drive<S: Message>(
+fn drive_phases<S: Message>(
     rt: &mut Runtime,
     inputs: &[&dyn Wake],
     retire: &Retire,
@@ -169,6 +169,22 @@ fn drive<S: Message>(
         })?;
     }
     rt.finish(0)
+}
+
+/// [`drive_phases`], and back to the normal scheduler when it fails too (the error's way out
+/// closes the ports as well).
+fn drive<S: Message>(
+    rt: &mut Runtime,
+    inputs: &[&dyn Wake],
+    retire: &Retire,
+    shadow: Option<&Shadow<S>>,
+    body: impl FnMut(&mut Runtime, Option<&Shadow<S>>) -> Result<Next>,
+) -> Result<()> {
+    let r = drive_phases(rt, inputs, retire, shadow, body);
+    if r.is_err() {
+        rt.leave_realtime();
+    }
+    r
 }
 
 /// A stage's first state: from the supervisor's resume files, or none (a shadow takes it from
@@ -489,7 +505,7 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
     };
     let mut last_good: Option<controller::Output> = None;
     let (mut att, mut height) = (Pending::default(), Pending::<HeightEst>::default());
-    let mut due = runtime::DueWait::new(rt.clock);
+    let mut wait_height = runtime::DueWait::new(rt.clock);
     let inputs: [&dyn Wake; 2] = [&att_in, &height_in];
     let r = drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = att_in.drain_into(&mut att)? + height_in.drain_into(&mut height)?;
@@ -531,7 +547,7 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         let c = ctl.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
             // real time: the height of a due tick, which heightflow computes beside us
-            due.wait(&height_in, &mut height, k)?;
+            wait_height.wait(rt, &height_in, &mut height, k)?;
             let Join::Ready(h) = height.join(k, rt.clock) else {
                 break;
             };
@@ -572,7 +588,7 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         }
         Ok(Next::Continue)
     });
-    let (waits, ran_out) = due.counts();
+    let (waits, ran_out) = wait_height.counts();
     if rt.clock == runtime::Clock::Realtime {
         tracing::info!("controller: waited for a due height {waits} times ({ran_out} ran out)");
     }

@@ -98,9 +98,11 @@ fn poison<T: Message>(args: &Args) -> Result<serde_json::Value> {
         instance: 9_000_000 + std::process::id() as u64,
         ..args.common.clone()
     };
-    let rt = Runtime::new(T::TOPIC.writer, &common)?;
+    let mut rt = Runtime::new(T::TOPIC.writer, &common)?;
     let input = rt.subscriber::<T>(16, 1)?;
     let mut output = rt.publisher::<T>()?;
+    // (a loop of its own: the real-time priority its writer would have, if asked for)
+    rt.enter_realtime();
     let fields = f64_fields::<T>();
     if fields.is_empty() {
         bail!("{}: no f64 field to poison", T::TOPIC.name);
