@@ -25,6 +25,7 @@ fn bench_runs_and_reports_every_row() {
         "lockstep full stack, recorder on, before: no doorbells",
         "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, 128 expired connections, window 64",
         "lockstep full stack, recorder on, before: the hand-over always by sleeping",
+        "lockstep full stack, recorder on, before: heightflow woken on every tick",
         "observers on CPU 1, before: no doorbells",
         "recorder off, before: no spin",
         "recorder on, before: no spin",

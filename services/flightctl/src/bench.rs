@@ -345,7 +345,10 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // on the recording split's shared CPU: always sleep on the doorbells (before session 15's
     // item 40, the hand-over measured by the plant)
     const SLEEP_HANDOVER: &[(&str, &str)] = &[("QUAD_HANDOVER", "sleep")];
-    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 15] = [
+    // heightflow woken by every attitude estimate (before session 17's item 43, the due-tick
+    // doorbell)
+    const EVERY_TICK: &[(&str, &str)] = &[("QUAD_DUE_BELLS", "0")];
+    let lockstep_runs: [(&str, bool, Option<usize>, &[(&str, &str)]); 16] = [
         (
             "lockstep full stack, recorder off, before: no spin",
             false,
@@ -400,6 +403,12 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
             None,
             SLEEP_HANDOVER,
         ),
+        (
+            "lockstep full stack, recorder on, before: heightflow woken on every tick",
+            true,
+            None,
+            EVERY_TICK,
+        ),
         ("lockstep full stack, recorder off", false, None, &[]),
         ("lockstep full stack, recorder on", true, None, &[]),
         (
@@ -433,7 +442,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     // once (their comparisons are in those sessions' tables), so that the bench stays within
     // its 10 minutes on a slow host; the latest change's "before" row flies every round.
     let rounds = if quick { 1 } else { 3 };
-    const LATEST_BEFORE: &str = "before: the hand-over always by sleeping";
+    const LATEST_BEFORE: &str = "before: heightflow woken on every tick";
     let every_round = |label: &str| !label.contains(", before: ") || label.ends_with(LATEST_BEFORE);
     struct Flight {
         speed: f64,

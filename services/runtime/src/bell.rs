@@ -40,6 +40,34 @@ pub struct Bell {
 /// lockstep hand-over, [`Bells::handover`]).
 const CONTROL: usize = ipc_types::TOPICS.len();
 
+/// Due-tick doorbells, after the control word: `(input, output)` rings a bell of its own when a
+/// sample of `input` is sent for a tick on which `output` is due, beside `input`'s own bell. A
+/// stage that steps on every sample of `input` but publishes `output` only on its due ticks
+/// sleeps on it in lockstep ([`crate::OnDueTicks`]) and steps the samples it queued meanwhile
+/// in one turn: heightflow, on the attitude estimate, one turn in five ticks instead of five.
+pub static DUE: [(&ipc_types::TopicSpec, &ipc_types::TopicSpec); 1] =
+    [(&ipc_types::ATTITUDE, &ipc_types::HEIGHT)];
+
+/// The doorbell index of `DUE[i]`.
+pub fn due_slot(i: usize) -> usize {
+    CONTROL + 1 + i
+}
+
+/// The due-tick bell a publisher of `topic` also rings, and the output whose due ticks it
+/// rings on (at most one per input topic).
+pub fn due_of(topic: usize) -> Option<(usize, &'static ipc_types::TopicSpec)> {
+    DUE.iter()
+        .position(|(input, _)| ipc_types::topic_index(input) == topic)
+        .map(|i| (due_slot(i), DUE[i].1))
+}
+
+/// The due-tick bell of an input topic and an output: `DUE`'s slot, if there is one.
+pub fn due_bell(input: &ipc_types::TopicSpec, output: &ipc_types::TopicSpec) -> Option<usize> {
+    DUE.iter()
+        .position(|(i, o)| i.name == input.name && o.name == output.name)
+        .map(due_slot)
+}
+
 /// The mapped doorbells of a pipeline, indexed like `ipc_types::TOPICS`, and a control word.
 pub struct Bells {
     base: *const Bell,
@@ -90,7 +118,7 @@ impl Bells {
         if !waitv_supported() {
             anyhow::bail!("futex_waitv is not supported by this kernel");
         }
-        let len = ipc_types::TOPICS.len() + 1;
+        let len = ipc_types::TOPICS.len() + 1 + DUE.len();
         let bytes = len * std::mem::size_of::<Bell>();
         let p = path(pipeline);
         let f = std::fs::OpenOptions::new()

@@ -366,6 +366,9 @@ pub struct Output<T: Message> {
     live_from: Option<u64>,
     /// The topic's doorbell (lockstep), rung after every send.
     bell: Option<(std::sync::Arc<bell::Bells>, usize)>,
+    /// The due-tick bell this topic also rings, and the output whose due ticks it rings on
+    /// ([`bell::DUE`]).
+    due_bell: Option<(usize, &'static TopicSpec)>,
 }
 
 /// Whether outputs loan their next sample ahead where the process has time to spare
@@ -425,6 +428,7 @@ impl<T: Message> Output<T> {
         let h = msg.header_mut();
         h.instance_id = self.instance;
         h.seq = self.seq;
+        let tick = h.tick;
         // the sample loaned ahead (Runtime::prepare_outputs), or one loaned now
         let ready = self.ready.borrow_mut().take();
         let sample = match ready {
@@ -443,6 +447,11 @@ impl<T: Message> Output<T> {
             .map_err(|e| anyhow!("{}: notify failed: {e:?}", T::TOPIC.name))?;
         if let Some((b, topic)) = &self.bell {
             b.ring(*topic);
+            if let Some((slot, output)) = self.due_bell {
+                if output.due(tick) {
+                    b.ring(slot);
+                }
+            }
         }
         Ok(())
     }
@@ -498,6 +507,56 @@ impl Wake for Passive<'_> {
     }
     fn triggers(&self) -> bool {
         false
+    }
+}
+
+/// A primary input that, in lockstep, wakes its stage only on the ticks where `output` is due
+/// (its due-tick doorbell, [`bell::DUE`]): the stage steps every sample, but the samples of
+/// the other ticks wait in its queue until then, and it takes one turn of the shared CPU in
+/// `output`'s period instead of one a tick, with the same results (its outputs come only on
+/// those ticks, and its consumers wait only for those). Its `pending` cannot tell a due sample
+/// from another, so the loop does not spin on it. In real time (and without a due-tick bell) it
+/// is the input itself: there a wake-up from a sleep is the dear part, and the controller waits
+/// for heightflow's height ([`DueWait`]).
+pub struct OnDueTicks<'a> {
+    input: &'a dyn Wake,
+    due_bell: Option<usize>,
+}
+
+impl<'a> OnDueTicks<'a> {
+    pub fn new(
+        input: &'a dyn Wake,
+        input_topic: &TopicSpec,
+        output: &TopicSpec,
+        clock: Clock,
+    ) -> OnDueTicks<'a> {
+        OnDueTicks {
+            input,
+            due_bell: (clock == Clock::Lockstep && due_ticks_enabled())
+                .then(|| bell::due_bell(input_topic, output))
+                .flatten(),
+        }
+    }
+}
+
+/// `QUAD_DUE_BELLS=0`: stages wake on every sample of their primary input in lockstep (the
+/// bench's "before" row of item 43).
+fn due_ticks_enabled() -> bool {
+    std::env::var("QUAD_DUE_BELLS").map_or(true, |v| v != "0")
+}
+
+impl Wake for OnDueTicks<'_> {
+    fn listener(&self) -> &Listener<ipc::Service> {
+        self.input.listener()
+    }
+    fn pending(&self) -> Option<bool> {
+        match self.due_bell {
+            Some(_) => None,
+            None => self.input.pending(),
+        }
+    }
+    fn topic(&self) -> Option<usize> {
+        self.due_bell.or_else(|| self.input.topic())
     }
 }
 
@@ -1385,6 +1444,7 @@ impl Runtime {
             held: None,
             live_from: None,
             bell: self.bells.clone().map(|b| (b, topic_index(T::TOPIC))),
+            due_bell: bell::due_of(topic_index(T::TOPIC)),
         })
     }
 
@@ -2539,6 +2599,52 @@ mod tests {
         sweep_shm(&pipeline);
         assert_eq!(got, (0..8).map(|k| (k, k + 1)).collect::<Vec<_>>());
         assert_eq!(left, 1, "the dropped output leaves the list");
+    }
+
+    /// The due-tick doorbell (item 43): an attitude estimate rings heightflow's bell only on the
+    /// ticks where a height is due, and in lockstep heightflow's attitude input sleeps on that
+    /// bell (and does not spin); in real time it is the attitude input itself.
+    #[test]
+    fn attitude_rings_heightflows_due_tick_bell_only_on_height_ticks() {
+        use ipc_types::{AttitudeEst, ATTITUDE, HEIGHT};
+        let pipeline = format!("duebell-{}", std::process::id());
+        let rx = Runtime::new(Stage::Heightflow, &lockstep_args(&pipeline, 1)).unwrap();
+        let input = rx.subscriber::<AttitudeEst>(64, 0).unwrap();
+        let tx = Runtime::new(Stage::Attitude, &lockstep_args(&pipeline, 2)).unwrap();
+        let mut out = tx.publisher::<AttitudeEst>().unwrap();
+        let Some(bells) = rx.bells() else {
+            eprintln!("no doorbells on this kernel: nothing to test");
+            drop((input, out, rx, tx));
+            sweep_shm(&pipeline);
+            return;
+        };
+        let wake = OnDueTicks::new(&input, &ATTITUDE, &HEIGHT, Clock::Lockstep);
+        let slot = bell::due_bell(&ATTITUDE, &HEIGHT).unwrap();
+        assert_eq!(wake.topic(), Some(slot));
+        assert_eq!(wake.pending(), None, "the loop does not spin on it");
+        let own = topic_index(&ATTITUDE);
+        let mut rang = Vec::new();
+        for k in 1..=11u64 {
+            let before = (bells.snapshot(&[slot]), bells.snapshot(&[own]));
+            out.publish(AttitudeEst {
+                header: Header::at(k),
+                ..Default::default()
+            })
+            .unwrap();
+            let after = (bells.snapshot(&[slot]), bells.snapshot(&[own]));
+            assert_ne!(before.1, after.1, "the topic's own bell rings at {k}");
+            if before.0 != after.0 {
+                rang.push(k);
+            }
+        }
+        assert_eq!(rang, vec![5, 10]);
+        // real time: the attitude input itself
+        let rt_wake = OnDueTicks::new(&input, &ATTITUDE, &HEIGHT, Clock::Realtime);
+        assert_eq!(rt_wake.topic(), Some(own));
+        assert_eq!(rt_wake.pending(), Some(true));
+        drop((wake, rt_wake));
+        drop((input, out, rx, tx));
+        sweep_shm(&pipeline);
     }
 
     /// The real-time wait for a due secondary sample: none on a tick where nothing is due or
