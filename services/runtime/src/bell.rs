@@ -192,6 +192,11 @@ impl Bells {
         }
     }
 
+    /// How often `topic`'s bell has rung (wrapping).
+    pub fn count(&self, topic: usize) -> u32 {
+        self.bell(topic).seq.load(SeqCst)
+    }
+
     /// The bells' counts now: taken before the inputs are drained, for [`Bells::wait_since`].
     pub fn snapshot(&self, topics: &[usize]) -> Snapshot {
         let mut s = Snapshot::default();

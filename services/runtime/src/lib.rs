@@ -521,20 +521,64 @@ impl Wake for Passive<'_> {
 pub struct OnDueTicks<'a> {
     input: &'a dyn Wake,
     due_bell: Option<usize>,
+    /// The input topic's own bell, and the output's period (for [`OnDueTicks::watch`]).
+    own: usize,
+    period: u64,
+    /// The due-tick bell's count and the input bell's when the due-tick bell last moved.
+    mark: Cell<Option<(u32, u32)>>,
+    warned: Cell<bool>,
 }
 
 impl<'a> OnDueTicks<'a> {
+    /// `input` (of `input_topic`) for a stage publishing `output`, in `rt`'s clock: the
+    /// due-tick bell only in lockstep with doorbells (otherwise the input itself, spin and all).
     pub fn new(
         input: &'a dyn Wake,
         input_topic: &TopicSpec,
         output: &TopicSpec,
+        rt: &Runtime,
+    ) -> OnDueTicks<'a> {
+        OnDueTicks::with_clock(input, input_topic, output, rt.clock, rt.bells().is_some())
+    }
+
+    fn with_clock(
+        input: &'a dyn Wake,
+        input_topic: &TopicSpec,
+        output: &TopicSpec,
         clock: Clock,
+        bells: bool,
     ) -> OnDueTicks<'a> {
         OnDueTicks {
             input,
-            due_bell: (clock == Clock::Lockstep && due_ticks_enabled())
+            due_bell: (clock == Clock::Lockstep && bells && due_ticks_enabled())
                 .then(|| bell::due_bell(input_topic, output))
                 .flatten(),
+            own: topic_index(input_topic),
+            period: output.divider.max(1),
+            mark: Cell::new(None),
+            warned: Cell::new(false),
+        }
+    }
+
+    /// Called on every turn: warns once when the input's publisher rings its own bell but not
+    /// the due-tick one (a binary from before the due-tick bells, which leaves this stage to
+    /// wake on its 20 ms timeout).
+    pub fn watch(&self, rt: &Runtime) {
+        let (Some(slot), Some(b)) = (self.due_bell, rt.bells()) else {
+            return;
+        };
+        let (due, own) = (b.count(slot), b.count(self.own));
+        match self.mark.get() {
+            Some((d, o)) if d == due => {
+                if own.wrapping_sub(o) as u64 > 4 * self.period && !self.warned.replace(true) {
+                    tracing::warn!(
+                        "{}: its input {} rings its doorbell but not the due-tick one (a publisher built before session 17's due-tick doorbells): this stage wakes only on its timeout, and the run slows down; rebuild that stage against the same tree, or run with QUAD_DUE_BELLS=0",
+                        rt.stage.name(),
+                        TOPICS[self.own].name
+                    );
+                }
+            }
+            _ => self.mark.set(Some((due, own))),
         }
     }
 }
@@ -1444,7 +1488,8 @@ impl Runtime {
             held: None,
             live_from: None,
             bell: self.bells.clone().map(|b| (b, topic_index(T::TOPIC))),
-            due_bell: bell::due_of(topic_index(T::TOPIC)),
+            // (lockstep only: in real time no one sleeps on them)
+            due_bell: bell::due_of(topic_index(T::TOPIC)).filter(|_| self.clock == Clock::Lockstep),
         })
     }
 
@@ -2618,7 +2663,7 @@ mod tests {
             sweep_shm(&pipeline);
             return;
         };
-        let wake = OnDueTicks::new(&input, &ATTITUDE, &HEIGHT, Clock::Lockstep);
+        let wake = OnDueTicks::new(&input, &ATTITUDE, &HEIGHT, &rx);
         let slot = bell::due_bell(&ATTITUDE, &HEIGHT).unwrap();
         assert_eq!(wake.topic(), Some(slot));
         assert_eq!(wake.pending(), None, "the loop does not spin on it");
@@ -2636,10 +2681,21 @@ mod tests {
             if before.0 != after.0 {
                 rang.push(k);
             }
+            wake.watch(&rx);
         }
         assert_eq!(rang, vec![5, 10]);
+        assert!(
+            !wake.warned.get(),
+            "a publisher that rings both is not warned about"
+        );
+        // a publisher that rings only the topic's own bell (a binary from before): warned
+        for _ in 0..25 {
+            bells.ring(own);
+            wake.watch(&rx);
+        }
+        assert!(wake.warned.get());
         // real time: the attitude input itself
-        let rt_wake = OnDueTicks::new(&input, &ATTITUDE, &HEIGHT, Clock::Realtime);
+        let rt_wake = OnDueTicks::with_clock(&input, &ATTITUDE, &HEIGHT, Clock::Realtime, true);
         assert_eq!(rt_wake.topic(), Some(own));
         assert_eq!(rt_wake.pending(), Some(true));
         drop((wake, rt_wake));

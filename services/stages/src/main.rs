@@ -407,9 +407,10 @@ fn heightflow_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
     // it steps on the attitude estimate: the plant's range and flow of a tick come before it;
     // in lockstep it wakes only on the ticks where a height is due (it steps the attitude
     // estimates queued since then in one turn)
-    let att_wake = runtime::OnDueTicks::new(&att_in, &ATTITUDE, &HEIGHT, rt.clock);
+    let att_wake = runtime::OnDueTicks::new(&att_in, &ATTITUDE, &HEIGHT, rt);
     let inputs: [&dyn Wake; 3] = [&att_wake, &Passive(&range_in), &Passive(&flow_in)];
     drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
+        att_wake.watch(rt);
         let n = att_in.drain_into(&mut att)?
             + range_in.drain_into(&mut range)?
             + flow_in.drain_into(&mut flow)?;
