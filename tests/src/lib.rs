@@ -222,6 +222,19 @@ pub fn run_dir(out: &Path) -> PathBuf {
     dirs.pop().unwrap()
 }
 
+/// Asserts that a swap of `summary.json`'s `swaps` had its shadow in step: every output it
+/// compared equalled the old instance's (`"N/N same, …"`).
+pub fn assert_shadow_in_step(swap: &serde_json::Value) {
+    let shadow = swap["shadow"].as_str().unwrap();
+    let (same, n) = shadow
+        .split_once(" same")
+        .unwrap()
+        .0
+        .split_once('/')
+        .unwrap();
+    assert_eq!(same, n, "{swap}");
+}
+
 pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }

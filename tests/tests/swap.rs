@@ -41,14 +41,7 @@ fn swapping_each_stage_with_the_same_binary_leaves_the_trajectory_bit_identical(
         assert!(t > last, "hand-over ticks increase: {swaps:?}");
         last = t;
         // the shadow's outputs equalled the old instance's, tick by tick
-        let shadow = w["shadow"].as_str().unwrap();
-        let (same, n) = shadow
-            .split_once(" same")
-            .unwrap()
-            .0
-            .split_once('/')
-            .unwrap();
-        assert_eq!(same, n, "{w}");
+        assert_shadow_in_step(w);
         assert_ne!(w["old_pid"], w["new_pid"]);
     }
     assert!(s["restarts"].as_array().unwrap().is_empty());

@@ -34,14 +34,7 @@ fn every_stage_swaps_under_the_tuned_real_time_profile() {
         // a range or flow sample the old instance had used (RELIABILITY finding 23, 0/50), and
         // the controller's found heightflow's height of a due tick or not, as the race between
         // the two went (finding 24: 1-13/50 until it waited for a due height)
-        let shadow = w["shadow"].as_str().unwrap();
-        let (same, n) = shadow
-            .split_once(" same")
-            .unwrap()
-            .0
-            .split_once('/')
-            .unwrap();
-        assert_eq!(same, n, "{w}");
+        assert_shadow_in_step(w);
     }
     assert!(s["restarts"].as_array().unwrap().is_empty(), "{s}");
     assert_no_shm(&name);

@@ -911,13 +911,19 @@ pub fn allowed_cpus() -> Vec<usize> {
 /// WaitSet (`QUAD_RT_SPIN_US`, default 0: off). The wake-up of a sleeping process (tens of µs
 /// on a VM, more under load) then happens before the data arrives instead of after it.
 pub fn anticipation_ns(clock: Clock) -> u64 {
+    realtime_us_setting(clock, "QUAD_RT_SPIN_US", 0)
+}
+
+/// A real-time setting in µs from the environment (`default` when unset or not a number, at
+/// most 1000 µs), in ns; 0 in lockstep.
+fn realtime_us_setting(clock: Clock, var: &str, default: u64) -> u64 {
     match clock {
         Clock::Lockstep => 0,
         Clock::Realtime => {
-            std::env::var("QUAD_RT_SPIN_US")
+            std::env::var(var)
                 .ok()
                 .and_then(|v| v.parse::<u64>().ok())
-                .unwrap_or(0)
+                .unwrap_or(default)
                 .min(1000)
                 * 1000
         }
@@ -1183,17 +1189,7 @@ pub enum Join<T> {
 /// `QUAD_DUE_WAIT_US` (default 200, at most 1000; 0: off): how long, in real time, a stage
 /// waits for a secondary input's sample of a tick on which one is due ([`DueWait`]).
 pub fn due_wait_ns(clock: Clock) -> u64 {
-    match clock {
-        Clock::Lockstep => 0,
-        Clock::Realtime => {
-            std::env::var("QUAD_DUE_WAIT_US")
-                .ok()
-                .and_then(|v| v.parse::<u64>().ok())
-                .unwrap_or(200)
-                .min(1000)
-                * 1000
-        }
-    }
+    realtime_us_setting(clock, "QUAD_DUE_WAIT_US", 200)
 }
 
 /// Real time: a short wait for a secondary input whose producer runs beside the stage on the
