@@ -63,9 +63,9 @@ pub fn due_of(topic: usize) -> Option<(usize, &'static ipc_types::TopicSpec)> {
 
 /// The due-tick bell of an input topic and an output: `DUE`'s slot, if there is one.
 pub fn due_bell(input: &ipc_types::TopicSpec, output: &ipc_types::TopicSpec) -> Option<usize> {
-    DUE.iter()
-        .position(|(i, o)| i.name == input.name && o.name == output.name)
-        .map(due_slot)
+    due_of(ipc_types::topic_index(input))
+        .filter(|(_, o)| o.name == output.name)
+        .map(|(slot, _)| slot)
 }
 
 /// The mapped doorbells of a pipeline, indexed like `ipc_types::TOPICS`, and a control word.

@@ -375,7 +375,7 @@ pub struct Output<T: Message> {
 /// ([`Runtime::prepare_outputs`]: real time with anticipation, `QUAD_RT_SPIN_US`, the tuned
 /// profile), unless `QUAD_LOAN_AHEAD=0` (the bench's "before" row).
 fn loan_ahead() -> bool {
-    std::env::var("QUAD_LOAN_AHEAD").map_or(true, |v| v != "0")
+    env_on("QUAD_LOAN_AHEAD")
 }
 
 /// A sample of `T` loaned from its publisher, not yet written.
@@ -583,10 +583,15 @@ impl<'a> OnDueTicks<'a> {
     }
 }
 
+/// An on/off setting that is on unless the variable is `0`.
+fn env_on(var: &str) -> bool {
+    std::env::var(var).map_or(true, |v| v != "0")
+}
+
 /// `QUAD_DUE_BELLS=0`: stages wake on every sample of their primary input in lockstep (the
 /// bench's "before" row of item 43).
 fn due_ticks_enabled() -> bool {
-    std::env::var("QUAD_DUE_BELLS").map_or(true, |v| v != "0")
+    env_on("QUAD_DUE_BELLS")
 }
 
 impl Wake for OnDueTicks<'_> {
@@ -723,7 +728,7 @@ fn stages_share_a_cpu() -> bool {
 
 /// Doorbells are on unless `QUAD_BELLS=0`.
 pub fn bells_enabled() -> bool {
-    std::env::var("QUAD_BELLS").map_or(true, |v| v != "0")
+    env_on("QUAD_BELLS")
 }
 
 /// Doorbells in real time too, unless `QUAD_RT_BELLS=0` (the bench's "before" row). A hop
@@ -732,7 +737,7 @@ pub fn bells_enabled() -> bool {
 /// AMD EPYC host (default profile, recorder on, medians of 6 + 6 interleaved runs, session 14;
 /// BENCHMARKS.md item 39).
 fn rt_bells_enabled() -> bool {
-    std::env::var("QUAD_RT_BELLS").map_or(true, |v| v != "0")
+    env_on("QUAD_RT_BELLS")
 }
 
 /// The pipeline's doorbells, if enabled and the kernel has them.
