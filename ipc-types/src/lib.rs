@@ -146,6 +146,9 @@ pub mod range_status {
     pub const TOO_LOW: u64 = 1;
     /// Beyond the sensor's maximum distance.
     pub const OUT_OF_RANGE: u64 = 2;
+    /// The sensor is silent: the sample carries no measurement (lockstep still sends one on
+    /// every due tick).
+    pub const NO_DATA: u64 = 3;
 }
 
 schema_struct! {
@@ -169,14 +172,16 @@ schema_struct! {
 /// Convention: σ1 = ω_y − v_bx/Δ, σ2 = −ω_x − v_by/Δ.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.Flow.v1")]
+#[type_name("quad.Flow.v2")]
 pub struct Flow {
     pub header: Header,
     pub flow_rad_s: [f64; 2],
     pub window_s: f64,
     pub counts: [i64; 2],
-    /// 1 when the surface is close enough for the sensor to track (quality), else 0.
+    /// 1 when the sensor tracked the surface over the window, else 0 (no motion reported).
     pub valid: u64,
+    /// Surface quality (SQUAL-like, 0..255: the number of features tracked); 0 when not valid.
+    pub squal: u64,
 }
 }
 message!(Flow, FLOW, |m| {
@@ -223,6 +228,30 @@ pub struct Truth {
 }
 }
 message!(Truth, TRUTH, |_m| { Ok(()) });
+
+/// Battery sample status codes.
+pub mod battery_status {
+    pub const VALID: u64 = 0;
+    /// The sensor is silent: the sample carries no measurement.
+    pub const NO_DATA: u64 = 3;
+}
+
+schema_struct! {
+/// The battery's terminal voltage as the vehicle's power management measures it.
+#[repr(C)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quad.Battery.v1")]
+pub struct Battery {
+    pub header: Header,
+    /// Terminal voltage (under load), V.
+    pub voltage_v: f64,
+    /// One of [`battery_status`].
+    pub status: u64,
+}
+}
+message!(Battery, BATTERY, |m| {
+    check("voltage_v", m.voltage_v, 100.0)
+});
 
 schema_struct! {
 /// Rotor tachometer of the motor-stand rig.

@@ -120,6 +120,7 @@ pub static RAW_IMU: TopicSpec = topic::<RawImu>("quad/raw_imu", 1, Stage::Plant)
 pub static RANGE: TopicSpec = topic::<Range>("quad/range", 10, Stage::Plant);
 pub static FLOW: TopicSpec = topic::<Flow>("quad/flow", 5, Stage::Plant);
 pub static TRUTH: TopicSpec = topic::<Truth>("quad/truth", 1, Stage::Plant);
+pub static BATTERY: TopicSpec = topic::<Battery>("quad/battery", 5, Stage::Plant);
 /// Only on the motor-stand rig.
 pub static TACHOMETER: TopicSpec = topic::<Tachometer>("quad/rig/tachometer", 1, Stage::Plant);
 pub static IMU: TopicSpec = topic::<ImuCal>("quad/imu", 1, Stage::Sensors);
@@ -149,11 +150,12 @@ pub fn topic_index(t: &TopicSpec) -> usize {
 }
 
 /// Every topic, in pipeline order.
-pub static TOPICS: [&TopicSpec; 14] = [
+pub static TOPICS: [&TopicSpec; 15] = [
     &RAW_IMU,
     &RANGE,
     &FLOW,
     &TRUTH,
+    &BATTERY,
     &TACHOMETER,
     &IMU,
     &ATTITUDE,

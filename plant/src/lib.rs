@@ -3,11 +3,20 @@
 //!
 //! The stack never reads the plant's truth profile; it flies on parameters it identified.
 
+pub mod air;
+pub mod battery;
+pub mod faults;
+pub mod floor;
 pub mod profile;
+mod sensing;
 pub mod sim;
+pub mod spread;
+pub mod streams;
 
 pub use profile::{load_toml, parse_toml, Profile};
 pub use sim::{Frame, Plant, PlantOptions, Rig};
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_world;

@@ -1,5 +1,10 @@
 //! Vehicle truth profiles (TOML). Only the plant reads these.
 
+use crate::air::AirProfile;
+use crate::battery::BatteryProfile;
+use crate::faults::FaultsProfile;
+use crate::floor::{Floor, FloorProfile};
+use crate::spread::SpreadProfile;
 use serde::Deserialize;
 use std::path::Path;
 
@@ -15,6 +20,16 @@ pub struct Profile {
     pub range: RangeSensor,
     pub flow: FlowSensor,
     pub rig: Rig,
+    pub battery: BatteryProfile,
+    /// Wind, turbulence and gusts (absent: still air).
+    #[serde(default)]
+    pub air: AirProfile,
+    /// Unit-to-unit variation drawn per seed (absent: none).
+    #[serde(default)]
+    pub spread: SpreadProfile,
+    /// Scheduled sensor faults (absent: none).
+    #[serde(default)]
+    pub faults: FaultsProfile,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -25,6 +40,9 @@ pub struct Body {
     pub arm_length: f64,
     pub yaw_torque_ratio: f64,
     pub collision_radius: f64,
+    /// Centre-of-mass offset from the geometric centre, body axes, m.
+    #[serde(default)]
+    pub com_offset: [f64; 3],
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -37,9 +55,12 @@ pub struct Motor {
     pub tau_down: f64,
     pub high_throttle_thrust_loss: f64,
     pub speed_noise: f64,
-    pub battery_full_v: f64,
-    pub battery_empty_v: f64,
-    pub battery_drain_s: f64,
+    /// Propeller imbalance per rotor: amplitude of its tone at the rotor's own speed in the
+    /// accelerometer (m/s²) and the gyro (rad/s), at `imu.hover_rotor_speed` (∝ Ω²).
+    #[serde(default)]
+    pub imbalance_accel: [f64; 4],
+    #[serde(default)]
+    pub imbalance_gyro: [f64; 4],
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -82,6 +103,30 @@ pub struct Imu {
     pub gyro_bias_walk: f64,
     pub gyro_bias_tau: f64,
     pub accel_bias: [f64; 3],
+    /// Mounting misalignment (roll, pitch, yaw) on top of `rotation`, deg.
+    #[serde(default)]
+    pub misalignment_deg: [f64; 3],
+    /// Scale factors per sensor axis.
+    #[serde(default = "unit_scale")]
+    pub gyro_scale: [f64; 3],
+    #[serde(default = "unit_scale")]
+    pub accel_scale: [f64; 3],
+}
+
+fn unit_scale() -> [f64; 3] {
+    [1.0; 3]
+}
+
+/// How the range sensor's σ grows with distance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RangeSigma {
+    /// `sigma_near` up to `near_m`, then linear to `sigma_far` at `max_m`.
+    #[default]
+    Linear,
+    /// The Crazyflie's VL53L1x model (`mm_tof.c`): σ = sigma_near·(1 + e^{k(d − near_m)}),
+    /// k such that σ(max_m) = sigma_far.
+    Vl53l1x,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -92,6 +137,17 @@ pub struct RangeSensor {
     pub sigma_far: f64,
     pub min_m: f64,
     pub max_m: f64,
+    #[serde(default)]
+    pub sigma_model: RangeSigma,
+    /// Probability per sample of an outlier: a reading drawn from `outlier_m`, marked valid.
+    #[serde(default)]
+    pub outlier_rate: f64,
+    #[serde(default = "range_outliers")]
+    pub outlier_m: [f64; 2],
+}
+
+fn range_outliers() -> [f64; 2] {
+    [5.0, 10.0]
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -101,6 +157,34 @@ pub struct FlowSensor {
     pub noise_counts: f64,
     pub min_height: f64,
     pub saturation: f64,
+    /// Quality figure (SQUAL-like, 0..255) over the richest texture.
+    #[serde(default = "squal_max")]
+    pub squal_max: f64,
+    /// Count noise σ = a + b·squal (the Crazyflie driver's adaptive fit, `flowdeck_v1v2.c`):
+    /// [a, b]; absent: `noise_counts` whatever the quality.
+    #[serde(default)]
+    pub noise_fit: Option<[f64; 2]>,
+    /// Below this quality the sensor tracks nothing: zero motion, quality 0.
+    #[serde(default)]
+    pub min_squal: f64,
+    /// Probability per sample of a dropout (zero motion, quality 0).
+    #[serde(default)]
+    pub dropout_rate: f64,
+    /// Probability per sample of an outlier of `outlier_counts` (either sign, one axis).
+    #[serde(default)]
+    pub outlier_rate: f64,
+    #[serde(default = "flow_outliers")]
+    pub outlier_counts: [f64; 2],
+    /// The floor's texture (absent: uniformly rich).
+    #[serde(default)]
+    pub floor: Option<FloorProfile>,
+}
+
+fn squal_max() -> f64 {
+    150.0
+}
+fn flow_outliers() -> [f64; 2] {
+    [100.0, 200.0]
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -124,13 +208,24 @@ impl Profile {
         Ok(p)
     }
 
-    /// A profile by name (`course`, `mismatch`: built in) or by path to a TOML file.
+    /// Names of the built-in profiles.
+    pub const BUILT_IN: [&'static str; 4] = ["course", "mismatch", "indoor", "gusty"];
+
+    /// A profile by name (`course`, `mismatch`, `indoor`, `gusty`: built in) or by path to a
+    /// TOML file.
     pub fn named(v: &str) -> anyhow::Result<Profile> {
         match v {
             "course" => parse_toml(COURSE, "plant/profiles/course.toml"),
             "mismatch" => parse_toml(MISMATCH, "plant/profiles/mismatch.toml"),
+            "indoor" => parse_toml(INDOOR, "plant/profiles/indoor.toml"),
+            "gusty" => parse_toml(GUSTY, "plant/profiles/gusty.toml"),
             path => Profile::load(Path::new(path)),
         }
+        .and_then(|p: Profile| {
+            p.check()
+                .map_err(|e| anyhow::anyhow!("plant/profiles/{v}.toml: {e}"))?;
+            Ok(p)
+        })
     }
 
     /// The built-in course profile (the same text as `plant/profiles/course.toml`).
@@ -148,7 +243,6 @@ impl Profile {
             ("motor.kappa", self.motor.kappa),
             ("motor.tau_up", self.motor.tau_up),
             ("motor.tau_down", self.motor.tau_down),
-            ("motor.battery_full_v", self.motor.battery_full_v),
             ("imu.hover_rotor_speed", self.imu.hover_rotor_speed),
             ("range.max_m", self.range.max_m),
             ("flow.rad_per_count", self.flow.rad_per_count),
@@ -172,10 +266,122 @@ impl Profile {
         {
             return Err("key `imu.gyro_sigma_hover` must not be below gyro_sigma_off".into());
         }
+        let nonneg = [
+            ("motor.speed_noise", self.motor.speed_noise),
+            ("imu.gyro_sigma_off", self.imu.gyro_sigma_off),
+            ("imu.accel_sigma_off", self.imu.accel_sigma_off),
+            ("imu.gyro_bias_sigma", self.imu.gyro_bias_sigma),
+            ("imu.gyro_bias_walk", self.imu.gyro_bias_walk),
+            ("range.sigma_near", self.range.sigma_near),
+            ("range.sigma_far", self.range.sigma_far),
+            ("range.min_m", self.range.min_m),
+            ("flow.noise_counts", self.flow.noise_counts),
+            ("flow.min_height", self.flow.min_height),
+            ("flow.min_squal", self.flow.min_squal),
+            ("rig.tacho_sigma", self.rig.tacho_sigma),
+        ];
+        for (k, v) in nonneg {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("key `{k}` must be a number ≥ 0, got {v}"));
+            }
+        }
+        for (k, v) in [
+            ("imu.gyro_sigma_hover", &self.imu.gyro_sigma_hover[..]),
+            ("imu.accel_sigma_hover", &self.imu.accel_sigma_hover[..]),
+            ("motor.imbalance_accel", &self.motor.imbalance_accel[..]),
+            ("motor.imbalance_gyro", &self.motor.imbalance_gyro[..]),
+        ] {
+            if v.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+                return Err(format!("key `{k}` must hold numbers ≥ 0, got {v:?}"));
+            }
+        }
+        for (k, v) in [
+            ("range.outlier_rate", self.range.outlier_rate),
+            ("flow.dropout_rate", self.flow.dropout_rate),
+            ("flow.outlier_rate", self.flow.outlier_rate),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!(
+                    "key `{k}` is a probability per sample: 0..1, got {v}"
+                ));
+            }
+        }
+        if !(self.flow.squal_max > 0.0 && self.flow.squal_max <= 255.0) {
+            return Err(format!(
+                "key `flow.squal_max` must lie in 0..255, got {}",
+                self.flow.squal_max
+            ));
+        }
+        if let Some([a, b]) = self.flow.noise_fit {
+            if !(a.is_finite() && b.is_finite() && a + b * self.flow.squal_max > 0.0) {
+                return Err(format!(
+                    "key `flow.noise_fit` = [{a}, {b}] gives no positive σ at the best quality"
+                ));
+            }
+        }
+        if self.range.sigma_model == RangeSigma::Vl53l1x
+            && !(self.range.sigma_far > self.range.sigma_near
+                && self.range.max_m > self.range.near_m)
+        {
+            return Err(
+                "keys `range.sigma_far`/`range.max_m`: the vl53l1x model needs sigma_far > \
+                 sigma_near and max_m > near_m"
+                    .into(),
+            );
+        }
+        if !(self.range.outlier_m[0] >= self.range.max_m
+            && self.range.outlier_m[1] >= self.range.outlier_m[0])
+        {
+            return Err(format!(
+                "key `range.outlier_m` must be [min, max] with max_m ≤ min ≤ max, got {:?}",
+                self.range.outlier_m
+            ));
+        }
+        for (k, v) in [
+            ("imu.gyro_scale", self.imu.gyro_scale),
+            ("imu.accel_scale", self.imu.accel_scale),
+        ] {
+            if v.iter()
+                .any(|s| !(s.is_finite() && (0.5..=1.5).contains(s)))
+            {
+                return Err(format!(
+                    "key `{k}` must hold scale factors in 0.5..1.5, got {v:?}"
+                ));
+            }
+        }
+        if self
+            .imu
+            .misalignment_deg
+            .iter()
+            .any(|a| !(a.is_finite() && a.abs() <= 10.0))
+        {
+            return Err(format!(
+                "key `imu.misalignment_deg` must hold angles within ±10°, got {:?}",
+                self.imu.misalignment_deg
+            ));
+        }
+        if self
+            .body
+            .com_offset
+            .iter()
+            .any(|c| !(c.is_finite() && c.abs() < self.body.arm_length))
+        {
+            return Err(format!(
+                "key `body.com_offset` must lie within the arm length ({} m), got {:?}",
+                self.body.arm_length, self.body.com_offset
+            ));
+        }
+        if let Some(f) = &self.flow.floor {
+            Floor::parse(f)?;
+        }
+        self.battery.check()?;
+        self.air.check()?;
+        self.spread.check()?;
+        self.faults.check()?;
         Ok(())
     }
 
-    /// Rotor speed commanded by a PWM value (before battery sag); 0 for PWM ≤ 0.
+    /// Rotor speed commanded by a PWM value at the nominal supply voltage; 0 for PWM ≤ 0.
     pub fn omega_from_pwm(&self, pwm: f64) -> f64 {
         if pwm <= 0.0 {
             0.0
@@ -187,6 +393,8 @@ impl Profile {
 
 pub const COURSE: &str = include_str!("../profiles/course.toml");
 pub const MISMATCH: &str = include_str!("../profiles/mismatch.toml");
+pub const INDOOR: &str = include_str!("../profiles/indoor.toml");
+pub const GUSTY: &str = include_str!("../profiles/gusty.toml");
 
 impl Profile {
     /// Text of the built-in course profile.

@@ -2,7 +2,11 @@
 //!
 //! Deterministic: the same profile, options and PWM sequence give bit-identical output.
 
+use crate::air::Air;
+use crate::battery::Battery;
+use crate::floor::Floor;
 use crate::profile::{Profile, GRAVITY};
+use crate::spread::Imperfections;
 use ipc_types::*;
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -46,6 +50,10 @@ impl std::str::FromStr for Rig {
 #[derive(Debug, Clone, Copy)]
 pub struct PlantOptions {
     pub seed: u64,
+    /// Off: the ideal world on the vehicle's own physics. No random process (sensor noise,
+    /// rotor jitter, gyro bias), no air, no imperfection of the vehicle (offsets, spread,
+    /// imbalance, misalignment) and no sensor fault; the rigid body, the motors and the battery
+    /// stay.
     pub noise: bool,
     pub rig: Rig,
 }
@@ -68,14 +76,18 @@ pub struct Frame {
     pub flow: Option<Flow>,
     pub truth: Truth,
     pub tacho: Option<Tachometer>,
+    pub battery: Option<BatteryMsg>,
 }
 
+/// The battery voltage message (named apart from the plant's [`Battery`] model).
+pub type BatteryMsg = ipc_types::Battery;
+
 #[derive(Debug, Clone, Copy)]
-struct Body {
-    p: Vector3<f64>,
-    v: Vector3<f64>,
-    q: UnitQuaternion<f64>,
-    w: Vector3<f64>,
+pub(crate) struct Body {
+    pub(crate) p: Vector3<f64>,
+    pub(crate) v: Vector3<f64>,
+    pub(crate) q: UnitQuaternion<f64>,
+    pub(crate) w: Vector3<f64>,
 }
 
 /// Rotor thrusts and the body torque they make.
@@ -98,21 +110,40 @@ pub struct Plant {
     pub profile: Profile,
     /// RK4 substeps per tick (a multiple of [`IMU_PER_TICK`]).
     substeps: usize,
-    /// exp(−t/τ) of the rotor lag for t = half and whole substep, τ = (up, down): constants of
-    /// the profile, computed once (they were 8 `exp` calls per substep).
-    lag: [[f64; 2]; 2],
+    /// exp(−t/τ) of each rotor's lag for t = half and whole substep, τ = (up, down): constants
+    /// of the vehicle, computed once (not 8 `exp` calls per substep).
+    lag: [[[f64; 2]; 2]; 4],
+    /// κ per rotor, N/(rad/s)².
+    kappa: [f64; 4],
+    /// Torque per newton of total thrust from the centre-of-mass offset (None: no offset).
+    com_torque: Option<Vector3<f64>>,
+    /// The vehicle's imperfections as drawn (fixed for the run).
+    pub(crate) imp: Imperfections,
+    /// The room's air (None: still) and its velocity over the current tick, world frame.
+    air: Option<Air>,
+    pub(crate) wind: Vector3<f64>,
+    pub(crate) battery: Battery,
+    pub(crate) floor: Option<Floor>,
+    /// Random streams of the sensor faults and the battery sensor ([`crate::streams`]).
+    pub(crate) flow_rng: ChaCha8Rng,
+    pub(crate) range_rng: ChaCha8Rng,
+    pub(crate) battery_rng: ChaCha8Rng,
+    /// Each rotor's angle (for the propeller-imbalance tones), rad.
+    pub(crate) rotor_angle: [f64; 4],
+    /// Whether a propeller is imbalanced (its rotor's angle is then followed).
+    pub(crate) imbalanced: bool,
     /// exp(−dt/τ) of the gyro-bias Gauss–Markov walk per IMU sample.
-    gyro_decay: f64,
+    pub(crate) gyro_decay: f64,
     /// Constants of the IMU noise, computed once: per axis, the variance of one sample's white
     /// noise is `a + b·s̄²` (s̄ the mean of (Ω_r/Ω_hover)²), for the gyro and the accelerometer;
     /// and the σ of the gyro walk's step.
-    gyro_var: [(f64, f64); 3],
-    accel_var: [(f64, f64); 3],
-    walk_sigma: f64,
-    opts: PlantOptions,
-    rng: ChaCha8Rng,
-    tick: u64,
-    body: Body,
+    pub(crate) gyro_var: [(f64, f64); 3],
+    pub(crate) accel_var: [(f64, f64); 3],
+    pub(crate) walk_sigma: f64,
+    pub(crate) opts: PlantOptions,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) tick: u64,
+    pub(crate) body: Body,
     /// The derivative taken for the IMU at the end of a substep, with the rotor thrusts: valid
     /// for the current state (`body`, `omega`), cleared whenever either changes. The next
     /// substep's first RK4 stage and the frame's rotor thrusts are at that state and reuse it
@@ -125,22 +156,20 @@ pub struct Plant {
     /// Pendulum deflection β and rate (pendulum rig only).
     beta: f64,
     beta_dot: f64,
-    omega: [f64; 4],
-    mean_rotor_angle: f64,
-    on_ground: bool,
+    pub(crate) omega: [f64; 4],
+    pub(crate) mean_rotor_angle: f64,
+    pub(crate) on_ground: bool,
     ended: bool,
-    events: u64,
-    impact_speed: f64,
-    /// Seconds of motor-on time (battery drain).
-    motor_time: f64,
+    pub(crate) events: u64,
+    pub(crate) impact_speed: f64,
     /// Turn-on offset of the gyro (constant for the run).
-    gyro_bias: Vector3<f64>,
+    pub(crate) gyro_bias: Vector3<f64>,
     /// Slow Gauss–Markov walk on top of it (starts at zero).
-    gyro_walk: Vector3<f64>,
-    flow_acc: [f64; 2],
-    flow_frac: [f64; 2],
-    flow_ticks: u64,
-    imu_acc: ([f64; 3], [f64; 3], usize),
+    pub(crate) gyro_walk: Vector3<f64>,
+    pub(crate) flow_acc: [f64; 2],
+    pub(crate) flow_frac: [f64; 2],
+    pub(crate) flow_ticks: u64,
+    pub(crate) imu_acc: ([f64; 3], [f64; 3], usize),
     jinv: Matrix3<f64>,
     j: Matrix3<f64>,
     /// (J, J⁻¹) as diagonals when the inertia has no products of inertia.
@@ -148,14 +177,13 @@ pub struct Plant {
     /// (K_xy, K_z − K_xy) when the rotor drag K is the same along body x and y (every profile
     /// here, and the reference's): the derivative's shortcut for the drag in world axes.
     drag_axisym: Option<(f64, f64)>,
-    imu_rot: Matrix3<f64>,
-    tone_amp: [f64; 3],
+    pub(crate) tone_amp: [f64; 3],
     omega_mid: f64,
     /// 1 / (omega_max − omega_mid), for the high-throttle thrust loss.
     inv_span: f64,
     /// 1 / mass.
     inv_mass: f64,
-    last_frame: Frame,
+    pub(crate) last_frame: Frame,
     pub clamped_pwm: u64,
 }
 
@@ -196,11 +224,11 @@ pub(crate) fn normalized(q: Quaternion<f64>) -> UnitQuaternion<f64> {
 }
 
 /// The world z component of the body z axis (cosine of the tilt): R₃₃ = 1 − 2(x² + y²).
-fn up_z(q: &UnitQuaternion<f64>) -> f64 {
+pub(crate) fn up_z(q: &UnitQuaternion<f64>) -> f64 {
     1.0 - 2.0 * (q.i * q.i + q.j * q.j)
 }
 
-fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+pub(crate) fn gauss(rng: &mut ChaCha8Rng) -> f64 {
     rng.sample::<f64, _>(StandardNormal)
 }
 
@@ -208,7 +236,7 @@ fn v3(a: [f64; 3]) -> Vector3<f64> {
     Vector3::new(a[0], a[1], a[2])
 }
 
-fn m3(a: [[f64; 3]; 3]) -> Matrix3<f64> {
+pub(crate) fn m3(a: [[f64; 3]; 3]) -> Matrix3<f64> {
     Matrix3::from_row_slice(&[
         a[0][0], a[0][1], a[0][2], a[1][0], a[1][1], a[1][2], a[2][0], a[2][1], a[2][2],
     ])
@@ -261,7 +289,38 @@ impl Plant {
         let jinv = j.try_inverse().expect("inertia is invertible");
         let k = profile.aero.drag;
         let drag_axisym = (k[0] == k[1]).then_some((k[0], k[2] - k[0]));
-        let imu_rot = m3(profile.imu.rotation);
+        let imp = if opts.noise && opts.rig == Rig::Free {
+            Imperfections::draw(&profile, opts.seed)
+        } else if opts.noise {
+            // on a rig: the vehicle's spread of κ and τ is what the rig measures
+            Imperfections {
+                com: Vector3::zeros(),
+                ..Imperfections::draw(&profile, opts.seed)
+            }
+        } else {
+            Imperfections::ideal(&profile)
+        };
+        let stream = |k: u64| {
+            let mut r = ChaCha8Rng::seed_from_u64(opts.seed);
+            r.set_stream(k);
+            r
+        };
+        let room_min = profile.room.size[0].min(profile.room.size[1]);
+        let air = (opts.noise && opts.rig == Rig::Free && profile.air.active())
+            .then(|| Air::new(&profile.air, opts.seed, room_min));
+        let floor = match (&profile.flow.floor, opts.noise) {
+            (Some(f), true) => Some(Floor::parse(f).expect("the profile's floor was checked")),
+            _ => None,
+        };
+        // a rig runs on the bench supply: the battery's nominal voltage, no drain
+        let battery = if opts.rig == Rig::Free {
+            Battery::new(&profile.battery)
+        } else {
+            Battery::new(&crate::battery::BatteryProfile {
+                capacity_mah: 0.0,
+                ..profile.battery.clone()
+            })
+        };
         let gyro_bias = if opts.noise {
             Vector3::from_fn(|_, _| gauss(&mut rng) * profile.imu.gyro_bias_sigma)
         } else {
@@ -291,8 +350,16 @@ impl Plant {
             body.p = Vector3::new(0.0, 0.0, 1.0);
         }
         let h = ipc_types::TICK_S / substeps as f64;
-        let m = &profile.motor;
-        let lag = [m.tau_up, m.tau_down].map(|tau| [(-(h / 2.0) / tau).exp(), (-h / tau).exp()]);
+        let lag = imp
+            .tau
+            .map(|taus| taus.map(|tau| [(-(h / 2.0) / tau).exp(), (-h / tau).exp()]));
+        let imbalanced = imp
+            .imbalance_accel
+            .iter()
+            .chain(&imp.imbalance_gyro)
+            .any(|a| *a > 0.0);
+        let com_torque =
+            (imp.com.x != 0.0 || imp.com.y != 0.0).then(|| imp.com_torque_per_newton());
         let gyro_decay =
             (-(ipc_types::TICK_S / IMU_PER_TICK as f64) / profile.imu.gyro_bias_tau).exp();
         // white noise per sample: √2·(σ_off·n₁ + σ_vib·s̄·n₂) with n₁, n₂ independent standard
@@ -314,6 +381,18 @@ impl Plant {
             profile,
             substeps,
             lag,
+            kappa: imp.kappa,
+            com_torque,
+            imp,
+            air,
+            wind: Vector3::zeros(),
+            battery,
+            floor,
+            flow_rng: stream(crate::streams::FLOW_FAULTS),
+            range_rng: stream(crate::streams::RANGE_FAULTS),
+            battery_rng: stream(crate::streams::BATTERY_SENSOR),
+            rotor_angle: [0.0; 4],
+            imbalanced,
             gyro_decay,
             gyro_var,
             accel_var,
@@ -333,7 +412,6 @@ impl Plant {
             ended: false,
             events: 0,
             impact_speed: 0.0,
-            motor_time: 0.0,
             gyro_bias,
             gyro_walk: Vector3::zeros(),
             flow_acc: [0.0; 2],
@@ -344,7 +422,6 @@ impl Plant {
             j,
             j_diag,
             drag_axisym,
-            imu_rot,
             tone_amp,
             omega_mid,
             inv_span: 1.0 / (omega_max - omega_mid),
@@ -422,11 +499,21 @@ impl Plant {
         UnitQuaternion::from_euler_angles(std::f64::consts::FRAC_PI_2 - self.beta, 0.0, 0.0)
     }
 
-    /// Battery voltage ratio (1 when full).
-    fn battery_ratio(&self) -> f64 {
-        let m = &self.profile.motor;
-        let frac = (self.motor_time / m.battery_drain_s).min(1.0);
-        (m.battery_full_v + (m.battery_empty_v - m.battery_full_v) * frac) / m.battery_full_v
+    /// The battery's terminal voltage now, V.
+    pub fn battery_volts(&self) -> f64 {
+        self.battery.volts()
+    }
+    /// The battery's state of charge (below 0 once flat).
+    pub fn battery_soc(&self) -> f64 {
+        self.battery.soc()
+    }
+    /// The air velocity of the current tick (world frame), m/s.
+    pub fn wind(&self) -> [f64; 3] {
+        self.wind.into()
+    }
+    /// The vehicle's imperfections as drawn for this run.
+    pub fn imperfections(&self) -> &Imperfections {
+        &self.imp
     }
 
     /// Ground-effect thrust gain at a height (the same for every rotor).
@@ -441,17 +528,17 @@ impl Plant {
         }
     }
 
-    fn rotor_thrust(&self, omega: f64, ge: f64) -> f64 {
+    fn rotor_thrust(&self, i: usize, omega: f64, ge: f64) -> f64 {
         let m = &self.profile.motor;
         let s = ((omega - self.omega_mid) * self.inv_span).clamp(0.0, 1.0);
         let loss = 1.0 - m.high_throttle_thrust_loss * s;
-        m.kappa * omega * omega * loss * (1.0 + ge)
+        self.kappa[i] * omega * omega * loss * (1.0 + ge)
     }
 
     /// Rotor thrusts, body force and body torque for a state and rotor speeds.
     fn forces(&self, b: &Body, om: &[f64; 4]) -> ([f64; 4], Vector3<f64>, Vector3<f64>) {
         let r = self.rotor_forces(om, self.ge_at(b));
-        self.forces_body(&b.q.inverse_transform_vector(&b.v), om, &r)
+        self.forces_body(&b.q.inverse_transform_vector(&(b.v - self.wind)), om, &r)
     }
 
     /// The ground-effect gain at a state.
@@ -469,14 +556,17 @@ impl Plant {
     /// effect).
     #[inline(always)]
     fn rotor_forces(&self, om: &[f64; 4], ge: f64) -> Rotors {
-        let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(om[i], ge));
+        let t: [f64; 4] = std::array::from_fn(|i| self.rotor_thrust(i, om[i], ge));
         let l = self.profile.body.arm_length;
         let k = self.profile.body.yaw_torque_ratio;
-        let torque = Vector3::new(
+        let mut torque = Vector3::new(
             l * (t[0] - t[1] - t[2] + t[3]),
             l * (-t[0] - t[1] + t[2] + t[3]),
             k * (t[0] - t[1] + t[2] - t[3]),
         );
+        if let Some(c) = &self.com_torque {
+            torque += c * t.iter().sum::<f64>();
+        }
         Rotors { t, torque }
     }
 
@@ -510,6 +600,14 @@ impl Plant {
         (t, d)
     }
 
+    /// The rotor thrusts at the current state (the cached derivative's, when there is one).
+    pub(crate) fn thrusts_now(&self) -> [f64; 4] {
+        match self.cached_deriv() {
+            Some((t, _)) => t,
+            None => self.forces(&self.body, &self.omega).0,
+        }
+    }
+
     /// The rotor thrusts and derivative at the current state, if taken since it last changed.
     fn cached_deriv(&self) -> Option<([f64; 4], Deriv)> {
         #[cfg(test)]
@@ -537,14 +635,16 @@ impl Plant {
             // then one dot product; it was Rᵀv, the drag and R·f one after another, 16 stages a
             // tick: the plant's critical path (the terms of the attitude alone are ready early).
             Some((a, c_minus_a)) => {
+                // the drag acts on the velocity relative to the air
+                let v_air = b.v - self.wind;
                 let z = Vector3::new(rot[(0, 2)], rot[(1, 2)], rot[(2, 2)]);
                 let k = -om.iter().sum::<f64>() * self.inv_mass;
                 let thrust = z * (t.iter().sum::<f64>() * self.inv_mass) - gravity;
                 let along_z = z * (k * c_minus_a);
-                thrust + b.v * (k * a) + along_z * z.dot(&b.v)
+                thrust + v_air * (k * a) + along_z * z.dot(&v_air)
             }
             None => {
-                let (_, f_body, _) = self.forces_body(&rot.tr_mul(&b.v), om, r);
+                let (_, f_body, _) = self.forces_body(&rot.tr_mul(&(b.v - self.wind)), om, r);
                 (rot * f_body) * self.inv_mass - gravity
             }
         };
@@ -584,9 +684,9 @@ impl Plant {
     fn omega_at(&self, start: &[f64; 4], cmd: &[f64; 4], at: usize) -> [f64; 4] {
         std::array::from_fn(|i| {
             let lag = if cmd[i] >= start[i] {
-                self.lag[0][at]
+                self.lag[i][0][at]
             } else {
-                self.lag[1][at]
+                self.lag[i][1][at]
             };
             cmd[i] + (start[i] - cmd[i]) * lag
         })
@@ -598,7 +698,6 @@ impl Plant {
             return &self.last_frame;
         }
         self.events = 0;
-        let sag = self.battery_ratio();
         let cmd: [f64; 4] = std::array::from_fn(|i| {
             let p = pwm[i];
             if !(0.0..=255.0).contains(&p) || !p.is_finite() {
@@ -609,7 +708,8 @@ impl Plant {
             } else {
                 0.0
             };
-            self.profile.omega_from_pwm(p) * sag
+            // the motor sees the duty times the battery's voltage
+            self.profile.omega_from_pwm(self.battery.equivalent_pwm(p))
         });
         let cmd = if self.opts.noise {
             // rotor-speed jitter (ESC and motor variation): the world itself is seeded
@@ -618,6 +718,11 @@ impl Plant {
         } else {
             cmd
         };
+        if let Some(air) = self.air.as_mut() {
+            let t = self.tick as f64 * ipc_types::TICK_S;
+            self.wind = Vector3::from(air.step(t, ipc_types::TICK_S, self.body.p.z));
+            self.last_deriv = None;
+        }
         let h = ipc_types::TICK_S / self.substeps as f64;
         for sub in 0..self.substeps {
             let om0 = self.omega;
@@ -636,11 +741,14 @@ impl Plant {
             }
             self.mean_rotor_angle = angle;
             // the state moved (the body above, the rotors here): the cached derivative is stale
+            if self.imbalanced {
+                for i in 0..4 {
+                    let a = self.rotor_angle[i] + 0.5 * (om0[i] + om1[i]) * h;
+                    self.rotor_angle[i] = a.rem_euclid(std::f64::consts::TAU);
+                }
+            }
             self.omega = om1;
             self.last_deriv = None;
-            if om1.iter().any(|o| *o > 0.0) {
-                self.motor_time += h;
-            }
             self.integrate_flow(h);
             if (sub + 1) % (self.substeps / IMU_PER_TICK) == 0 {
                 self.sample_imu();
@@ -649,6 +757,7 @@ impl Plant {
                 break;
             }
         }
+        self.battery.step(&self.omega, ipc_types::TICK_S);
         self.tick += 1;
         self.make_frame();
         &self.last_frame
@@ -783,7 +892,7 @@ impl Plant {
     }
 
     /// True specific force in body axes (what an ideal accelerometer reads).
-    fn specific_force(&mut self) -> Vector3<f64> {
+    pub(crate) fn specific_force(&mut self) -> Vector3<f64> {
         let up = Vector3::new(0.0, 0.0, GRAVITY);
         let a_world = match self.opts.rig {
             Rig::Free if !self.on_ground => self.deriv_here().1.dv,
@@ -801,205 +910,5 @@ impl Plant {
             _ => Vector3::zeros(),
         };
         self.body.q.inverse_transform_vector(&(a_world + up))
-    }
-
-    /// One 1 kHz IMU sample, accumulated into the tick's mean.
-    fn sample_imu(&mut self) {
-        let mut acc = self.specific_force();
-        let imu = &self.profile.imu;
-        let mut gyro = self.body.w;
-        if self.opts.noise {
-            // Gauss–Markov walk on top of the constant turn-on offset
-            let decay = self.gyro_decay;
-            for i in 0..3 {
-                self.gyro_walk[i] =
-                    self.gyro_walk[i] * decay + self.walk_sigma * gauss(&mut self.rng);
-            }
-            let s: [f64; 4] =
-                std::array::from_fn(|i| (self.omega[i] / imu.hover_rotor_speed).powi(2));
-            let s_mean = s.iter().sum::<f64>() / 4.0;
-            let s_mean2 = s_mean * s_mean;
-            // the rotors' tones at the mean rotor angle θ with phase offsets 0, π/2, π/2, π
-            // (and +i rad per axis i): Σ s_r sin(θ + φ_r + i) = (s₀ − s₃) sin(θ + i) +
-            // (s₁ + s₂) cos(θ + i), with sin/cos(θ + i) by the angle-sum formulas: one sin_cos
-            // per sample instead of twelve sin
-            let (sin_a, cos_a) = (s[0] - s[3], s[1] + s[2]);
-            let (sin_t, cos_t) = self.mean_rotor_angle.sin_cos();
-            const SIN_I: [f64; 3] = [0.0, 0.8414709848078965, 0.9092974268256817];
-            const COS_I: [f64; 3] = [1.0, 0.5403023058681398, -0.4161468365471424];
-            for i in 0..3 {
-                // one tone per rotor, amplitude ∝ Ω_r², at the rotors' mean angle with fixed
-                // phase offsets: the tonal variance is then the same in every run (independent
-                // rotor phases would make it depend on how the rotors happened to align)
-                let sn = sin_t * COS_I[i] + cos_t * SIN_I[i];
-                let cs = cos_t * COS_I[i] - sin_t * SIN_I[i];
-                let tone = (sin_a * sn + cos_a * cs) * self.tone_amp[i];
-                let (a, b) = self.gyro_var[i];
-                gyro[i] += self.gyro_bias[i]
-                    + self.gyro_walk[i]
-                    + (a + b * s_mean2).sqrt() * gauss(&mut self.rng)
-                    + tone;
-                let (a, b) = self.accel_var[i];
-                acc[i] += imu.accel_bias[i] + (a + b * s_mean2).sqrt() * gauss(&mut self.rng);
-            }
-        }
-        let g = self.imu_rot * gyro;
-        let a = self.imu_rot * acc;
-        let (sg, sa, n) = &mut self.imu_acc;
-        for i in 0..3 {
-            sg[i] += g[i];
-            sa[i] += a[i];
-        }
-        *n += 1;
-    }
-
-    /// Integrates the true optical flow over a substep (in counts).
-    fn integrate_flow(&mut self, h: f64) {
-        let (sig, _) = self.true_flow();
-        let counts_per_rad = h / self.profile.flow.rad_per_count;
-        for i in 0..2 {
-            self.flow_acc[i] += sig[i] * counts_per_rad;
-        }
-    }
-
-    /// True flow (σ1, σ2) in rad/s and whether the sensor tracks.
-    #[inline]
-    fn true_flow(&self) -> ([f64; 2], bool) {
-        let up = up_z(&self.body.q);
-        let fl = &self.profile.flow;
-        let height = if self.opts.rig == Rig::Free {
-            self.body.p.z
-        } else {
-            1.0
-        };
-        if height < fl.min_height || up < 0.3 {
-            return ([0.0; 2], false);
-        }
-        // 1 / δ, δ = height / cos(tilt) the distance along the body axis (one division)
-        let inv_delta = up / height;
-        let vb = self.body.q.inverse_transform_vector(&self.body.v);
-        let w = self.body.w;
-        let s1 = (w.y - vb.x * inv_delta).clamp(-fl.saturation, fl.saturation);
-        let s2 = (-w.x - vb.y * inv_delta).clamp(-fl.saturation, fl.saturation);
-        ([s1, s2], true)
-    }
-
-    /// Makes the frame of the current tick in `last_frame` (in place: returning it cost a copy
-    /// of its 544 bytes a tick).
-    fn make_frame(&mut self) {
-        let tick = self.tick;
-        let hdr = Header::at(tick);
-        let (sg, sa, n) = self.imu_acc;
-        let nn = n.max(1) as f64;
-        let imu = RawImu {
-            header: hdr,
-            gyro_dps: std::array::from_fn(|i| (sg[i] / nn).to_degrees()),
-            accel_g: std::array::from_fn(|i| sa[i] / nn / G0),
-        };
-        self.imu_acc = ([0.0; 3], [0.0; 3], 0);
-        let range = RANGE.due(tick).then(|| self.range_sample(hdr));
-        let flow = FLOW.due(tick).then(|| self.flow_sample(hdr));
-        let t = match self.cached_deriv() {
-            Some((t, _)) => t,
-            None => self.forces(&self.body, &self.omega).0,
-        };
-        let q = self.body.q;
-        let truth = Truth {
-            header: hdr,
-            position: self.body.p.into(),
-            velocity: self.body.v.into(),
-            quaternion: [q.w, q.i, q.j, q.k],
-            euler: euler_of(&q),
-            body_rates: self.body.w.into(),
-            rotor_speed: self.omega,
-            rotor_thrust: t,
-            impact_speed: self.impact_speed,
-            on_ground: self.on_ground as u64,
-            events: self.events,
-        };
-        let tacho = (self.opts.rig == Rig::Stand).then(|| Tachometer {
-            header: hdr,
-            rotor_speed: std::array::from_fn(|i| {
-                let n = if self.opts.noise {
-                    self.profile.rig.tacho_sigma * gauss(&mut self.rng)
-                } else {
-                    0.0
-                };
-                self.omega[i] + n
-            }),
-        });
-        self.last_frame = Frame {
-            imu,
-            range,
-            flow,
-            truth,
-            tacho,
-        };
-    }
-
-    fn range_sample(&mut self, header: Header) -> Range {
-        let rs = self.profile.range.clone();
-        let up = up_z(&self.body.q);
-        let height = if self.opts.rig == Rig::Free {
-            self.body.p.z
-        } else {
-            1.0
-        };
-        let d = if up > 0.1 { height / up } else { f64::INFINITY };
-        let sigma = if d <= rs.near_m {
-            rs.sigma_near
-        } else {
-            rs.sigma_near
-                + (rs.sigma_far - rs.sigma_near)
-                    * ((d - rs.near_m) / (rs.max_m - rs.near_m)).min(1.0)
-        };
-        let noise = if self.opts.noise {
-            sigma * gauss(&mut self.rng)
-        } else {
-            0.0
-        };
-        let (distance_m, status) = if d < rs.min_m {
-            (rs.min_m, range_status::TOO_LOW)
-        } else if d > rs.max_m {
-            (rs.max_m, range_status::OUT_OF_RANGE)
-        } else {
-            (d + noise, range_status::VALID)
-        };
-        Range {
-            header,
-            distance_m,
-            status,
-        }
-    }
-
-    fn flow_sample(&mut self, header: Header) -> Flow {
-        let (_, valid) = self.true_flow();
-        let window = ipc_types::TICK_S * FLOW.divider as f64;
-        let mut counts = [0i64; 2];
-        if valid {
-            for i in 0..2 {
-                let ideal = self.flow_frac[i] + self.flow_acc[i];
-                let q = ideal.round();
-                self.flow_frac[i] = ideal - q;
-                let n = if self.opts.noise {
-                    (self.profile.flow.noise_counts * gauss(&mut self.rng)).round()
-                } else {
-                    0.0
-                };
-                counts[i] = (q + n) as i64;
-            }
-        } else {
-            self.flow_frac = [0.0; 2];
-        }
-        self.flow_acc = [0.0; 2];
-        self.flow_ticks += 1;
-        let c = self.profile.flow.rad_per_count;
-        Flow {
-            header,
-            flow_rad_s: [counts[0] as f64 * c / window, counts[1] as f64 * c / window],
-            window_s: window,
-            counts,
-            valid: valid as u64,
-        }
     }
 }
