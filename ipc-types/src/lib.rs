@@ -344,7 +344,7 @@ schema_struct! {
 /// Height, vertical and horizontal velocity, dead-reckoned position.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.HeightFlow.v1")]
+#[type_name("quad.HeightFlow.v2")]
 pub struct HeightEst {
     pub header: Header,
     /// Height above the floor, m.
@@ -366,6 +366,13 @@ pub struct HeightEst {
     pub flow_rejected: u64,
     /// 1 once a valid range measurement was fused.
     pub height_valid: u64,
+    /// Quality of the last flow sample.
+    pub flow_squal: u64,
+    /// Flow samples rejected as outliers, range measurements rejected by the innovation gate.
+    pub flow_outliers: u64,
+    pub range_outliers: u64,
+    /// Range measurements in a row beyond the gate (the gate re-acquires at a threshold).
+    pub range_gate_run: u64,
 }
 }
 message!(HeightEst, HEIGHT, |m| {
@@ -386,11 +393,22 @@ pub mod phase {
     pub const NAMES: [&str; 6] = ["wait_cal", "spin_up", "take_off", "hover", "land", "landed"];
 }
 
+/// Why the commander is landing ([`Setpoint::land_reason`]).
+pub mod land_reason {
+    /// The mission's own landing (or not landing yet).
+    pub const MISSION: u64 = 0;
+    /// The battery's filtered voltage stayed below the threshold.
+    pub const LOW_BATTERY: u64 = 1;
+    /// The optical flow was lost for too long.
+    pub const FLOW_LOST: u64 = 2;
+    pub const NAMES: [&str; 3] = ["mission", "low_battery", "flow_lost"];
+}
+
 schema_struct! {
 /// The commander's setpoint and state.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.Setpoint.v2")]
+#[type_name("quad.Setpoint.v3")]
 pub struct Setpoint {
     pub header: Header,
     pub height: f64,
@@ -409,6 +427,19 @@ pub struct Setpoint {
     pub phase_tick: u64,
     pub override_att: u64,
     pub armed: u64,
+    /// The rate loop's torque trim, as angular acceleration (body axes, rad/s²), and its
+    /// observer's state: the low-passed body rates (rad/s), the angular acceleration the motors
+    /// were commanded delayed by their lag, and that low-passed (rad/s²).
+    pub torque_trim: [f64; 3],
+    pub trim_rates: [f64; 3],
+    pub trim_applied: [f64; 3],
+    pub trim_applied_lp: [f64; 3],
+    /// The commander's filtered battery voltage (0 before the first sample), V.
+    pub battery_v: f64,
+    /// Tick since which the filtered voltage is below the landing threshold (0: not below).
+    pub low_battery_tick: u64,
+    /// One of [`land_reason`].
+    pub land_reason: u64,
 }
 }
 message!(Setpoint, SETPOINT, |m| {
@@ -478,7 +509,7 @@ schema_struct! {
 /// PWM per motor, 0..255 (≤ 0 stops the rotor).
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.MotorPwm.v1")]
+#[type_name("quad.MotorPwm.v2")]
 pub struct MotorPwm {
     pub header: Header,
     pub pwm: [f64; 4],
@@ -487,6 +518,10 @@ pub struct MotorPwm {
     pub flags: u64,
     /// PWM values clamped to 0..255 since start.
     pub clamped: u64,
+    /// The mixer's filtered battery voltage (0 before the first sample), V.
+    pub battery_v: f64,
+    /// The battery compensation applied: PWM scaled by this (1: none).
+    pub compensation: f64,
 }
 }
 message!(MotorPwm, MOTOR_PWM, |m| {
@@ -516,7 +551,11 @@ pub mod lifecycle {
     /// The plant measured the lockstep hand-over on the stages' shared CPU (`text`:
     /// `handover=sleep|yield sleep_tick_us=… yield_tick_us=…`; `runtime::handover`).
     pub const HANDOVER: u64 = 9;
-    pub const NAMES: [&str; 10] = [
+    /// The commander lands: its filtered battery voltage stayed below the threshold.
+    pub const LOW_BATTERY: u64 = 10;
+    /// The commander lands: the optical flow was lost for too long.
+    pub const FLOW_LOST: u64 = 11;
+    pub const NAMES: [&str; 12] = [
         "start",
         "heartbeat",
         "exit",
@@ -527,6 +566,8 @@ pub mod lifecycle {
         "swap_failed",
         "failsafe",
         "handover",
+        "low_battery",
+        "flow_lost",
     ];
 }
 
@@ -594,7 +635,7 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 pub const OBSERVER_WINDOW: u64 = 248;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).
-pub const LAYOUT_VERSION: u64 = 1;
+pub const LAYOUT_VERSION: u64 = 2;
 
 #[cfg(test)]
 mod tests;

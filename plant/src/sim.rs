@@ -270,9 +270,20 @@ impl Plant {
         Plant::with_substeps(profile, opts, SUBSTEPS)
     }
 
+    /// A plant whose vehicle is the one of seed `vehicle` (its unit-to-unit spread) while its
+    /// noise follows `opts.seed`: the rigs of an identification measure one vehicle over many
+    /// fresh power-ups. [`Plant::new`] flies the vehicle of `opts.seed`.
+    pub fn for_vehicle(profile: Profile, opts: PlantOptions, vehicle: u64) -> Plant {
+        Plant::build(profile, opts, SUBSTEPS, vehicle)
+    }
+
     /// A plant integrating with `substeps` RK4 steps per tick (a multiple of [`IMU_PER_TICK`]);
     /// [`Plant::new`] uses [`SUBSTEPS`]. For measuring the integration error.
     pub fn with_substeps(profile: Profile, opts: PlantOptions, substeps: usize) -> Plant {
+        Plant::build(profile, opts, substeps, opts.seed)
+    }
+
+    fn build(profile: Profile, opts: PlantOptions, substeps: usize, vehicle: u64) -> Plant {
         assert!(
             substeps >= IMU_PER_TICK && substeps % IMU_PER_TICK == 0,
             "substeps must be a multiple of {IMU_PER_TICK}"
@@ -290,12 +301,12 @@ impl Plant {
         let k = profile.aero.drag;
         let drag_axisym = (k[0] == k[1]).then_some((k[0], k[2] - k[0]));
         let imp = if opts.noise && opts.rig == Rig::Free {
-            Imperfections::draw(&profile, opts.seed)
+            Imperfections::draw(&profile, vehicle)
         } else if opts.noise {
             // on a rig: the vehicle's spread of κ and τ is what the rig measures
             Imperfections {
                 com: Vector3::zeros(),
-                ..Imperfections::draw(&profile, opts.seed)
+                ..Imperfections::draw(&profile, vehicle)
             }
         } else {
             Imperfections::ideal(&profile)

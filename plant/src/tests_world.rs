@@ -335,9 +335,9 @@ fn flow_quality_and_noise_follow_the_floor_texture() {
     p.flow.outlier_rate = 0.0;
     let fit = p.flow.noise_fit.unwrap();
     let sig = |squal: f64| fit[0] + fit[1] * squal;
-    // the indoor floor: medium (6) at the start, rich (9) at (−1, −1), a worn patch (3) at
-    // (−0.5, 1.0), a featureless tile (0) at (0.75, 0.6)
-    for (x, y, digit) in [(0.1, 0.1, 6.0), (-1.0, -1.0, 9.0), (-0.5, 1.0, 3.0)] {
+    // the indoor floor: rich (9) at the start, a plainer mat (6) at (0.6, 0.3), a worn patch
+    // (3) at (−0.5, 1.0), a featureless tile (0) at (0.8, 0.6)
+    for (x, y, digit) in [(0.1, 0.1, 9.0), (0.6, 0.3, 6.0), (-0.5, 1.0, 3.0)] {
         let f = still_flow(&p, 2, x, y, 3000);
         let squal = (p.flow.squal_max * digit / 9.0).round();
         assert!(

@@ -71,6 +71,11 @@ pub struct Vehicle {
     pub gravity: f64,
     /// Sensor axes = imu_rotation · body axes.
     pub imu_rotation: [[f64; 3]; 3],
+    /// First-order motor lag spinning up and down, s (step responses on the motor stand).
+    pub motor_tau_up: f64,
+    pub motor_tau_down: f64,
+    /// Supply voltage at which the PWM map holds (the stand's supply as its sensor read it), V.
+    pub battery_ref_v: f64,
     /// Where these numbers came from (tool, date, data).
     pub provenance: String,
 }
@@ -140,6 +145,19 @@ pub struct HeightFlow {
     pub flow_rotation: FlowRotation,
     /// Tilt correction h = d cos φ cos θ on (off only for the write-up's comparison).
     pub tilt_correction: bool,
+    /// Flow samples below this quality (SQUAL-like figure) are rejected.
+    pub min_squal: f64,
+    /// Flow samples with |counts| at or above this on an axis are outliers (the Crazyflie
+    /// driver's rule).
+    pub flow_outlier_counts: f64,
+    /// Range measurements further than this from the predicted height are rejected, m ...
+    pub range_gate_m: f64,
+    /// ... unless this many in a row are: then the floor really moved (a step), and the next
+    /// one is taken.
+    pub range_gate_reacquire: u64,
+    /// With no flow for longer than `max_age_s` the horizontal velocity decays with this time
+    /// constant (dead reckoning on a fading velocity), s.
+    pub flow_loss_decay_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -151,6 +169,17 @@ pub struct AttitudeControl {
     pub tau_angle: [f64; 3],
     /// Largest commanded tilt, deg.
     pub max_tilt_deg: f64,
+    /// Time constant of the rate loop's torque trim per axis, s (0: off): it integrates the
+    /// difference between the angular acceleration measured and the one the motors were
+    /// commanded (through their lag), i.e. the torque nobody commanded, such as a
+    /// centre-of-mass offset's, and cancels it. A commanded manoeuvre does not wind it up.
+    pub torque_trim_s: [f64; 3],
+    /// Authority of the torque trim: the largest torque it may cancel, as a fraction of the
+    /// weight times the lever (arm length for roll and pitch, yaw torque ratio for yaw).
+    pub torque_trim_fraction: f64,
+    /// The motor lag the time constants above were tuned for, s: a vehicle with slower motors
+    /// (`vehicle.motor_tau_*`) flies them scaled by its lag over this one.
+    pub tuned_motor_tau: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -167,6 +196,13 @@ pub struct HoverControl {
     pub height_zeta: f64,
     /// Integral of the height error into a thrust trim (1/s³; 0 = off, as in the write-up).
     pub height_ki: f64,
+    /// Authority of the thrust trim: the weight error it may absorb, as a fraction of the
+    /// weight (bounded by half the thrust headroom the vehicle's map leaves).
+    pub trim_authority: f64,
+    /// Flow older than this: hold the trimmed attitude level instead of damping velocity, s.
+    pub flow_hold_s: f64,
+    /// Flow lost for this long in the hover: land, s.
+    pub flow_land_s: f64,
     /// Largest commanded vertical acceleration magnitude, m/s².
     pub max_accel_z: f64,
 }
@@ -199,6 +235,18 @@ pub struct Mixer {
     pub descend_thrust: f64,
 }
 
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatteryGains {
+    /// Weight of a new voltage sample in the filtered voltage (per 100 Hz sample).
+    pub filter: f64,
+    /// The mixer scales PWM by the reference voltage over the filtered battery voltage.
+    pub compensation: bool,
+    /// Below this filtered voltage for `land_after_s` the vehicle lands, V.
+    pub land_v: f64,
+    pub land_after_s: f64,
+}
+
 /// Gains, estimator weights and mission (`config/gains.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -210,6 +258,7 @@ pub struct Gains {
     pub hover: HoverControl,
     pub mission: Mission,
     pub mixer: Mixer,
+    pub battery: BatteryGains,
 }
 
 /// Everything the stack flies on.
@@ -283,6 +332,21 @@ impl StackConfig {
             ("gains.mission.takeoff_height", g.mission.takeoff_height),
             ("gains.mission.land_speed", g.mission.land_speed),
             ("gains.calibration.window", g.calibration.window as f64),
+            ("vehicle.motor_tau_up", v.motor_tau_up),
+            ("vehicle.motor_tau_down", v.motor_tau_down),
+            ("vehicle.battery_ref_v", v.battery_ref_v),
+            (
+                "gains.attitude_control.tuned_motor_tau",
+                g.attitude_control.tuned_motor_tau,
+            ),
+            (
+                "gains.height_flow.flow_loss_decay_s",
+                g.height_flow.flow_loss_decay_s,
+            ),
+            ("gains.height_flow.range_gate_m", g.height_flow.range_gate_m),
+            ("gains.hover.flow_hold_s", g.hover.flow_hold_s),
+            ("gains.hover.flow_land_s", g.hover.flow_land_s),
+            ("gains.battery.land_after_s", g.battery.land_after_s),
         ];
         for (k, x) in positive {
             if !(x.is_finite() && x > 0.0) {
@@ -290,6 +354,12 @@ impl StackConfig {
             }
         }
         for (k, x) in [
+            (
+                "gains.attitude_control.torque_trim_fraction",
+                g.attitude_control.torque_trim_fraction,
+            ),
+            ("gains.hover.trim_authority", g.hover.trim_authority),
+            ("gains.battery.filter", g.battery.filter),
             ("gains.attitude_estimator.rho", g.attitude_estimator.rho),
             ("gains.height_flow.height_mix", g.height_flow.height_mix),
             (
@@ -304,9 +374,62 @@ impl StackConfig {
         if v.inertia.iter().any(|i| !(i.is_finite() && *i > 0.0)) {
             anyhow::bail!("key `vehicle.inertia` must be three positive numbers");
         }
+        if g.attitude_control
+            .torque_trim_s
+            .iter()
+            .any(|t| !(t.is_finite() && *t >= 0.0))
+        {
+            anyhow::bail!(
+                "key `gains.attitude_control.torque_trim_s` must hold numbers ≥ 0 (0: off)"
+            );
+        }
+        for (k, x) in [
+            ("gains.hover.height_ki", g.hover.height_ki),
+            ("gains.height_flow.min_squal", g.height_flow.min_squal),
+            (
+                "gains.height_flow.flow_outlier_counts",
+                g.height_flow.flow_outlier_counts,
+            ),
+            ("gains.battery.land_v", g.battery.land_v),
+        ] {
+            if !(x.is_finite() && x >= 0.0) {
+                anyhow::bail!("key `{k}` must be a number ≥ 0, got {x}");
+            }
+        }
         Ok(())
     }
 
+    /// The attitude loops' time constants for this vehicle: the configured ones, scaled by the
+    /// vehicle's motor lag over the lag they were tuned for when its motors are slower (the
+    /// cascade keeps its shape, so its overshoot stays what it was tuned to).
+    pub fn attitude_gains(&self) -> AttitudeGains {
+        let ac = &self.gains.attitude_control;
+        let lag = self.vehicle.motor_tau_up.max(self.vehicle.motor_tau_down);
+        let scale = (lag / ac.tuned_motor_tau).max(1.0);
+        AttitudeGains {
+            tau_rate: ac.tau_rate.map(|t| t * scale),
+            tau_angle: ac.tau_angle.map(|t| t * scale),
+            torque_trim_s: ac.torque_trim_s.map(|t| t * scale),
+            motor_tau: 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down),
+            scale,
+        }
+    }
+}
+
+/// The attitude loops' time constants a vehicle flies ([`StackConfig::attitude_gains`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeGains {
+    pub tau_rate: [f64; 3],
+    pub tau_angle: [f64; 3],
+    pub torque_trim_s: [f64; 3],
+    /// The vehicle's motor lag (mean of up and down), s: the torque trim's model of how the
+    /// commanded torque reaches the body.
+    pub motor_tau: f64,
+    /// The factor applied to the configured time constants (1: as configured).
+    pub scale: f64,
+}
+
+impl StackConfig {
     /// Applies `section.key=value` overrides (for `swap --set` and sweeps); the value is TOML.
     pub fn with_overrides(&self, sets: &[String]) -> anyhow::Result<StackConfig> {
         let mut gains = toml::Table::try_from(&self.gains)?;

@@ -7,8 +7,14 @@
 //!    β = arcsin(α/g) → static force balance m·g·sin β = ΣT (equal rotors give no hinge torque)
 //!    → thrust per rotor → least-squares T = κ·Ω².
 //!
+//! 3. Motor stand again: PWM steps up and down, the tachometer's response fitted as a
+//!    first-order lag (log-linear least squares on the normalised error between 80 % and 10 %)
+//!    → the motor time constants spinning up and down.
+//!
 //! The mass and gravity come from the stack's vehicle.toml (a scale, not this experiment). Each
-//! sweep point is a fresh power-up of the rig (a bench supply: no battery sag across the sweep).
+//! sweep point is a fresh power-up of the rig (a bench supply: no battery sag across the sweep);
+//! the supply's voltage, as the vehicle's battery sensor reads it on the stand, is the
+//! reference voltage of the PWM map (the mixer's battery compensation scales PWM by it).
 
 use crate::plot::{self, Series, Style};
 use crate::report::Section;
@@ -63,6 +69,20 @@ pub struct PendulumPoint {
     pub thrust: f64,
 }
 
+/// One motor step on the stand: the tachometer's mean over the rotors, from the step on.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MotorStep {
+    pub pwm_from: f64,
+    pub pwm_to: f64,
+    /// Settled speeds before and after, rad/s.
+    pub omega_from: f64,
+    pub omega_to: f64,
+    /// Fitted time constant, s (mean of the four rotors' fits).
+    pub tau: f64,
+    /// (t s, mean rotor speed rad/s) from 0.1 s before the step.
+    pub trace: Vec<(f64, f64)>,
+}
+
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Identified {
     pub pwm_offset: f64,
@@ -70,8 +90,118 @@ pub struct Identified {
     pub pwm_residual_rms: f64,
     pub kappa: f64,
     pub thrust_residual_rms: f64,
+    /// Motor time constants spinning up and down (mean over the steps), s.
+    pub motor_tau_up: f64,
+    pub motor_tau_down: f64,
+    /// The stand supply's voltage as the battery sensor read it (mean), V.
+    pub supply_v: f64,
     pub stand: Vec<StandPoint>,
     pub pendulum: Vec<PendulumPoint>,
+    pub steps: Vec<MotorStep>,
+}
+
+/// Time constant of a first-order step response `y(t)` from `y0` to `y1`, sampled every tick
+/// from the step on: least squares of ln((y1 − y)/(y1 − y0)) = −t/τ through the origin, over
+/// the samples whose normalised error lies between 0.8 and 0.1 (clear of the noise at both ends).
+pub fn fit_lag(y: &[f64], y0: f64, y1: f64) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for (k, v) in y.iter().enumerate() {
+        let e = (y1 - v) / (y1 - y0);
+        if (0.1..=0.8).contains(&e) {
+            let t = k as f64 * TICK_S;
+            num += t * e.ln();
+            den += t * t;
+        }
+    }
+    -den / num
+}
+
+/// Motor steps on the stand: from each PWM of `pairs` to the other, `settle_s` to settle before
+/// the step and `after_s` recorded after it; the four rotors fitted one by one.
+pub fn motor_steps(
+    profile: &Profile,
+    seed: u64,
+    pairs: &[(f64, f64)],
+    after_s: f64,
+) -> Vec<MotorStep> {
+    pairs
+        .iter()
+        .enumerate()
+        .map(|(i, &(from, to))| {
+            let mut p = Plant::for_vehicle(
+                profile.clone(),
+                PlantOptions {
+                    seed: seed + 300 + i as u64,
+                    noise: true,
+                    rig: Rig::Stand,
+                },
+                seed,
+            );
+            let tacho = |f: &plant::Frame| f.tacho.expect("the stand has a tachometer").rotor_speed;
+            let n_before = (1.0 / TICK_S) as usize;
+            let mut before = Vec::new();
+            for _ in 0..n_before {
+                before.push(tacho(p.step(&[from; 4])));
+            }
+            let n_after = (after_s / TICK_S) as usize;
+            // the command changes at the tick boundary: sample k after it is k ticks into the step
+            let mut after = vec![tacho(p.frame())];
+            for _ in 0..n_after {
+                after.push(tacho(p.step(&[to; 4])));
+            }
+            let settled = |v: &[[f64; 4]], r: usize| {
+                let w = &v[v.len() - v.len() / 4..];
+                w.iter().map(|x| x[r]).sum::<f64>() / w.len() as f64
+            };
+            let mut taus = Vec::new();
+            let (mut o0, mut o1) = (0.0, 0.0);
+            for r in 0..4 {
+                let (y0, y1) = (settled(&before, r), settled(&after, r));
+                let y: Vec<f64> = after.iter().map(|x| x[r]).collect();
+                taus.push(fit_lag(&y, y0, y1));
+                o0 += y0 / 4.0;
+                o1 += y1 / 4.0;
+            }
+            let mean = |x: &[f64; 4]| x.iter().sum::<f64>() / 4.0;
+            let lead = (0.1 / TICK_S) as usize;
+            let trace = before[before.len() - lead..]
+                .iter()
+                .enumerate()
+                .map(|(k, x)| ((k as f64 - lead as f64) * TICK_S, mean(x)))
+                .chain(
+                    after
+                        .iter()
+                        .enumerate()
+                        .map(|(k, x)| (k as f64 * TICK_S, mean(x))),
+                )
+                .collect();
+            MotorStep {
+                pwm_from: from,
+                pwm_to: to,
+                omega_from: o0,
+                omega_to: o1,
+                tau: taus.iter().sum::<f64>() / 4.0,
+                trace,
+            }
+        })
+        .collect()
+}
+
+/// The stand supply's voltage as the battery sensor reads it (mean over one second).
+pub fn supply_voltage(profile: &Profile, seed: u64) -> f64 {
+    let mut p = Plant::for_vehicle(
+        profile.clone(),
+        PlantOptions {
+            seed: seed + 400,
+            noise: true,
+            rig: Rig::Stand,
+        },
+        seed,
+    );
+    let v: Vec<f64> = (0..(1.0 / TICK_S) as usize)
+        .filter_map(|_| p.step(&[0.0; 4]).battery.map(|b| b.voltage_v))
+        .collect();
+    v.iter().sum::<f64>() / v.len() as f64
 }
 
 /// Motor-stand sweep. `settle_s` after each change, then `avg_s` of tachometer samples.
@@ -85,13 +215,14 @@ pub fn stand_sweep(
     pwms.iter()
         .enumerate()
         .map(|(i, &pwm)| {
-            let mut p = Plant::new(
+            let mut p = Plant::for_vehicle(
                 profile.clone(),
                 PlantOptions {
                     seed: seed + i as u64,
                     noise: true,
                     rig: Rig::Stand,
                 },
+                seed,
             );
             for _ in 0..(settle_s / TICK_S).round() as usize {
                 p.step(&[pwm; 4]);
@@ -129,13 +260,14 @@ pub fn pendulum_sweep(
         .iter()
         .enumerate()
         .map(|(i, &om)| {
-            let mut p = Plant::new(
+            let mut p = Plant::for_vehicle(
                 profile.clone(),
                 PlantOptions {
                     seed: seed + 100 + i as u64,
                     noise: true,
                     rig: Rig::Pendulum,
                 },
+                seed,
             );
             // motors off, hanging at β = 0: the accelerometer's z offset (it should read 0)
             let n0 = (0.5 / TICK_S) as usize;
@@ -218,14 +350,40 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
     let om: Vec<f64> = pend.iter().map(|p| p.omega_cmd).collect();
     let th: Vec<f64> = pend.iter().map(|p| p.thrust).collect();
     let (kappa, tres) = fit_quadratic(&om, &th);
+    // motor lag: steps between a quarter and three quarters of the throttle, up and down
+    let pairs: Vec<(f64, f64)> = if quick {
+        vec![(90.0, 200.0), (200.0, 90.0)]
+    } else {
+        vec![
+            (90.0, 200.0),
+            (200.0, 90.0),
+            (110.0, 170.0),
+            (170.0, 110.0),
+            (70.0, 230.0),
+            (230.0, 70.0),
+        ]
+    };
+    let steps = motor_steps(profile, seed, &pairs, 0.6);
+    let mean_tau = |up: bool| {
+        let t: Vec<f64> = steps
+            .iter()
+            .filter(|s| (s.pwm_to > s.pwm_from) == up)
+            .map(|s| s.tau)
+            .collect();
+        t.iter().sum::<f64>() / t.len() as f64
+    };
     Identified {
         pwm_offset: a,
         pwm_slope: b,
         pwm_residual_rms: rms(&res),
         kappa,
         thrust_residual_rms: rms(&tres),
+        motor_tau_up: mean_tau(true),
+        motor_tau_down: mean_tau(false),
+        supply_v: supply_voltage(profile, seed),
         stand,
         pendulum: pend,
+        steps,
     }
 }
 
@@ -290,12 +448,16 @@ pub fn write_vehicle(base: &str, id: &Identified, vehicle: &str, target: &Path) 
             ("pwm_offset", format!("{:.4}", id.pwm_offset)),
             ("pwm_slope", format!("{:.6}", id.pwm_slope)),
             ("kappa", format!("{:.5e}", id.kappa)),
+            ("motor_tau_up", format!("{:.4}", id.motor_tau_up)),
+            ("motor_tau_down", format!("{:.4}", id.motor_tau_down)),
+            ("battery_ref_v", format!("{:.3}", id.supply_v)),
             (
                 "provenance",
                 format!(
-                    "\"experiment identify: motor-stand sweep ({} points) and pendulum ({} points) on plant `{}`\"",
+                    "\"experiment identify: motor-stand sweep ({} points), pendulum ({} points) and {} motor steps on plant `{}`\"",
                     id.stand.len(),
                     id.pendulum.len(),
+                    id.steps.len(),
                     vehicle.replace('"', "'")
                 ),
             ),
@@ -340,6 +502,7 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         "identify_pwm_speed.png",
         "identify_thrust_speed.png",
         "identify_pwm_residuals.png",
+        "identify_motor_steps.png",
     ];
     let meas: Vec<(f64, f64)> = id
         .stand
@@ -424,6 +587,57 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         }],
     )?;
 
+    // the first step up and down with their fitted lags
+    let mut step_series: Vec<(String, Vec<(f64, f64)>, Style)> = Vec::new();
+    for st in id.steps.iter().take(2) {
+        let dir = if st.pwm_to > st.pwm_from {
+            "up"
+        } else {
+            "down"
+        };
+        step_series.push((
+            format!(
+                "PWM {:.0} → {:.0} (tachometer, mean of 4)",
+                st.pwm_from, st.pwm_to
+            ),
+            st.trace.clone(),
+            Style::Points,
+        ));
+        let fit: Vec<(f64, f64)> = (0..=60)
+            .map(|i| i as f64 * 0.01)
+            .map(|t| {
+                (
+                    t,
+                    st.omega_to + (st.omega_from - st.omega_to) * (-t / st.tau).exp(),
+                )
+            })
+            .collect();
+        step_series.push((
+            format!("fit, τ {dir} = {:.1} ms", st.tau * 1e3),
+            fit,
+            Style::Lines,
+        ));
+    }
+    let series: Vec<(Series, Style)> = step_series
+        .iter()
+        .map(|(l, p, st)| {
+            (
+                Series {
+                    label: l,
+                    points: p,
+                },
+                *st,
+            )
+        })
+        .collect();
+    plot::mixed(
+        &out.join(figs[3]),
+        "Motor stand: PWM steps and their first-order fits",
+        "time from the step [s]",
+        "rotor speed Ω [rad/s]",
+        &series,
+    )?;
+
     let mut s = Section::new("identify", "Phase 2 — actuator identification");
     let truth_note = |ours: f64, label: &str| {
         format!("{label}; written to {}", target.display())
@@ -463,6 +677,27 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         sig(id.thrust_residual_rms * 1e3, 3),
         "",
     );
+    s.row(
+        "motor lag τ up / down [ms]",
+        "—",
+        format!(
+            "{:.1} / {:.1}",
+            id.motor_tau_up * 1e3,
+            id.motor_tau_down * 1e3
+        ),
+        &format!(
+            "{} PWM steps on the stand, log-linear fit per rotor; written to {} (the attitude \
+             gains follow it)",
+            id.steps.len(),
+            target.display()
+        ),
+    );
+    s.row(
+        "supply voltage of the map [V]",
+        "—",
+        format!("{:.3}", id.supply_v),
+        "the stand's supply as the battery sensor reads it: the mixer's compensation reference",
+    );
     let bmax = id.pendulum.iter().map(|p| p.beta_deg).fold(0.0, f64::max);
     let bmin = id.pendulum.iter().map(|p| p.beta_deg).fold(90.0, f64::min);
     s.row(
@@ -476,11 +711,15 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
          settle then the tachometer averaged. Pendulum: {} rotor speeds commanded through the \
          fitted PWM map, 2.5 s to settle, the accelerometer's z channel averaged (its offset \
          measured with motors off at β = 0 and removed), β = arcsin(α/g), thrust per rotor = \
-         m·g·sin β / 4 with m = {mass} kg from vehicle.toml. The identified values were written \
-         to `{}` (other keys and comments kept).\n",
+         m·g·sin β / 4 with m = {mass} kg from vehicle.toml. Motor lag: {} PWM steps on the stand \
+         (up and down between a quarter and nine tenths of the throttle), 1 s to settle, then the \
+         tachometer from the step on; each rotor's response fitted as a first-order lag by least \
+         squares of ln((Ω∞ − Ω)/(Ω∞ − Ω₀)) against t between 80 % and 10 % of the error. The \
+         identified values were written to `{}` (other keys and comments kept).\n",
         ctx.vehicle,
         id.stand.len(),
         id.pendulum.len(),
+        id.steps.len(),
         target.display()
     );
     s.figures = figs.iter().map(|f| f.into()).collect();

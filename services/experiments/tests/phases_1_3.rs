@@ -52,6 +52,15 @@ fn identification_recovers_a_generated_profile_and_writes_only_the_out_dir() {
     assert!(rel(v.pwm_offset, a) < 0.01, "a = {} vs {a}", v.pwm_offset);
     assert!(rel(v.pwm_slope, b) < 0.01, "b = {} vs {b}", v.pwm_slope);
     assert!(rel(v.kappa, k) < 0.02, "κ = {} vs {k}", v.kappa);
+    // the motor lag of the generated vehicle (45 ms up, 55 ms down), within 10 %
+    assert!(rel(v.motor_tau_up, 0.045) < 0.1, "τ up {}", v.motor_tau_up);
+    assert!(
+        rel(v.motor_tau_down, 0.055) < 0.1,
+        "τ down {}",
+        v.motor_tau_down
+    );
+    // the course chain's bench supply
+    assert!(rel(v.battery_ref_v, 4.1) < 1e-9, "{}", v.battery_ref_v);
     // the other keys came through unchanged
     let d = quad_config::StackConfig::defaults().vehicle;
     assert_eq!(
@@ -156,4 +165,50 @@ fn vehicle_toml_keys_are_replaced_keeping_comments() {
     let v: quad_config::Vehicle = quad_config::parse_toml(&out, "t").unwrap();
     assert_eq!((v.kappa, v.pwm_slope), (4.1e-8, 0.15));
     assert!(identify::set_keys(base, &[("kapa", "1".into())]).is_err());
+}
+
+#[test]
+fn identification_recovers_the_motor_lag_of_the_mismatch_and_indoor_vehicles_within_ten_percent() {
+    for name in ["mismatch", "indoor"] {
+        let p = Profile::named(name).unwrap();
+        let id = identify::identify(&p, 0.032, 9.81, 3, true);
+        // the truth to compare with: the lags of the vehicle of seed 3 (its motor spread drawn)
+        let truth = plant::Plant::new(
+            p.clone(),
+            plant::PlantOptions {
+                seed: 3,
+                noise: true,
+                rig: plant::Rig::Stand,
+            },
+        );
+        let tau = truth.imperfections().tau;
+        let up = tau.iter().map(|t| t[0]).sum::<f64>() / 4.0;
+        let down = tau.iter().map(|t| t[1]).sum::<f64>() / 4.0;
+        let rel = |x: f64, t: f64| ((x - t) / t).abs();
+        assert!(
+            rel(id.motor_tau_up, up) < 0.1,
+            "{name}: τ up {}",
+            id.motor_tau_up
+        );
+        assert!(
+            rel(id.motor_tau_down, down) < 0.1,
+            "{name}: τ down {}",
+            id.motor_tau_down
+        );
+        assert!(
+            rel(id.supply_v, p.battery.nominal_v) < 0.005,
+            "{name}: {}",
+            id.supply_v
+        );
+    }
+}
+
+#[test]
+fn the_lag_fit_recovers_a_known_time_constant() {
+    let tau = 0.042;
+    let y: Vec<f64> = (0..300)
+        .map(|k| 1800.0 + (900.0 - 1800.0) * (-(k as f64 * ipc_types::TICK_S) / tau).exp())
+        .collect();
+    let got = identify::fit_lag(&y, 900.0, 1800.0);
+    assert!((got / tau - 1.0).abs() < 1e-9, "{got}");
 }

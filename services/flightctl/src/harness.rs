@@ -44,8 +44,10 @@ impl Stack {
         let height = self
             .heightflow
             .step(&attitude, f.range.as_ref(), f.flow.as_ref());
-        let control = self.controller.step(&attitude, height.as_ref());
-        let pwm = self.mixer.step(&control.thrust_moments);
+        let control = self
+            .controller
+            .step(&attitude, height.as_ref(), f.battery.as_ref());
+        let pwm = self.mixer.step(&control.thrust_moments, f.battery.as_ref());
         TickOut {
             imu,
             attitude,

@@ -118,6 +118,9 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
     }
     let cfg = recorded_config(&read.metadata)?.with_overrides(sets)?;
     let m = &read.messages;
+    let by_tick = |v: Vec<Battery>| -> HashMap<u64, Battery> {
+        v.into_iter().map(|r| (r.header.tick, r)).collect()
+    };
     let (compared, divergence) = match stage {
         Stage::Sensors => {
             let mut s = sensors::Frontend::new(&cfg);
@@ -151,17 +154,22 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                 .into_iter()
                 .map(|r| (r.header.tick, r))
                 .collect();
+            let battery = by_tick(topic::<Battery>(m)?);
             let out: Vec<ThrustMoments> = topic::<AttitudeEst>(m)?
                 .iter()
-                .map(|a| s.step(a, height.get(&a.header.tick)).thrust_moments)
+                .map(|a| {
+                    let k = a.header.tick;
+                    s.step(a, height.get(&k), battery.get(&k)).thrust_moments
+                })
                 .collect();
             compare(&topic::<ThrustMoments>(m)?, &out)
         }
         Stage::Mixer => {
             let mut s = mixer::Mixer::new(&cfg);
+            let battery = by_tick(topic::<Battery>(m)?);
             let out: Vec<MotorPwm> = topic::<ThrustMoments>(m)?
                 .iter()
-                .map(|x| s.step(x))
+                .map(|x| s.step(x, battery.get(&x.header.tick)))
                 .collect();
             compare(&topic::<MotorPwm>(m)?, &out)
         }

@@ -17,12 +17,36 @@ pub struct Trace {
     pub motor: Vec<MotorPwm>,
 }
 
+/// Half-width of the band around the commanded height in which the hover counts, m.
+pub const HOVER_BAND_M: f64 = 0.15;
+/// Out of the band this long in the hover phase is a failed flight, s.
+pub const OUT_OF_BAND_FAIL_S: f64 = 5.0;
+
+/// When and why a flight failed.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Failure {
+    /// Sim time at which the failure began, s.
+    pub time_s: f64,
+    /// `collision` (wall or ceiling), `crash` (hard touchdown or tip-over) or `off_height`
+    /// (out of the hover band for [`OUT_OF_BAND_FAIL_S`]).
+    pub reason: String,
+}
+
 #[derive(Debug, Default, Clone, Serialize, PartialEq)]
 pub struct Metrics {
     pub ticks: u64,
     pub sim_time_s: f64,
-    /// Time in the HOVER phase (airborne), s.
+    /// Time in the HOVER phase, airborne and within [`HOVER_BAND_M`] of the commanded height, s.
     pub hover_s: f64,
+    /// Time in the HOVER phase, airborne, wherever the height, s.
+    pub hover_phase_s: f64,
+    /// The band of `hover_s` around the commanded height, m.
+    pub hover_band_m: f64,
+    /// How the flight ended: `landed` (the mission's landing), `low_battery` or `flow_lost`
+    /// (a landing the commander decided on), `collision`, `crash`, or `not_landed`.
+    pub end_reason: String,
+    /// The first failure, if the flight failed.
+    pub failure: Option<Failure>,
     /// Time from take-off to the end of the run or the first collision/crash, s.
     pub airborne_s: f64,
     pub collision: bool,
@@ -35,7 +59,7 @@ pub struct Metrics {
     pub max_horizontal_m: f64,
     /// True horizontal distance from the start at the end of the hover phase, m.
     pub final_horizontal_m: f64,
-    /// RMS errors during HOVER.
+    /// RMS errors during HOVER (airborne).
     pub rms_roll_deg: f64,
     pub rms_pitch_deg: f64,
     pub rms_yaw_deg: f64,
@@ -159,6 +183,12 @@ pub struct Online {
     min_tilt_cos: Option<f64>,
     /// Every tick's estimates and setpoint come before its truth ([`Online::in_order`]).
     in_order: bool,
+    /// Hover-phase ticks (airborne) within the band, and since when the vehicle has been out
+    /// of it.
+    in_band_ticks: u64,
+    out_of_band_since: Option<u64>,
+    /// The newest landing reason of the commander.
+    land_reason: u64,
 }
 
 impl Online {
@@ -243,13 +273,22 @@ impl Online {
             self.last_height = self.heights.pop_front();
         }
         self.end_tick = t.header.tick;
+        let now_s = m.sim_time_s;
         if t.events & truth_events::COLLISION != 0 {
             m.collision = true;
             m.impact_speed = t.impact_speed;
+            m.failure.get_or_insert(Failure {
+                time_s: now_s,
+                reason: "collision".into(),
+            });
         }
         if t.events & truth_events::CRASH != 0 {
             m.crash = true;
             m.impact_speed = t.impact_speed;
+            m.failure.get_or_insert(Failure {
+                time_s: now_s,
+                reason: "crash".into(),
+            });
         }
         if t.on_ground == 0 && self.takeoff.is_none() {
             self.takeoff = Some(t.header.tick);
@@ -272,9 +311,32 @@ impl Online {
         if sp.phase == phase::LANDED {
             m.landed = true;
         }
-        if sp.phase != phase::HOVER || t.on_ground == 1 {
+        if matches!(sp.phase, phase::LAND | phase::LANDED) {
+            self.land_reason = sp.land_reason;
+        }
+        if sp.phase != phase::HOVER {
+            self.out_of_band_since = None;
             return;
         }
+        // in the hover phase: within the band of the commanded height, or out of it (on the
+        // floor counts as out: a vehicle that never lifted off did not hover)
+        let in_band = t.on_ground == 0 && (t.position[2] - sp.height).abs() <= HOVER_BAND_M;
+        if in_band {
+            self.out_of_band_since = None;
+        } else {
+            let since = *self.out_of_band_since.get_or_insert(t.header.tick);
+            let out_s = (t.header.tick - since) as f64 * TICK_S;
+            if out_s >= OUT_OF_BAND_FAIL_S && m.failure.is_none() {
+                m.failure = Some(Failure {
+                    time_s: since as f64 * TICK_S,
+                    reason: "off_height".into(),
+                });
+            }
+        }
+        if t.on_ground == 1 {
+            return;
+        }
+        self.in_band_ticks += in_band as u64;
         m.final_horizontal_m = dxy;
         self.n += 1;
         let wrap = |x: f64| {
@@ -310,7 +372,23 @@ impl Online {
             m.max_tilt_deg = c.clamp(-1.0, 1.0).acos().to_degrees();
         }
         let hover_ticks = n as f64;
-        m.hover_s = hover_ticks * TICK_S;
+        m.hover_s = self.in_band_ticks as f64 * TICK_S;
+        m.hover_phase_s = hover_ticks * TICK_S;
+        m.hover_band_m = HOVER_BAND_M;
+        m.end_reason = if m.collision {
+            "collision".into()
+        } else if m.crash {
+            "crash".into()
+        } else if m.landed {
+            match self.land_reason {
+                land_reason::MISSION => "landed".to_string(),
+                r => land_reason::NAMES
+                    .get(r as usize)
+                    .map_or_else(|| format!("landing reason {r}"), |s| s.to_string()),
+            }
+        } else {
+            "not_landed".into()
+        };
         m.airborne_s = self
             .takeoff
             .map(|t0| (self.end_tick - t0) as f64 * TICK_S)

@@ -14,7 +14,12 @@
 //!   reads as a false rotation (4.4× the gyro's error when manoeuvring, phase-5 experiment);
 //!   with a constant turn-on bias calibrated away both hold 600 s in 20/20 seeds;
 //! * invalid, too-low, out-of-range, saturated and stale (older than `max_age_s`) samples are
-//!   rejected and counted;
+//!   rejected and counted; so are flow samples below `min_squal` quality, flow outliers
+//!   (|counts| ≥ `flow_outlier_counts` on an axis: the Crazyflie driver's rule) and range
+//!   measurements further than `range_gate_m` from the predicted height (an innovation gate
+//!   that re-acquires after `range_gate_reacquire` in a row: then the floor really moved);
+//! * with no flow for longer than `max_age_s` the horizontal velocity fades with the time
+//!   constant `flow_loss_decay_s` while the position dead-reckons on it;
 //! * dead-reckoned horizontal position (world frame, rotated by the yaw estimate).
 //!
 //! Steps on every attitude sample; publishes on ticks where range or flow was sampled.
@@ -130,8 +135,14 @@ impl Estimator {
         let tilt_cos = roll.cos() * pitch.cos();
         let o = &mut self.out;
 
-        // predict
+        // predict (with no flow for a while the velocity fades: dead reckoning on it)
         o.height = (o.height + o.vz * dt).max(0.0);
+        if o.last_flow_tick > 0
+            && tick.saturating_sub(o.last_flow_tick) as f64 * TICK_S > c.max_age_s
+        {
+            let fade = (-dt / c.flow_loss_decay_s).exp();
+            o.v_body = o.v_body.map(|v| v * fade);
+        }
         let (s, cy) = yaw.sin_cos();
         o.position[0] += (cy * o.v_body[0] - s * o.v_body[1]) * dt;
         o.position[1] += (s * o.v_body[0] + cy * o.v_body[1]) * dt;
@@ -147,12 +158,31 @@ impl Estimator {
                 && r.distance_m <= c.range_max
                 && tilt_cos >= c.min_tilt_cos
                 && fresh(c.max_age_s, tick, r.header.tick);
-            if ok {
-                let h_meas = if c.tilt_correction {
-                    r.distance_m * tilt_cos
+            let h_meas = if c.tilt_correction {
+                r.distance_m * tilt_cos
+            } else {
+                r.distance_m
+            };
+            // the innovation gate (once a height is established)
+            let gated = ok && o.height_valid == 1 && (h_meas - o.height).abs() > c.range_gate_m;
+            let ok = if gated {
+                o.range_gate_run += 1;
+                if o.range_gate_run >= c.range_gate_reacquire {
+                    // that many in a row: the floor moved; take it as the new height
+                    o.range_gate_run = 0;
+                    o.height_valid = 0;
+                    true
                 } else {
-                    r.distance_m
-                };
+                    o.range_outliers += 1;
+                    false
+                }
+            } else {
+                if ok {
+                    o.range_gate_run = 0;
+                }
+                ok
+            };
+            if ok {
                 if o.height_valid == 0 {
                     o.height = h_meas;
                     o.vz = 0.0;
@@ -174,7 +204,19 @@ impl Estimator {
         }
 
         if let Some(f) = flow {
+            let outlier = f
+                .counts
+                .iter()
+                .any(|n| n.abs() as f64 >= c.flow_outlier_counts);
+            if f.valid == 1 && outlier {
+                o.flow_outliers += 1;
+            }
+            if f.valid == 1 {
+                o.flow_squal = f.squal;
+            }
             let ok = f.valid == 1
+                && !outlier
+                && f.squal as f64 >= c.min_squal
                 && f.validate().is_ok()
                 && f.flow_rad_s.iter().all(|x| x.abs() < c.flow_saturation)
                 && o.height_valid == 1
@@ -238,6 +280,7 @@ mod tests {
             window_s: 0.01,
             counts: [0; 2],
             valid: 1,
+            squal: 150,
         }
     }
 
@@ -476,5 +519,94 @@ mod tests {
                 assert_eq!(x.map(|o| o.height), y.map(|o| o.height));
             }
         }
+    }
+
+    #[test]
+    fn low_quality_and_outlier_flow_is_rejected_and_counted() {
+        let cfg = StackConfig::defaults();
+        let hf = &cfg.gains.height_flow;
+        let mut e = Estimator::new(&cfg);
+        run(&mut e, 100, [0.0; 3], [0.0; 3], 0.5, [0.0; 2]);
+        let before = *e.state();
+        let k = 100;
+        let mut poor = flow(k, [-1.0, 0.0]);
+        poor.squal = hf.min_squal as u64 - 1;
+        e.step(&att(k, [0.0; 3], [0.0; 3]), None, Some(&poor));
+        assert_eq!(
+            e.state().flow_squal,
+            poor.squal,
+            "the quality seen is reported"
+        );
+        let mut burst = flow(k, [-1.0, 0.0]);
+        burst.counts = [-(hf.flow_outlier_counts as i64), 0];
+        e.step(&att(k, [0.0; 3], [0.0; 3]), None, Some(&burst));
+        let s = e.state();
+        assert_eq!(s.flow_rejected - before.flow_rejected, 2);
+        assert_eq!(s.flow_outliers - before.flow_outliers, 1);
+        assert_eq!(s.v_body, before.v_body, "neither moved the velocity");
+        // just above the quality threshold and below the outlier size: taken
+        let mut fine = flow(k, [-1.0, 0.0]);
+        fine.squal = hf.min_squal as u64;
+        fine.counts = [-(hf.flow_outlier_counts as i64) + 1, 0];
+        e.step(&att(k, [0.0; 3], [0.0; 3]), None, Some(&fine));
+        assert!(e.state().v_body[0] > 0.1);
+    }
+
+    #[test]
+    fn the_range_gate_drops_a_spike_and_reacquires_a_step() {
+        let cfg = StackConfig::defaults();
+        let hf = cfg.gains.height_flow.clone();
+        let mut e = Estimator::new(&cfg);
+        run(&mut e, 200, [0.0; 3], [0.0; 3], 0.5, [0.0; 2]);
+        // one reading 1 m off (an object passing under): rejected, the height holds
+        let spike = range(200, 1.5);
+        e.step(&att(200, [0.0; 3], [0.0; 3]), Some(&spike), None);
+        let s = *e.state();
+        assert!((s.height - 0.5).abs() < 1e-6 && s.range_outliers == 1 && s.range_gate_run == 1);
+        // a good reading resets the run
+        e.step(&att(210, [0.0; 3], [0.0; 3]), Some(&range(210, 0.5)), None);
+        assert_eq!(e.state().range_gate_run, 0);
+        // the vehicle flies over a 0.4 m high table: after `range_gate_reacquire` readings in a
+        // row the new height is taken at once
+        let mut k = 220;
+        for i in 0..hf.range_gate_reacquire {
+            e.step(&att(k, [0.0; 3], [0.0; 3]), Some(&range(k, 0.1)), None);
+            let h = e.state().height;
+            if i + 1 < hf.range_gate_reacquire {
+                assert!((h - 0.5).abs() < 0.01, "held at reading {i}: {h}");
+            } else {
+                assert!((h - 0.1).abs() < 1e-9, "re-acquired: {h}");
+            }
+            k += 10;
+        }
+        assert_eq!(e.state().range_outliers, hf.range_gate_reacquire);
+    }
+
+    #[test]
+    fn without_flow_the_velocity_fades_and_the_position_dead_reckons() {
+        let cfg = StackConfig::defaults();
+        let hf = cfg.gains.height_flow.clone();
+        let mut e = Estimator::new(&cfg);
+        let o = run(&mut e, 1000, [0.0; 3], [0.0; 3], 0.5, [-0.4, 0.0]);
+        assert!((o.v_body[0] - 0.2).abs() < 1e-9);
+        let (p0, last) = (o.position[0], o.last_flow_tick);
+        // one second without flow (range only)
+        let mut out = o;
+        for k in 1000..1500 {
+            let r = RANGE.due(k).then(|| range(k, 0.5));
+            if let Some(x) = e.step(&att(k, [0.0; 3], [0.0; 3]), r.as_ref(), None) {
+                out = x;
+            }
+        }
+        let quiet_s = (out.header.tick - last) as f64 * TICK_S - hf.max_age_s;
+        let want = 0.2 * (-quiet_s / hf.flow_loss_decay_s).exp();
+        assert!(
+            (out.v_body[0] / want - 1.0).abs() < 0.02,
+            "{} vs {want}",
+            out.v_body[0]
+        );
+        // the position went on, on the fading velocity
+        let moved = out.position[0] - p0;
+        assert!(moved > 0.05 && moved < 0.2 * 1.0, "{moved}");
     }
 }

@@ -1,6 +1,9 @@
 //! Mixer: total thrust and body moments → per-motor thrust through the inverse of the allocation
 //! matrix derived from the identified geometry, whole-vector desaturation (roll/pitch first, then
-//! yaw, then collective), per-motor thrust → Ω = √(T/κ) → PWM through the identified map.
+//! yaw, then collective), per-motor thrust → Ω = √(T/κ) → PWM through the identified map, scaled
+//! by the reference voltage of that map over the battery's filtered voltage (the Crazyflie
+//! firmware's battery compensation, `motors.c`: the motors get the voltage the map was
+//! identified at).
 //!
 //! Layout (x forward, y left, z up): rotor 1 (+x,+y), 2 (+x,−y), 3 (−x,−y), 4 (−x,+y);
 //! τx = l(f1 − f2 − f3 + f4), τy = l(−f1 − f2 + f3 + f4), τz = k(f1 − f2 + f3 − f4).
@@ -20,7 +23,13 @@ pub struct Mixer {
     pwm_offset: f64,
     pwm_slope: f64,
     f_min: f64,
+    /// Largest per-motor thrust at the battery's present voltage (the map's at full duty, when
+    /// the battery is at or above the reference voltage).
     f_max: f64,
+    /// Supply voltage the PWM map was identified at, V.
+    v_ref: f64,
+    /// The filtered battery voltage (0 before the first sample), V.
+    battery_v: f64,
     clamped: u64,
     cfg: StackConfig,
     /// Tick of the last command received (failsafe ages are measured from it).
@@ -146,6 +155,8 @@ impl Mixer {
             pwm_slope: v.pwm_slope,
             f_min: v.kappa * omega(cfg.gains.mixer.pwm_idle).powi(2),
             f_max: v.kappa * omega(255.0).powi(2),
+            v_ref: v.battery_ref_v,
+            battery_v: 0.0,
             clamped: 0,
             cfg: cfg.clone(),
             last_cmd_tick: None,
@@ -162,6 +173,7 @@ impl Mixer {
     /// A fresh instance that continues from the last published command.
     pub fn resume(cfg: &StackConfig, last: &MotorPwm) -> Mixer {
         let mut m = Mixer::new(cfg);
+        m.set_battery_v(last.battery_v);
         m.clamped = last.clamped;
         m.last_cmd_tick = Some(last.header.tick);
         m.flying = last.flags & motor_flags::ARMED != 0;
@@ -229,7 +241,7 @@ impl Mixer {
             }
             Failsafe::Descend => {
                 let v = &self.cfg.vehicle;
-                let c = &self.cfg.gains.attitude_control;
+                let c = self.cfg.attitude_gains();
                 let fresh = attitude.filter(|a| {
                     a.validate().is_ok()
                         && now.saturating_sub(a.header.tick) as f64 * TICK_S
@@ -253,8 +265,10 @@ impl Mixer {
                 out.thrust = f;
                 out.flags = motor_flags::ARMED | motor_flags::DESCEND;
                 for i in 0..4 {
-                    out.pwm[i] = self.pwm_for_thrust(f[i]).clamp(0.0, 255.0);
+                    out.pwm[i] = self.pwm_of(f[i]).clamp(0.0, 255.0);
                 }
+                out.battery_v = self.battery_v;
+                out.compensation = self.compensation();
                 Some(out)
             }
         }
@@ -307,13 +321,60 @@ impl Mixer {
         )
     }
 
+    /// The PWM the identified map gives a thrust at the reference voltage.
     pub fn pwm_for_thrust(&self, f: f64) -> f64 {
         self.pwm_offset + self.pwm_slope * (f.max(0.0) / self.kappa).sqrt()
     }
 
-    pub fn step(&mut self, cmd: &ThrustMoments) -> MotorPwm {
+    /// The battery compensation: reference voltage over the filtered battery voltage (1 when
+    /// it is off or no voltage was measured yet).
+    pub fn compensation(&self) -> f64 {
+        if self.cfg.gains.battery.compensation && self.battery_v > 0.0 {
+            self.v_ref / self.battery_v
+        } else {
+            1.0
+        }
+    }
+
+    /// The PWM that gives thrust `f` on the battery as it is now.
+    fn pwm_of(&self, f: f64) -> f64 {
+        self.pwm_for_thrust(f) * self.compensation()
+    }
+
+    /// Sets the filtered battery voltage, and with it the largest thrust the motors can give.
+    fn set_battery_v(&mut self, volts: f64) {
+        self.battery_v = volts;
+        if self.cfg.gains.battery.compensation && volts > 0.0 {
+            // full duty on this battery is the map's PWM 255·V/V_ref (at most 255)
+            let top = 255.0 * (volts / self.v_ref).min(1.0);
+            let omega = ((top - self.pwm_offset) / self.pwm_slope).max(0.0);
+            self.f_max = (self.kappa * omega * omega).max(self.f_min);
+        }
+    }
+
+    /// Takes a battery sample into the filtered voltage (a sample that carries nothing or
+    /// fails validation is ignored).
+    pub fn observe_battery(&mut self, b: &Battery) {
+        if b.status != battery_status::VALID || b.validate().is_err() {
+            return;
+        }
+        let v = if self.battery_v == 0.0 {
+            b.voltage_v
+        } else {
+            self.battery_v + self.cfg.gains.battery.filter * (b.voltage_v - self.battery_v)
+        };
+        self.set_battery_v(v);
+    }
+
+    /// One command; `battery` is given on ticks where a battery sample was due.
+    pub fn step(&mut self, cmd: &ThrustMoments, battery: Option<&Battery>) -> MotorPwm {
+        if let Some(b) = battery {
+            self.observe_battery(b);
+        }
         let mut out = MotorPwm {
             header: cmd.header,
+            battery_v: self.battery_v,
+            compensation: self.compensation(),
             ..Default::default()
         };
         if cmd.phase == phase::LANDED {
@@ -324,6 +385,7 @@ impl Mixer {
             self.rejected += 1;
             let mut o = self.last_out;
             o.header = cmd.header;
+            o.battery_v = self.battery_v;
             o.flags = (o.flags | motor_flags::HOLD) & !motor_flags::MISSION_DONE;
             o.clamped = self.clamped;
             return o;
@@ -357,7 +419,7 @@ impl Mixer {
             out.flags |= motor_flags::SATURATED;
         }
         for i in 0..4 {
-            let p = self.pwm_for_thrust(f[i]);
+            let p = self.pwm_of(f[i]);
             if !(0.0..=255.0).contains(&p) {
                 self.clamped += 1;
             }
@@ -431,9 +493,13 @@ mod tests {
             armed: 0,
             ..Default::default()
         };
-        assert_eq!(m.step(&cmd).pwm, [0.0; 4], "motors stay off until armed");
+        assert_eq!(
+            m.step(&cmd, None).pwm,
+            [0.0; 4],
+            "motors stay off until armed"
+        );
         cmd.armed = 1;
-        let o = m.step(&cmd);
+        let o = m.step(&cmd, None);
         let omega = (0.032 * 9.81 / 4.0 / cfg.vehicle.kappa).sqrt();
         let pwm = cfg.vehicle.pwm_offset + cfg.vehicle.pwm_slope * omega;
         assert!(
@@ -444,25 +510,28 @@ mod tests {
         assert!(o.flags & motor_flags::ARMED != 0);
         // NaN command: rejected, the last good output held (flagged), never NaN
         cmd.thrust = f64::NAN;
-        let held = m.step(&cmd);
+        let held = m.step(&cmd, None);
         assert_eq!(held.pwm, o.pwm);
         assert!(held.flags & motor_flags::HOLD != 0);
         assert_eq!(m.rejected(), 1);
         cmd.thrust = f64::INFINITY;
-        assert_eq!(m.step(&cmd).pwm, o.pwm);
+        assert_eq!(m.step(&cmd, None).pwm, o.pwm);
         // absurd thrust: clamped to 255
         cmd.thrust = 50.0;
-        assert!(m.step(&cmd).pwm.iter().all(|p| *p <= 255.0));
+        assert!(m.step(&cmd, None).pwm.iter().all(|p| *p <= 255.0));
     }
 
     fn flying(m: &mut Mixer, tick: u64) -> MotorPwm {
-        m.step(&ThrustMoments {
-            header: Header::at(tick),
-            thrust: 0.032 * 9.81,
-            armed: 1,
-            phase: phase::HOVER,
-            ..Default::default()
-        })
+        m.step(
+            &ThrustMoments {
+                header: Header::at(tick),
+                thrust: 0.032 * 9.81,
+                armed: 1,
+                phase: phase::HOVER,
+                ..Default::default()
+            },
+            None,
+        )
     }
 
     #[test]
@@ -522,12 +591,12 @@ mod tests {
         let mut last = MotorPwm::default();
         for k in 0..10 {
             cmd.header = Header::at(k);
-            last = a.step(&cmd);
+            last = a.step(&cmd, None);
         }
         let mut b = Mixer::resume(&cfg, &last);
         for k in 10..20 {
             cmd.header = Header::at(k);
-            assert_eq!(a.step(&cmd), b.step(&cmd));
+            assert_eq!(a.step(&cmd, None), b.step(&cmd, None));
         }
         assert_eq!(a.failsafe(200, None), b.failsafe(200, None));
     }
@@ -569,5 +638,62 @@ mod tests {
         flying(&mut m2, 100);
         let d = m2.failsafe(100 + hold + 1, None).unwrap();
         assert!((m2.allocation * Vector4::from(d.thrust))[1].abs() < 1e-12);
+    }
+
+    fn battery(v: f64) -> Battery {
+        Battery {
+            header: Header::at(0),
+            voltage_v: v,
+            status: battery_status::VALID,
+        }
+    }
+
+    #[test]
+    fn battery_compensation_scales_pwm_by_the_reference_over_the_filtered_voltage() {
+        let cfg = StackConfig::defaults();
+        let v_ref = cfg.vehicle.battery_ref_v;
+        let mut m = Mixer::new(&cfg);
+        let cmd = ThrustMoments {
+            header: Header::at(1),
+            thrust: 0.3,
+            armed: 1,
+            phase: phase::HOVER,
+            ..Default::default()
+        };
+        let plain = m.step(&cmd, None);
+        assert_eq!(plain.compensation, 1.0, "no voltage measured yet");
+        // the first sample sets the filter; later ones move it by `filter`
+        let o = m.step(&cmd, Some(&battery(3.6)));
+        assert_eq!(o.battery_v, 3.6);
+        for i in 0..4 {
+            assert!((o.pwm[i] - plain.pwm[i] * v_ref / 3.6).abs() < 1e-9);
+        }
+        let o = m.step(&cmd, Some(&battery(3.4)));
+        let f = cfg.gains.battery.filter;
+        assert!((o.battery_v - (3.6 + f * (3.4 - 3.6))).abs() < 1e-12);
+        // a sample that carries nothing is ignored
+        let silent = Battery {
+            status: battery_status::NO_DATA,
+            voltage_v: 0.0,
+            ..battery(0.0)
+        };
+        assert_eq!(m.step(&cmd, Some(&silent)).battery_v, o.battery_v);
+        // the largest thrust falls with the voltage: full duty is PWM 255·V/V_ref of the map
+        let top = 255.0 * o.battery_v / v_ref;
+        let om = (top - cfg.vehicle.pwm_offset) / cfg.vehicle.pwm_slope;
+        assert!((m.f_max - cfg.vehicle.kappa * om * om).abs() < 1e-12);
+        // the state lives in the output: a resumed mixer compensates the same
+        let mut r = Mixer::resume(&cfg, &o);
+        let cmd2 = ThrustMoments {
+            header: Header::at(3),
+            ..cmd
+        };
+        assert_eq!(r.step(&cmd2, None), m.step(&cmd2, None));
+        // off: the map's PWM as identified
+        let off = cfg
+            .with_overrides(&["battery.compensation=false".into()])
+            .unwrap();
+        let mut m = Mixer::new(&off);
+        assert_eq!(m.step(&cmd, Some(&battery(3.3))).pwm, plain.pwm);
     }
 }

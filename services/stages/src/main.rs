@@ -277,21 +277,17 @@ fn single<I: Message, O: Message, F: FnMut(&I) -> O>(
 }
 
 fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
-    if rt.clock == runtime::Clock::Lockstep {
-        // the plant waits for every command: ages never grow, no failsafe clock needed
-        let mixer = |prev: Option<&MotorPwm>| {
-            let mut m = match prev {
-                Some(p) => mixer::Mixer::resume(cfg, p),
-                None => mixer::Mixer::new(cfg),
-            };
-            move |c: &ThrustMoments| m.step(c)
-        };
-        return single::<ThrustMoments, MotorPwm, _>(rt, cli, Stage::Mixer, mixer);
-    }
-    // real time: the plant's IMU is the failsafe's clock; the attitude estimate levels it out
+    let realtime = rt.clock == runtime::Clock::Realtime;
     let cmd_in = rt.subscriber::<ThrustMoments>(BUF, HISTORY)?;
-    let clock_in = rt.subscriber::<RawImu>(BUF, 0)?;
-    let att_in = rt.subscriber::<AttitudeEst>(BUF, HISTORY)?;
+    let batt_in = rt.subscriber::<Battery>(BUF, HISTORY)?;
+    // real time: the plant's IMU is the failsafe's clock and the attitude estimate levels it
+    // out (in lockstep the plant waits for every command: ages never grow)
+    let clock_in = realtime
+        .then(|| rt.subscriber::<RawImu>(BUF, 0))
+        .transpose()?;
+    let att_in = realtime
+        .then(|| rt.subscriber::<AttitudeEst>(BUF, HISTORY))
+        .transpose()?;
     let mut out = rt.publisher::<MotorPwm>()?;
     let retire = Retire::new(rt)?;
     let shadow = shadow_of::<MotorPwm>(rt, cli)?;
@@ -306,25 +302,40 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
     }
     let mut att: Option<AttitudeEst> = None;
     let mut q = Pending::<ThrustMoments>::default();
+    let mut batt = Pending::<Battery>::default();
     let mut mode = mixer::Failsafe::Hold;
-    let inputs: [&dyn Wake; 3] = [&cmd_in, &clock_in, &att_in];
+    let mut inputs: Vec<&dyn Wake> = vec![&cmd_in];
+    let batt_wake = Passive(&batt_in);
+    inputs.push(&batt_wake);
+    if let (Some(c), Some(a)) = (&clock_in, &att_in) {
+        inputs.push(c);
+        inputs.push(a);
+    }
     drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
+        // the command first: a battery sample of its tick went out before it
         let n = cmd_in.drain_into(&mut q)?;
+        batt_in.drain_into(&mut batt)?;
         let mut atts = Vec::new();
-        while let Some(a) = att_in.take()? {
-            if valid(rt, &a) {
-                att = Some(a);
-                atts.push(a);
+        if let Some(att_in) = &att_in {
+            while let Some(a) = att_in.take()? {
+                if valid(rt, &a) {
+                    att = Some(a);
+                    atts.push(a);
+                }
             }
         }
         let mut raws = Vec::new();
-        while let Some(c) = clock_in.take()? {
-            raws.push(c);
+        if let Some(clock_in) = &clock_in {
+            while let Some(c) = clock_in.take()? {
+                raws.push(c);
+            }
         }
         let now = raws.last().map(|c| c.header.tick);
         if let Some(sh) = sh {
             if !sh.started() {
-                let Some(s) = sh.start(|j| q.front_tick().is_some_and(|f| f <= j + 1))? else {
+                let at_hand = |p: Option<u64>, j: u64| p.is_some_and(|f| f <= j + 1);
+                let (c, b) = (q.front_tick(), batt.front_tick());
+                let Some(s) = sh.start(|j| at_hand(c, j) && at_hand(b, j))? else {
                     return Ok(Next::Continue);
                 };
                 mixer = Some(mixer::Mixer::resume(cfg, &s));
@@ -333,21 +344,29 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
         }
         if let Some(d) = done {
             q.drop_before(d + 1);
+            // (and the battery samples the old instance has used: in real time a join takes
+            // the newest sample up to the tick)
+            batt.drop_before(d + 1);
         }
         let m = mixer.as_mut().expect("state");
         // the failsafe's fallback attitude: raw gyro first (the estimates look their tick up)
         raws.iter().for_each(|r| m.observe_gyro(r));
         atts.iter().for_each(|a| m.observe_attitude(a));
-        while let Some(c) = q.pop() {
-            let o = m.step(&c);
-            if c.validate().is_err() {
-                rt.rejected(ThrustMoments::TOPIC.name, &c.validate().unwrap_err());
+        while let Some(k) = q.front_tick() {
+            let Join::Ready(b) = batt.join(k, rt.clock) else {
+                break; // lockstep: a due battery sample has not arrived yet
+            };
+            let c = q.pop().unwrap();
+            let b = b.filter(|m| valid(rt, m));
+            let o = m.step(&c, b.as_ref());
+            if let Err(why) = c.validate() {
+                rt.rejected(ThrustMoments::TOPIC.name, &why);
             }
             if let Some(sh) = sh {
                 sh.record(&o);
             }
             out.publish(o)?;
-            rt.stepped(c.header.tick);
+            rt.stepped(k);
         }
         if let Some(now) = now {
             let state = if m.flying() {
@@ -369,7 +388,8 @@ fn mixer_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
             }
         }
         if let Some(sh) = sh {
-            if let Some(h) = sh.poll(rt, true, cmd_in.lost())? {
+            let lost = cmd_in.lost() + batt_in.lost();
+            if let Some(h) = sh.poll(rt, q.is_empty(), lost)? {
                 out.release(h)?;
                 return Ok(Next::Stop);
             }
@@ -483,9 +503,27 @@ fn valid<T: Message>(rt: &mut Runtime, m: &T) -> bool {
     }
 }
 
+/// A landing the commander decided on by itself, on the lifecycle topic (and in the log).
+fn announce_landing(rt: &mut Runtime, sp: &Setpoint) {
+    let (event, why) = match sp.land_reason {
+        land_reason::LOW_BATTERY => (
+            lifecycle::LOW_BATTERY,
+            format!("landing: battery at {:.2} V", sp.battery_v),
+        ),
+        land_reason::FLOW_LOST => (
+            lifecycle::FLOW_LOST,
+            "landing: optical flow lost".to_string(),
+        ),
+        _ => return,
+    };
+    tracing::warn!("controller: {why} (tick {})", sp.header.tick);
+    rt.lifecycle(event, sp.header.tick as i64, &why);
+}
+
 fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()> {
     let att_in = rt.subscriber::<AttitudeEst>(BUF, HISTORY)?;
     let height_in = rt.subscriber::<HeightEst>(BUF, HISTORY)?;
+    let batt_in = rt.subscriber::<Battery>(BUF, HISTORY)?;
     let mut sp_out = rt.publisher::<Setpoint>()?;
     let mut cmd_out = rt.publisher::<AttitudeCmd>()?;
     let mut tm_out = rt.publisher::<ThrustMoments>()?;
@@ -509,10 +547,15 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
     };
     let mut last_good: Option<controller::Output> = None;
     let (mut att, mut height) = (Pending::default(), Pending::<HeightEst>::default());
+    let mut batt = Pending::<Battery>::default();
     let mut wait_height = runtime::DueWait::new(rt.clock);
-    let inputs: [&dyn Wake; 2] = [&att_in, &height_in];
+    // the reason the commander is landing, as last announced (a change is a lifecycle event)
+    let mut reason = prev.map_or(land_reason::MISSION, |p| p.land_reason);
+    let inputs: [&dyn Wake; 3] = [&att_in, &height_in, &Passive(&batt_in)];
     let r = drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         let n = att_in.drain_into(&mut att)? + height_in.drain_into(&mut height)?;
+        // after the estimate: a battery sample of its tick went out before it
+        batt_in.drain_into(&mut batt)?;
         if let Some(sh) = sh {
             if !sh.started() {
                 // the old instance's last height at `j` must be at hand too: the sample of the
@@ -520,6 +563,7 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
                 // arrive after our drain of the heights: resuming then from an older height
                 // put the shadow 1e-6 off the old instance for good)
                 let (a, h, hb) = (att.front_tick(), height.front_tick(), height.back_tick());
+                let b = batt.front_tick();
                 let due = |j: u64| {
                     (0..=j)
                         .rev()
@@ -530,6 +574,7 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
                     a.is_some_and(|f| f <= j + 1)
                         && h.is_some_and(|f| f <= j)
                         && hb.is_some_and(|b| b >= due(j))
+                        && b.is_some_and(|f| f <= j + 1)
                 })?
                 else {
                     return Ok(Next::Continue);
@@ -538,6 +583,7 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
                 let h = height.newest_upto(j);
                 ctl = Some(controller::Controller::resume(cfg, &s, h.as_ref()));
                 done = Some(j);
+                reason = s.land_reason;
             }
         }
         if n == 0 {
@@ -547,6 +593,8 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         }
         if let Some(d) = done {
             att.drop_before(d + 1);
+            // the battery samples the old instance has used (real time joins the newest)
+            batt.drop_before(d + 1);
         }
         let c = ctl.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
@@ -555,10 +603,14 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
             let Join::Ready(h) = height.join(k, rt.clock) else {
                 break;
             };
+            let Join::Ready(b) = batt.join(k, rt.clock) else {
+                break;
+            };
             let a = att.pop().unwrap();
             let h = h.filter(|m| valid(rt, m));
+            let b = b.filter(|m| valid(rt, m));
             let o = if valid(rt, &a) {
-                c.step(&a, h.as_ref())
+                c.step(&a, h.as_ref(), b.as_ref())
             } else {
                 // a poisoned estimate: hold the last command, stamped with this tick
                 let mut o = last_good.unwrap_or_default();
@@ -568,6 +620,10 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
                 o
             };
             last_good = Some(o);
+            if o.setpoint.land_reason != reason && sh.is_none() {
+                reason = o.setpoint.land_reason;
+                announce_landing(rt, &o.setpoint);
+            }
             if let Some(sh) = sh {
                 sh.record(&o.setpoint);
             }
