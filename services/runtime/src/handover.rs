@@ -4,11 +4,11 @@
 //! [`crate::SPIN_LOCKSTEP_US`] and gives the CPU away between polls, so the producer's ring is
 //! one atomic add and no system call; after that it sleeps on the doorbell as before).
 //!
-//! Which is cheaper depends on the host, not on our code. On the Intel Xeon guest of sessions
-//! 8–11 a futex hand-over on one CPU cost ~4.5–5.7 µs a turn and yielding lost. On the AMD EPYC
-//! guest of sessions 13–15 a shared-memory futex wait and wake cost more than a switch by
-//! `sched_yield`, and yielding made a recording pipeline 1.4–1.7× as fast. A probe that passes a
-//! token around six bare processes on one CPU picked the wrong one there (a yielding hop
+//! Which is cheaper depends on the host, not on our code. On an Intel Xeon guest a futex
+//! hand-over on one CPU cost ~4.5–5.7 µs a turn and yielding lost. On an AMD EPYC guest a
+//! shared-memory futex wait and wake cost more than a switch by `sched_yield`, and yielding made
+//! a recording pipeline 1.4–1.7× as fast. A probe that passes a token around six bare processes
+//! on one CPU picks the wrong one there (a yielding hop
 //! 8–12 µs against 7–10 µs sleeping: bare processes that all poll make ~4 switches a hop, the
 //! real chain ~1), so the pipeline measures itself: the plant, which owns the tick, flies
 //! blocks of [`BLOCK`] ticks with each hand-over in turn ([`Tuner`]), keeps the faster, and
@@ -26,7 +26,7 @@ pub const VAR: &str = "QUAD_HANDOVER";
 /// The hand-over on a shared CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Handover {
-    /// Sleep on the doorbell (futex wait / wake): what every earlier table measured.
+    /// Sleep on the doorbell (futex wait / wake).
     Sleep,
     /// Poll the inputs yielding the CPU, then sleep on the doorbell.
     Yield,

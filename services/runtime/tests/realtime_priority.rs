@@ -1,8 +1,9 @@
-//! When a real-time process takes SCHED_FIFO and its chain CPU (RELIABILITY finding 22): a stage
-//! started in flight (a hot swap's shadow, a restart) once opened its topics under SCHED_FIFO on
-//! a chain CPU, and an instance retiring in flight tore its node down there; each cost the chain
-//! 4–6 ticks a swap under `--tuned`. The priority now comes when the loop starts and goes when it
-//! ends. A test file of its own: it sets the tuned profile's environment for its process.
+//! When a real-time process takes SCHED_FIFO and its chain CPU: when its loop starts, and it
+//! gives them up when the loop ends (RELIABILITY.md). A stage started in flight (a hot swap's
+//! shadow, a restart) that opened its topics under SCHED_FIFO on a chain CPU, or an instance
+//! retiring in flight that tore its node down there, would cost the chain 4–6 ticks a swap
+//! under `--tuned`. A test file of its own: it sets the tuned profile's environment for its
+//! process.
 
 use runtime::{sweep_shm, Clock, CommonArgs, Runtime};
 

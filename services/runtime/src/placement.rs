@@ -1,0 +1,304 @@
+//! Where and how a process runs: its CPU (`QUAD_PIN_STAGES`, `QUAD_PIN_OBSERVERS`, the control
+//! chain dealt over the CPUs), its scheduling class (SCHED_BATCH on the stages' shared CPU,
+//! SCHED_FIFO in real time, taken when the loop starts and given up when it ends) and the CPU
+//! wake-up latency it asks of the kernel. Every `sched_*` and affinity call of the runtime is
+//! here.
+
+use crate::observer::is_observer;
+use crate::runtime::Runtime;
+use crate::Clock;
+use anyhow::{bail, Result};
+use ipc_types::Stage;
+
+/// Whether the plant and stages are pinned to one CPU (`QUAD_PIN_STAGES`).
+pub(crate) fn stages_share_a_cpu() -> bool {
+    std::env::var("QUAD_PIN_STAGES").is_ok_and(|v| v.parse::<i32>().is_ok_and(|c| c >= 0))
+}
+
+/// Placement of the calling thread, from the environment (all optional), when the process
+/// starts: `QUAD_PIN_STAGES=CPU` / `QUAD_PIN_OBSERVERS=CPU` pin the plant and stages / the
+/// monitor and recorder to one CPU; lockstep stages with doorbells that share a CPU run under
+/// SCHED_BATCH. Real-time priority comes later, in [`go_realtime`].
+pub(crate) fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
+    let observer = is_observer(stage);
+    if let Some(cpu) = pinned_cpu(stage).filter(|c| (0..1024).contains(c)) {
+        if !set_affinity(&[cpu as usize]) {
+            tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
+        }
+    }
+    if clock == Clock::Lockstep && !observer && stages_share_a_cpu() && doorbells {
+        // a woken SCHED_BATCH task does not preempt the one that woke it: the producer
+        // finishes its turn and sleeps, then the consumer runs (one switch per hop, not two)
+        let param = libc::sched_param { sched_priority: 0 };
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_BATCH, &param) } != 0 {
+            tracing::debug!("{}: cannot set SCHED_BATCH", stage.name());
+        }
+    }
+    if clock == Clock::Realtime {
+        // absolute sleeps (pacing, anticipation) wake on time, not up to 50 µs late
+        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+    }
+}
+
+/// `QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS`: the CPU the user placed this process on (any
+/// number: one out of range pins nothing, and still keeps the chain's placement off).
+fn pinned_cpu(stage: Stage) -> Option<i32> {
+    let var = if is_observer(stage) {
+        "QUAD_PIN_OBSERVERS"
+    } else {
+        "QUAD_PIN_STAGES"
+    };
+    std::env::var(var).ok().and_then(|v| v.parse::<i32>().ok())
+}
+
+/// Real-time priority of the calling thread, taken when its loop starts rather than when the
+/// process does (a stage started in flight, a hot swap's shadow or a restart, that opened its
+/// topics under SCHED_FIFO on a chain CPU would hold that CPU from the chain for 4–6 ticks;
+/// RELIABILITY.md): `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under
+/// SCHED_FIFO in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies), and
+/// then `QUAD_RT_PIN=chain` ([`rt_pin_chain`]) deals them over the CPUs unless
+/// `QUAD_PIN_STAGES` placed them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn
+/// it off).
+/// Whether SCHED_FIFO was taken.
+fn go_realtime(stage: Stage, clock: Clock) -> bool {
+    if clock != Clock::Realtime || is_observer(stage) || !set_rt_priority(stage) {
+        return false;
+    }
+    if pinned_cpu(stage).is_some() {
+        return true;
+    }
+    let chain = rt_pin_chain()
+        .map_err(|e| tracing::warn!("{}: {e:#}: not pinned", stage.name()))
+        .unwrap_or(false);
+    if let Some(cpu) = chain.then(|| chain_cpu(stage, &allowed_cpus())).flatten() {
+        if !set_affinity(&[cpu as usize]) {
+            tracing::warn!("{}: cannot pin to CPU {cpu}", stage.name());
+        }
+    }
+    true
+}
+
+/// Back to the normal scheduler once the loop is over, before the process closes its ports
+/// (an instance retiring in flight, a hot swap's old one, that tore its node down under
+/// SCHED_FIFO on a chain CPU would cost the chain a tick; RELIABILITY.md).
+fn leave_realtime(stage: Stage) {
+    let param = libc::sched_param { sched_priority: 0 };
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) } != 0 {
+        tracing::debug!(
+            "{}: cannot leave SCHED_FIFO: {}",
+            stage.name(),
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
+/// Restricts the calling thread to `cpus`; whether the kernel took it.
+fn set_affinity(cpus: &[usize]) -> bool {
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in cpus.iter().filter(|c| **c < libc::CPU_SETSIZE as usize) {
+            libc::CPU_SET(*c, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    }
+}
+
+/// `QUAD_RT_PRIORITY=N` (1–99): SCHED_FIFO at priority N for the calling thread. Whether it
+/// was set (a warning when it could not be: no CAP_SYS_NICE).
+fn set_rt_priority(stage: Stage) -> bool {
+    let Some(prio) = std::env::var("QUAD_RT_PRIORITY")
+        .ok()
+        .and_then(|v| v.parse::<i32>().ok())
+        .filter(|p| (1..=99).contains(p))
+    else {
+        return false;
+    };
+    let param = libc::sched_param {
+        sched_priority: prio,
+    };
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        tracing::warn!(
+            "{}: cannot set SCHED_FIFO priority {prio}: {}",
+            stage.name(),
+            std::io::Error::last_os_error()
+        );
+        return false;
+    }
+    true
+}
+
+/// `QUAD_RT_PIN=chain` (the tuned real-time profile, [`RT_TUNED`]): each process of the control
+/// chain pins itself to a CPU by its place in the chain ([`chain_cpu`]). With every stage
+/// polling for its input (anticipation), the processes that share a CPU take turns at each
+/// `sched_yield`, and a stage whose input has come waits for the others' turns; with the chain
+/// laid over the CPUs in turn, most hops go to a process polling on the other CPU. Real-time
+/// sensor→actuator p50 / p99 66–72 / 126–164 µs left to the kernel's placement, 45–62 / 86–119
+/// µs so (AMD EPYC, 2 vCPUs, 3 + 3 interleaved runs). Not in the default profile:
+/// there the stages sleep, and a wake-up goes faster to whichever CPU is idle (p50 130–137 µs
+/// free, 151–177 pinned). Only under SCHED_FIFO (`QUAD_RT_PRIORITY`, which needs root): the
+/// gain was measured there, where a polling stage's turn ends only at its `sched_yield`. Any
+/// other value than `chain` or `off` is an error (the launcher refuses it before anything
+/// starts; a stage started by hand warns and does not pin).
+pub fn rt_pin_chain() -> Result<bool> {
+    match std::env::var("QUAD_RT_PIN").as_deref() {
+        Ok("chain") => Ok(true),
+        Ok("off") | Err(_) => Ok(false),
+        Ok(v) => bail!("QUAD_RT_PIN=`{v}`: expected chain or off"),
+    }
+}
+
+/// The CPU of a control-chain process in `cpus` (the CPUs it may run on): the chain's order
+/// (plant, sensors, attitude, heightflow, controller, mixer: `Stage`'s numbering) dealt over
+/// them in turn, so that on 2 CPUs each stage's consumer is on the other CPU (one hop of the
+/// chain's five in a tick without heights, attitude → controller, stays). None for an
+/// observer, or with fewer than 2 CPUs.
+pub fn chain_cpu(stage: Stage, cpus: &[usize]) -> Option<i32> {
+    if is_observer(stage) || cpus.len() < 2 {
+        return None;
+    }
+    Some(cpus[stage as usize % cpus.len()] as i32)
+}
+
+/// The CPUs this process may run on (its affinity mask).
+pub fn allowed_cpus() -> Vec<usize> {
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return vec![];
+        }
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|c| libc::CPU_ISSET(*c, &set))
+            .collect()
+    }
+}
+
+/// The real-time tuning profile (`flightctl run --realtime --tuned`, the bench's "tuned" rows):
+/// each variable is applied only where the environment does not set it already.
+/// * `QUAD_RT_SPIN_US=400`: [`crate::anticipation_ns`]; 400 µs because a timed sleep on the
+///   reference VM wakes 30–200 µs late (p50–p99, with the CPU latency request; 50–270 µs
+///   without): with 100–150 µs one tick in ~50 overran the anticipation and paid a full wake-up
+///   (p99 400–1600 µs), with 250 p99 was 210–230 µs, with 400 110–125 µs.
+/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages (see [`go_realtime`]).
+/// * `QUAD_RT_CPU_LATENCY_US=0`: [`CpuLatencyRequest`].
+/// * `QUAD_RT_PIN=chain`: [`rt_pin_chain`].
+pub const RT_TUNED: &[(&str, &str)] = &[
+    ("QUAD_RT_SPIN_US", "400"),
+    ("QUAD_RT_PRIORITY", "10"),
+    ("QUAD_RT_CPU_LATENCY_US", "0"),
+    ("QUAD_RT_PIN", "chain"),
+];
+
+/// A PM QoS request for a CPU wake-up latency (`/dev/cpu_dma_latency`), held while the value
+/// lives; the kernel drops it when the file closes (also when the process dies).
+/// `QUAD_RT_CPU_LATENCY_US=0` keeps idle CPUs polling instead of halting: on the reference VM
+/// (cpuidle driver `haltpoll`) a halted vCPU takes ~20 µs to wake, which every iceoryx2 event
+/// and every timed sleep pays — raw event ping-pong p50 23.8 → 4.8 µs, timed-sleep overshoot
+/// p50 51 → 28 µs. It costs power (idle CPUs spin), so it is opt-in, for real time only, and
+/// needs write access to the device (root); without it a warning says so and the run goes on.
+pub struct CpuLatencyRequest {
+    _file: std::fs::File,
+    pub us: i32,
+}
+
+impl CpuLatencyRequest {
+    pub const DEVICE: &'static str = "/dev/cpu_dma_latency";
+
+    /// The request asked for by `QUAD_RT_CPU_LATENCY_US` in real time (`None` otherwise, or when
+    /// the device cannot be written: logged).
+    pub fn from_env(clock: Clock) -> Option<CpuLatencyRequest> {
+        if clock != Clock::Realtime {
+            return None;
+        }
+        let v = std::env::var("QUAD_RT_CPU_LATENCY_US").ok()?;
+        let us = match Self::parse(&v) {
+            Some(us) => us,
+            None => {
+                tracing::warn!(
+                    "QUAD_RT_CPU_LATENCY_US=`{v}` is not a latency in µs (0 or more): ignored"
+                );
+                return None;
+            }
+        };
+        match Self::request(us) {
+            Ok(r) => {
+                tracing::info!("CPU latency request: {us} µs ({})", Self::DEVICE);
+                Some(r)
+            }
+            Err(e) => {
+                tracing::warn!(
+                    "cannot request a CPU latency of {us} µs from {}: {e} (needs root); \
+                     real-time wake-ups stay slow",
+                    Self::DEVICE
+                );
+                None
+            }
+        }
+    }
+
+    /// A latency in whole µs, 0 or more (the device takes an `i32`).
+    pub fn parse(v: &str) -> Option<i32> {
+        v.trim().parse::<i32>().ok().filter(|us| *us >= 0)
+    }
+
+    pub fn request(us: i32) -> std::io::Result<CpuLatencyRequest> {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new().write(true).open(Self::DEVICE)?;
+        f.write_all(&us.to_ne_bytes())?;
+        Ok(CpuLatencyRequest { _file: f, us })
+    }
+}
+
+impl Runtime {
+    /// Takes the real-time priority (and the chain's CPU) that `QUAD_RT_PRIORITY` and
+    /// `QUAD_RT_PIN` ask for, once, as the process's loop starts ([`go_realtime`]): after its
+    /// topics are open, so that a stage started in flight opens them beside the chain instead
+    /// of ahead of it. [`Runtime::run_phase`] calls it; a loop of its own (the real-time plant)
+    /// calls it before its first tick.
+    pub fn enter_realtime(&mut self) {
+        if std::mem::take(&mut self.realtime_due) {
+            self.fifo = go_realtime(self.stage, self.clock);
+        }
+    }
+
+    /// Back to the normal scheduler once the loop is over, before the ports close
+    /// ([`leave_realtime`]): [`Runtime::finish`] calls it; a process that ends otherwise (the
+    /// real-time plant, a loop that failed) calls it itself. Nothing if it never took SCHED_FIFO.
+    pub fn leave_realtime(&mut self) {
+        if std::mem::take(&mut self.fifo) {
+            leave_realtime(self.stage);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_chain_is_dealt_over_the_cpus_in_turn() {
+        // the control chain: plant, sensors, attitude, heightflow, controller, mixer
+        let chain: [Stage; 6] = Stage::ALL[..6].try_into().unwrap();
+        assert!(chain.iter().all(|s| !is_observer(*s)));
+        let on = |cpus: &[usize]| chain.map(|s| chain_cpu(s, cpus));
+        // 2 CPUs: every stage's consumer on the other CPU (attitude → controller excepted)
+        assert_eq!(on(&[0, 1]), [0, 1, 0, 1, 0, 1].map(Some));
+        // the CPUs the process may use, not 0..n
+        assert_eq!(on(&[2, 5]), [2, 5, 2, 5, 2, 5].map(Some));
+        assert_eq!(on(&[0, 1, 2, 3]), [0, 1, 2, 3, 0, 1].map(Some));
+        // one CPU: nothing to deal; observers are never pinned so
+        assert_eq!(on(&[3]), [None; 6]);
+        for s in [Stage::Recorder, Stage::Monitor, Stage::Supervisor] {
+            assert_eq!(chain_cpu(s, &[0, 1]), None);
+        }
+    }
+    #[test]
+    fn cpu_latency_values_are_whole_microseconds_not_below_zero() {
+        assert_eq!(CpuLatencyRequest::parse("0"), Some(0));
+        assert_eq!(CpuLatencyRequest::parse(" 20 "), Some(20));
+        assert_eq!(CpuLatencyRequest::parse("-1"), None);
+        assert_eq!(CpuLatencyRequest::parse("1.5"), None);
+        assert_eq!(CpuLatencyRequest::parse("fast"), None);
+        // outside real time nothing is requested, whatever the environment says
+        assert!(CpuLatencyRequest::from_env(Clock::Lockstep).is_none());
+    }
+}
