@@ -1,6 +1,8 @@
 //! What every process of a pipeline is told on its command line (or in the environment): the
 //! pipeline, the clock and its instance id.
 
+use crate::settings;
+
 /// How time advances.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Default)]
 pub enum Clock {
@@ -15,12 +17,12 @@ pub enum Clock {
 #[derive(Debug, Clone, clap::Args)]
 pub struct CommonArgs {
     /// Pipeline name: the iceoryx2 domain (letters, digits and '-').
-    #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+    #[arg(long, env = settings::PIPELINE.name, default_value = "quad")]
     pub pipeline: String,
     /// Clock mode.
-    #[arg(long, env = "QUAD_CLOCK", value_enum, default_value_t = Clock::Lockstep)]
+    #[arg(long, env = settings::CLOCK.name, value_enum, default_value_t = Clock::Lockstep)]
     pub clock: Clock,
     /// Instance id of this process (unique per start; set by the supervisor).
-    #[arg(long, env = "QUAD_INSTANCE", default_value_t = 0)]
+    #[arg(long, env = settings::INSTANCE.name, default_value_t = 0)]
     pub instance: u64,
 }

@@ -1,6 +1,7 @@
 //! A pipeline's iceoryx2 domain: its name and prefix, the configuration every process of it
 //! uses, the management root, and the sweeps and listings of its files and nodes.
 
+use crate::settings;
 use anyhow::{anyhow, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern;
@@ -30,14 +31,14 @@ pub fn prefix_of(pipeline: &str) -> String {
 /// on the disk here: its directories only ever grow (ext4), and a lockstep run spends ~50 ms
 /// more starting its processes there.
 pub fn iox_root() -> std::path::PathBuf {
-    match std::env::var_os("QUAD_IOX_ROOT") {
-        Some(r) if !r.is_empty() => r.into(),
-        _ => format!("/dev/shm/quadstack-iceoryx2-{}", unsafe { libc::geteuid() }).into(),
-    }
+    settings::iox_root().unwrap_or_else(|| {
+        format!("/dev/shm/quadstack-iceoryx2-{}", unsafe { libc::geteuid() }).into()
+    })
 }
 
 /// iceoryx2 configuration of a pipeline's domain: its prefix and the management root
-/// ([`iox_root`], created owner-only if missing).
+/// ([`iox_root`], created owner-only if missing). An error on a bad `QUAD_IOX_CLEANUP` or
+/// `QUAD_IOX_EXPIRED_BUFFER`.
 pub fn domain_config(pipeline: &str) -> Result<Config> {
     check_pipeline_name(pipeline)?;
     let mut config = Config::default();
@@ -67,7 +68,7 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     // node state it builds formats the whole config — and would be most of a stage's start-up
     // (~60 M instructions, callgrind) and ~2 ms of its exit.
     // (`QUAD_IOX_CLEANUP=iceoryx2` keeps iceoryx2's: the bench's "before" row)
-    if std::env::var("QUAD_IOX_CLEANUP").map_or(true, |v| v != "iceoryx2") {
+    if !settings::iox_cleanup_by_iceoryx2()? {
         config.global.node.cleanup_dead_nodes_on_creation = false;
         config.global.node.cleanup_dead_nodes_on_destruction = false;
         config.global.service.cleanup_dead_nodes_on_open = false;
@@ -75,7 +76,8 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     config
         .defaults
         .publish_subscribe
-        .subscriber_expired_connection_buffer = expired_connection_buffer();
+        .subscriber_expired_connection_buffer =
+        settings::iox_expired_buffer()?.unwrap_or_else(widest_publishers);
     Ok(config)
 }
 
@@ -89,15 +91,18 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
 /// publisher of a topic dying with data queued. `QUAD_IOX_EXPIRED_BUFFER` sets it (2..=1024;
 /// 128 restores iceoryx2's default, for the bench's "before" row).
 pub fn expired_connection_buffer() -> usize {
-    let widest = ipc_types::TOPICS
+    settings::IOX_EXPIRED_BUFFER
+        .int_or_default()
+        .map_or_else(widest_publishers, |n| n as usize)
+}
+
+/// The most publishers a topic of the table may have.
+fn widest_publishers() -> usize {
+    ipc_types::TOPICS
         .iter()
         .map(|t| t.max_publishers)
         .max()
-        .unwrap_or(2);
-    std::env::var("QUAD_IOX_EXPIRED_BUFFER")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .map_or(widest, |n| n.clamp(2, 1024))
+        .unwrap_or(2)
 }
 
 /// The entries of `dir` and its subdirectories whose names start with `prefix` (a matching
@@ -215,8 +220,10 @@ pub fn alive_observers(pipeline: &str) -> Result<Vec<u64>> {
 
 /// Prepares a pipeline's domain for a new run: when no process of it is alive, removes every
 /// file a crashed run left; otherwise only the resources of dead nodes (iceoryx2's cleanup),
-/// so that a client talking to the domain meanwhile is not disturbed.
+/// so that a client talking to the domain meanwhile is not disturbed. A run whose settings
+/// hold a bad value ([`settings::check`]) is refused first, before anything is touched.
 pub fn prepare_domain(pipeline: &str) -> Result<()> {
+    settings::check()?;
     if alive_nodes(pipeline)? == 0 {
         sweep_shm(pipeline);
     } else {

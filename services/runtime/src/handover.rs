@@ -18,10 +18,10 @@
 //! `QUAD_HANDOVER=sleep` or `yield` fixes the choice (no measuring); `auto` (or unset) is the
 //! default. The choice changes only speed: a lockstep run is bit-identical either way.
 
-use anyhow::{bail, Result};
+use anyhow::{anyhow, Result};
 
 /// The environment variable that fixes the hand-over (`sleep`, `yield`; `auto`: measured).
-pub const VAR: &str = "QUAD_HANDOVER";
+pub const VAR: &str = crate::settings::HANDOVER.name;
 
 /// The hand-over on a shared CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -74,16 +74,13 @@ impl Handover {
 
 /// What a process uses: `Some` when `QUAD_HANDOVER` fixes it, `None` to follow the plant's
 /// measurement (unset or `auto`). An unknown value is an error naming the choices (the launcher
-/// checks it before it starts anything; a stage started by hand with one logs it and follows
-/// the measurement).
+/// checks it before it starts anything, and [`crate::Runtime::new`] refuses a process with one).
 pub fn fixed() -> Result<Option<Handover>> {
-    match std::env::var(VAR) {
-        Err(_) => Ok(None),
-        Ok(v) if v == "auto" => Ok(None),
-        Ok(v) => match Handover::parse(&v) {
-            Some(h) => Ok(Some(h)),
-            None => bail!("{VAR}=`{v}`: expected auto, sleep or yield"),
-        },
+    match crate::settings::handover()? {
+        "auto" => Ok(None),
+        w => Handover::parse(w)
+            .map(Some)
+            .ok_or_else(|| anyhow!("{VAR}=`{w}`: not a hand-over")),
     }
 }
 

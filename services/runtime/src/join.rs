@@ -6,7 +6,8 @@ use crate::observer::is_observer;
 use crate::pacing;
 use crate::ports::Input;
 use crate::runtime::Runtime;
-use crate::spin::realtime_us_setting;
+use crate::settings;
+use crate::spin::realtime_ns;
 use crate::wake::Wake;
 use crate::Clock;
 use anyhow::Result;
@@ -122,7 +123,7 @@ pub enum Join<T> {
 /// `QUAD_DUE_WAIT_US` (default 200, at most 1000; 0: off): how long, in real time, a stage
 /// waits for a secondary input's sample of a tick on which one is due ([`DueWait`]).
 pub fn due_wait_ns(clock: Clock) -> u64 {
-    realtime_us_setting(clock, "QUAD_DUE_WAIT_US", 200)
+    realtime_ns(clock, settings::due_wait_us)
 }
 
 /// Real time: a short wait for a secondary input whose producer runs beside the stage on the

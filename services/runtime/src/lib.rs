@@ -38,6 +38,7 @@
 //! | `resume.rs` | resume files of a restarted stage ([`resume`]) |
 //! | `control.rs` | the supervisor's control service and its client ([`control`]) |
 //! | `swap.rs` | hot swap: shadow and retiring instance ([`swap`]) |
+//! | `settings.rs` | every environment variable the runtime reads, declared once ([`settings::ALL`]) and parsed strictly |
 //! | `logging.rs` | [`init_logging`] |
 
 pub mod args;
@@ -54,6 +55,7 @@ pub mod placement;
 pub mod ports;
 pub mod resume;
 pub mod runtime;
+pub mod settings;
 pub mod signals;
 pub mod spin;
 pub mod swap;
@@ -72,9 +74,10 @@ pub use logging::init_logging;
 pub use observer::{
     drain_until_complete, observer_buffer, observer_window, ObserverBatch, END_GRACE,
 };
-pub use placement::{allowed_cpus, chain_cpu, rt_pin_chain, CpuLatencyRequest, RT_TUNED};
+pub use placement::{allowed_cpus, chain_cpu, rt_pin_chain, CpuLatencyRequest};
 pub use ports::{Input, Output};
 pub use runtime::{Next, Runtime, StageContext};
+pub use settings::RT_TUNED;
 pub use spin::{anticipation_ns, spin_budget_ns, Schedule, SPIN_LOCKSTEP_US};
 pub use wake::{bells_enabled, OnDueTicks, Passive, Wake};
 

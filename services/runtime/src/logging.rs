@@ -6,7 +6,7 @@ pub fn init_logging() {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     // the recorder writes its .rrd without footer on purpose (bounded memory): rerun warns
     // about that on every run unless RUST_LOG asks for rerun's logs by name
-    let asked = std::env::var("RUST_LOG").is_ok_and(|v| v.contains("re_log"));
+    let asked = crate::settings::rust_log().is_some_and(|v| v.contains("re_log"));
     let filter = match "re_log_encoding=error".parse() {
         Ok(d) if !asked => filter.add_directive(d),
         _ => filter,

@@ -4,9 +4,10 @@
 //! ([`drain_until_complete`]).
 
 use crate::pacing;
+use crate::settings;
 use crate::Clock;
 use anyhow::Result;
-use ipc_types::{Stage, OBSERVER_WINDOW};
+use ipc_types::Stage;
 use std::time::Duration;
 
 /// The processes that watch the pipeline (monitor, recorder, supervisor) rather than fly it: they
@@ -31,15 +32,12 @@ pub fn drain_until_complete(mut drain: impl FnMut() -> Result<bool>) -> Result<(
 }
 
 /// How far the plant may run ahead of the slowest observer in lockstep, in ticks:
-/// [`OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 252, so that an observer's
+/// [`ipc_types::OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 252, so that an observer's
 /// buffer of [`observer_buffer`] samples fits every topic's `max_buffer`; the bench's "before"
 /// rows). The plant and the observers must agree: the launcher passes its environment to all
 /// of them.
 pub fn observer_window() -> u64 {
-    std::env::var("QUAD_OBSERVER_WINDOW")
-        .ok()
-        .and_then(|v| v.parse::<u64>().ok())
-        .map_or(OBSERVER_WINDOW, |w| w.clamp(8, 252))
+    settings::observer_window()
 }
 
 /// An observer's subscriber buffer: twice the window and a margin, so no sample is overwritten.
@@ -74,9 +72,8 @@ impl ObserverBatch {
 
     /// Batching on, unless `QUAD_OBSERVER_BATCH=0`.
     pub fn new(clock: Clock) -> ObserverBatch {
-        let off = std::env::var("QUAD_OBSERVER_BATCH").is_ok_and(|v| v == "0");
         ObserverBatch {
-            enabled: !off,
+            enabled: settings::observer_batch(),
             clock,
             window: observer_window(),
             sleep_ns: match clock {

@@ -6,13 +6,14 @@
 
 use crate::observer::is_observer;
 use crate::runtime::Runtime;
+use crate::settings;
 use crate::Clock;
-use anyhow::{bail, Result};
+use anyhow::Result;
 use ipc_types::Stage;
 
 /// Whether the plant and stages are pinned to one CPU (`QUAD_PIN_STAGES`).
 pub(crate) fn stages_share_a_cpu() -> bool {
-    std::env::var("QUAD_PIN_STAGES").is_ok_and(|v| v.parse::<i32>().is_ok_and(|c| c >= 0))
+    settings::pin_cpu(false).is_some_and(|c| c >= 0)
 }
 
 /// Placement of the calling thread, from the environment (all optional), when the process
@@ -43,12 +44,7 @@ pub(crate) fn tune_thread(stage: Stage, clock: Clock, doorbells: bool) {
 /// `QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS`: the CPU the user placed this process on (any
 /// number: one out of range pins nothing, and still keeps the chain's placement off).
 fn pinned_cpu(stage: Stage) -> Option<i32> {
-    let var = if is_observer(stage) {
-        "QUAD_PIN_OBSERVERS"
-    } else {
-        "QUAD_PIN_STAGES"
-    };
-    std::env::var(var).ok().and_then(|v| v.parse::<i32>().ok())
+    settings::pin_cpu(is_observer(stage))
 }
 
 /// Real-time priority of the calling thread, taken when its loop starts rather than when the
@@ -103,14 +99,10 @@ fn set_affinity(cpus: &[usize]) -> bool {
     }
 }
 
-/// `QUAD_RT_PRIORITY=N` (1–99): SCHED_FIFO at priority N for the calling thread. Whether it
-/// was set (a warning when it could not be: no CAP_SYS_NICE).
+/// `QUAD_RT_PRIORITY=N` (1–99; 0: none): SCHED_FIFO at priority N for the calling thread.
+/// Whether it was set (a warning when it could not be: no CAP_SYS_NICE).
 fn set_rt_priority(stage: Stage) -> bool {
-    let Some(prio) = std::env::var("QUAD_RT_PRIORITY")
-        .ok()
-        .and_then(|v| v.parse::<i32>().ok())
-        .filter(|p| (1..=99).contains(p))
-    else {
+    let Some(prio) = settings::rt_priority() else {
         return false;
     };
     let param = libc::sched_param {
@@ -127,8 +119,8 @@ fn set_rt_priority(stage: Stage) -> bool {
     true
 }
 
-/// `QUAD_RT_PIN=chain` (the tuned real-time profile, [`RT_TUNED`]): each process of the control
-/// chain pins itself to a CPU by its place in the chain ([`chain_cpu`]). With every stage
+/// `QUAD_RT_PIN=chain` (the tuned real-time profile, [`crate::RT_TUNED`]): each process of the
+/// control chain pins itself to a CPU by its place in the chain ([`chain_cpu`]). With every stage
 /// polling for its input (anticipation), the processes that share a CPU take turns at each
 /// `sched_yield`, and a stage whose input has come waits for the others' turns; with the chain
 /// laid over the CPUs in turn, most hops go to a process polling on the other CPU. Real-time
@@ -137,14 +129,10 @@ fn set_rt_priority(stage: Stage) -> bool {
 /// there the stages sleep, and a wake-up goes faster to whichever CPU is idle (p50 130–137 µs
 /// free, 151–177 pinned). Only under SCHED_FIFO (`QUAD_RT_PRIORITY`, which needs root): the
 /// gain was measured there, where a polling stage's turn ends only at its `sched_yield`. Any
-/// other value than `chain` or `off` is an error (the launcher refuses it before anything
-/// starts; a stage started by hand warns and does not pin).
+/// other value than `chain` or `off` is an error (the launcher and [`Runtime::new`] refuse it
+/// before anything starts).
 pub fn rt_pin_chain() -> Result<bool> {
-    match std::env::var("QUAD_RT_PIN").as_deref() {
-        Ok("chain") => Ok(true),
-        Ok("off") | Err(_) => Ok(false),
-        Ok(v) => bail!("QUAD_RT_PIN=`{v}`: expected chain or off"),
-    }
+    settings::rt_pin_chain()
 }
 
 /// The CPU of a control-chain process in `cpus` (the CPUs it may run on): the chain's order
@@ -172,22 +160,6 @@ pub fn allowed_cpus() -> Vec<usize> {
     }
 }
 
-/// The real-time tuning profile (`flightctl run --realtime --tuned`, the bench's "tuned" rows):
-/// each variable is applied only where the environment does not set it already.
-/// * `QUAD_RT_SPIN_US=400`: [`crate::anticipation_ns`]; 400 µs because a timed sleep on the
-///   reference VM wakes 30–200 µs late (p50–p99, with the CPU latency request; 50–270 µs
-///   without): with 100–150 µs one tick in ~50 overran the anticipation and paid a full wake-up
-///   (p99 400–1600 µs), with 250 p99 was 210–230 µs, with 400 110–125 µs.
-/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages (see [`go_realtime`]).
-/// * `QUAD_RT_CPU_LATENCY_US=0`: [`CpuLatencyRequest`].
-/// * `QUAD_RT_PIN=chain`: [`rt_pin_chain`].
-pub const RT_TUNED: &[(&str, &str)] = &[
-    ("QUAD_RT_SPIN_US", "400"),
-    ("QUAD_RT_PRIORITY", "10"),
-    ("QUAD_RT_CPU_LATENCY_US", "0"),
-    ("QUAD_RT_PIN", "chain"),
-];
-
 /// A PM QoS request for a CPU wake-up latency (`/dev/cpu_dma_latency`), held while the value
 /// lives; the kernel drops it when the file closes (also when the process dies).
 /// `QUAD_RT_CPU_LATENCY_US=0` keeps idle CPUs polling instead of halting: on the reference VM
@@ -209,13 +181,10 @@ impl CpuLatencyRequest {
         if clock != Clock::Realtime {
             return None;
         }
-        let v = std::env::var("QUAD_RT_CPU_LATENCY_US").ok()?;
-        let us = match Self::parse(&v) {
-            Some(us) => us,
-            None => {
-                tracing::warn!(
-                    "QUAD_RT_CPU_LATENCY_US=`{v}` is not a latency in µs (0 or more): ignored"
-                );
+        let us = match settings::rt_cpu_latency_us() {
+            Ok(us) => us?,
+            Err(e) => {
+                tracing::warn!("{e:#}: ignored");
                 return None;
             }
         };
@@ -237,7 +206,11 @@ impl CpuLatencyRequest {
 
     /// A latency in whole µs, 0 or more (the device takes an `i32`).
     pub fn parse(v: &str) -> Option<i32> {
-        v.trim().parse::<i32>().ok().filter(|us| *us >= 0)
+        settings::RT_CPU_LATENCY_US
+            .parse_int(Some(v))
+            .ok()
+            .flatten()
+            .map(|us| us as i32)
     }
 
     pub fn request(us: i32) -> std::io::Result<CpuLatencyRequest> {

@@ -5,7 +5,7 @@
 use crate::bell;
 use crate::domain::existing_type_name;
 use crate::runtime::Runtime;
-use crate::wake::{env_on, Wake};
+use crate::wake::Wake;
 use crate::{Clock, Pending};
 use anyhow::{anyhow, Result};
 use iceoryx2::port::listener::Listener;
@@ -42,7 +42,7 @@ pub struct Output<T: Message> {
 /// ([`Runtime::prepare_outputs`]: real time with anticipation, `QUAD_RT_SPIN_US`, the tuned
 /// profile), unless `QUAD_LOAN_AHEAD=0` (the bench's "before" row).
 pub(crate) fn loan_ahead() -> bool {
-    env_on("QUAD_LOAN_AHEAD")
+    crate::settings::loan_ahead()
 }
 
 /// A sample of `T` loaned from its publisher, not yet written.

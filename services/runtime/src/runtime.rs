@@ -9,6 +9,7 @@ use crate::observer::is_observer;
 use crate::pacing;
 use crate::placement::{stages_share_a_cpu, tune_thread};
 use crate::ports::{loan_ahead, Output};
+use crate::settings;
 use crate::spin::{anticipation_ns, spin_budget_ns, spin_for_input, Schedule, SPIN_LOCKSTEP_US};
 use crate::wake::{bell_sleep_max, open_bells, Wake};
 use crate::{Clock, CommonArgs};
@@ -52,8 +53,10 @@ pub struct Runtime {
 }
 
 impl Runtime {
-    /// Creates the node in the pipeline's domain (cleaning dead nodes first).
+    /// Creates the node in the pipeline's domain (cleaning dead nodes first). A process whose
+    /// settings hold a bad value ([`settings::check`]) is refused before anything is opened.
     pub fn new(stage: Stage, args: &CommonArgs) -> Result<Runtime> {
+        settings::check().with_context(|| format!("{} cannot start", stage.name()))?;
         let config = domain_config(&args.pipeline)?;
         let instance = if args.instance != 0 {
             args.instance
@@ -224,8 +227,10 @@ impl Runtime {
                 if silent == SILENT_WARN {
                     silent += 1;
                     tracing::warn!(
-                        "{}: an input arrived without ringing its doorbell (a publisher started with QUAD_BELLS=0 or QUAD_RT_BELLS=0, or built without doorbells): its samples are read up to {} ms late",
+                        "{}: an input arrived without ringing its doorbell (a publisher started with {}=0 or {}=0, or built without doorbells): its samples are read up to {} ms late",
                         self.stage.name(),
+                        settings::BELLS.name,
+                        settings::RT_BELLS.name,
                         max / 1_000_000
                     );
                 }
@@ -295,7 +300,7 @@ impl Runtime {
             && !is_observer(self.stage)
             && stages_share_a_cpu()
             && self.bells.is_some()
-            && std::env::var_os("QUAD_SPIN_US").is_none()
+            && !settings::SPIN_US.is_set()
             && match handover::fixed() {
                 Ok(f) => f.is_none(),
                 Err(e) => {

@@ -6,6 +6,7 @@ use crate::handover;
 use crate::observer::is_observer;
 use crate::pacing;
 use crate::placement::stages_share_a_cpu;
+use crate::settings;
 use crate::wake::Wake;
 use crate::Clock;
 use ipc_types::{Stage, TICK_NS};
@@ -37,16 +38,7 @@ pub fn spin_budget_ns(clock: Clock, stage: Stage, doorbells: bool) -> u64 {
         Clock::Lockstep => SPIN_LOCKSTEP_US,
         _ => 0,
     };
-    let var = if observer {
-        "QUAD_SPIN_OBSERVER_US"
-    } else {
-        "QUAD_SPIN_US"
-    };
-    std::env::var(var)
-        .ok()
-        .and_then(|v| v.parse::<u64>().ok())
-        .unwrap_or(default)
-        * 1000
+    settings::spin_us(observer).unwrap_or(default) * 1000
 }
 
 /// Real time: how long before its next input is due ([`Schedule`]) a stage stops
@@ -54,22 +46,15 @@ pub fn spin_budget_ns(clock: Clock, stage: Stage, doorbells: bool) -> u64 {
 /// WaitSet (`QUAD_RT_SPIN_US`, default 0: off). The wake-up of a sleeping process (tens of µs
 /// on a VM, more under load) then happens before the data arrives instead of after it.
 pub fn anticipation_ns(clock: Clock) -> u64 {
-    realtime_us_setting(clock, "QUAD_RT_SPIN_US", 0)
+    realtime_ns(clock, settings::rt_spin_us)
 }
 
-/// A real-time setting in µs from the environment (`default` when unset or not a number, at
-/// most 1000 µs), in ns; 0 in lockstep.
-pub(crate) fn realtime_us_setting(clock: Clock, var: &str, default: u64) -> u64 {
+/// A real-time setting in µs (`us`, read only in real time, at most 1000 µs: [`settings`]), in
+/// ns; 0 in lockstep.
+pub(crate) fn realtime_ns(clock: Clock, us: fn() -> u64) -> u64 {
     match clock {
         Clock::Lockstep => 0,
-        Clock::Realtime => {
-            std::env::var(var)
-                .ok()
-                .and_then(|v| v.parse::<u64>().ok())
-                .unwrap_or(default)
-                .min(1000)
-                * 1000
-        }
+        Clock::Realtime => us() * 1000,
     }
 }
 

@@ -5,6 +5,7 @@
 
 use crate::bell;
 use crate::runtime::Runtime;
+use crate::settings;
 use crate::Clock;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -115,9 +116,10 @@ impl<'a> OnDueTicks<'a> {
             Some((d, o)) if d == due => {
                 if own.wrapping_sub(o) as u64 > 4 * self.period && !self.warned.replace(true) {
                     tracing::warn!(
-                        "{}: its input {} rings its doorbell but not the due-tick one (a publisher built without due-tick doorbells): this stage wakes only on its timeout, and the run slows down; rebuild that stage against the same tree, or run with QUAD_DUE_BELLS=0",
+                        "{}: its input {} rings its doorbell but not the due-tick one (a publisher built without due-tick doorbells): this stage wakes only on its timeout, and the run slows down; rebuild that stage against the same tree, or run with {}=0",
                         rt.stage.name(),
-                        TOPICS[self.own].name
+                        TOPICS[self.own].name,
+                        settings::DUE_BELLS.name
                     );
                 }
             }
@@ -126,15 +128,10 @@ impl<'a> OnDueTicks<'a> {
     }
 }
 
-/// An on/off setting that is on unless the variable is `0`.
-pub(crate) fn env_on(var: &str) -> bool {
-    std::env::var(var).map_or(true, |v| v != "0")
-}
-
 /// `QUAD_DUE_BELLS=0`: stages wake on every sample of their primary input in lockstep (the
 /// bench's "before" row).
 fn due_ticks_enabled() -> bool {
-    env_on("QUAD_DUE_BELLS")
+    settings::due_bells()
 }
 
 impl Wake for OnDueTicks<'_> {
@@ -164,7 +161,7 @@ pub(crate) fn bell_sleep_max(clock: Clock) -> Duration {
 
 /// Doorbells are on unless `QUAD_BELLS=0`.
 pub fn bells_enabled() -> bool {
-    env_on("QUAD_BELLS")
+    settings::bells()
 }
 
 /// Doorbells in real time too, unless `QUAD_RT_BELLS=0` (the bench's "before" row). A hop
@@ -173,7 +170,7 @@ pub fn bells_enabled() -> bool {
 /// AMD EPYC host (default profile, recorder on, medians of 6 + 6 interleaved runs;
 /// BENCHMARKS.md).
 fn rt_bells_enabled() -> bool {
-    env_on("QUAD_RT_BELLS")
+    settings::rt_bells()
 }
 
 /// The pipeline's doorbells, if enabled and the kernel has them.
