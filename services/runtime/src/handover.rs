@@ -4,11 +4,11 @@
 //! [`crate::SPIN_LOCKSTEP_US`] and gives the CPU away between polls, so the producer's ring is
 //! one atomic add and no system call; after that it sleeps on the doorbell as before).
 //!
-//! Which is cheaper depends on the host, not on our code. On the Intel Xeon guest of sessions
-//! 8–11 a futex hand-over on one CPU cost ~4.5–5.7 µs a turn and yielding lost. On the AMD EPYC
-//! guest of sessions 13–15 a shared-memory futex wait and wake cost more than a switch by
-//! `sched_yield`, and yielding made a recording pipeline 1.4–1.7× as fast. A probe that passes a
-//! token around six bare processes on one CPU picked the wrong one there (a yielding hop
+//! Which is cheaper depends on the host, not on our code. On an Intel Xeon guest a futex
+//! hand-over on one CPU cost ~4.5–5.7 µs a turn and yielding lost. On an AMD EPYC guest a
+//! shared-memory futex wait and wake cost more than a switch by `sched_yield`, and yielding made
+//! a recording pipeline 1.4–1.7× as fast. A probe that passes a token around six bare processes
+//! on one CPU picks the wrong one there (a yielding hop
 //! 8–12 µs against 7–10 µs sleeping: bare processes that all poll make ~4 switches a hop, the
 //! real chain ~1), so the pipeline measures itself: the plant, which owns the tick, flies
 //! blocks of [`BLOCK`] ticks with each hand-over in turn ([`Tuner`]), keeps the faster, and
@@ -18,15 +18,15 @@
 //! `QUAD_HANDOVER=sleep` or `yield` fixes the choice (no measuring); `auto` (or unset) is the
 //! default. The choice changes only speed: a lockstep run is bit-identical either way.
 
-use anyhow::{bail, Result};
+use anyhow::{anyhow, Result};
 
 /// The environment variable that fixes the hand-over (`sleep`, `yield`; `auto`: measured).
-pub const VAR: &str = "QUAD_HANDOVER";
+pub const VAR: &str = crate::settings::HANDOVER.name;
 
 /// The hand-over on a shared CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Handover {
-    /// Sleep on the doorbell (futex wait / wake): what every earlier table measured.
+    /// Sleep on the doorbell (futex wait / wake).
     Sleep,
     /// Poll the inputs yielding the CPU, then sleep on the doorbell.
     Yield,
@@ -74,16 +74,13 @@ impl Handover {
 
 /// What a process uses: `Some` when `QUAD_HANDOVER` fixes it, `None` to follow the plant's
 /// measurement (unset or `auto`). An unknown value is an error naming the choices (the launcher
-/// checks it before it starts anything; a stage started by hand with one logs it and follows
-/// the measurement).
+/// checks it before it starts anything, and [`crate::Runtime::new`] refuses a process with one).
 pub fn fixed() -> Result<Option<Handover>> {
-    match std::env::var(VAR) {
-        Err(_) => Ok(None),
-        Ok(v) if v == "auto" => Ok(None),
-        Ok(v) => match Handover::parse(&v) {
-            Some(h) => Ok(Some(h)),
-            None => bail!("{VAR}=`{v}`: expected auto, sleep or yield"),
-        },
+    match crate::settings::handover()? {
+        "auto" => Ok(None),
+        w => Handover::parse(w)
+            .map(Some)
+            .ok_or_else(|| anyhow!("{VAR}=`{w}`: not a hand-over")),
     }
 }
 
