@@ -137,3 +137,13 @@ fn schemas_cover_every_byte_and_name_fields() {
     let flat = schema::flat_fields::<RawImu>();
     assert_eq!(flat[4].0, "gyro_dps.0");
 }
+
+#[test]
+fn the_message_type_list_is_the_topic_table() {
+    macro_rules! names {
+        ($($t:path),*) => { vec![$(<$t as Message>::TOPIC.name),*] };
+    }
+    let listed: Vec<&str> = crate::with_message_types!(names);
+    let table: Vec<&str> = TOPICS.iter().map(|t| t.name).collect();
+    assert_eq!(listed, table);
+}

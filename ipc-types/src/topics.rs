@@ -168,5 +168,31 @@ pub static TOPICS: [&TopicSpec; 15] = [
     &OBSERVER_ACK,
 ];
 
+/// Calls `$m!(Type, ...)` with the message type of every topic of [`TOPICS`], in its order (as
+/// paths). Code that needs one typed thing per topic (the recorder's subscribers and decoder, the
+/// replay's publishers) builds it from this list, so that no topic can be left out of it.
+#[macro_export]
+macro_rules! with_message_types {
+    ($m:ident) => {
+        $m!(
+            $crate::RawImu,
+            $crate::Range,
+            $crate::Flow,
+            $crate::Truth,
+            $crate::Battery,
+            $crate::Tachometer,
+            $crate::ImuCal,
+            $crate::AttitudeEst,
+            $crate::HeightEst,
+            $crate::Setpoint,
+            $crate::AttitudeCmd,
+            $crate::ThrustMoments,
+            $crate::MotorPwm,
+            $crate::StageStatus,
+            $crate::ObserverAck
+        )
+    };
+}
+
 /// Heartbeat period of every stage, in ticks (0.5 s).
 pub const HEARTBEAT_TICKS: u64 = 250;

@@ -7,7 +7,11 @@ fn main() {
     let to: u64 = a.get(3).and_then(|s| s.parse().ok()).unwrap_or(from + 9);
     for seed in from..=to {
         let v = plant::spread::Imperfections::draw(&p, seed);
-        let k: Vec<String> = v.kappa.iter().map(|k| format!("{:+.1}%", (k / p.motor.kappa - 1.0) * 100.0)).collect();
+        let k: Vec<String> = v
+            .kappa
+            .iter()
+            .map(|k| format!("{:+.1}%", (k / p.motor.kappa - 1.0) * 100.0))
+            .collect();
         let t: Vec<String> = v.tau.iter().map(|t| format!("{:.1}", t[0] * 1e3)).collect();
         println!(
             "seed {seed:>3}: CoM ({:+.1}, {:+.1}) mm  kappa [{}]  tau_up [{}] ms",

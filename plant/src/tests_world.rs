@@ -219,7 +219,7 @@ fn imu_misalignment_and_scale_rotate_and_scale_what_it_reads() {
 #[test]
 fn the_battery_sags_under_load_and_the_thrust_per_pwm_falls() {
     let mut p = indoor();
-    p.battery.initial_soc = 0.08;
+    p.battery.initial_soc = 0.04;
     let mut pl = free(p.clone(), 1, false);
     let v_idle = pl.battery_volts();
     let om = pl.hover_omega();

@@ -54,6 +54,7 @@ struct Outs {
     flow: Output<Flow>,
     truth: Output<Truth>,
     tacho: Output<Tachometer>,
+    battery: Output<Battery>,
 }
 
 impl Outs {
@@ -62,6 +63,7 @@ impl Outs {
         self.range.refresh();
         self.flow.refresh();
         self.truth.refresh();
+        self.battery.refresh();
     }
 
     fn publish(&mut self, f: &Frame, last: bool) -> Result<()> {
@@ -73,6 +75,9 @@ impl Outs {
         }
         if let Some(t) = f.tacho {
             self.tacho.publish(t)?;
+        }
+        if let Some(b) = f.battery {
+            self.battery.publish(b)?;
         }
         let mut truth = f.truth;
         if last {
@@ -111,6 +116,7 @@ fn run(cli: &Cli) -> Result<()> {
         flow: rt.publisher()?,
         truth: rt.publisher()?,
         tacho: rt.publisher()?,
+        battery: rt.publisher()?,
     };
     let motor = rt.subscriber::<MotorPwm>(64, 0)?;
     let acks = rt.subscriber::<ObserverAck>(256, 0)?;

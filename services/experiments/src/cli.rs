@@ -11,7 +11,8 @@ pub struct ExperimentArgs {
     /// Where figures and the report go.
     #[arg(long, global = true, default_value = "reports")]
     pub out: PathBuf,
-    /// Plant truth profile to run against (`course`, `mismatch` or a TOML file).
+    /// Plant truth profile to run against (`course`, `mismatch`, `indoor`, `gusty` or a TOML
+    /// file).
     #[arg(long, global = true, default_value = "course")]
     pub vehicle: String,
     /// Folder with the stack's vehicle.toml and gains.toml.
@@ -42,8 +43,22 @@ pub enum Which {
     Heightflow,
     /// Phase 6: hover endurance over seeds, default vs tuned.
     Hover,
-    /// Everything, then reports/REPORT.md.
+    /// Beyond the write-up: endurance over a grid of (mass error, κ error, wind, CoM offset),
+    /// a heat map and the envelope in which the stack holds.
+    Robustness,
+    /// Every phase on the plant asked for and on `indoor`, the robustness grid, then
+    /// reports/REPORT.md.
     All,
+}
+
+/// The plants `experiment all` runs every phase on: the one asked for, then `indoor` (the
+/// report keeps a table for each).
+fn plants_of_all(asked: &str) -> Vec<String> {
+    let mut v = vec![asked.to_string()];
+    if asked != "indoor" {
+        v.push("indoor".into());
+    }
+    v
 }
 
 pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
@@ -58,7 +73,13 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         seed: args.seed,
     };
     std::fs::create_dir_all(&ctx.out_dir)?;
-    let all = [
+    if args.which != Which::All {
+        let s = one(args.which, &ctx, args)?;
+        s.print();
+        crate::report::write_section(&ctx.out_dir, &s)?;
+        return Ok(vec![s]);
+    }
+    let phases = [
         Which::Imu,
         Which::Identify,
         Which::Attitude,
@@ -66,55 +87,87 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         Which::Heightflow,
         Which::Hover,
     ];
-    let list: Vec<Which> = if args.which == Which::All {
-        all.to_vec()
-    } else {
-        vec![args.which]
-    };
-    let mut sections = Vec::new();
+    let mut groups = Vec::new();
     let mut failed: Vec<String> = Vec::new();
-    for w in list {
-        let s = match w {
-            Which::Imu => crate::imu::run(&ctx),
-            Which::Identify => crate::identify::run_with(
-                &ctx,
-                &crate::identify::Options {
-                    write_config: args.write_config,
-                },
-            ),
-            Which::Attitude => crate::attitude::run(&ctx),
-            Which::Control => crate::control::run(&ctx),
-            Which::Heightflow => crate::heightflow::run(&ctx),
-            Which::Hover => crate::hover::run(&ctx),
-            Which::All => unreachable!(),
+    let mut all = Vec::new();
+    for (i, plant) in plants_of_all(&args.vehicle).iter().enumerate() {
+        // the first plant's sections and figures in --out, the next ones in --out/<plant>/
+        let dir = if i == 0 {
+            PathBuf::new()
+        } else {
+            PathBuf::from(plant)
         };
-        match s {
-            Ok(s) => {
-                s.print();
-                crate::report::write_section(&ctx.out_dir, &s)?;
-                sections.push(s);
+        let c = Ctx {
+            out_dir: ctx.out_dir.join(&dir),
+            vehicle: plant.clone(),
+            ..ctx.clone()
+        };
+        let mut sections = Vec::new();
+        let list: &[Which] = if i == 0 {
+            &[
+                Which::Imu,
+                Which::Identify,
+                Which::Attitude,
+                Which::Control,
+                Which::Heightflow,
+                Which::Hover,
+                Which::Robustness,
+            ]
+        } else {
+            &phases
+        };
+        for &w in list {
+            match one(w, &c, args) {
+                Ok(s) => {
+                    s.print();
+                    crate::report::write_section(&c.out_dir, &s)?;
+                    sections.push(s);
+                }
+                Err(e) => {
+                    eprintln!("experiment {w:?} on `{plant}`: error: {e:#}");
+                    failed.push(format!("{w:?} on `{plant}`: {e:#}"));
+                    let mut s =
+                        Section::new(&format!("{w:?}").to_lowercase(), &format!("{w:?} (failed)"));
+                    s.text = format!("The experiment failed: {e:#}\n");
+                    sections.push(s);
+                }
             }
-            Err(e) if args.which == Which::All => {
-                eprintln!("experiment {w:?}: error: {e:#}");
-                failed.push(format!("{w:?}: {e:#}"));
-                let mut s =
-                    Section::new(&format!("{w:?}").to_lowercase(), &format!("{w:?} (failed)"));
-                s.text = format!("The experiment failed: {e:#}\n");
-                sections.push(s);
-            }
-            Err(e) => return Err(e),
         }
+        all.extend(sections.iter().cloned());
+        groups.push(crate::report::Group {
+            label: format!("plant `{plant}`"),
+            dir,
+            sections,
+        });
     }
-    if args.which == Which::All {
-        let p = crate::report::write_report(&ctx.out_dir, &sections)?;
-        println!("report: {}", p.display());
-        if !failed.is_empty() {
-            anyhow::bail!(
-                "{} experiment(s) failed: {}",
-                failed.len(),
-                failed.join("; ")
-            );
-        }
+    let p = crate::report::write_report(&ctx.out_dir, &groups)?;
+    println!("report: {}", p.display());
+    if !failed.is_empty() {
+        anyhow::bail!(
+            "{} experiment(s) failed: {}",
+            failed.len(),
+            failed.join("; ")
+        );
     }
-    Ok(sections)
+    Ok(all)
+}
+
+/// One experiment on `ctx`'s plant. Identification writes the config only when asked and only
+/// on the plant asked for (never on the second plant of `all`).
+fn one(w: Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
+    match w {
+        Which::Imu => crate::imu::run(ctx),
+        Which::Identify => crate::identify::run_with(
+            ctx,
+            &crate::identify::Options {
+                write_config: args.write_config && ctx.vehicle == args.vehicle,
+            },
+        ),
+        Which::Attitude => crate::attitude::run(ctx),
+        Which::Control => crate::control::run(ctx),
+        Which::Heightflow => crate::heightflow::run(ctx),
+        Which::Hover => crate::hover::run(ctx),
+        Which::Robustness => crate::robustness::run(ctx),
+        Which::All => unreachable!("`all` is run by `run`"),
+    }
 }

@@ -170,23 +170,43 @@ fn seeds_metrics(profile: &Profile, cfg: &StackConfig, seeds: &[u64]) -> (f64, f
     (r.0 / n, r.1 / n, r.2 / n, r.3)
 }
 
+/// The outcome of [`tune`].
+#[derive(Debug, Clone, Copy)]
+pub struct Tuned {
+    pub tau_rate: f64,
+    pub tau_angle: f64,
+    /// Mean rise, mean overshoot, mean settling, worst overshoot over the seeds.
+    pub metrics: (f64, f64, f64, f64),
+    /// Whether a grid point met the goal (worst overshoot ≤ 3 %, settles); if none did, the one
+    /// with the smallest worst overshoot.
+    pub met: bool,
+}
+
 /// Grid search of the tilt-axis gains: the fastest mean rise whose worst overshoot over the
-/// seeds stays below 3 % and which settles. Returns (τ_rate, τ_angle, metrics).
-pub fn tune(
-    profile: &Profile,
-    base: &StackConfig,
-    seeds: &[u64],
-) -> (f64, f64, (f64, f64, f64, f64)) {
-    let mut best: Option<(f64, f64, (f64, f64, f64, f64))> = None;
+/// seeds stays below 3 % and which settles; when no grid point does, the one with the smallest
+/// worst overshoot (the grid is in the configured time constants, which the controller scales
+/// by the vehicle's motor lag).
+pub fn tune(profile: &Profile, base: &StackConfig, seeds: &[u64]) -> Tuned {
+    let mut best: Option<Tuned> = None;
+    let mut least: Option<Tuned> = None;
     for tr in [0.015, 0.02, 0.025, 0.03, 0.035] {
         for ta in [0.07, 0.08, 0.09, 0.097, 0.11] {
             let m = seeds_metrics(profile, &with_gains(base, tr, ta), seeds);
-            if m.3 <= 3.0 && m.2.is_finite() && best.map(|b| m.0 < b.2 .0).unwrap_or(true) {
-                best = Some((tr, ta, m));
+            let t = Tuned {
+                tau_rate: tr,
+                tau_angle: ta,
+                metrics: m,
+                met: true,
+            };
+            if m.3 <= 3.0 && m.2.is_finite() && best.map(|b| m.0 < b.metrics.0).unwrap_or(true) {
+                best = Some(t);
+            }
+            if m.3.is_finite() && least.map(|b| m.3 < b.metrics.3).unwrap_or(true) {
+                least = Some(Tuned { met: false, ..t });
             }
         }
     }
-    best.unwrap_or((0.035, 0.097, (f64::NAN, f64::NAN, f64::NAN, f64::NAN)))
+    best.or(least).expect("the grid has points")
 }
 
 fn ms(x: Option<f64>) -> String {
@@ -220,7 +240,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     let (wrecs, _) = fly_step(&profile, &wcfg, vec![], ctx.seed, STEP_HOLD_S + 1.0);
     let wm = metrics(&wrecs, 30.0);
     let wmean = seeds_metrics(&profile, &wcfg, &seeds);
-    let (ctr, cta, cm) = tune(&profile, &step, &seeds);
+    let tuned = tune(&profile, &step, &seeds);
+    let (ctr, cta, cm) = (tuned.tau_rate, tuned.tau_angle, tuned.metrics);
     let tcfg = with_gains(&step, ctr, cta);
     let (trecs, _) = fly_step(&profile, &tcfg, vec![], ctx.seed, STEP_HOLD_S + 1.0);
     let tm = metrics(&trecs, 30.0);
@@ -269,10 +290,17 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             tm.overshoot_pct,
             ms(tm.settling_s)
         ),
-        comment: format!(
-            "τ_rate {ctr}, τ_angle {cta} (grid search, worst overshoot over seeds {:.1} %)",
-            cm.3
-        ),
+        comment: if tuned.met {
+            format!(
+                "τ_rate {ctr}, τ_angle {cta} (grid search, worst overshoot over seeds {:.1} %)",
+                cm.3
+            )
+        } else {
+            format!(
+                "no grid point kept the worst overshoot ≤ 3 %; the lowest: τ_rate {ctr}, τ_angle {cta}, worst {:.1} %",
+                cm.3
+            )
+        },
     });
     rows.push(Row {
         quantity: "held 30° with the complementary filter".into(),

@@ -1,12 +1,18 @@
-//! Phase 6 — closed-loop hover: endurance (time to wall contact, capped at the run length) over
-//! seeds in the 3 × 3 × 2.5 m room with noise on, for the write-up's structure with its default
-//! and tuned horizontal-velocity mix weight, and for our stack; the write-up's binary-search tuning
-//! of the mix weight, automated. Runs in parallel in the in-process harness.
+//! Phase 6 — closed-loop hover: endurance over seeds in the 3 × 3 × 2.5 m room with every noise
+//! source on, for the write-up's structure with its default and tuned horizontal-velocity mix
+//! weight, the write-up's binary searches automated (on the mix weight, then on the velocity
+//! time constant τh, both decided by endurance), and our stack. Runs in parallel on every core
+//! in the in-process harness.
+//!
+//! Endurance is the hover time until the flight failed (wall or ceiling contact, crash, or out of
+//! the hover band around the commanded height for 5 s: the summary's failure) or landed early
+//! (low battery, lost flow), capped at the run length.
 
-use crate::flight::{End, Flight};
+use crate::flight::Flight;
 use crate::report::{Row, Section};
 use crate::{plot, Ctx};
 use anyhow::Result;
+use flightctl::trace::Online;
 use heightflow::Compensation;
 use plant::{PlantOptions, Profile, Rig};
 use quad_config::StackConfig;
@@ -20,21 +26,32 @@ pub struct Variant {
     pub compensation: Compensation,
 }
 
-/// The write-up's hover structure: velocity damping only (no position hold, no integrators),
-/// flow compensated with the raw gyro, velocity mix weight `mix`.
-pub fn writeup(base: &StackConfig, mix: f64) -> Result<Variant> {
+/// The write-up's hover structure: velocity damping a = −v/τh only, flow compensated with the
+/// raw gyro, velocity mix weight `mix`; none of what we added (position hold, thrust and torque
+/// trims, battery compensation and landing, flow quality gating and outlier rejection, the range
+/// gate, the lost-flow hold and landing).
+pub fn writeup(base: &StackConfig, mix: f64, tau_h: f64) -> Result<Variant> {
     Ok(Variant {
-        name: format!("write-up, mix {mix:.2}"),
+        name: format!("write-up, mix {mix:.2}, τh {tau_h:.2} s"),
         config: base.with_overrides(&[
             "hover.position_hold=false".into(),
             "hover.height_ki=0.0".into(),
+            format!("hover.tau_velocity={tau_h}"),
             format!("height_flow.flow_smoothing={mix}"),
+            "attitude_control.torque_trim_s=[0.0, 0.0, 0.0]".into(),
+            "battery.compensation=false".into(),
+            "battery.land_v=0.0".into(),
+            "height_flow.min_squal=0.0".into(),
+            "height_flow.flow_outlier_counts=1e9".into(),
+            "height_flow.range_gate_m=1e3".into(),
+            "hover.flow_hold_s=1e9".into(),
+            "hover.flow_land_s=1e9".into(),
         ])?,
         compensation: Compensation::Gyro,
     })
 }
 
-/// Our stack as configured (position hold with integral, the configured flow compensation).
+/// Our stack as configured.
 pub fn ours(base: &StackConfig) -> Variant {
     Variant {
         name: "ours".into(),
@@ -44,14 +61,22 @@ pub fn ours(base: &StackConfig) -> Variant {
 }
 
 /// One endurance run.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Endurance {
     pub seed: u64,
-    /// Time in HOVER until wall contact or crash, capped at the run length, s.
+    /// Hover time until the flight failed or landed early, capped at the run length, s.
     pub hover_s: f64,
-    pub end: End,
-    /// Largest true horizontal distance from the start, m.
+    /// How it ended: the summary's failure reason (`collision`, `crash`, `off_height`), its
+    /// early landing (`low_battery`, `flow_lost`), or `full` (hovered the whole run).
+    pub end: String,
+    /// Largest true horizontal distance from the start during the hover, m.
     pub max_dist: f64,
+}
+
+impl Endurance {
+    pub fn full(&self, run_s: f64) -> bool {
+        self.hover_s >= run_s
+    }
 }
 
 /// Hovers `v` for `run_s` in the profile's room with noise; `trace` collects (t, distance) at
@@ -80,14 +105,22 @@ pub fn endurance(
     f.compensation = Some(v.compensation);
     let mut start = None;
     let mut max_dist: f64 = 0.0;
-    let mut last_hover = 0.0;
-    let (end, _) = f.fly(|k| {
+    let mut hover_start: Option<f64> = None;
+    let mut score = Online::in_order();
+    f.fly(|k| {
+        score.attitude(&k.out.attitude);
+        if let Some(h) = &k.out.height {
+            score.height(h);
+        }
+        score.setpoint(&k.out.control.setpoint);
+        score.motor(&k.out.pwm);
+        score.truth(&k.frame.truth);
         let p = k.frame.truth.position;
         let s = *start.get_or_insert(p);
         let d = ((p[0] - s[0]).powi(2) + (p[1] - s[1]).powi(2)).sqrt();
         if k.t_hover >= 0.0 && k.out.control.setpoint.phase == ipc_types::phase::HOVER {
+            hover_start.get_or_insert(k.t);
             max_dist = max_dist.max(d);
-            last_hover = k.t_hover;
             if let Some(t) = trace.as_deref_mut() {
                 if k.frame.truth.header.tick % 50 == 0 {
                     t.push((k.t_hover, d));
@@ -95,19 +128,22 @@ pub fn endurance(
             }
         }
     });
+    let m = score.finish();
+    let (hover_s, end) = match (&m.failure, hover_start) {
+        (Some(f), Some(t0)) => ((f.time_s - t0).clamp(0.0, run_s), f.reason.clone()),
+        (Some(f), None) => (0.0, f.reason.clone()),
+        (None, _) if m.hover_s + 0.5 >= run_s => (run_s, "full".to_string()),
+        (None, _) => (m.hover_s, m.end_reason.clone()),
+    };
     Endurance {
         seed,
-        hover_s: if end == End::Done {
-            run_s
-        } else {
-            last_hover.min(run_s)
-        },
+        hover_s: hover_s.min(run_s),
         end,
         max_dist,
     }
 }
 
-/// Endurance over `seeds` on two worker threads, with a progress bar.
+/// Endurance over `seeds` on every core, with a progress bar.
 pub fn sweep(
     profile: &Profile,
     v: &Variant,
@@ -115,21 +151,10 @@ pub fn sweep(
     run_s: f64,
     bar: bool,
 ) -> Vec<Endurance> {
-    let pb = if bar {
-        let pb = indicatif::ProgressBar::new(seeds.len() as u64);
-        pb.set_style(
-            indicatif::ProgressStyle::with_template("  {msg:<24} [{bar:30}] {pos}/{len} {elapsed}")
-                .unwrap()
-                .progress_chars("=> "),
-        );
-        pb.set_message(v.name.clone());
-        pb
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
+    let pb = crate::progress(seeds.len() as u64, &v.name, bar);
     let next = AtomicUsize::new(0);
     let mut out: Vec<Endurance> = std::thread::scope(|sc| {
-        let workers: Vec<_> = (0..2)
+        let workers: Vec<_> = (0..crate::workers())
             .map(|_| {
                 sc.spawn(|| {
                     let mut mine = Vec::new();
@@ -157,9 +182,16 @@ pub fn mean(e: &[Endurance]) -> f64 {
     e.iter().map(|x| x.hover_s).sum::<f64>() / e.len().max(1) as f64
 }
 
-/// The write-up's binary search, automated: on [lo, hi], compare the mean endurance just below
-/// and above the midpoint and keep the half that is better, `iters` times. Returns the chosen
-/// value and the evaluated (value, mean endurance) pairs.
+/// Median of each run's largest distance from the start, m.
+pub fn median_dist(e: &[Endurance]) -> f64 {
+    let mut d: Vec<f64> = e.iter().map(|x| x.max_dist).collect();
+    d.sort_by(f64::total_cmp);
+    d.get(d.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// The write-up's binary search, automated: on [lo, hi], compare the score just below and above
+/// the midpoint and keep the half that is better, `iters` times. Returns the chosen value and
+/// the evaluated (value, score) pairs.
 pub fn binary_search(
     mut lo: f64,
     mut hi: f64,
@@ -183,14 +215,56 @@ pub fn binary_search(
 }
 
 fn survived(e: &[Endurance], run_s: f64) -> usize {
-    e.iter().filter(|x| x.hover_s >= run_s).count()
+    e.iter().filter(|x| x.full(run_s)).count()
+}
+
+/// How the runs that did not last ended, e.g. `collision 12, off_height 3`.
+fn endings(e: &[Endurance], run_s: f64) -> String {
+    let mut counts: Vec<(String, usize)> = Vec::new();
+    for x in e.iter().filter(|x| !x.full(run_s)) {
+        match counts.iter_mut().find(|(k, _)| *k == x.end) {
+            Some((_, n)) => *n += 1,
+            None => counts.push((x.end.clone(), 1)),
+        }
+    }
+    counts
+        .iter()
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// One binary search of the write-up's: its score is the mean endurance, and where every
+/// candidate lasts the same, less the mean largest distance (endurance decides; drift breaks
+/// ties). Returns the value, the log, and whether endurance told the candidates apart.
+fn search(
+    label: &str,
+    range: (f64, f64),
+    mut variant: impl FnMut(f64) -> Variant,
+    profile: &Profile,
+    seeds: &[u64],
+    run_s: f64,
+) -> (f64, Vec<(f64, f64)>, bool) {
+    let mut endurances = Vec::new();
+    let (x, log) = binary_search(range.0, range.1, 4, |m| {
+        let e = sweep(profile, &variant(m), seeds, run_s, false);
+        let d = e.iter().map(|x| x.max_dist).sum::<f64>() / e.len() as f64;
+        println!(
+            "  {label} {m:.3}: mean endurance {:.1} s, mean largest distance {d:.2} m",
+            mean(&e)
+        );
+        endurances.push(mean(&e));
+        mean(&e) - d.min(1.0)
+    });
+    let decided = endurances.iter().any(|e| (e - endurances[0]).abs() > 0.5);
+    (x, log, decided)
 }
 
 pub fn run(ctx: &Ctx) -> Result<Section> {
     let profile = flightctl::load_profile(&ctx.vehicle)?;
     let base = StackConfig::load_dir(&ctx.config_dir)?;
     let (n, run_s, search_s, search_n) = if ctx.quick {
-        (4u64, 120.0, 120.0, 2u64)
+        (4u64, 120.0, 60.0, 2u64)
     } else {
         (20, 600.0, 300.0, 6)
     };
@@ -198,25 +272,34 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     let dir = ctx.out_dir.join("hover");
     std::fs::create_dir_all(&dir)?;
 
-    // the write-up's default mix weight, then its binary search on it
-    let default = writeup(&base, 0.3)?;
+    // the write-up's binary searches: the mix weight (τh = 1 s), then τh with that mix
     let search_seeds: Vec<u64> = (ctx.seed + 1000..ctx.seed + 1000 + search_n).collect();
-    println!("phase 6 — hover endurance, {}-seed binary search on the velocity mix weight ({search_s} s runs)", search_n);
-    let (mix, log) = binary_search(0.0, 0.95, 4, |m| {
-        let v = writeup(&base, m).expect("variant");
-        let e = sweep(&profile, &v, &search_seeds, search_s, false);
-        // endurance first; when every run lasts, the smaller mean drift wins
-        let d = e.iter().map(|x| x.max_dist).sum::<f64>() / e.len() as f64;
-        let s = mean(&e) - d;
-        println!(
-            "  mix {m:.3}: mean endurance {:.1} s, mean largest distance {d:.2} m",
-            mean(&e)
-        );
-        s
-    });
-    println!("  → mix weight {mix:.3} (write-up: 0.7)");
-    let tuned = writeup(&base, (mix * 100.0).round() / 100.0)?;
-    let wu07 = writeup(&base, 0.7)?;
+    println!(
+        "phase 6 — hover on `{}`: {search_n}-seed binary searches ({search_s} s runs), mix weight then τh",
+        ctx.vehicle
+    );
+    let (mix, log_mix, mix_decided) = search(
+        "mix",
+        (0.0, 0.95),
+        |m| writeup(&base, m, 1.0).expect("variant"),
+        &profile,
+        &search_seeds,
+        search_s,
+    );
+    let mix = (mix * 100.0).round() / 100.0;
+    let (tau_h, log_tau, tau_decided) = search(
+        "τh",
+        (0.3, 3.0),
+        |t| writeup(&base, mix, t).expect("variant"),
+        &profile,
+        &search_seeds,
+        search_s,
+    );
+    let tau_h = (tau_h * 100.0).round() / 100.0;
+    println!("  → mix weight {mix:.2} (write-up: 0.7), τh {tau_h:.2} s (write-up: 1 s)");
+    let default = writeup(&base, 0.3, 1.0)?;
+    let wu07 = writeup(&base, 0.7, 1.0)?;
+    let tuned = writeup(&base, mix, tau_h)?;
     let us = ours(&base);
 
     println!(
@@ -228,13 +311,14 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         let mut hs: Vec<f64> = e.iter().map(|x| x.hover_s).collect();
         hs.sort_by(f64::total_cmp);
         println!(
-            "  {:<24} mean {:>6.1} s  median {:>6.1} s  min {:>6.1} s  full {:>2}/{}  max distance {:.2} m",
+            "  {:<30} mean {:>6.1} s  median {:>6.1} s  min {:>6.1} s  full {:>2}/{}  largest distance median {:.2} m, max {:.2} m",
             v.name,
             mean(&e),
             hs[hs.len() / 2],
             hs[0],
             survived(&e, run_s),
             n,
+            median_dist(&e),
             e.iter().map(|x| x.max_dist).fold(0.0, f64::max)
         );
         results.push((v.clone(), e));
@@ -249,9 +333,12 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     let names: Vec<String> = results.iter().map(|(v, _)| v.name.clone()).collect();
     plot::points(
         &f1,
-        &format!("Hover endurance per seed (capped at {run_s:.0} s)"),
+        &format!(
+            "Hover endurance per seed on `{}` (capped at {run_s:.0} s)",
+            ctx.vehicle
+        ),
         "seed",
-        "time to wall contact, s",
+        "hover until failure or early landing, s",
         &names
             .iter()
             .zip(&pts)
@@ -273,8 +360,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     plot::lines(
         &f2,
         &format!(
-            "True horizontal distance from the start (seed {})",
-            ctx.seed
+            "True horizontal distance from the start on `{}` (seed {})",
+            ctx.vehicle, ctx.seed
         ),
         "hover time, s",
         "distance, m",
@@ -288,83 +375,84 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             .collect::<Vec<_>>(),
     )?;
     let f3 = dir.join("binary_search.png");
-    let mut sorted = log.clone();
-    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let sorted = |log: &[(f64, f64)]| {
+        let mut v = log.to_vec();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        v
+    };
+    let (lm, lt) = (sorted(&log_mix), sorted(&log_tau));
+    let lt_scaled: Vec<(f64, f64)> = lt.iter().map(|(t, s)| (t / 3.0, *s)).collect();
     plot::mixed(
         &f3,
-        "Binary search on the horizontal-velocity mix weight",
-        "mix weight (weight kept on the previous velocity)",
+        "The write-up's binary searches: mix weight, then τh",
+        "mix weight; τh / 3 s",
         &format!("score: mean endurance ({search_s:.0} s runs) − mean largest distance"),
-        &[(
-            plot::Series {
-                label: "evaluated",
-                points: &sorted,
-            },
-            plot::Style::Points,
-        )],
+        &[
+            (
+                plot::Series {
+                    label: "mix weight",
+                    points: &lm,
+                },
+                plot::Style::Points,
+            ),
+            (
+                plot::Series {
+                    label: "τh / 3 s",
+                    points: &lt_scaled,
+                },
+                plot::Style::Points,
+            ),
+        ],
     )?;
 
-    let mut rows = Vec::new();
+    let ours_s = |e: &[Endurance]| {
+        format!(
+            "mean {:.1} s, {}/{} full {run_s:.0} s, largest distance median {:.2} m",
+            mean(e),
+            survived(e, run_s),
+            e.len(),
+            median_dist(e)
+        )
+    };
     let row = |label: &str, wu: &str, e: &[Endurance], comment: &str| Row {
         quantity: label.into(),
         writeup: wu.into(),
-        ours: format!(
-            "mean {:.1} s, {}/{} full {run_s:.0} s",
-            mean(e),
-            survived(e, run_s),
-            e.len()
-        ),
+        ours: ours_s(e),
         comment: comment.into(),
     };
-    rows.push(row(
-        "hover endurance, default parameters",
-        "≈ 5 s",
-        &results[0].1,
-        "write-up structure, mix 0.3, raw-gyro flow compensation",
-    ));
-    rows.push(row(
-        "hover endurance, write-up tuned",
-        "≈ 30 s (mean)",
-        &results[1].1,
-        "write-up structure, mix 0.7",
-    ));
-    rows.push(row(
-        "hover endurance, mix from our binary search",
-        "0.7 by hand",
-        &results[2].1,
-        &format!(
-            "binary search chose {:.2} (score: endurance, then drift)",
-            mix
+    let rows = vec![
+        row(
+            "hover endurance, default parameters",
+            "≈ 5 s",
+            &results[0].1,
+            "write-up structure, mix 0.3, τh 1 s",
         ),
-    ));
-    rows.push(row(
-        "hover endurance, our stack",
-        "—",
-        &results[3].1,
-        "position hold + integral, gyro flow compensation; target 600 s in 20/20",
-    ));
-    let dmax = |e: &[Endurance]| e.iter().map(|x| x.max_dist).fold(0.0, f64::max);
-    let dmean = |e: &[Endurance]| e.iter().map(|x| x.max_dist).sum::<f64>() / e.len() as f64;
-    let (wu_max, our_max) = (dmax(&results[0].1), dmax(&results[3].1));
-    let (wu_mean, our_mean) = (dmean(&results[0].1), dmean(&results[3].1));
-    let seed = ctx.seed;
-    let text = format!(
-        "Endurance = hover time until the first wall or ceiling contact (or crash), capped at the run \
-length, over {n} seeds in the 3 × 3 × 2.5 m room with every noise source on, flown in the in-process \
-harness on two threads. In our plant the write-up's own structure (velocity damping a = −v/τh only, \
-flow compensated with the raw gyro) already lasts the full run: the write-up's 5 s and 30 s came from \
-a real vehicle (airflow, a less ideal flow sensor, battery), which the plant does not reproduce, so \
-these rows say that the structure is sound, not that we out-tuned it. What separates the variants is \
-the drift: the largest distance from the start over all seeds is {wu_max:.2} m for the write-up's \
-structure (mix 0.3; the mix weight barely changes it: it filters the velocity's noise, not its slow \
-error) and {our_max:.2} m for ours (mean over seeds of each run's largest distance: {wu_mean:.2} m vs \
-{our_mean:.2} m; the distance figure shows seed {seed}). Our stack holds the dead-reckoned position with an integral \
-(T_i = τp) that removes the tilt offset b·(dt/ρ + τ_angle) a residual gyro bias leaves through the \
-complementary filter and the rate loop (0.47 m of steady position error with the proportional hold \
-alone). What is left is the random walk of the flow's count noise (1 count ≈ 1.2 mm at 0.5 m per \
-10 ms window: ≈ 0.3 m per axis in 600 s); without flow noise the drift stays under 0.12 m. Because \
-every mix weight lasts the full run, the binary search on it is decided by the drift term of its \
-score alone.\n"
+        row(
+            "hover endurance, write-up tuned",
+            "≈ 30 s (mean)",
+            &results[1].1,
+            "write-up structure, mix 0.7, τh 1 s",
+        ),
+        row(
+            "hover endurance, our binary searches",
+            "mix 0.7 by hand",
+            &results[2].1,
+            &format!("write-up structure, searched: mix {mix:.2}, τh {tau_h:.2} s"),
+        ),
+        row(
+            "hover endurance, our stack",
+            "—",
+            &results[3].1,
+            "position hold, thrust and torque trims, battery compensation, flow gating",
+        ),
+    ];
+    let text = hover_text(
+        ctx,
+        &results,
+        run_s,
+        n,
+        (mix, mix_decided),
+        (tau_h, tau_decided),
     );
     let figures = [f1, f2, f3]
         .iter()
@@ -372,11 +460,83 @@ score alone.\n"
         .collect();
     Ok(Section {
         id: "hover".into(),
-        title: "Phase 6 — hover".into(),
+        title: format!("Phase 6 — hover (`{}`)", ctx.vehicle),
         rows,
         text,
         figures,
     })
+}
+
+/// The section's text, each claim chosen by the numbers.
+fn hover_text(
+    ctx: &Ctx,
+    results: &[(Variant, Vec<Endurance>)],
+    run_s: f64,
+    n: u64,
+    (mix, mix_decided): (f64, bool),
+    (tau_h, tau_decided): (f64, bool),
+) -> String {
+    let mut t = format!(
+        "Endurance = hover time until the flight failed (wall or ceiling contact, crash, or 5 s out \
+of the {:.2} m band around the commanded height) or landed early (low battery, lost flow), capped \
+at {run_s:.0} s, over {n} seeds in the 3 × 3 × 2.5 m room of the `{}` plant with every noise \
+source on, flown in the in-process harness. The write-up's structure is velocity damping \
+a = −v/τh with the raw gyro compensating the flow, and none of our additions. ",
+        flightctl::trace::HOVER_BAND_M,
+        ctx.vehicle
+    );
+    for (v, e) in results {
+        let full = survived(e, run_s);
+        if full == e.len() {
+            t += &format!("{} lasts the full run in every seed (largest distance from the start: median {:.2} m). ", v.name, median_dist(e));
+        } else {
+            t += &format!(
+                "{} lasts {:.1} s on average, the full run in {full} of {} seeds (the others: {}). ",
+                v.name,
+                mean(e),
+                e.len(),
+                endings(e, run_s)
+            );
+        }
+    }
+    t += &format!(
+        "The binary search on the mix weight chose {mix:.2} ({}); the one on τh chose {tau_h:.2} s ({}). ",
+        if mix_decided {
+            "endurance told the candidates apart"
+        } else {
+            "every candidate lasted the same, so the drift term of the score decided"
+        },
+        if tau_decided {
+            "endurance told the candidates apart"
+        } else {
+            "every candidate lasted the same, so the drift term decided"
+        }
+    );
+    let wu = &results[0].1;
+    let us = &results[3].1;
+    if survived(us, run_s) > survived(wu, run_s) {
+        t += &format!(
+            "Our stack lasts the full run in {} seeds against {} for the write-up's default structure.",
+            survived(us, run_s),
+            survived(wu, run_s)
+        );
+    } else if median_dist(us) < median_dist(wu) {
+        t += &format!(
+            "Both last equally often; ours drifts less (median largest distance {:.2} m against {:.2} m).",
+            median_dist(us),
+            median_dist(wu)
+        );
+    } else {
+        t += &format!(
+            "Ours does not do better here: {} full runs against {}, median largest distance {:.2} m against {:.2} m.",
+            survived(us, run_s),
+            survived(wu, run_s),
+            median_dist(us),
+            median_dist(wu)
+        );
+    }
+    t.push('\n');
+    t
 }
 
 #[cfg(test)]
@@ -397,12 +557,12 @@ mod tests {
         let seeds = [11, 12, 13, 14];
         let e = sweep(&profile, &ours(&base), &seeds, 120.0, false);
         for x in &e {
-            assert_eq!(x.end, End::Done, "{x:?}");
+            assert_eq!(x.end, "full", "{x:?}");
             assert!(x.max_dist < 0.6, "{x:?}");
         }
         let w = sweep(
             &profile,
-            &writeup(&base, 0.7).unwrap(),
+            &writeup(&base, 0.7, 1.0).unwrap(),
             &seeds,
             120.0,
             false,

@@ -20,6 +20,9 @@ pub mod heightflow;
 pub mod hover;
 pub mod stepmetrics;
 
+// Beyond the write-up: how far the stack's hold reaches
+pub mod robustness;
+
 use std::path::PathBuf;
 
 /// What every experiment gets.
@@ -65,6 +68,26 @@ pub fn stack_config(ctx: &Ctx) -> anyhow::Result<quad_config::StackConfig> {
 /// The plant's world for an experiment (never read by the stack's side of an experiment).
 pub fn world(ctx: &Ctx) -> anyhow::Result<plant::Profile> {
     plant::Profile::named(&ctx.vehicle)
+}
+
+/// Worker threads for the sweeps: every core.
+pub fn workers() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
+/// A progress bar for `n` runs labelled `msg` (hidden when `show` is false).
+pub fn progress(n: u64, msg: &str, show: bool) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(n);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("  {msg:<30} [{bar:30}] {pos}/{len} {elapsed}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(msg.to_string());
+    pb
 }
 
 /// Formats a number with `sig` significant digits (tables).

@@ -275,3 +275,94 @@ mod tests {
         }
     }
 }
+
+/// Heat map of a grid to PNG: cell (x, y) coloured by `value(xi, yi)` in 0..1 (red 0, green 1,
+/// grey for NaN) and labelled with it in percent; the axes carry the grid's labels.
+pub fn heatmap(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    x_ticks: &[String],
+    y_ticks: &[String],
+    value: &dyn Fn(usize, usize) -> f64,
+) -> Result<()> {
+    ensure_font();
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let (nx, ny) = (x_ticks.len(), y_ticks.len());
+    let root = BitMapBackend::new(path, (WIDTH, HEIGHT)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, (FAMILY, 20))
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..nx as f64, 0.0..ny as f64)
+        .map_err(|e| anyhow!("{e}"))?;
+    let xt = x_ticks.to_vec();
+    let yt = y_ticks.to_vec();
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .x_labels(nx * 2 + 1)
+        .y_labels(ny * 2 + 1)
+        .x_label_formatter(&|x| {
+            let i = (*x - 0.5).round();
+            if (*x - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < xt.len() {
+                xt[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .y_label_formatter(&|y| {
+            let i = (*y - 0.5).round();
+            if (*y - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < yt.len() {
+                yt[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .label_style((FAMILY, 14))
+        .draw()
+        .map_err(|e| anyhow!("{e}"))?;
+    for xi in 0..nx {
+        for yi in 0..ny {
+            let v = value(xi, yi);
+            let c = if v.is_finite() {
+                let v = v.clamp(0.0, 1.0);
+                RGBColor(
+                    (220.0 * (1.0 - v) + 40.0 * v) as u8,
+                    (60.0 * (1.0 - v) + 170.0 * v) as u8,
+                    60,
+                )
+            } else {
+                RGBColor(190, 190, 190)
+            };
+            let (x0, y0) = (xi as f64, yi as f64);
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x0 + 0.02, y0 + 0.02), (x0 + 0.98, y0 + 0.98)],
+                    c.filled(),
+                )))
+                .map_err(|e| anyhow!("{e}"))?;
+            let label = if v.is_finite() {
+                format!("{:.0} %", v * 100.0)
+            } else {
+                "—".into()
+            };
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    label,
+                    (x0 + 0.35, y0 + 0.6),
+                    (FAMILY, 15).into_font().color(&WHITE),
+                )))
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}

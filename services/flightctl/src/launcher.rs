@@ -69,6 +69,9 @@ pub struct Summary {
     pub completed: bool,
     pub metrics: Metrics,
     pub lifecycle_events: usize,
+    /// The events of the flight itself, in order: the mixer's failsafe changes and the
+    /// commander's own landings (low battery, lost flow), as (stage, event, tick, text).
+    pub flight_events: Vec<(String, String, u64, String)>,
     /// Real time only: commands that arrived after their tick, and ticks without a fresh command.
     pub late_commands: Option<u64>,
     pub missed_commands: Option<u64>,
@@ -1130,6 +1133,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         completed,
         metrics,
         lifecycle_events: observed.lifecycle_events,
+        flight_events: flight_events(&observed.lifecycle),
         late_commands: plant_count(&observed, "late"),
         missed_commands: plant_count(&observed, "missed"),
         restarts: observed.restarts.clone(),
@@ -1185,14 +1189,43 @@ fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc]) -> Resul
     Ok(())
 }
 
+/// The lifecycle events of the flight itself (failsafe, low battery, lost flow).
+fn flight_events(lifecycle: &[StageStatus]) -> Vec<(String, String, u64, String)> {
+    lifecycle
+        .iter()
+        .filter(|e| {
+            matches!(
+                e.event,
+                lifecycle::FAILSAFE | lifecycle::LOW_BATTERY | lifecycle::FLOW_LOST
+            )
+        })
+        .map(|e| {
+            (
+                STAGES.get(e.stage as usize).unwrap_or(&"?").to_string(),
+                lifecycle::NAMES
+                    .get(e.event as usize)
+                    .unwrap_or(&"?")
+                    .to_string(),
+                e.header.tick,
+                e.text(),
+            )
+        })
+        .collect()
+}
+
 /// Prints the short human summary.
 pub fn print_summary(dir: &Path, s: &Summary) {
     let m = &s.metrics;
     println!("run folder   {}", dir.display());
     println!(
-        "mission      {} (hover {:.1} s of {:.1} s requested, airborne {:.1} s){}{}",
-        if m.landed { "landed" } else { "did not land" },
+        "mission      {} (hover {:.1} s within {:.2} m of the commanded height, of {:.1} s requested; airborne {:.1} s){}{}",
+        match m.end_reason.as_str() {
+            "landed" => "landed".to_string(),
+            "not_landed" => "did not land".to_string(),
+            r => format!("ended: {r}"),
+        },
         m.hover_s,
+        m.hover_band_m,
         s.hover_duration_requested_s,
         m.airborne_s,
         if m.collision {
@@ -1206,6 +1239,12 @@ pub fn print_summary(dir: &Path, s: &Summary) {
             String::new()
         },
     );
+    if let Some(f) = &m.failure {
+        println!("FAILED       {} at {:.2} s", f.reason, f.time_s);
+    }
+    for (stage, event, tick, text) in &s.flight_events {
+        println!("event        {stage} {event} at tick {tick}: {text}");
+    }
     println!(
         "drift        max {:.3} m from start, {:.3} m at end of hover; max tilt {:.1} deg",
         m.max_horizontal_m, m.final_horizontal_m, m.max_tilt_deg

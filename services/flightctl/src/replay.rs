@@ -199,32 +199,20 @@ pub fn republish(path: &Path, args: &CommonArgs, realtime: bool) -> Result<u64> 
         eprintln!("flightctl: warning: {e}; replaying what was readable");
     }
     let mut rt = Runtime::new(Stage::Plant, args)?;
-    struct Outs {
-        raw: Output<RawImu>,
-        range: Output<Range>,
-        flow: Output<Flow>,
-        truth: Output<Truth>,
-        imu: Output<ImuCal>,
-        att: Output<AttitudeEst>,
-        height: Output<HeightEst>,
-        sp: Output<Setpoint>,
-        cmd: Output<AttitudeCmd>,
-        tm: Output<ThrustMoments>,
-        motor: Output<MotorPwm>,
+    // a publisher per recorded topic, but for the lifecycle (a running supervisor's own) and
+    // the observers' acknowledgements
+    let mut outs: Vec<Box<dyn Republish>> = Vec::new();
+    macro_rules! publishers {
+        ($($t:path),*) => {
+            $(
+                let name = <$t as Message>::TOPIC.name;
+                if name != STAGE_STATUS.name && name != OBSERVER_ACK.name {
+                    outs.push(Box::new(rt.publisher::<$t>()?));
+                }
+            )*
+        };
     }
-    let mut o = Outs {
-        raw: rt.publisher()?,
-        range: rt.publisher()?,
-        flow: rt.publisher()?,
-        truth: rt.publisher()?,
-        imu: rt.publisher()?,
-        att: rt.publisher()?,
-        height: rt.publisher()?,
-        sp: rt.publisher()?,
-        cmd: rt.publisher()?,
-        tm: rt.publisher()?,
-        motor: rt.publisher()?,
-    };
+    ipc_types::with_message_types!(publishers);
     runtime::signals::install();
     let t0 = runtime::pacing::now_ns();
     let first = read.messages.first().map(|m| m.log_time).unwrap_or(0);
@@ -238,22 +226,26 @@ pub fn republish(path: &Path, args: &CommonArgs, realtime: bool) -> Result<u64> 
         if realtime {
             runtime::pacing::sleep_until(t0 + (m.log_time - first));
         }
-        let d = &m.data;
-        match m.topic.as_str() {
-            t if t == RAW_IMU.name => o.raw.publish(decode(d)?)?,
-            t if t == RANGE.name => o.range.publish(decode(d)?)?,
-            t if t == FLOW.name => o.flow.publish(decode(d)?)?,
-            t if t == TRUTH.name => o.truth.publish(decode(d)?)?,
-            t if t == IMU.name => o.imu.publish(decode(d)?)?,
-            t if t == ATTITUDE.name => o.att.publish(decode(d)?)?,
-            t if t == HEIGHT.name => o.height.publish(decode(d)?)?,
-            t if t == SETPOINT.name => o.sp.publish(decode(d)?)?,
-            t if t == ATTITUDE_CMD.name => o.cmd.publish(decode(d)?)?,
-            t if t == THRUST_MOMENTS.name => o.tm.publish(decode(d)?)?,
-            t if t == MOTOR_PWM.name => o.motor.publish(decode(d)?)?,
-            _ => continue,
-        }
+        let Some(out) = outs.iter_mut().find(|o| o.topic() == m.topic) else {
+            continue;
+        };
+        out.republish(&m.data)?;
         n += 1;
     }
     Ok(n)
+}
+
+/// A publisher of one topic that takes a recorded message's bytes.
+trait Republish {
+    fn topic(&self) -> &'static str;
+    fn republish(&mut self, data: &[u8]) -> Result<()>;
+}
+
+impl<T: Message> Republish for Output<T> {
+    fn topic(&self) -> &'static str {
+        T::TOPIC.name
+    }
+    fn republish(&mut self, data: &[u8]) -> Result<()> {
+        self.publish(decode::<T>(data)?)
+    }
 }

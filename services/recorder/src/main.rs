@@ -348,22 +348,26 @@ impl<T: Message> AnyTap for Tap<T> {
 
 fn taps(rt: &Runtime) -> Result<Vec<Box<dyn AnyTap>>> {
     let buf = runtime::observer_buffer();
+    let mut taps: Vec<Box<dyn AnyTap>> = Vec::new();
+    // every topic of the table but the observers' own acknowledgements
+    macro_rules! tap_all {
+        ($($t:path),*) => {
+            $(
+                if <$t as Message>::TOPIC.name != OBSERVER_ACK.name {
+                    taps.push(Box::new(Tap::new(rt.subscriber::<$t>(buf, 0)?)));
+                }
+            )*
+        };
+    }
+    ipc_types::with_message_types!(tap_all);
     // the truth last: every stage output of tick k is out before the truth of tick k + 1
-    Ok(vec![
-        Box::new(Tap::new(rt.subscriber::<RawImu>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<Range>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<Flow>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<Tachometer>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<ImuCal>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<AttitudeEst>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<HeightEst>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<Setpoint>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<AttitudeCmd>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<ThrustMoments>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<MotorPwm>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<StageStatus>(buf, 0)?)),
-        Box::new(Tap::new(rt.subscriber::<Truth>(buf, 0)?)),
-    ])
+    let truth = taps
+        .iter()
+        .position(|t| t.topic() == TRUTH.name)
+        .expect("the truth is a topic");
+    let t = taps.remove(truth);
+    taps.push(t);
+    Ok(taps)
 }
 
 fn metadata(meta: &[String], config: Option<&Path>) -> Vec<(String, BTreeMap<String, String>)> {
@@ -644,22 +648,17 @@ fn dispatch(sink: &mut Sink, m: &recording::Recorded) -> Result<Result<()>> {
         }
     }
     let d = &m.data;
-    match m.topic.as_str() {
-        t if t == RAW_IMU.name => go::<RawImu>(sink, d),
-        t if t == RANGE.name => go::<Range>(sink, d),
-        t if t == FLOW.name => go::<Flow>(sink, d),
-        t if t == TRUTH.name => go::<Truth>(sink, d),
-        t if t == TACHOMETER.name => go::<Tachometer>(sink, d),
-        t if t == IMU.name => go::<ImuCal>(sink, d),
-        t if t == ATTITUDE.name => go::<AttitudeEst>(sink, d),
-        t if t == HEIGHT.name => go::<HeightEst>(sink, d),
-        t if t == SETPOINT.name => go::<Setpoint>(sink, d),
-        t if t == ATTITUDE_CMD.name => go::<AttitudeCmd>(sink, d),
-        t if t == THRUST_MOMENTS.name => go::<ThrustMoments>(sink, d),
-        t if t == MOTOR_PWM.name => go::<MotorPwm>(sink, d),
-        t if t == STAGE_STATUS.name => go::<StageStatus>(sink, d),
-        _ => Ok(Ok(())), // /tf and observer acks: derived or infrastructure
+    macro_rules! by_topic {
+        ($($t:path),*) => {
+            $(
+                if m.topic == <$t as Message>::TOPIC.name {
+                    return go::<$t>(sink, d);
+                }
+            )*
+        };
     }
+    ipc_types::with_message_types!(by_topic);
+    Ok(Ok(())) // /tf: derived from the truth
 }
 
 #[cfg(test)]
