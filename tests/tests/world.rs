@@ -95,7 +95,7 @@ fn every_stage_of_a_recorded_gusty_run_replays_bit_for_bit() {
 
 #[test]
 fn a_battery_that_runs_flat_lands_the_vehicle_by_itself() {
-    let dir = scratch("world-flat");
+    let dir = scratch("world-flat-profile");
     // a cell at 8 % of its charge: flat within a minute of hover
     let p = profile_file(
         &dir,
@@ -157,7 +157,7 @@ fn a_hover_held_up_by_ground_effect_is_reported_as_a_failure_not_a_hover() {
     let m = &s["metrics"];
     assert_eq!(m["failure"]["reason"], "off_height", "{m}");
     assert!(m["hover_s"].as_f64().unwrap() < 1.0, "{m}");
-    assert!(m["hover_phase_s"].as_f64().unwrap() > 19.0, "{m}");
+    assert!(m["rms_height_tracking_m"].as_f64().unwrap() > 0.3, "{m}");
     // the same error with the thrust trim: a hover at the commanded height
     let (_, s) = fly_run(
         "world-ge-trim",
@@ -178,7 +178,7 @@ fn a_hover_held_up_by_ground_effect_is_reported_as_a_failure_not_a_hover() {
 
 #[test]
 fn a_two_second_flow_dropout_is_ridden_out() {
-    let dir = scratch("world-dropout");
+    let dir = scratch("world-dropout-profile");
     // 2 s without flow in the middle of the hover (every sample quality 0, as over a texture
     // hole)
     let p = profile_file(

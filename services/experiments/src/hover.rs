@@ -129,11 +129,15 @@ pub fn endurance(
         }
     });
     let m = score.finish();
+    // (without a failure, time out of the band is not endurance lost: the band is the
+    // failure's, 5 s out of it)
     let (hover_s, end) = match (&m.failure, hover_start) {
         (Some(f), Some(t0)) => ((f.time_s - t0).clamp(0.0, run_s), f.reason.clone()),
         (Some(f), None) => (0.0, f.reason.clone()),
-        (None, _) if m.hover_s + 0.5 >= run_s => (run_s, "full".to_string()),
-        (None, _) => (m.hover_s, m.end_reason.clone()),
+        (None, _) if matches!(m.end_reason.as_str(), "low_battery" | "flow_lost") => {
+            (m.hover_phase_s, m.end_reason.clone())
+        }
+        (None, _) => (run_s, "full".to_string()),
     };
     Endurance {
         seed,

@@ -30,3 +30,51 @@ fn twenty_percent_of_mass_or_kappa_error_and_a_wind_with_a_com_offset_are_held()
         }
     }
 }
+
+/// A scratch folder of this test process.
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("exp-world-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn identified_mismatch_and_indoor_vehicles_hover_and_the_slow_motors_step_within_five_percent() {
+    use experiments::{control, hover, identify, Ctx};
+    let shipped = quad_config::StackConfig::default_dir();
+    for name in ["mismatch", "indoor"] {
+        let dir = tmp(name);
+        let ctx = Ctx {
+            out_dir: dir.clone(),
+            vehicle: name.into(),
+            config_dir: shipped.clone(),
+            quick: true,
+            seed: 3,
+        };
+        identify::run(&ctx).unwrap();
+        std::fs::copy(shipped.join("gains.toml"), dir.join("gains.toml")).unwrap();
+        let cfg = quad_config::StackConfig::load_dir(&dir).unwrap();
+        let profile = plant::Profile::named(name).unwrap();
+        let e = hover::sweep(&profile, &hover::ours(&cfg), &[1, 2], 60.0, false);
+        for x in &e {
+            assert!(x.full(60.0), "{name}: {x:?}");
+        }
+        if name == "mismatch" {
+            // the identified lag (50-60 ms) slows the attitude loops: the shipped gains' 30°
+            // step keeps its overshoot
+            assert!(
+                cfg.attitude_gains().scale > 1.6,
+                "{:?}",
+                cfg.attitude_gains()
+            );
+            let step = control::step_config(&cfg, 30.0).unwrap();
+            for seed in [1, 2, 3] {
+                let (recs, _) =
+                    control::fly_step(&profile, &step, vec![], seed, control::STEP_HOLD_S);
+                let m = control::metrics(&recs, 30.0);
+                assert!(m.overshoot_pct <= 5.0, "seed {seed}: {m:?}");
+            }
+        }
+    }
+}

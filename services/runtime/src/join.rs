@@ -95,6 +95,20 @@ impl<T: Message> Pending<T> {
             self.pop();
         }
     }
+    /// Whether [`Pending::join`] at `tick` would be ready, without taking anything: a stage
+    /// with several secondary inputs asks every one before it joins any, so that a sample of
+    /// one is never taken while another is still on its way (it would then be gone when the
+    /// stage tries again).
+    pub fn ready(&mut self, tick: u64, clock: Clock) -> bool {
+        match clock {
+            Clock::Lockstep => {
+                self.drop_before(tick);
+                self.front_tick() == Some(tick) || !T::TOPIC.due(tick)
+            }
+            Clock::Realtime => true,
+        }
+    }
+
     /// For a secondary input at tick `tick` of the primary:
     /// `Ready(Some)` — the sample of that tick; `Ready(None)` — not due (or, in real time, not
     /// there: use none); `Wait` — due in lockstep but not arrived yet.
@@ -333,5 +347,32 @@ mod tests {
         assert!(matches!(q.join(5, Clock::Lockstep), Join::Ready(Some(m)) if m.header.tick == 5));
         assert!(matches!(q.join(6, Clock::Lockstep), Join::Wait));
         assert!(matches!(q.join(7, Clock::Lockstep), Join::Ready(Some(_))));
+    }
+
+    #[test]
+    fn readiness_takes_nothing_so_a_second_input_can_be_waited_for() {
+        use ipc_types::{Battery, HeightEst};
+        // two secondaries due at tick 10: the height is there, the battery not yet
+        let (mut h, mut b) = (
+            Pending::<HeightEst>::default(),
+            Pending::<Battery>::default(),
+        );
+        h.push(HeightEst {
+            header: Header::at(10),
+            ..Default::default()
+        });
+        assert!(h.ready(10, Clock::Lockstep));
+        assert!(!b.ready(10, Clock::Lockstep));
+        // asking took nothing: the height is still there when the battery comes
+        assert!(h.ready(10, Clock::Lockstep));
+        b.push(Battery {
+            header: Header::at(10),
+            ..Default::default()
+        });
+        assert!(b.ready(10, Clock::Lockstep));
+        assert!(matches!(h.join(10, Clock::Lockstep), Join::Ready(Some(_))));
+        assert!(matches!(b.join(10, Clock::Lockstep), Join::Ready(Some(_))));
+        // not due: ready without a sample; real time: always
+        assert!(b.ready(11, Clock::Lockstep) && h.ready(12, Clock::Realtime));
     }
 }

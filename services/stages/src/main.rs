@@ -458,10 +458,14 @@ fn heightflow_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         }
         let e = est.as_mut().expect("state");
         while let Some(k) = att.front_tick() {
+            // lockstep: both due samples at hand before either is taken
+            if !(range.ready(k, rt.clock) && flow.ready(k, rt.clock)) {
+                break;
+            }
             let (Join::Ready(r), Join::Ready(f)) =
                 (range.join(k, rt.clock), flow.join(k, rt.clock))
             else {
-                break; // lockstep: a due sample has not arrived yet
+                unreachable!("both inputs were ready");
             };
             let a = att.pop().unwrap();
             // poisoned secondary samples count as absent; a poisoned attitude is skipped
@@ -600,11 +604,14 @@ fn controller_shell(rt: &mut Runtime, cli: &Cli, cfg: &StackConfig) -> Result<()
         while let Some(k) = att.front_tick() {
             // real time: the height of a due tick, which heightflow computes beside us
             wait_height.wait(rt, &height_in, &mut height, k)?;
-            let Join::Ready(h) = height.join(k, rt.clock) else {
+            // (both due inputs at hand before either is taken)
+            if !(height.ready(k, rt.clock) && batt.ready(k, rt.clock)) {
                 break;
-            };
-            let Join::Ready(b) = batt.join(k, rt.clock) else {
-                break;
+            }
+            let (Join::Ready(h), Join::Ready(b)) =
+                (height.join(k, rt.clock), batt.join(k, rt.clock))
+            else {
+                unreachable!("both inputs were ready");
             };
             let a = att.pop().unwrap();
             let h = h.filter(|m| valid(rt, m));
