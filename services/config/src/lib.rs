@@ -66,8 +66,12 @@ pub struct Vehicle {
     /// PWM = pwm_offset + pwm_slope · Ω.
     pub pwm_offset: f64,
     pub pwm_slope: f64,
-    /// T = kappa · Ω².
+    /// T = kappa · Ω² (the fit through the origin over the hover range).
     pub kappa: f64,
+    /// The measured thrust relative to kappa·Ω² at rotor speeds Ω: [[Ω rad/s, factor], ...],
+    /// Ω rising (linear in between, flat beyond the ends; empty: 1 everywhere). It carries a
+    /// propeller's loss of thrust at high throttle into the mixer.
+    pub thrust_factor: Vec<[f64; 2]>,
     pub gravity: f64,
     /// Sensor axes = imu_rotation · body axes.
     pub imu_rotation: [[f64; 3]; 3],
@@ -374,6 +378,15 @@ impl StackConfig {
         if v.inertia.iter().any(|i| !(i.is_finite() && *i > 0.0)) {
             anyhow::bail!("key `vehicle.inertia` must be three positive numbers");
         }
+        let tf = &v.thrust_factor;
+        if tf.iter().any(|p| {
+            !(p[0].is_finite() && p[0] > 0.0 && p[1].is_finite() && p[1] > 0.2 && p[1] < 5.0)
+        }) || tf.windows(2).any(|w| w[1][0] <= w[0][0])
+        {
+            anyhow::bail!(
+                "key `vehicle.thrust_factor` must be [Ω, factor] points with Ω rising and factors in 0.2..5"
+            );
+        }
         if g.attitude_control
             .torque_trim_s
             .iter()
@@ -413,6 +426,55 @@ impl StackConfig {
             motor_tau: 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down),
             scale,
         }
+    }
+}
+
+impl Vehicle {
+    /// The thrust factor at rotor speed `omega` ([`Vehicle::thrust_factor`]).
+    pub fn factor_at(&self, omega: f64) -> f64 {
+        let t = &self.thrust_factor;
+        match t.len() {
+            0 => 1.0,
+            _ if omega <= t[0][0] => t[0][1],
+            n if omega >= t[n - 1][0] => t[n - 1][1],
+            _ => {
+                let i = t.windows(2).position(|w| omega <= w[1][0]).unwrap_or(0);
+                let (a, b) = (t[i], t[i + 1]);
+                a[1] + (b[1] - a[1]) * (omega - a[0]) / (b[0] - a[0])
+            }
+        }
+    }
+
+    /// Thrust of one rotor at `omega`, N.
+    pub fn thrust_of(&self, omega: f64) -> f64 {
+        self.kappa * omega * omega * self.factor_at(omega)
+    }
+
+    /// The rotor speed that gives thrust `t` (the inverse of [`Vehicle::thrust_of`]: Newton on
+    /// the piecewise curve from the κΩ² guess, a fixed number of steps).
+    pub fn omega_for_thrust(&self, t: f64) -> f64 {
+        let t = t.max(0.0);
+        let mut om = (t / self.kappa).sqrt();
+        if self.thrust_factor.is_empty() || t == 0.0 {
+            return om;
+        }
+        for _ in 0..8 {
+            let f = self.factor_at(om);
+            let d = 1e-3 * om.max(1.0);
+            let slope = (self.factor_at(om + d) - self.factor_at(om - d)) / (2.0 * d);
+            let g = self.kappa * om * om * f - t;
+            let dg = self.kappa * (2.0 * om * f + om * om * slope);
+            if dg <= 0.0 {
+                break;
+            }
+            om = (om - g / dg).max(0.0);
+        }
+        om
+    }
+
+    /// Rotor speed at a PWM by the identified map (0 at or below the offset's stop).
+    pub fn omega_of_pwm(&self, pwm: f64) -> f64 {
+        ((pwm - self.pwm_offset) / self.pwm_slope).max(0.0)
     }
 }
 

@@ -42,8 +42,7 @@ pub struct Controller {
 /// headroom of the vehicle's thrust at full PWM (the other half stays for control).
 pub fn trim_limits(cfg: &StackConfig) -> (f64, f64) {
     let v = &cfg.vehicle;
-    let omega_max = ((255.0 - v.pwm_offset) / v.pwm_slope).max(0.0);
-    let headroom = 4.0 * v.kappa * omega_max * omega_max / v.mass - v.gravity;
+    let headroom = 4.0 * v.thrust_of(v.omega_of_pwm(255.0)) / v.mass - v.gravity;
     let a = cfg.gains.hover.trim_authority * v.gravity;
     (-a, a.min(0.5 * headroom.max(0.0)))
 }

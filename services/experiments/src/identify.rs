@@ -95,8 +95,12 @@ pub struct Identified {
     pub motor_tau_down: f64,
     /// The stand supply's voltage as the battery sensor read it (mean), V.
     pub supply_v: f64,
+    /// Thrust relative to κΩ² by rotor speed: [[Ω, factor], ...].
+    pub thrust_factor: Vec<[f64; 2]>,
     pub stand: Vec<StandPoint>,
     pub pendulum: Vec<PendulumPoint>,
+    /// The front pair's pendulum points (above the hover range).
+    pub pendulum_pair: Vec<PendulumPoint>,
     pub steps: Vec<MotorStep>,
 }
 
@@ -244,11 +248,15 @@ pub fn stand_sweep(
         .collect()
 }
 
-/// Pendulum: per commanded rotor speed, the settled accelerometer → β → thrust per rotor.
+/// Pendulum: per commanded rotor speed, the settled accelerometer → β → thrust per rotor, with
+/// all four rotors (`rotors` = 4) or the front pair alone (2: rotors 1 and 2, which make no
+/// torque about the hinge either, and each carries half the weight at β = 90°: thrust up to
+/// twice the hover's per rotor).
 #[allow(clippy::too_many_arguments)]
 pub fn pendulum_sweep(
     profile: &Profile,
     seed: u64,
+    rotors: usize,
     omegas: &[f64],
     pwm_of: impl Fn(f64) -> f64,
     mass: f64,
@@ -276,17 +284,22 @@ pub fn pendulum_sweep(
                 z0 += p.step(&[0.0; 4]).imu.accel_g[2] * G0 / n0 as f64;
             }
             let pwm = pwm_of(om);
+            let cmd = if rotors == 2 {
+                [pwm, pwm, 0.0, 0.0]
+            } else {
+                [pwm; 4]
+            };
             for _ in 0..(settle_s / TICK_S).round() as usize {
-                p.step(&[pwm; 4]);
+                p.step(&cmd);
             }
             let n = (avg_s / TICK_S).round() as usize;
             let z: Vec<f64> = (0..n)
-                .map(|_| p.step(&[pwm; 4]).imu.accel_g[2] * G0 - z0)
+                .map(|_| p.step(&cmd).imu.accel_g[2] * G0 - z0)
                 .collect();
             let alpha = mean_std(&z).0;
             let beta = (alpha / gravity).clamp(-1.0, 1.0).asin();
             // hinge moment balance: l·ΣT = m·g·l·sin β (equal rotors: no torque about the hinge)
-            let thrust = mass * gravity * beta.sin() / 4.0;
+            let thrust = mass * gravity * beta.sin() / rotors as f64;
             PendulumPoint {
                 omega_cmd: om,
                 pwm,
@@ -324,6 +337,7 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
     let probe = pendulum_sweep(
         profile,
         seed + 50,
+        4,
         &[om_mid * 0.6],
         |o| a + b * o,
         mass,
@@ -340,6 +354,7 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
     let pend = pendulum_sweep(
         profile,
         seed,
+        4,
         &omegas,
         |o| a + b * o,
         mass,
@@ -350,6 +365,32 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
     let om: Vec<f64> = pend.iter().map(|p| p.omega_cmd).collect();
     let th: Vec<f64> = pend.iter().map(|p| p.thrust).collect();
     let (kappa, tres) = fit_quadratic(&om, &th);
+    // above the hover range: the front pair alone, up to 95 % of half the weight per rotor
+    let om_top2 = (0.95 * mass * gravity / (2.0 * kappa)).sqrt();
+    let n_p2 = if quick { 4 } else { 8 };
+    let omegas2: Vec<f64> = (0..n_p2)
+        .map(|i| om_top * 0.9 + (om_top2 - om_top * 0.9) * i as f64 / (n_p2 - 1) as f64)
+        .collect();
+    let pend2 = pendulum_sweep(
+        profile,
+        seed + 200,
+        2,
+        &omegas2,
+        |o| a + b * o,
+        mass,
+        gravity,
+        2.5,
+        if quick { 1.0 } else { 2.0 },
+    );
+    // the thrust relative to κΩ²: one point for the hover range (the quadratic fit's own, 1 by
+    // construction, at its top), then the front pair's points
+    let mut thrust_factor = vec![[om_top, 1.0]];
+    thrust_factor.extend(
+        pend2
+            .iter()
+            .filter(|p| p.omega_cmd > om_top + 20.0)
+            .map(|p| [p.omega_cmd, p.thrust / (kappa * p.omega_cmd * p.omega_cmd)]),
+    );
     // motor lag: steps between a quarter and three quarters of the throttle, up and down
     let pairs: Vec<(f64, f64)> = if quick {
         vec![(90.0, 200.0), (200.0, 90.0)]
@@ -381,8 +422,10 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
         motor_tau_up: mean_tau(true),
         motor_tau_down: mean_tau(false),
         supply_v: supply_voltage(profile, seed),
+        thrust_factor,
         stand,
         pendulum: pend,
+        pendulum_pair: pend2,
         steps,
     }
 }
@@ -448,6 +491,17 @@ pub fn write_vehicle(base: &str, id: &Identified, vehicle: &str, target: &Path) 
             ("pwm_offset", format!("{:.4}", id.pwm_offset)),
             ("pwm_slope", format!("{:.6}", id.pwm_slope)),
             ("kappa", format!("{:.5e}", id.kappa)),
+            (
+                "thrust_factor",
+                format!(
+                    "[{}]",
+                    id.thrust_factor
+                        .iter()
+                        .map(|p| format!("[{:.1}, {:.4}]", p[0], p[1]))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ),
             ("motor_tau_up", format!("{:.4}", id.motor_tau_up)),
             ("motor_tau_down", format!("{:.4}", id.motor_tau_down)),
             ("battery_ref_v", format!("{:.3}", id.supply_v)),
@@ -495,6 +549,15 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         ctx.out_dir.join("vehicle.toml")
     };
     write_vehicle(&base, &id, &ctx.vehicle, &target)?;
+    // (the report names the file by its last two components: the same on every machine)
+    let shown: PathBuf = target
+        .components()
+        .rev()
+        .take(2)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
 
     // figures
     let out = &ctx.out_dir;
@@ -544,7 +607,17 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         .iter()
         .map(|p| (p.omega_cmd, p.thrust * 1e3))
         .collect();
-    let om_max = id.pendulum.iter().map(|p| p.omega_cmd).fold(0.0, f64::max);
+    let tp2: Vec<(f64, f64)> = id
+        .pendulum_pair
+        .iter()
+        .map(|p| (p.omega_cmd, p.thrust * 1e3))
+        .collect();
+    let om_max = id
+        .pendulum
+        .iter()
+        .chain(&id.pendulum_pair)
+        .map(|p| p.omega_cmd)
+        .fold(0.0, f64::max);
     let tl: Vec<(f64, f64)> = (0..=50)
         .map(|i| om_max * i as f64 / 50.0)
         .map(|o| (o, id.kappa * o * o * 1e3))
@@ -558,8 +631,15 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         &[
             (
                 Series {
-                    label: "from β = arcsin(α/g)",
+                    label: "from β = arcsin(α/g), four rotors",
                     points: &tp,
+                },
+                Style::Points,
+            ),
+            (
+                Series {
+                    label: "front pair alone (above hover)",
+                    points: &tp2,
                 },
                 Style::Points,
             ),
@@ -640,7 +720,7 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
 
     let mut s = Section::new("identify", "Phase 2 — actuator identification");
     let truth_note = |ours: f64, label: &str| {
-        format!("{label}; written to {}", target.display())
+        format!("{label}; written to {}", shown.display())
             + if ours.is_finite() {
                 ""
             } else {
@@ -677,6 +757,13 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         sig(id.thrust_residual_rms * 1e3, 3),
         "",
     );
+    let top = id.thrust_factor.last().copied().unwrap_or([0.0, 1.0]);
+    s.row(
+        "thrust above hover, relative to κΩ²",
+        "—",
+        format!("{:.3} at {:.0} rad/s", top[1], top[0]),
+        "front pair on the pendulum; the mixer inverts the measured curve",
+    );
     s.row(
         "motor lag τ up / down [ms]",
         "—",
@@ -689,7 +776,7 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
             "{} PWM steps on the stand, log-linear fit per rotor; written to {} (the attitude \
              gains follow it)",
             id.steps.len(),
-            target.display()
+            shown.display()
         ),
     );
     s.row(
@@ -720,7 +807,7 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
         id.stand.len(),
         id.pendulum.len(),
         id.steps.len(),
-        target.display()
+        shown.display()
     );
     s.figures = figs.iter().map(|f| f.into()).collect();
     std::fs::write(

@@ -19,7 +19,6 @@ pub struct Mixer {
     pub allocation: Matrix4<f64>,
     /// f = mixer · [F, τx, τy, τz]
     pub mixer: Matrix4<f64>,
-    kappa: f64,
     pwm_offset: f64,
     pwm_slope: f64,
     f_min: f64,
@@ -146,15 +145,13 @@ impl Mixer {
         let m = a
             .try_inverse()
             .expect("allocation is invertible for l, k > 0");
-        let omega = |pwm: f64| ((pwm - v.pwm_offset) / v.pwm_slope).max(0.0);
         Mixer {
             allocation: a,
             mixer: m,
-            kappa: v.kappa,
             pwm_offset: v.pwm_offset,
             pwm_slope: v.pwm_slope,
-            f_min: v.kappa * omega(cfg.gains.mixer.pwm_idle).powi(2),
-            f_max: v.kappa * omega(255.0).powi(2),
+            f_min: v.thrust_of(v.omega_of_pwm(cfg.gains.mixer.pwm_idle)),
+            f_max: v.thrust_of(v.omega_of_pwm(255.0)),
             v_ref: v.battery_ref_v,
             battery_v: 0.0,
             clamped: 0,
@@ -321,9 +318,10 @@ impl Mixer {
         )
     }
 
-    /// The PWM the identified map gives a thrust at the reference voltage.
+    /// The PWM the identified map gives a thrust at the reference voltage (through the
+    /// identified thrust curve).
     pub fn pwm_for_thrust(&self, f: f64) -> f64 {
-        self.pwm_offset + self.pwm_slope * (f.max(0.0) / self.kappa).sqrt()
+        self.pwm_offset + self.pwm_slope * self.cfg.vehicle.omega_for_thrust(f)
     }
 
     /// The battery compensation: reference voltage over the filtered battery voltage (1 when
@@ -347,8 +345,8 @@ impl Mixer {
         if self.cfg.gains.battery.compensation && volts > 0.0 {
             // full duty on this battery is the map's PWM 255·V/V_ref (at most 255)
             let top = 255.0 * (volts / self.v_ref).min(1.0);
-            let omega = ((top - self.pwm_offset) / self.pwm_slope).max(0.0);
-            self.f_max = (self.kappa * omega * omega).max(self.f_min);
+            let v = &self.cfg.vehicle;
+            self.f_max = v.thrust_of(v.omega_of_pwm(top)).max(self.f_min);
         }
     }
 
@@ -681,7 +679,7 @@ mod tests {
         // the largest thrust falls with the voltage: full duty is PWM 255·V/V_ref of the map
         let top = 255.0 * o.battery_v / v_ref;
         let om = (top - cfg.vehicle.pwm_offset) / cfg.vehicle.pwm_slope;
-        assert!((m.f_max - cfg.vehicle.kappa * om * om).abs() < 1e-12);
+        assert!((m.f_max - cfg.vehicle.thrust_of(om)).abs() < 1e-12);
         // the state lives in the output: a resumed mixer compensates the same
         let mut r = Mixer::resume(&cfg, &o);
         let cmd2 = ThrustMoments {
@@ -695,5 +693,25 @@ mod tests {
             .unwrap();
         let mut m = Mixer::new(&off);
         assert_eq!(m.step(&cmd, Some(&battery(3.3))).pwm, plain.pwm);
+    }
+
+    #[test]
+    fn a_measured_thrust_loss_at_high_throttle_is_inverted_exactly() {
+        let mut cfg = StackConfig::defaults();
+        // 20 % less thrust than κΩ² at 2200 rad/s, none at hover speed
+        cfg.vehicle.thrust_factor = vec![[1400.0, 1.0], [2200.0, 0.8]];
+        let m = Mixer::new(&cfg);
+        for om in [500.0, 1400.0, 1800.0, 2100.0, 2300.0] {
+            let t = cfg.vehicle.thrust_of(om);
+            let pwm = m.pwm_for_thrust(t);
+            let back = cfg.vehicle.omega_of_pwm(pwm);
+            assert!((back - om).abs() < 1e-6 * om, "{om}: {back}");
+        }
+        // the largest thrust is the curve's at full PWM
+        let top = cfg.vehicle.omega_of_pwm(255.0);
+        assert!(
+            (m.f_max - cfg.vehicle.kappa * top * top * cfg.vehicle.factor_at(top)).abs() < 1e-15
+        );
+        assert!(m.f_max < StackConfig::defaults().vehicle.thrust_of(top));
     }
 }
