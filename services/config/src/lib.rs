@@ -579,7 +579,11 @@ mod tests {
         let e = parse_toml::<Vehicle>(&wrong, "v.toml")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("line 4") && e.contains("`mass`"), "{e}");
+        let line = 1 + DEFAULT_VEHICLE
+            .lines()
+            .position(|l| l.starts_with("mass = "))
+            .unwrap();
+        assert!(e.contains(&format!("line {line}")) && e.contains("`mass`"), "{e}");
         let wrong = DEFAULT_GAINS.replace("rho = 0.01", "rho = [1, 2]");
         let e = parse_toml::<Gains>(&wrong, "g.toml")
             .unwrap_err()

@@ -542,7 +542,7 @@ mod tests {
         };
         let w = [0.1, -0.2, 0.05];
         let o = c.step(&att(5, [0.05, 0.0, 0.0], w), Some(&h), None);
-        let ac = &cfg.gains.attitude_control;
+        let ac = cfg.attitude_gains();
         let j = cfg.vehicle.inertia;
         let rd = (o.attitude_cmd.euler[0] - 0.05) / ac.tau_angle[0];
         // the torque trim is in too (its first step sees the rate's change since hover_ctrl)
@@ -659,9 +659,10 @@ mod tests {
             .with_overrides(&["vehicle.kappa=2.0e-8".into()])
             .unwrap();
         let (_, hi) = trim_limits(&weak);
-        let om = (255.0 - weak.vehicle.pwm_offset) / weak.vehicle.pwm_slope;
-        let headroom = 4.0 * 2.0e-8 * om * om / weak.vehicle.mass - weak.vehicle.gravity;
-        assert!(0.5 * headroom < 0.35 * 9.81);
+        let v = &weak.vehicle;
+        let om = (255.0 - v.pwm_offset) / v.pwm_slope;
+        let headroom = 4.0 * 2.0e-8 * om * om * v.factor_at(om) / v.mass - v.gravity;
+        assert!(0.5 * headroom < weak.gains.hover.trim_authority * v.gravity);
         assert!((hi - 0.5 * headroom).abs() < 1e-9, "{hi} vs {headroom}");
     }
 
@@ -827,7 +828,11 @@ mod tests {
     #[test]
     fn slower_motors_scale_the_attitude_time_constants() {
         let cfg = StackConfig::defaults();
-        assert_eq!(cfg.attitude_gains().scale, 1.0);
+        let v = &cfg.vehicle;
+        let tuned = cfg.gains.attitude_control.tuned_motor_tau;
+        let own = (v.motor_tau_up.max(v.motor_tau_down) / tuned).max(1.0);
+        assert_eq!(cfg.attitude_gains().scale, own);
+        assert!(own < 1.05, "the course vehicle is the one the gains were tuned for");
         let slow = cfg
             .with_overrides(&[
                 "vehicle.motor_tau_up=0.05".into(),
@@ -841,7 +846,10 @@ mod tests {
         assert!((g.tau_angle[2] - 2.0 * ac.tau_angle[2]).abs() < 1e-15);
         // faster motors keep the configured ones
         let fast = cfg
-            .with_overrides(&["vehicle.motor_tau_up=0.02".into()])
+            .with_overrides(&[
+                "vehicle.motor_tau_up=0.02".into(),
+                "vehicle.motor_tau_down=0.02".into(),
+            ])
             .unwrap();
         assert_eq!(fast.attitude_gains().tau_rate, ac.tau_rate);
     }

@@ -498,7 +498,9 @@ mod tests {
         );
         cmd.armed = 1;
         let o = m.step(&cmd, None);
-        let omega = (0.032 * 9.81 / 4.0 / cfg.vehicle.kappa).sqrt();
+        // through the identified thrust curve (κΩ² times the measured factor)
+        let omega = cfg.vehicle.omega_for_thrust(0.032 * 9.81 / 4.0);
+        assert!((cfg.vehicle.thrust_of(omega) - 0.032 * 9.81 / 4.0).abs() < 1e-12);
         let pwm = cfg.vehicle.pwm_offset + cfg.vehicle.pwm_slope * omega;
         assert!(
             o.pwm.iter().all(|p| (p - pwm).abs() < 1e-9),
