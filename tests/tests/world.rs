@@ -1,7 +1,8 @@
 //! End to end in a world that fights back: the harness and the multi-process lockstep pipeline
 //! stay bit-identical with every disturbance on, a recorded gusty run replays stage by stage, a
 //! flat battery lands the vehicle by itself, the summary reports a hover stuck in ground effect
-//! as a failure, and a flow dropout is ridden out.
+//! as a failure, a flow dropout is ridden out, and a vehicle identified into a scratch config
+//! hovers on it.
 
 use integration_tests::*;
 use std::path::{Path, PathBuf};
@@ -207,5 +208,57 @@ fn a_two_second_flow_dropout_is_ridden_out() {
             "seed {seed}: 2 s flow dropout, largest distance from the start {:.3} m",
             m["max_horizontal_m"].as_f64().unwrap()
         );
+    }
+}
+
+#[test]
+fn a_vehicle_identified_into_a_scratch_config_hovers_on_it() {
+    for profile in ["mismatch", "indoor"] {
+        let dir = scratch(&format!("world-identify-{profile}"));
+        let cfg = dir.join("config");
+        std::fs::create_dir_all(&cfg).unwrap();
+        for f in ["vehicle.toml", "gains.toml"] {
+            std::fs::copy(repo_root().join("config").join(f), cfg.join(f)).unwrap();
+        }
+        let before = std::fs::read_to_string(cfg.join("vehicle.toml")).unwrap();
+        flightctl(&[
+            "experiment",
+            "identify",
+            "--vehicle",
+            profile,
+            "--config",
+            cfg.to_str().unwrap(),
+            "--write-config",
+            "--out",
+            dir.join("report").to_str().unwrap(),
+        ]);
+        let after = std::fs::read_to_string(cfg.join("vehicle.toml")).unwrap();
+        assert_ne!(before, after, "{profile}: identification rewrote nothing");
+        let provenance = after
+            .lines()
+            .find(|l| l.starts_with("provenance"))
+            .unwrap();
+        assert!(
+            provenance.contains(&format!("on plant `{profile}`")),
+            "{provenance}"
+        );
+        // the identified file is a valid config, and the stack hovers on it
+        let out = flightctl(&[
+            "sim",
+            "--duration",
+            "60",
+            "--seed",
+            "2",
+            "--vehicle",
+            profile,
+            "--config",
+            cfg.to_str().unwrap(),
+        ]);
+        let json = &out[..out.rfind('}').unwrap() + 1];
+        let m: serde_json::Value = serde_json::from_str(json).unwrap();
+        assert_eq!(m["collision"], false, "{profile}: {m}");
+        assert_eq!(m["end_reason"], "landed", "{profile}: {m}");
+        assert!(m["failure"].is_null(), "{profile}: {m}");
+        assert!(m["hover_s"].as_f64().unwrap() >= 59.9, "{profile}: {m}");
     }
 }

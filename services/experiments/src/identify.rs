@@ -812,7 +812,7 @@ pub fn run_with(ctx: &Ctx, opts: &Options) -> Result<Section> {
     s.figures = figs.iter().map(|f| f.into()).collect();
     std::fs::write(
         out.join("identify_data.json"),
-        serde_json::to_string_pretty(&id)?,
+        serde_json::to_string(&id)?, // the raw measurements: compact
     )?;
     Ok(s)
 }

@@ -30,7 +30,7 @@ use std::path::PathBuf;
 pub struct Ctx {
     /// Where figures, per-experiment sections and REPORT.md go.
     pub out_dir: PathBuf,
-    /// Plant truth profile the experiment runs against (`course`, `mismatch` or a TOML path):
+    /// Plant truth profile the experiment runs against (`course`, `mismatch`, `indoor`, `gusty` or a TOML path):
     /// the world, never read by the stack.
     pub vehicle: String,
     /// Folder with the stack's vehicle.toml and gains.toml.

@@ -28,7 +28,7 @@ struct MissionArgs {
     /// Seed of the plant's noise.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Plant truth profile: `course`, `mismatch` or a TOML file (never read by the stack).
+    /// Plant truth profile: `course`, `mismatch`, `indoor`, `gusty` or a TOML file (never read by the stack).
     #[arg(long, default_value = "course")]
     vehicle: String,
     /// Turn every noise source off.
