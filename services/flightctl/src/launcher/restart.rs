@@ -1,0 +1,138 @@
+//! The restart policy: a stage that exits is started again from the newest outputs of the
+//! pipeline (its resume files), after a backoff that doubles with each recent restart, at most
+//! [`MAX_RESTARTS`] times per [`RESTART_WINDOW`].
+
+use super::spawn::{Launch, Proc};
+use crate::monitor;
+use anyhow::{bail, Result};
+use ipc_types::*;
+use std::path::Path;
+use std::process::ExitStatus;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// Restart policy: at most this many restarts of one stage per window, with doubling backoff.
+pub const MAX_RESTARTS: usize = 5;
+pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
+pub const RESTART_BACKOFF: Duration = Duration::from_millis(20);
+
+/// One restart of a stage by the supervisor.
+pub(super) struct RestartEvent {
+    pub stage: Stage,
+    pub at: Instant,
+    pub tick: u64,
+    pub reason: String,
+    pub pid: u32,
+}
+
+/// The restarts of a run.
+#[derive(Default)]
+pub(super) struct Restarts {
+    pub events: Vec<RestartEvent>,
+}
+
+impl Restarts {
+    /// Restarts the stage process `procs[i]`, which exited with `status`, from the newest
+    /// outputs in `latest`; fails when the stage was restarted too often.
+    pub fn restart(
+        &mut self,
+        launch: &Launch,
+        sup: &mut runtime::Runtime,
+        procs: &mut Vec<Proc>,
+        i: usize,
+        status: ExitStatus,
+        latest: &Mutex<monitor::Latest>,
+    ) -> Result<()> {
+        let spec = launch.spec;
+        let (st, program, args) = procs[i].stage.clone().expect("a stage process");
+        let now = Instant::now();
+        let recent = self
+            .events
+            .iter()
+            .filter(|r| r.stage == st && now.duration_since(r.at) < RESTART_WINDOW)
+            .count();
+        sup.lifecycle_of(
+            st,
+            procs[i].child.id() as u64,
+            lifecycle::EXIT,
+            status.code().unwrap_or(-1) as i64,
+            &status.to_string(),
+        );
+        if recent >= MAX_RESTARTS {
+            bail!(
+                "stage {} exited with {status} and was restarted {recent} times in {:?}: giving up",
+                st.name(),
+                RESTART_WINDOW
+            );
+        }
+        std::thread::sleep(RESTART_BACKOFF * (1 << recent.min(4)) as u32);
+        // state lives in outputs: hand the newest outputs to the new instance
+        save_resume(&spec.work_dir, st, &latest.lock().unwrap())?;
+        let mut resume_args = args.clone();
+        resume_args.push("--resume".into());
+        resume_args.push(spec.work_dir.display().to_string());
+        let instance = 1000 + self.events.len() as u64 + 1;
+        let mut p = launch.spawn(st.name(), &program, &resume_args, instance)?;
+        p.stage = Some((st, program, args));
+        let pid = p.child.id();
+        procs[i].restarted = true;
+        procs.push(p);
+        sup.lifecycle_of(
+            st,
+            pid as u64,
+            lifecycle::RESTART,
+            0,
+            &format!("after {status}"),
+        );
+        tracing::info!(
+            "supervisor: {} exited ({status}); restarted as pid {pid}",
+            st.name()
+        );
+        self.events.push(RestartEvent {
+            stage: st,
+            at: now,
+            tick: latest.lock().unwrap().truth_tick,
+            reason: status.to_string(),
+            pid,
+        });
+        Ok(())
+    }
+
+    /// (stage, tick, reason) of each restart, for the summary.
+    pub fn summary(&self) -> Vec<(String, u64, String)> {
+        self.events
+            .iter()
+            .map(|r| (r.stage.name().to_string(), r.tick, r.reason.clone()))
+            .collect()
+    }
+}
+
+/// A restart requested by a client: terminates the stage's live processes; [`super::spawn::reap`]
+/// then finds them exited and the policy starts them again.
+pub(super) fn terminate_for_restart(procs: &mut [Proc], st: Stage) {
+    for p in procs
+        .iter_mut()
+        .filter(|p| !p.restarted && p.stage() == Some(st))
+    {
+        p.restart_requested = true;
+        p.terminate();
+    }
+}
+
+/// Writes the newest outputs a stage resumes from.
+fn save_resume(dir: &Path, st: Stage, l: &monitor::Latest) -> Result<()> {
+    use runtime::resume::save;
+    match st {
+        Stage::Sensors => l.imu.iter().try_for_each(|m| save(dir, st, m)),
+        Stage::Attitude => l.attitude.iter().try_for_each(|m| save(dir, st, m)),
+        Stage::Heightflow => l.height.iter().try_for_each(|m| save(dir, st, m)),
+        Stage::Controller => {
+            l.controller_resume()
+                .iter()
+                .try_for_each(|m| save(dir, st, m))?;
+            l.height.iter().try_for_each(|m| save(dir, st, m))
+        }
+        Stage::Mixer => l.motor.iter().try_for_each(|m| save(dir, st, m)),
+        _ => Ok(()),
+    }
+}
