@@ -1,0 +1,340 @@
+//! The real-time rows: sensor→actuator latency measured by the plant, recorder off and on,
+//! under the defaults and each tuning profile; the recorder's CPU; and the memory of the
+//! pipeline's processes.
+
+use super::memory;
+use super::table::{fmt3, row, Row};
+use super::{with_env, Bed, Env, RT_TUNED};
+use crate::launcher::{self, RunOptions};
+use anyhow::Result;
+use runtime::Clock;
+
+/// The tuning before session 16, kept as a "before" row: [`RT_TUNED`] with the chain left to
+/// the kernel's placement (`QUAD_RT_PIN=off`) and no samples loaned ahead
+/// (`QUAD_LOAN_AHEAD=0`), both at once (BENCHMARKS.md item 41 has each alone). A unit test
+/// keeps it [`RT_TUNED`] but for those two. (Session 5's tuning, the row it replaces, is in
+/// session 15's table.)
+pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
+    ("QUAD_RT_SPIN_US", "400"),
+    ("QUAD_RT_PRIORITY", "10"),
+    ("QUAD_RT_CPU_LATENCY_US", "0"),
+    ("QUAD_RT_PIN", "off"),
+    ("QUAD_LOAN_AHEAD", "0"),
+];
+
+// real time: the recorder at the normal policy throughout (before session 13's item 38)
+const RECORDER_RT_NORMAL: Env = &[("QUAD_RECORDER_RT_IDLE", "0")];
+// real time: the stages and the plant wake in the WaitSet (before session 14's item 39)
+const RT_NO_BELLS: Env = &[("QUAD_RT_BELLS", "0")];
+
+/// Runs of the current real-time tuning and of the one before it, recorder off and on each
+/// (interleaved, round by round).
+const RT_TUNED_RUNS: usize = 3;
+
+/// One real-time flight of the bench: the launcher's summary, the plant's latency statistics
+/// and the host's steal over it.
+struct RtRun {
+    summary: launcher::Summary,
+    plant: serde_json::Value,
+    steal: Option<u64>,
+}
+
+impl RtRun {
+    /// p50 / p99 / max sensor→actuator latency, µs.
+    fn latency(&self) -> [f64; 3] {
+        let l = &self.plant["sensor_to_actuator_us"];
+        ["p50", "p99", "max"].map(|k| l[k].as_f64().unwrap_or(0.0))
+    }
+
+    /// The run of median p99 (the upper one of an even count).
+    fn median_p99(runs: &[RtRun]) -> &RtRun {
+        let mut order: Vec<&RtRun> = runs.iter().collect();
+        order.sort_by(|a, b| a.latency()[1].total_cmp(&b.latency()[1]));
+        order[order.len() / 2]
+    }
+}
+
+/// A profile of the real-time rows: the label's suffix, the environment, and how many times
+/// it flies.
+struct Profile {
+    suffix: &'static str,
+    env: Env,
+    runs: usize,
+}
+
+/// Defaults first, then the tuning before session 16, then the current one; each profile flies
+/// recorder off then on (the off row is the on/off reference of the on row). The current
+/// tuning, whose p99s the goals judge, and the one before it fly their pairs `RT_TUNED_RUNS`
+/// times, interleaved round by round (off, on, …) and report the run of median p99 of each
+/// side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls, which hit
+/// either side (p99 on/off 0.57–1.72 in single-run tables). (Session 4's real-time "before:
+/// observers not batched" row, last in session 15's table, was dropped to keep the bench within
+/// its 10 minutes with the tuned "before" row's extra 4 runs: ~1 min longer net; the lockstep
+/// rows still compare batching.)
+fn profiles(quick: bool) -> [Profile; 5] {
+    let tuned_runs = if quick { 1 } else { RT_TUNED_RUNS };
+    let profile = |suffix, env, runs| Profile { suffix, env, runs };
+    [
+        profile("", &[], 1),
+        profile(", before: no doorbells in real time", RT_NO_BELLS, 1),
+        profile(
+            ", before: recorder at the normal policy",
+            RECORDER_RT_NORMAL,
+            1,
+        ),
+        profile(
+            ", tuned, before: the chain not pinned, no loans ahead",
+            RT_TUNED_BEFORE,
+            tuned_runs,
+        ),
+        profile(", tuned", RT_TUNED, tuned_runs),
+    ]
+}
+
+/// The sides (recorder off, on) a profile flies: the normal-policy profile has no recorder-off
+/// row of its own (the defaults' is its reference).
+fn sides_of(env: Env) -> &'static [bool] {
+    if env == RECORDER_RT_NORMAL {
+        &[true]
+    } else if env == RT_NO_BELLS {
+        // compared with the defaults' recorder-off row
+        &[false]
+    } else {
+        &[false, true]
+    }
+}
+
+pub(super) fn rows(bed: &Bed) -> Result<Vec<Row>> {
+    std::fs::create_dir_all(&bed.scratch)?;
+    let profiles = profiles(bed.quick);
+    let (flown, mem) = fly_profiles(bed, &profiles)?;
+    let mut rows = latency_rows(&profiles, &flown);
+    if let Some((m, hover)) = mem {
+        rows.extend(memory_rows(&bed.name, &m, hover));
+    }
+    Ok(rows)
+}
+
+/// A real-time run of the bench's pipeline.
+pub(super) fn options(bed: &Bed, record: bool, hover: f64) -> RunOptions {
+    bed.options(Clock::Realtime, record, hover, None)
+}
+
+/// Flies `opts` with the plant's statistics written to the scratch folder (`tag` names the
+/// file); returns the summary and the statistics.
+fn fly(bed: &Bed, opts: &RunOptions, tag: &str) -> Result<(launcher::Summary, serde_json::Value)> {
+    let stats = bed.scratch.join(format!("plant-{tag}.json"));
+    std::env::set_var("QUAD_PLANT_STATS", &stats);
+    let r = launcher::run(opts);
+    std::env::remove_var("QUAD_PLANT_STATS");
+    let (dir, s) = r?;
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats)?)?;
+    let _ = std::fs::copy(&stats, dir.join("plant.json"));
+    Ok((s, j))
+}
+
+/// The runs of each profile: recorder off, recorder on.
+type Flown = Vec<[Vec<RtRun>; 2]>;
+
+/// The runs of each profile, recorder off and on, flown round by round: a profile of several
+/// runs flies one pair a round, interleaved with the others that fly that round (the tuned
+/// profile and its "before" row alike). The defaults' first recording run is also sampled for
+/// memory (returned with its hover time).
+fn fly_profiles(bed: &Bed, profiles: &[Profile]) -> Result<(Flown, Option<(memory::Report, f64)>)> {
+    let hover_rt = if bed.quick { 1.0 } else { 16.0 };
+    let mut mem = None;
+    let mut flown: Flown = profiles.iter().map(|_| [vec![], vec![]]).collect();
+    let rounds = profiles.iter().map(|p| p.runs).max().unwrap_or(1);
+    for rep in 0..rounds {
+        for (i, p) in profiles.iter().enumerate() {
+            if rep >= p.runs {
+                continue;
+            }
+            let plain = p.env.is_empty();
+            for &record in sides_of(p.env) {
+                let hover = if record && bed.long && plain {
+                    600.0
+                } else {
+                    hover_rt
+                };
+                let sample = record && plain && rep == 0;
+                let sampler = sample.then(|| {
+                    memory::Sampler::start(
+                        &bed.name,
+                        std::time::Duration::from_millis(200),
+                        std::time::Duration::from_secs(2),
+                    )
+                });
+                let tag = format!("{i}-{record}-{rep}");
+                let steal0 = steal_ms();
+                let r = with_env(p.env, || fly(bed, &options(bed, record, hover), &tag));
+                let steal = steal_ms().zip(steal0).map(|(b, a)| b.saturating_sub(a));
+                if let Some(s) = sampler {
+                    mem = Some((s.finish(), hover));
+                }
+                let (s, j) = r?;
+                flown[i][record as usize].push(RtRun {
+                    summary: s,
+                    plant: j,
+                    steal,
+                });
+            }
+        }
+    }
+    Ok((flown, mem))
+}
+
+/// The latency row of each profile and side (with the recorder's CPU on the recording side).
+fn latency_rows(profiles: &[Profile], flown: &Flown) -> Vec<Row> {
+    let mut rows = Vec::new();
+    let mut reference_p99 = 0.0;
+    let mut default_off: Option<[f64; 3]> = None;
+    for (p, flown) in profiles.iter().zip(flown) {
+        for &record in sides_of(p.env) {
+            let all = &flown[record as usize];
+            let r = RtRun::median_p99(all);
+            let lat = r.latency();
+            let vs_default = match (p.env == RT_NO_BELLS, default_off) {
+                (true, Some(d)) => format!(
+                    "; the defaults' (doorbells) p50 {:.2}×, p99 {:.2}× this",
+                    d[0] / lat[0].max(1e-9),
+                    d[1] / lat[1].max(1e-9)
+                ),
+                _ => String::new(),
+            };
+            if !record && p.env != RT_NO_BELLS {
+                reference_p99 = lat[1];
+                if p.env.is_empty() {
+                    default_off = Some(lat);
+                }
+            }
+            let on_off = if record {
+                format!("; p99 on/off = {:.2}", lat[1] / reference_p99.max(1e-9))
+            } else {
+                String::new()
+            };
+            rows.push(latency_row(p, record, all, r, &(vs_default + &on_off)));
+            if record {
+                if let Some(rec) = &r.summary.recorder {
+                    let cpu = rec["cpu_s"].as_f64().unwrap_or(0.0);
+                    rows.push(row(
+                        &format!("recorder CPU, real time{}", p.suffix),
+                        format!("{:.0} % of one core", 100.0 * cpu / r.summary.wall_s),
+                        &format!("{cpu:.2} s CPU in {:.1} s wall", r.summary.wall_s),
+                    ));
+                }
+            }
+        }
+    }
+    rows
+}
+
+/// The latency row of profile `p`'s side `record`: the run `r` of median p99 of `all`;
+/// `compared` is the note's comparison with the reference rows.
+fn latency_row(p: &Profile, record: bool, all: &[RtRun], r: &RtRun, compared: &str) -> Row {
+    let tuned = p.env.iter().any(|(k, _)| k.starts_with("QUAD_RT_"));
+    let l = &r.plant["sensor_to_actuator_us"];
+    let label = format!(
+        "real-time sensor→actuator, recorder {}{}",
+        if record { "on" } else { "off" },
+        p.suffix
+    );
+    let of_runs = if all.len() > 1 {
+        let p99s: Vec<String> = all
+            .iter()
+            .map(|r| format!("{:.0}", r.latency()[1]))
+            .collect();
+        format!(
+            "; median p99 of {} interleaved runs ({} µs)",
+            all.len(),
+            p99s.join(", ")
+        )
+    } else {
+        String::new()
+    };
+    let settings = if tuned {
+        let vars: Vec<String> = p.env.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        format!("; {}", vars.join(" "))
+    } else {
+        String::new()
+    };
+    row(
+        &label,
+        fmt3(r.latency()),
+        &format!(
+            "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}{}",
+            l["n"],
+            r.plant["ticks"],
+            r.plant["late"],
+            r.plant["missed"],
+            r.steal
+                .map(|ms| format!("; host steal {ms} ms"))
+                .unwrap_or_default(),
+            of_runs,
+            compared,
+            settings
+        ),
+    )
+}
+
+/// Peak and settled resident memory of each process, and the domain's shared memory.
+fn memory_rows(name: &str, m: &memory::Report, hover: f64) -> Vec<Row> {
+    let mut rows = Vec::new();
+    for (proc_name, p) in &m.procs {
+        rows.push(row(
+            &format!("peak RSS {proc_name}"),
+            format!("{:.1} MiB", p.hwm_kb as f64 / 1024.0),
+            &format!(
+                "VmHWM; RSS {:.1} → {:.1} MiB from {:.0} s to {:.0} s (real time, recorder on, hover {hover:.0} s)",
+                p.rss_start_kb.unwrap_or(0) as f64 / 1024.0,
+                p.rss_end_kb as f64 / 1024.0,
+                p.start_s,
+                p.end_s
+            ),
+        ));
+    }
+    rows.push(row(
+        "shared memory in use",
+        format!("{:.1} MiB", m.shm_bytes_max as f64 / 1048576.0),
+        &format!(
+            "/dev/shm/{}* (allocated blocks), {} files",
+            runtime::prefix_of(name),
+            m.shm_files_max
+        ),
+    ));
+    rows
+}
+
+/// CPU time the hypervisor took from this machine's CPUs so far (the `steal` column of
+/// /proc/stat, all CPUs), ms: a real-time row's tail is the host's when this grows by as much
+/// as the tail is long.
+fn steal_ms() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu = stat.lines().find(|l| l.starts_with("cpu "))?;
+    let ticks: u64 = cpu.split_whitespace().nth(8)?.parse().ok()?;
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+    Some(ticks * 1000 / hz)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tuned "before" row differs from the tuned profile in the two settings its label
+    /// names and nothing else, whatever the profile becomes.
+    #[test]
+    fn the_tuned_before_row_is_the_tuned_profile_but_for_its_two_changes() {
+        let changed = [("QUAD_RT_PIN", "off"), ("QUAD_LOAN_AHEAD", "0")];
+        let mut expected: Vec<(&str, &str)> = RT_TUNED
+            .iter()
+            .copied()
+            .filter(|(k, _)| !changed.iter().any(|(c, _)| c == k))
+            .chain(changed)
+            .collect();
+        let mut before = RT_TUNED_BEFORE.to_vec();
+        expected.sort();
+        before.sort();
+        assert_eq!(before, expected);
+        assert!(RT_TUNED.contains(&("QUAD_RT_PIN", "chain")));
+    }
+}
