@@ -386,3 +386,8 @@ fn an_unknown_hand_over_is_refused_before_anything_starts() {
         "auto, sleep or yield",
     );
 }
+
+#[test]
+fn a_bad_on_off_setting_is_refused_before_anything_starts() {
+    refused_before_anything_starts("badbells", &[], ("QUAD_BELLS", "yes"), "on, off, 1 or 0");
+}

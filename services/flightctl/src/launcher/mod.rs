@@ -224,9 +224,11 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
 
 /// Runs one mission in the multi-process pipeline. Returns the run folder and its summary.
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
-    // (checked again by fly_pipeline; here before the run folder exists)
+    // (checked again by fly_pipeline; here before the run folder exists, so that a run refused
+    // for a bad setting leaves no folder)
     runtime::handover::fixed()?;
     runtime::rt_pin_chain()?;
+    runtime::settings::check()?;
     let hover = format!("mission.hover_s={}", opts.duration);
     let cfg = StackConfig::load_dir(&opts.config_dir)?
         .with_overrides(&opts.sets)?
