@@ -147,3 +147,134 @@ fn the_message_type_list_is_the_topic_table() {
     let table: Vec<&str> = TOPICS.iter().map(|t| t.name).collect();
     assert_eq!(listed, table);
 }
+
+#[test]
+fn stage_numbers_and_names_are_one_list() {
+    assert_eq!(Stage::ALL.len(), STAGES.len());
+    for (i, st) in Stage::ALL.iter().enumerate() {
+        assert_eq!(*st as usize, i, "{st:?}");
+        assert_eq!(st.name(), STAGES[i]);
+        assert_eq!(Stage::from_name(STAGES[i]), Some(*st));
+    }
+}
+
+/// The stack table against the topic table: each stage writes exactly the topics whose writer
+/// it is, reads only topics of the table written upstream of it, and every topic of the stack
+/// has one writer.
+#[test]
+fn the_stack_table_agrees_with_the_topic_table() {
+    let in_table = |t: &TopicSpec| TOPICS.iter().any(|x| std::ptr::eq(*x, t));
+    let position = |st: Stage| STACK.iter().position(|s| s.stage == st);
+    for (i, s) in STACK.iter().enumerate() {
+        if i > 0 {
+            assert!(STACK[i - 1].stage < s.stage, "{}: pipeline order", s.name());
+        }
+        assert!(!s.outputs.is_empty(), "{}: no outputs", s.name());
+        for o in s.outputs {
+            assert!(in_table(o), "{}: output {} not in TOPICS", s.name(), o.name);
+            assert_eq!(o.writer, s.stage, "{}: writes {}", s.name(), o.name);
+        }
+        // every topic the topic table says it writes, once
+        let mut written: Vec<&str> = TOPICS
+            .iter()
+            .filter(|t| t.writer == s.stage)
+            .map(|t| t.name)
+            .collect();
+        let mut outputs: Vec<&str> = s.outputs.iter().map(|t| t.name).collect();
+        written.sort();
+        outputs.sort();
+        assert_eq!(written, outputs, "{}: outputs", s.name());
+        let inputs: Vec<&TopicSpec> = [s.primary]
+            .into_iter()
+            .chain(s.secondary.iter().copied())
+            .chain(s.realtime.iter().copied())
+            .collect();
+        for (k, t) in inputs.iter().enumerate() {
+            assert!(in_table(t), "{}: input {} not in TOPICS", s.name(), t.name);
+            assert!(t.divider > 0, "{}: input {} has no rate", s.name(), t.name);
+            assert!(
+                !inputs[..k].iter().any(|x| x.name == t.name),
+                "{}: reads {} twice",
+                s.name(),
+                t.name
+            );
+            assert!(
+                !s.outputs.iter().any(|o| o.name == t.name),
+                "{}: reads its own {}",
+                s.name(),
+                t.name
+            );
+            // written by the plant, or by a stage before this one
+            match position(t.writer) {
+                Some(w) => assert!(w < i, "{}: {} from downstream", s.name(), t.name),
+                None => assert_eq!(t.writer, Stage::Plant, "{}: {}", s.name(), t.name),
+            }
+        }
+    }
+    let topics = stack_topics();
+    assert!(topics.iter().any(|t| t.name == BATTERY.name));
+    for t in &topics {
+        let writers = STACK
+            .iter()
+            .filter(|s| s.outputs.iter().any(|o| o.name == t.name))
+            .count()
+            + usize::from(position(t.writer).is_none());
+        assert_eq!(writers, 1, "{}: {writers} writers", t.name);
+    }
+    assert_eq!(
+        stack_stage(Stage::Mixer).unwrap().state().name,
+        MOTOR_PWM.name
+    );
+    assert!(stack_stage(Stage::Plant).is_none());
+    assert_eq!(
+        stack_names(),
+        "sensors, attitude, heightflow, controller, mixer"
+    );
+}
+
+/// Only the controller's height is computed beside its consumer (heightflow and the controller
+/// both step on the attitude estimate); every other input comes before its primary sample.
+#[test]
+fn the_height_is_the_only_input_computed_beside_its_consumer() {
+    let mut beside = Vec::new();
+    for s in STACK.iter() {
+        for t in s.secondary.iter().chain(s.realtime) {
+            if s.beside(t) {
+                beside.push((s.stage, t.name));
+            }
+        }
+    }
+    assert_eq!(beside, [(Stage::Controller, HEIGHT.name)]);
+}
+
+/// The README's pipeline drawing names every stage and every topic of the stack table, so that
+/// it cannot fall behind the table.
+#[test]
+fn the_readme_drawing_names_every_stage_and_topic_of_the_stack() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md");
+    let text = std::fs::read_to_string(path).expect("README.md");
+    let section = text
+        .split("\n## The pipeline\n")
+        .nth(1)
+        .expect("a section `## The pipeline`");
+    let drawing = section
+        .split("```")
+        .nth(1)
+        .expect("a ``` block in `## The pipeline`");
+    // words: topic names (with `/` and `_`) and stage names, split at everything else
+    let words: std::collections::HashSet<&str> = drawing
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '/' || c == '_'))
+        .filter(|w| !w.is_empty())
+        .collect();
+    let mut missing: Vec<&str> = STACK
+        .iter()
+        .map(|s| s.name())
+        .chain(stack_topics().iter().map(|t| t.name))
+        .filter(|n| !words.contains(n))
+        .collect();
+    missing.dedup();
+    assert!(
+        missing.is_empty(),
+        "README.md's pipeline drawing lacks {missing:?}"
+    );
+}

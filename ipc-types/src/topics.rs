@@ -1,4 +1,5 @@
-//! The topic table: every topic of the pipeline with its rate and QoS, and the stage names.
+//! The topic table: every topic of the pipeline with its rate and QoS; the stage names; the
+//! stages of the stack with the topics each reads and writes.
 
 use crate::*;
 
@@ -45,46 +46,39 @@ impl TopicSpec {
     }
 }
 
-/// Processes of the pipeline.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-#[repr(u64)]
-pub enum Stage {
-    Plant = 0,
-    Sensors = 1,
-    Attitude = 2,
-    Heightflow = 3,
-    Controller = 4,
-    Mixer = 5,
-    Recorder = 6,
-    Supervisor = 7,
-    Monitor = 8,
+/// Declares [`Stage`], [`STAGES`] and [`Stage::ALL`] from one list of variants and names, in
+/// the order of their numbers (the number is on the wire: `StageStatus::stage`).
+macro_rules! stages {
+    ($($variant:ident = $n:literal $name:literal),* $(,)?) => {
+        /// Processes of the pipeline.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+        #[repr(u64)]
+        pub enum Stage {
+            $($variant = $n),*
+        }
+
+        /// Stage names as used on the command line, indexed by `Stage as usize`.
+        pub const STAGES: [&str; [$($name),*].len()] = [$($name),*];
+
+        impl Stage {
+            pub const ALL: [Stage; STAGES.len()] = [$(Stage::$variant),*];
+        }
+    };
 }
 
-/// Stage names as used on the command line, indexed by `Stage as usize`.
-pub const STAGES: [&str; 9] = [
-    "plant",
-    "sensors",
-    "attitude",
-    "heightflow",
-    "controller",
-    "mixer",
-    "recorder",
-    "supervisor",
-    "monitor",
-];
+stages! {
+    Plant = 0 "plant",
+    Sensors = 1 "sensors",
+    Attitude = 2 "attitude",
+    Heightflow = 3 "heightflow",
+    Controller = 4 "controller",
+    Mixer = 5 "mixer",
+    Recorder = 6 "recorder",
+    Supervisor = 7 "supervisor",
+    Monitor = 8 "monitor",
+}
 
 impl Stage {
-    pub const ALL: [Stage; 9] = [
-        Stage::Plant,
-        Stage::Sensors,
-        Stage::Attitude,
-        Stage::Heightflow,
-        Stage::Controller,
-        Stage::Mixer,
-        Stage::Recorder,
-        Stage::Supervisor,
-        Stage::Monitor,
-    ];
     pub fn name(self) -> &'static str {
         STAGES[self as usize]
     }
@@ -167,6 +161,113 @@ pub static TOPICS: [&TopicSpec; 15] = [
     &STAGE_STATUS,
     &OBSERVER_ACK,
 ];
+
+/// A stage of the stack (one `quad-stage` process): the topics it reads and writes.
+#[derive(Debug)]
+pub struct StageSpec {
+    pub stage: Stage,
+    /// The input it steps on: one step per sample, in tick order.
+    pub primary: &'static TopicSpec,
+    /// Inputs joined with the primary sample's tick: in lockstep the sample of that tick where
+    /// one is due (the step waits for it), in real time the newest one up to that tick.
+    pub secondary: &'static [&'static TopicSpec],
+    /// Real time only: inputs read as they come, outside the join (the mixer's failsafe levels
+    /// out on the attitude estimate; the raw IMU is its clock, taken last, so that no estimate
+    /// is newer than the clock).
+    pub realtime: &'static [&'static TopicSpec],
+    /// Outputs, in the order a step publishes them (the controller's last is the mixer's input,
+    /// so that everything else of its tick is out first). The first is the stage's state: what
+    /// a restarted instance resumes from and what a hot-swap shadow compares.
+    pub outputs: &'static [&'static TopicSpec],
+}
+
+impl StageSpec {
+    pub fn name(&self) -> &'static str {
+        self.stage.name()
+    }
+    /// The state output (see [`StageSpec::outputs`]).
+    pub fn state(&self) -> &'static TopicSpec {
+        self.outputs[0]
+    }
+    /// Whether `input` is written by a stage of the stack that steps on the same primary input
+    /// as this one: its sample of a tick is computed beside this stage's step and may come
+    /// after the primary sample (the controller's height, from heightflow; both step on the
+    /// attitude estimate). Every other input's sample of a tick comes before the primary's.
+    pub fn beside(&self, input: &TopicSpec) -> bool {
+        STACK.iter().any(|s| {
+            s.primary.name == self.primary.name && s.outputs.iter().any(|o| o.name == input.name)
+        })
+    }
+}
+
+/// The stages of the stack, in pipeline order: the processes `flightctl run` spawns between the
+/// plant's sensors and its motors, and the stages `quad-stage` runs.
+pub static STACK: [StageSpec; 5] = [
+    StageSpec {
+        stage: Stage::Sensors,
+        primary: &RAW_IMU,
+        secondary: &[],
+        realtime: &[],
+        outputs: &[&IMU],
+    },
+    StageSpec {
+        stage: Stage::Attitude,
+        primary: &IMU,
+        secondary: &[],
+        realtime: &[],
+        outputs: &[&ATTITUDE],
+    },
+    StageSpec {
+        stage: Stage::Heightflow,
+        primary: &ATTITUDE,
+        secondary: &[&RANGE, &FLOW],
+        realtime: &[],
+        outputs: &[&HEIGHT],
+    },
+    StageSpec {
+        stage: Stage::Controller,
+        primary: &ATTITUDE,
+        secondary: &[&HEIGHT, &BATTERY],
+        realtime: &[],
+        outputs: &[&SETPOINT, &ATTITUDE_CMD, &THRUST_MOMENTS],
+    },
+    StageSpec {
+        stage: Stage::Mixer,
+        primary: &THRUST_MOMENTS,
+        secondary: &[&BATTERY],
+        realtime: &[&ATTITUDE, &RAW_IMU],
+        outputs: &[&MOTOR_PWM],
+    },
+];
+
+/// The stack's entry of `stage`, if it is a stage of the stack.
+pub fn stack_stage(stage: Stage) -> Option<&'static StageSpec> {
+    STACK.iter().find(|s| s.stage == stage)
+}
+
+/// The stack's names, comma-separated (for messages that list them).
+pub fn stack_names() -> String {
+    STACK
+        .iter()
+        .map(|s| s.name())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Every topic a stage of the stack reads or writes, each once, in [`TOPICS`] order.
+pub fn stack_topics() -> Vec<&'static TopicSpec> {
+    let used = |t: &TopicSpec| {
+        STACK.iter().any(|s| {
+            [s.primary]
+                .iter()
+                .chain(s.secondary)
+                .chain(s.realtime)
+                .chain(s.outputs)
+                .any(|x| x.name == t.name)
+        })
+    };
+    TOPICS.iter().copied().filter(|t| used(t)).collect()
+}
 
 /// Calls `$m!(Type, ...)` with the message type of every topic of [`TOPICS`], in its order (as
 /// paths). Code that needs one typed thing per topic (the recorder's subscribers and decoder, the
