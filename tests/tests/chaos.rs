@@ -19,7 +19,6 @@ const HOVER_S: u64 = 10;
 /// up to 1.5 s before the landing.
 const FIRST_KILL: u64 = 3000;
 const LAST_KILL: u64 = (4 + HOVER_S) * 500 - 750;
-const STACK: [&str; 5] = ["sensors", "attitude", "heightflow", "controller", "mixer"];
 
 #[derive(Debug)]
 struct Schedule {
@@ -42,7 +41,7 @@ fn schedule(seed: u64, kill_recorder: bool) -> Schedule {
         .map(|(i, o)| {
             (
                 FIRST_KILL + o + i as u64 * 500,
-                STACK[rng.random_range(0..STACK.len())],
+                STACK[rng.random_range(0..STACK.len())].name(),
             )
         })
         .collect();

@@ -234,10 +234,7 @@ fn a_vehicle_identified_into_a_scratch_config_hovers_on_it() {
         ]);
         let after = std::fs::read_to_string(cfg.join("vehicle.toml")).unwrap();
         assert_ne!(before, after, "{profile}: identification rewrote nothing");
-        let provenance = after
-            .lines()
-            .find(|l| l.starts_with("provenance"))
-            .unwrap();
+        let provenance = after.lines().find(|l| l.starts_with("provenance")).unwrap();
         assert!(
             provenance.contains(&format!("on plant `{profile}`")),
             "{provenance}"

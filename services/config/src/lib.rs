@@ -583,7 +583,10 @@ mod tests {
             .lines()
             .position(|l| l.starts_with("mass = "))
             .unwrap();
-        assert!(e.contains(&format!("line {line}")) && e.contains("`mass`"), "{e}");
+        assert!(
+            e.contains(&format!("line {line}")) && e.contains("`mass`"),
+            "{e}"
+        );
         let wrong = DEFAULT_GAINS.replace("rho = 0.01", "rho = [1, 2]");
         let e = parse_toml::<Gains>(&wrong, "g.toml")
             .unwrap_err()

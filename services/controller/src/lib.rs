@@ -832,7 +832,10 @@ mod tests {
         let tuned = cfg.gains.attitude_control.tuned_motor_tau;
         let own = (v.motor_tau_up.max(v.motor_tau_down) / tuned).max(1.0);
         assert_eq!(cfg.attitude_gains().scale, own);
-        assert!(own < 1.05, "the course vehicle is the one the gains were tuned for");
+        assert!(
+            own < 1.05,
+            "the course vehicle is the one the gains were tuned for"
+        );
         let slow = cfg
             .with_overrides(&[
                 "vehicle.motor_tau_up=0.05".into(),

@@ -410,12 +410,24 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     )?;
 
     let ours_s = |e: &[Endurance]| {
+        let hovered: Vec<Endurance> = e.iter().filter(|x| x.hover_s > 0.0).cloned().collect();
+        let dist = if hovered.is_empty() {
+            "no seed reached the hover".to_string()
+        } else {
+            format!(
+                "largest distance median {:.2} m over the {} that hovered",
+                median_dist(&hovered),
+                match hovered.len() {
+                    1 => "1 seed".to_string(),
+                    n => format!("{n} seeds"),
+                }
+            )
+        };
         format!(
-            "mean {:.1} s, {}/{} full {run_s:.0} s, largest distance median {:.2} m",
+            "mean {:.1} s, {}/{} full {run_s:.0} s, {dist}",
             mean(e),
             survived(e, run_s),
             e.len(),
-            median_dist(e)
         )
     };
     let row = |label: &str, wu: &str, e: &[Endurance], comment: &str| Row {

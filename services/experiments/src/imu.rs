@@ -382,7 +382,12 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         .iter()
         .filter(|(_, slope, corr, _)| !(*slope > 0.9 && *slope < 1.1 && *corr > 0.9))
         .map(|(axis, slope, corr, _)| {
-            format!("{} (slope {}, corr {})", ["x", "y", "z"][*axis], sig(*slope, 3), sig(*corr, 3))
+            format!(
+                "{} (slope {}, corr {})",
+                ["x", "y", "z"][*axis],
+                sig(*slope, 3),
+                sig(*corr, 3)
+            )
         })
         .collect();
     s.text += &if off.is_empty() {

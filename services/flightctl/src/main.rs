@@ -102,6 +102,9 @@ enum Cmd {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// Every QUAD_ setting of the runtime with its value in effect here, its default, the
+    /// tuned profile's value, what it may hold and what it does.
+    Settings,
     /// Status of every process of a running pipeline (pid, instance, binary, last tick, health).
     Status {
         #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
@@ -302,6 +305,10 @@ fn run(cli: Cli) -> Result<()> {
             if !st.success() {
                 std::process::exit(st.code().unwrap_or(1));
             }
+            Ok(())
+        }
+        Cmd::Settings => {
+            print!("{}", runtime::settings::table());
             Ok(())
         }
         Cmd::Status { pipeline, json } => {

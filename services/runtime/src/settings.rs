@@ -374,6 +374,92 @@ impl Setting {
     }
 }
 
+impl Setting {
+    /// The value when the variable is unset, as it would be written.
+    pub fn default_text(&self) -> String {
+        match self.kind {
+            Kind::Switch { default } => if default { "on" } else { "off" }.into(),
+            Kind::Int {
+                default: Some(n), ..
+            } => n.to_string(),
+            Kind::Int { default: None, .. } => "(none)".into(),
+            Kind::Word { default, .. } => default.into(),
+            Kind::Dir => "(none)".into(),
+            Kind::Arg { default } => default.into(),
+        }
+    }
+
+    /// The value in effect: the environment's, checked, or the default.
+    pub fn resolved(&self) -> Result<String> {
+        self.check()?;
+        Ok(match self.raw()? {
+            Some(v) if !(matches!(self.kind, Kind::Dir) && v.is_empty()) => v.trim().to_string(),
+            _ => self.default_text(),
+        })
+    }
+
+    /// The value the real-time tuning profile ([`RT_TUNED`]) gives it, if any.
+    pub fn tuned(&self) -> Option<&'static str> {
+        RT_TUNED
+            .iter()
+            .find(|(n, _)| *n == self.name)
+            .map(|(_, v)| *v)
+    }
+}
+
+/// Every setting with its value in effect, one per line (`flightctl settings`): name, value
+/// (`*`: set in the environment), default, the tuned profile's value, what it may hold, doc.
+pub fn table() -> String {
+    let rows: Vec<[String; 6]> = ALL
+        .iter()
+        .map(|s| {
+            let value = match s.resolved() {
+                Ok(v) if s.is_set() => format!("{v} *"),
+                Ok(v) => v,
+                Err(e) => format!("BAD ({e:#})"),
+            };
+            [
+                s.name.to_string(),
+                value,
+                s.default_text(),
+                s.tuned().unwrap_or("").to_string(),
+                s.allowed(),
+                s.doc.to_string(),
+            ]
+        })
+        .collect();
+    let head = [
+        "setting",
+        "value",
+        "default",
+        "tuned",
+        "allowed",
+        "what it does",
+    ]
+    .map(String::from);
+    let mut width = [0usize; 5];
+    for r in std::iter::once(&head).chain(&rows) {
+        for (w, c) in width.iter_mut().zip(r) {
+            *w = (*w).max(c.chars().count());
+        }
+    }
+    let mut out = String::new();
+    for r in std::iter::once(&head).chain(&rows) {
+        let mut line = String::new();
+        for (i, c) in r.iter().enumerate() {
+            if i < 5 {
+                line += &format!("{c:<w$}  ", w = width[i]);
+            } else {
+                line += c;
+            }
+        }
+        out += line.trim_end();
+        out.push('\n');
+    }
+    out += "(* set in the environment; tuned: the values of `flightctl run --realtime --tuned`)\n";
+    out
+}
+
 // Typed accessors. Those returning a `Result` are strict (their callers report errors); the
 // others, read after `check` in a runtime, fall back to the default with a warning elsewhere.
 

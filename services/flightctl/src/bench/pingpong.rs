@@ -300,8 +300,8 @@ fn raw_here(n: usize, mode: Mode) -> Result<Vec<u64>> {
 }
 
 /// Round trips (ns) through the stage runtime: this process publishes a raw IMU sample
-/// with `Output::publish` and waits in `Runtime::run`; `quad-stage constant` (the shell of
-/// a one-input stage, `single` + `drive`) answers with a motor command.
+/// with `Output::publish` and waits in `Runtime::run`; `quad-stage constant` (a one-input
+/// stage in the stages' shell, `shell::run`) answers with a motor command.
 /// `cross_cpu`: this side on CPU 0 and the stage on CPU 1 (the event row, as the raw one);
 /// otherwise both are placed by the environment (`QUAD_PIN_STAGES`) or the scheduler.
 pub fn stage_runtime(n: usize, cross_cpu: bool) -> Result<Vec<u64>> {

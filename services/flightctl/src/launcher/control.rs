@@ -5,7 +5,7 @@
 use super::restart::RestartEvent;
 use super::spawn::Proc;
 use super::swap::{self, binary_hash, SwapArgs, SwapRecord};
-use super::{PipelineSpec, STACK};
+use super::PipelineSpec;
 use crate::monitor;
 use anyhow::Result;
 use ipc_types::*;
@@ -76,9 +76,10 @@ fn answer_swap(
         serde_json::from_str::<SwapArgs>(&req.text()),
     ) {
         (_, Err(e)) => refuse(&format!("bad swap arguments: {e}")),
-        (Some(st), Ok(_)) if !STACK.contains(&st) => refuse(&format!(
-            "{} cannot be swapped (stages: sensors, attitude, heightflow, controller, mixer)",
-            st.name()
+        (Some(st), Ok(_)) if stack_stage(st).is_none() => refuse(&format!(
+            "{} cannot be swapped (stages: {})",
+            st.name(),
+            stack_names()
         )),
         (Some(_), Ok(_)) if swap::in_progress(procs) => refuse("another swap is in progress"),
         (Some(st), Ok(a)) if swap::is_live(procs, st) => {

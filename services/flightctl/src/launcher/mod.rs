@@ -28,15 +28,6 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-/// The stages of the stack, in pipeline order.
-pub const STACK: [Stage; 5] = [
-    Stage::Sensors,
-    Stage::Attitude,
-    Stage::Heightflow,
-    Stage::Controller,
-    Stage::Mixer,
-];
-
 #[derive(Debug, Clone)]
 pub struct RunOptions {
     pub pipeline: String,
@@ -298,7 +289,7 @@ fn stack_processes(opts: &RunOptions, hover: &str) -> Vec<(Stage, PathBuf, Vec<S
         .map(|st| {
             let mut args = vec![st.name().to_string()];
             args.extend(set_args.iter().cloned());
-            (*st, stage_bin.clone(), args)
+            (st.stage, stage_bin.clone(), args)
         })
         .collect()
 }

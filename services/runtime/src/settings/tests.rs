@@ -229,3 +229,28 @@ fn no_other_file_names_a_variable_or_reads_the_environment() {
         }
     }
 }
+
+#[test]
+fn the_table_lists_every_setting_with_its_default_in_aligned_columns() {
+    let t = table();
+    let lines: Vec<&str> = t.lines().collect();
+    assert_eq!(
+        lines.len(),
+        ALL.len() + 2,
+        "header, one row per setting, legend"
+    );
+    let value_col = lines[0].find("value").unwrap();
+    for (s, line) in ALL.iter().zip(&lines[1..]) {
+        assert!(line.starts_with(s.name), "{line}");
+        assert_eq!(
+            line[value_col..].chars().next().map(|c| c != ' '),
+            Some(true),
+            "{line}"
+        );
+        assert!(line.contains(&s.default_text()), "{line}");
+        if let Some(v) = s.tuned() {
+            assert!(line.contains(v), "{line}");
+        }
+    }
+    assert!(ALL.iter().filter(|s| s.tuned().is_some()).count() == RT_TUNED.len());
+}
