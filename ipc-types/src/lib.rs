@@ -625,13 +625,13 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 
 /// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 512), so no
-/// sample is ever overwritten. 248 since session 10 (64 until session 8, 120 in session 9;
-/// `QUAD_OBSERVER_WINDOW` sets another): the recorder's bursts hold the plant up less often
-/// (~50 → ~15 ms a 125 s flight) and lockstep with the recorder ran ~3 % faster than at 120 in
-/// interleaved runs (8 + 8), for ~0.9 MB more shared memory in use (2.2 → 3.1 MB; the
-/// segments are sized by `max_buffer`). (The first trial of 120 stalled 3 of ~75 runs 2 s at
-/// the window's first tick: the launcher could start the plant before the recorder — fixed in
-/// `launcher::wait_started`.)
+/// sample is ever overwritten. `QUAD_OBSERVER_WINDOW` sets another (8–252); the bench's row
+/// "lockstep full stack, recorder on, before: iceoryx2 files on the disk, …, window 64" flies
+/// with 64. A wide window lets the recorder's bursts hold the plant up less often (~50 → ~15 ms
+/// a 125 s flight against 120 ticks, lockstep with the recorder ~3 % faster), for ~0.9 MB more
+/// shared memory in use (the segments are sized by `max_buffer`). It relies on the launcher
+/// starting the plant only once every observer has started (`launcher::wait_started`):
+/// otherwise the plant can stall 2 s at the window's first tick.
 pub const OBSERVER_WINDOW: u64 = 248;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).

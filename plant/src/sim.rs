@@ -678,9 +678,9 @@ impl Plant {
 
     /// An RK4 stage's state, `b + h·d`. Its quaternion is left as it is, off unit length by
     /// O((h·ω)²) (the quaternion ODE is linear in q; [`rotation_of`] is exact for any length):
-    /// only the substep's result is renormalised. (Normalising each of the 12 stages a tick put
-    /// a square root and a division on the chain of every stage's derivative: 5 % of the
-    /// harness, session 9.)
+    /// only the substep's result is renormalised. (Normalising each of the 12 stages a tick
+    /// would put a square root and a division on the chain of every stage's derivative: ~5 % of
+    /// the harness.)
     fn stage(b: &Body, d: &Deriv, h: f64) -> Body {
         Body {
             p: b.p + d.dp * h,

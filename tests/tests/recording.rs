@@ -312,10 +312,11 @@ fn streams_live_to_a_running_viewer_server() {
 /// A recorder that is slow to start still records every tick from the first: the launcher
 /// starts the plant only once every process it spawned has announced START (counted by pid).
 /// A launcher that did not wait for the recorder fails this at once (the recorder here starts
-/// 0.3 s late). The race fixed in session 9 — the monitor's own START (it runs in the launcher)
-/// standing in for the recorder's, so that the plant flew while the recorder was still opening
-/// its topics and the lockstep plant could wait 2 s for its first acknowledgement — depended on
-/// the scheduler: it hit 2 of 5 manual runs with this wrapper, none of these rounds in two tries.
+/// 0.3 s late). The race it guards against — the monitor's own START (it runs in the launcher)
+/// standing in for the recorder's, so that the plant flies while the recorder is still opening
+/// its topics and the lockstep plant can wait 2 s for its first acknowledgement — depends on
+/// the scheduler, so a launcher counting distinct stages instead of pids fails it only at
+/// times.
 /// Starts a recording run (`flightctl run` with `extra`) and returns (pipeline, out, flight,
 /// recorder pid) once the plant is flying.
 fn start_run_with_recorder(tag: &str, extra: &[&str]) -> (String, PathBuf, Flight, i32) {

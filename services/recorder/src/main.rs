@@ -552,8 +552,8 @@ fn writer_nice() -> i32 {
 
 /// The writers compress and write behind bounded queues and can wait; the main thread, whose
 /// acknowledgements the lockstep plant waits for, and the pipeline's stages cannot. At nice 10
-/// the writers yield the CPU to them: lockstep with the recorder 4.0–4.2 → 3.7–3.8 s wall per
-/// 125 s flight (interleaved, session 7).
+/// the writers yield the CPU to them (`flightctl bench`: the row "lockstep full stack, recorder
+/// on, before: writer threads at nice 0" flies with `QUAD_RECORDER_WRITER_NICE=0`).
 const WRITER_NICE: i32 = 10;
 
 /// Whether the writer threads were lowered (lockstep), and whether they were put back.

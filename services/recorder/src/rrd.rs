@@ -10,8 +10,8 @@ use rerun::{RecordingStream, TimeColumn};
 
 /// Rows buffered per topic before a column batch is sent: every batch is a chunk per series
 /// (arrow arrays, its own encoding and lz4 pass), so bigger batches cost less per row — 1000
-/// rows instead of 250 cut the recorder's CPU by ~30 % (session 5: 2.9 → 2.0 s user CPU per
-/// 125 s lockstep flight; 4000 rows: no further gain).
+/// rows instead of 250 cut the recorder's CPU by ~30 % (2.9 → 2.0 s user CPU per 125 s
+/// lockstep flight; 4000 rows: no further gain).
 const BATCH_ROWS: usize = 1000;
 /// ...but a topic's rows wait at most this long (wall clock) for the live viewer: in real time
 /// a 500 Hz topic sends ~100 rows per batch, a 100 Hz one 20.

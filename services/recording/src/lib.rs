@@ -153,10 +153,10 @@ impl McapOut {
             // zstd level 1 instead of the default 3: 12 % less recorder CPU per lockstep flight
             // (1.76 → 1.55 s, interleaved runs), the file 0.06 % bigger (our f64 fields)
             .compression_level(1)
-            // (the crate's default zstd workers, one per CPU, are kept: single-threaded took
-            // 7 % less recorder CPU per lockstep flight, 1.90 → 1.76 s, but the 10-minute
-            // real-time soak's recorder then grew 25.5 → 28.1 MB in steps, over its bound;
-            // cause not isolated, the change was withdrawn; session 8)
+            // (the crate's default zstd workers, one per CPU, are kept: single-threaded
+            // compression takes less recorder CPU per lockstep flight, but with it the
+            // 10-minute real-time soak's recorder grows in steps beyond the soak's memory
+            // bound, for a cause not isolated)
             .chunk_size(Some(CHUNK_BYTES as u64))
             .profile("ros2")
             .library("quadstack-recorder")

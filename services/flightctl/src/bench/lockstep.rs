@@ -1,6 +1,7 @@
 //! The lockstep rows of the multi-process pipeline: the plant with a constant test stage, and
 //! the full stack with and without the recorder under each placement and wake-up setting (the
-//! "before" rows re-create the earlier defaults, including no default CPU split).
+//! "before" rows turn mechanisms of the defaults off by environment variables, to show what
+//! they are worth against the defaults in the same run).
 
 use super::table::{row, Row};
 use super::{with_env, Bed, Env};
@@ -26,20 +27,19 @@ const SPLIT: Env = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
 const UNBATCHED: Env = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
 const NOT_SPLIT: Env = &[("QUAD_PIN", "off")];
 const WRITERS_NICE_0: Env = &[("QUAD_RECORDER_WRITER_NICE", "0")];
-// sessions 9 and 10's changes undone: iceoryx2's files on the disk with its own dead-node
-// cleanups, its 128 expired connections per subscriber, and the plant 64 ticks ahead of the
-// observers at most
-const SESSION_8: Env = &[
+// iceoryx2's own defaults and a narrow observer window: iceoryx2's files on the disk with its
+// own dead-node cleanups, its 128 expired connections per subscriber, and the plant 64 ticks
+// ahead of the observers at most
+const IOX_DEFAULTS: Env = &[
     ("QUAD_IOX_ROOT", "/tmp/iceoryx2/"),
     ("QUAD_IOX_CLEANUP", "iceoryx2"),
     ("QUAD_IOX_EXPIRED_BUFFER", "128"),
     ("QUAD_OBSERVER_WINDOW", "64"),
 ];
-// on the recording split's shared CPU: always sleep on the doorbells (before session 15's
-// item 40, the hand-over measured by the plant)
+// on the recording split's shared CPU: always sleep on the doorbells instead of the hand-over
+// the plant measures and chooses
 const SLEEP_HANDOVER: Env = &[("QUAD_HANDOVER", "sleep")];
-// heightflow woken by every attitude estimate (before session 17's item 43, the due-tick
-// doorbell)
+// heightflow woken by every attitude estimate instead of only by the due-tick doorbell
 const EVERY_TICK: Env = &[("QUAD_DUE_BELLS", "0")];
 
 /// One full-stack row: its label, whether the recorder runs, the CPU the whole pipeline is
@@ -112,7 +112,7 @@ const FULL_STACK: [FullStack; 16] = [
         "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, 128 expired connections, window 64",
         true,
         None,
-        SESSION_8,
+        IOX_DEFAULTS,
     ),
     full_stack(
         "lockstep full stack, recorder on, before: the hand-over always by sleeping",
@@ -154,7 +154,8 @@ const FULL_STACK: [FullStack; 16] = [
     ),
 ];
 
-/// The "before" row of the latest change, flown every round.
+/// The "before" row flown every round, like the default rows, so that it compares with them
+/// median to median.
 const LATEST_BEFORE: &str = "before: heightflow woken on every tick";
 
 /// What one lockstep flight of the full stack measured.
@@ -219,9 +220,8 @@ fn test_stage(bed: &Bed) -> Result<Row> {
 }
 
 /// Full stack, multi-process, lockstep: every row flown `rounds` times, the rows interleaved in
-/// each round (a load change hits them alike). The "before" rows of earlier sessions fly
-/// once (their comparisons are in those sessions' tables), so that the bench stays within
-/// its 10 minutes on a slow host; the latest change's "before" row flies every round.
+/// each round (a load change hits them alike). The other "before" rows fly once, so that the
+/// bench stays within its 10 minutes on a slow host; [`LATEST_BEFORE`] flies every round.
 fn fly_full_stack(bed: &Bed) -> Result<Vec<Vec<Flight>>> {
     let hover = if bed.quick { 5.0 } else { 120.0 };
     let rounds = if bed.quick { 1 } else { 3 };

@@ -9,11 +9,9 @@ use crate::launcher::{self, RunOptions};
 use anyhow::Result;
 use runtime::Clock;
 
-/// The tuning before session 16, kept as a "before" row: [`RT_TUNED`] with the chain left to
-/// the kernel's placement (`QUAD_RT_PIN=off`) and no samples loaned ahead
-/// (`QUAD_LOAN_AHEAD=0`), both at once (BENCHMARKS.md item 41 has each alone). A unit test
-/// keeps it [`RT_TUNED`] but for those two. (Session 5's tuning, the row it replaces, is in
-/// session 15's table.)
+/// The tuned profile with two of its measures off, a "before" row: [`RT_TUNED`] with the
+/// chain left to the kernel's placement (`QUAD_RT_PIN=off`) and no samples loaned ahead
+/// (`QUAD_LOAN_AHEAD=0`), both at once. A unit test keeps it [`RT_TUNED`] but for those two.
 pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
     ("QUAD_RT_SPIN_US", "400"),
     ("QUAD_RT_PRIORITY", "10"),
@@ -22,13 +20,13 @@ pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
     ("QUAD_LOAN_AHEAD", "0"),
 ];
 
-// real time: the recorder at the normal policy throughout (before session 13's item 38)
+// real time: the recorder at the normal policy throughout, not under SCHED_IDLE
 const RECORDER_RT_NORMAL: Env = &[("QUAD_RECORDER_RT_IDLE", "0")];
-// real time: the stages and the plant wake in the WaitSet (before session 14's item 39)
+// real time: the stages and the plant wake in the WaitSet, not on the doorbells
 const RT_NO_BELLS: Env = &[("QUAD_RT_BELLS", "0")];
 
-/// Runs of the current real-time tuning and of the one before it, recorder off and on each
-/// (interleaved, round by round).
+/// Runs of the tuned profile and of its "before" row, recorder off and on each (interleaved,
+/// round by round).
 const RT_TUNED_RUNS: usize = 3;
 
 /// One real-time flight of the bench: the launcher's summary, the plant's latency statistics
@@ -62,15 +60,14 @@ struct Profile {
     runs: usize,
 }
 
-/// Defaults first, then the tuning before session 16, then the current one; each profile flies
-/// recorder off then on (the off row is the on/off reference of the on row). The current
-/// tuning, whose p99s the goals judge, and the one before it fly their pairs `RT_TUNED_RUNS`
-/// times, interleaved round by round (off, on, …) and report the run of median p99 of each
-/// side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls, which hit
-/// either side (p99 on/off 0.57–1.72 in single-run tables). (Session 4's real-time "before:
-/// observers not batched" row, last in session 15's table, was dropped to keep the bench within
-/// its 10 minutes with the tuned "before" row's extra 4 runs: ~1 min longer net; the lockstep
-/// rows still compare batching.)
+/// Defaults first, then their "before" rows, then the tuned profile with the chain not pinned
+/// and no loans ahead, then the tuned profile; each profile flies recorder off then on, or the
+/// one side [`sides_of`] gives it (the off row is the on/off reference of the on row). The
+/// tuned profile, whose p99s the goals judge, and its "before" row fly their pairs
+/// `RT_TUNED_RUNS` times, interleaved round by round (off, on, …) and report the run of median
+/// p99 of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
+/// which hit either side. Observer batching is compared by the lockstep rows only, to keep the
+/// bench within its 10 minutes.
 fn profiles(quick: bool) -> [Profile; 5] {
     let tuned_runs = if quick { 1 } else { RT_TUNED_RUNS };
     let profile = |suffix, env, runs| Profile { suffix, env, runs };

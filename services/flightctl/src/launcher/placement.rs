@@ -30,12 +30,12 @@ fn allowed_cpus() -> &'static [usize] {
 /// recorder on another (`QUAD_PIN_STAGES` / `QUAD_PIN_OBSERVERS` in the children's environment).
 /// The lockstep stages hand each tick on in sequence, so one CPU serves them (they spin-yield to
 /// each other) while the recorder, which needs about half a core, works on the other instead of
-/// competing with spinning stages: +15–24 % (interleaved runs, session 5; bench rows "stages on
-/// CPU 0, observers on CPU 1": +9 % in session 4, +31 % in session 5). Without the recorder the
-/// stages are faster spread over both CPUs (−20 % pinned), so only a recording pipeline is
-/// split. The pair is chosen by the pipeline's name, so that parallel pipelines (tests) spread
-/// over the CPUs. Not used in real time, with `--pin-cpu`, when either variable is already set,
-/// with fewer than 2 CPUs, or with `QUAD_PIN=off`.
+/// competing with spinning stages (`flightctl bench`: "lockstep full stack, recorder on" against
+/// "…, before: not split over the CPUs"). Without the recorder the stages are faster spread
+/// over both CPUs (−20 % pinned), so only a recording pipeline is split. The pair is chosen by
+/// the pipeline's name, so that parallel pipelines (tests) spread over the CPUs. Not used in
+/// real time, with `--pin-cpu`, when either variable is already set, with fewer than 2 CPUs, or
+/// with `QUAD_PIN=off`.
 pub(super) fn default_split(opts: &PipelineSpec) -> Option<(usize, usize)> {
     let recording = opts.stages.iter().any(|(st, _, _)| *st == Stage::Recorder);
     if opts.clock != Clock::Lockstep || opts.pin_cpu.is_some() || !recording {

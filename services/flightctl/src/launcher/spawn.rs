@@ -242,8 +242,8 @@ impl MonitorThread {
 /// START on the lifecycle topic. A START counts by its pid: the monitor, in this process,
 /// announces one too, and counting distinct stages let it stand in for the last spawned one —
 /// the plant then started while the recorder was still opening its topics, and the recorder
-/// missed the first ticks of the topics it opened last (session 9: in lockstep with a larger
-/// observer window it stalled the run 2 s, at 64 the first ticks were silently not recorded).
+/// missed the first ticks of the topics it opened last (in lockstep, with a large observer
+/// window the run stalled 2 s; with a small one the first ticks were silently not recorded).
 fn wait_started(life: &runtime::Input<StageStatus>, procs: &mut [Proc]) -> Result<()> {
     let mut waiting: std::collections::HashSet<u64> =
         procs.iter().map(|p| p.child.id() as u64).collect();
