@@ -627,8 +627,8 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 512), so no
 /// sample is ever overwritten. `QUAD_OBSERVER_WINDOW` sets another (8–252); the bench's row
 /// "lockstep full stack, recorder on, before: iceoryx2 files on the disk, …, window 64" flies
-/// with 64. A wide window lets the recorder's bursts hold the plant up less often (~50 → ~15 ms
-/// a 125 s flight against 120 ticks, lockstep with the recorder ~3 % faster), for ~0.9 MB more
+/// with 64. A wide window lets the recorder's bursts hold the plant up less often (~15 ms a
+/// 125 s flight, ~50 ms at 120 ticks; lockstep with the recorder ~3 % faster), for ~0.9 MB more
 /// shared memory in use (the segments are sized by `max_buffer`). It relies on the launcher
 /// starting the plant only once every observer has started (`launcher::wait_started`):
 /// otherwise the plant can stall 2 s at the window's first tick.
