@@ -56,6 +56,16 @@ fn bad_config_is_refused_by_flightctl_and_quad_stage_naming_file_and_key() {
     let name = pipeline("bad-config");
     // (file, edit, what the error must name besides the file)
     type Edit = Box<dyn Fn(&str) -> String>;
+    // the line of vehicle.toml's `mass = `
+    let vehicle = std::fs::read_to_string(repo_root().join("config/vehicle.toml")).unwrap();
+    let mass_line = format!(
+        "line {}",
+        1 + vehicle
+            .lines()
+            .position(|l| l.starts_with("mass = "))
+            .unwrap()
+    );
+    let mass_names = ["`mass`", mass_line.as_str()];
     let cases: Vec<(&str, Edit, &[&str])> = vec![
         (
             "gains.toml",
@@ -75,7 +85,7 @@ fn bad_config_is_refused_by_flightctl_and_quad_stage_naming_file_and_key() {
         (
             "vehicle.toml",
             Box::new(|t: &str| t.replace("mass = 0.032", "mass = \"heavy\"")),
-            &["`mass`", "line 4"],
+            &mass_names,
         ),
         (
             "gains.toml",

@@ -19,6 +19,9 @@ const HOVER_S: u64 = 10;
 /// up to 1.5 s before the landing.
 const FIRST_KILL: u64 = 3000;
 const LAST_KILL: u64 = (4 + HOVER_S) * 500 - 750;
+/// Ticks (2 ms) of late or missed motor commands one kill may cost: the dead stage's gap until
+/// its successor resumes, ~40 ticks here, with room for a loaded machine (0.3 s).
+const MAX_MISSED_PER_KILL: u64 = 150;
 
 #[derive(Debug)]
 struct Schedule {
@@ -181,11 +184,26 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         missed: s["missed_commands"].as_u64().unwrap_or(0),
     };
     eprintln!("chaos seed {seed}: {plan:?} -> {o:?}");
+    // the monitor saw every sample of the stack (a restarted stage resumes where its
+    // predecessor stopped); a killed recorder is not restarted, so what it did not write after
+    // its kill is not a loss this count knows of
+    if recorder_killed_at.is_none() {
+        assert_eq!(o.samples_lost, 0, "seed {seed} {plan:?}: {o:?}");
+    }
+    // a restart costs the plant at most MAX_MISSED_PER_KILL ticks without a fresh command
+    let bound = MAX_MISSED_PER_KILL * plan.kills.len() as u64;
+    assert!(
+        o.missed <= bound && o.late <= bound,
+        "seed {seed} {plan:?}: {} missed and {} late commands, more than {bound} for {} kills",
+        o.missed,
+        o.late,
+        plan.kills.len()
+    );
     o
 }
 
 fn run_schedules(n: u64) {
-    let mut total = (0, 0, 0u64, 0.0f64);
+    let mut total = (0, 0, 0u64, 0.0f64, 0u64, 0u64);
     for seed in 0..n {
         // every other schedule kills the recorder too
         let o = fly(seed, seed % 2 == 1);
@@ -193,11 +211,12 @@ fn run_schedules(n: u64) {
         total.1 += o.restarts;
         total.2 += o.samples_lost;
         total.3 = total.3.max(o.max_tilt_deg);
-        let _ = (o.late, o.missed);
+        total.4 += o.late;
+        total.5 += o.missed;
     }
     eprintln!(
-        "chaos: {} runs, {} stage kills answered, {} samples lost, max tilt {:.1} deg",
-        total.0, total.1, total.2, total.3
+        "chaos: {} runs, {} stage kills answered, {} samples lost, {} late and {} missed commands, max tilt {:.1} deg",
+        total.0, total.1, total.2, total.4, total.5, total.3
     );
 }
 
@@ -206,7 +225,7 @@ fn seeded_kill_9_schedules_in_real_time_keep_the_vehicle_flying() {
     run_schedules(2);
 }
 
-/// The 20 schedules (~6 min).
+/// The long variant: 20 schedules (~6 min).
 #[test]
 #[ignore]
 fn twenty_seeded_kill_9_schedules() {

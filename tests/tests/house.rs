@@ -9,6 +9,9 @@
 //! runtime's settings table (`services/runtime/src/settings.rs`) or be one of the few that
 //! another program reads, listed below with the file that reads it.
 //!
+//! The third keeps the committed reports honest: REPORT.md carries the hash of the code and
+//! config it was measured with, and it must be the tree's (`scripts/report.sh` regenerates it).
+//!
 //! The words are built from pieces so that this file does not trip its own test.
 
 use integration_tests::repo_root;
@@ -268,5 +271,25 @@ fn every_variable_the_tree_names_is_declared_or_read_elsewhere() {
         "variables named but neither declared in services/runtime/src/settings.rs nor in \
          READ_ELSEWHERE (tests/tests/house.rs) with the file that reads them:\n{}",
         unknown.join("\n")
+    );
+}
+
+/// The committed report was measured with the code and config as they are: REPORT.md carries
+/// the hash of the inputs `experiment all` ran on, and it must be the tree's.
+#[test]
+fn the_committed_report_was_measured_with_the_current_code() {
+    let report = std::fs::read_to_string(repo_root().join("reports/REPORT.md")).unwrap();
+    let prefix = "Inputs (`flightctl experiment inputs`): fnv64 ";
+    let recorded = report
+        .lines()
+        .find_map(|l| l.strip_prefix(prefix))
+        .map(str::trim)
+        .expect("REPORT.md names the hash of its inputs");
+    let now = integration_tests::flightctl(&["experiment", "inputs"]);
+    assert_eq!(
+        recorded,
+        now.trim(),
+        "reports/ were measured with other code or config than the tree's: regenerate them with \
+         `flightctl experiment all` (scripts/report.sh)"
     );
 }

@@ -12,8 +12,8 @@
 //! chunks are 512 KiB (the writer's chunk index: ~1 kB per second of flight), RELIABILITY.md
 //! finding 9.
 //!
-//! Default: ~40 s (32 s hover), sampled every 2 s, windows of 8 s, looser margins. The issue's
-//! 10 minutes (590 s hover, sampled every 10 s, windows of 60 s) is `#[ignore]`:
+//! Default: ~40 s (32 s hover), sampled every 2 s, windows of 8 s, looser margins. The long
+//! variant, 10 minutes (590 s hover, sampled every 10 s, windows of 60 s) is `#[ignore]`:
 //! `cargo test --release -p integration-tests --test soak -- --ignored`.
 
 use integration_tests::*;
@@ -208,7 +208,7 @@ fn soak_40_s_real_time_with_recorder() {
     });
 }
 
-/// The 10 minutes of real time.
+/// The long variant: 10 minutes of real time.
 #[test]
 #[ignore]
 fn soak_10_min_real_time_with_recorder() {

@@ -159,7 +159,8 @@ fn a_hover_held_up_by_ground_effect_is_reported_as_a_failure_not_a_hover() {
     assert_eq!(m["failure"]["reason"], "off_height", "{m}");
     assert!(m["hover_s"].as_f64().unwrap() < 1.0, "{m}");
     assert!(m["rms_height_tracking_m"].as_f64().unwrap() > 0.3, "{m}");
-    // the same error with the thrust trim: a hover at the commanded height
+    // the same error with the thrust trim: a hover at the commanded height, reached within
+    // 3 s of the hover's start (the trim takes out 17 % of the thrust the config expects)
     let (_, s) = fly_run(
         "world-ge-trim",
         &[
@@ -174,7 +175,7 @@ fn a_hover_held_up_by_ground_effect_is_reported_as_a_failure_not_a_hover() {
     );
     let m = &s["metrics"];
     assert!(m["failure"].is_null(), "{m}");
-    assert!(m["hover_s"].as_f64().unwrap() > 19.0, "{m}");
+    assert!(m["hover_s"].as_f64().unwrap() > 17.0, "{m}");
 }
 
 #[test]

@@ -49,6 +49,9 @@ pub enum Which {
     /// Every phase on the plant asked for and on `indoor`, the robustness grid, then
     /// reports/REPORT.md.
     All,
+    /// Print the hash of the reports' inputs (the code and config that decide their numbers);
+    /// REPORT.md carries the one it was measured with.
+    Inputs,
 }
 
 /// The plants `experiment all` runs every phase on: the one asked for, then `indoor` (the
@@ -72,6 +75,13 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         quick: args.quick,
         seed: args.seed,
     };
+    if args.which == Which::Inputs {
+        println!("{}", crate::inputs::hash(&crate::inputs::repo_root())?);
+        return Ok(vec![]);
+    }
+    // measured with the code as it is now
+    let inputs = crate::inputs::hash(&crate::inputs::repo_root())
+        .unwrap_or_else(|e| format!("unknown ({e:#})"));
     std::fs::create_dir_all(&ctx.out_dir)?;
     if args.which != Which::All {
         let s = one(args.which, &ctx, args)?;
@@ -140,7 +150,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
             sections,
         });
     }
-    let p = crate::report::write_report(&ctx.out_dir, &groups)?;
+    let p = crate::report::write_report(&ctx.out_dir, &groups, &inputs)?;
     println!("report: {}", p.display());
     if !failed.is_empty() {
         anyhow::bail!(
@@ -168,6 +178,6 @@ fn one(w: Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
         Which::Heightflow => crate::heightflow::run(ctx),
         Which::Hover => crate::hover::run(ctx),
         Which::Robustness => crate::robustness::run(ctx),
-        Which::All => unreachable!("`all` is run by `run`"),
+        Which::All | Which::Inputs => unreachable!("{w:?} is run by `run`"),
     }
 }

@@ -5,6 +5,7 @@
 //! Identification never reads the plant's truth profile: it learns only from sensor samples.
 
 pub mod cli;
+pub mod inputs;
 pub mod plot;
 pub mod report;
 

@@ -3,12 +3,12 @@
 //! In real time the chain wakes 500 times a second for a few tens of µs, and the recorder wakes
 //! every 10 ms to drain a batch, then compresses and writes behind its queues. At normal
 //! priority a recorder burst that holds the CPU when a stage wakes delays that tick by up to
-//! the scheduler's slice (the default profile's p99 with the recorder ~0.9–1.7 ms against
-//! ~0.3 ms without it, BENCHMARKS.md). Under `SCHED_IDLE` every wake-up of a normal task
+//! the scheduler's slice (`flightctl bench`: the real-time rows with and without the
+//! recorder). Under `SCHED_IDLE` every wake-up of a normal task
 //! preempts the recorder at once — but a SCHED_IDLE task gets almost no CPU while normal tasks
-//! are runnable, so on a busy machine it would fall behind and lose samples (a 21 s run with
-//! two busy loops on the two CPUs: 29,310 samples lost; a rule in the main thread that noticed
-//! long batches noticed only after 5 s, 10,645 samples lost). Hence a watchdog: a thread of its
+//! are runnable, so on a busy machine it would fall behind and lose samples (with two busy loops on the
+//! two CPUs it lost most of a run's samples; a rule in the main thread that watched for long
+//! batches noticed only after seconds). Hence a watchdog: a thread of its
 //! own under the normal policy, asleep but for a look every [`Watchdog::LOOK_NS`], which puts
 //! every thread back under the normal policy for the rest of the run as soon as the main
 //! thread has not come round for [`Watchdog::STALL_NS`] (it comes round at least every 50 ms,

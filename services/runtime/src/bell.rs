@@ -7,8 +7,8 @@
 //! only the cheaper way for a stage of the control chain to sleep until one of its inputs has a sample:
 //! iceoryx2's event is a unix datagram per notification, read back by `recvfrom` after an
 //! `epoll_wait` on the listener's socket; the doorbell is an atomic counter and, only when a
-//! consumer sleeps on it, one `futex` wake (measured on this project's 2-vCPU VM, pipeline on one
-//! CPU: ~7 µs per hop through the WaitSet, ~1 µs for a raw futex hand-over; BENCHMARKS.md).
+//! consumer sleeps on it, one `futex` wake (`flightctl bench` measures a hop both ways: its
+//! WaitSet and futex rows).
 //!
 //! Protocol (no lost wake-ups): a publisher sends the sample, then increments the topic's
 //! `seq` and wakes the futex if `waiters > 0`. A consumer reads the `seq` of its inputs

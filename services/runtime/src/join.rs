@@ -144,7 +144,7 @@ pub fn due_wait_ns(clock: Clock) -> u64 {
 /// same upstream sample (the controller's height: heightflow steps on the attitude estimate
 /// the controller steps on), so that a step finds the sample of its tick as lockstep's join
 /// does, instead of whichever the race left (without the wait, the height of a due tick was
-/// not there yet on 53–56 % of the controller's height ticks; RELIABILITY.md). Bounded: after a wait that
+/// often not there yet). Bounded: after a wait that
 /// ran out (the producer is gone or behind), it does not wait again until the producer has
 /// sent something newer. Lockstep's join waits by itself: there this does nothing.
 pub struct DueWait {

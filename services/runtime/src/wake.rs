@@ -166,9 +166,8 @@ pub fn bells_enabled() -> bool {
 
 /// Doorbells in real time too, unless `QUAD_RT_BELLS=0` (the bench's "before" row). A hop
 /// through the WaitSet is a datagram, an `epoll_wait` and a `recvfrom`; through a doorbell one
-/// `futex` wake: real-time sensor→actuator p50 ~165 vs ~220 µs and p99 ~540 vs ~790 µs on the
-/// AMD EPYC host (default profile, recorder on, medians of 6 + 6 interleaved runs;
-/// BENCHMARKS.md).
+/// `futex` wake, which shortens the real-time sensor→actuator latency (`flightctl bench`, its
+/// real-time rows with and without).
 fn rt_bells_enabled() -> bool {
     settings::rt_bells()
 }
