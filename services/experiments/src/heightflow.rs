@@ -438,14 +438,26 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     sec.row(
         "sign of the uncorrected error",
         "reads lower (\"artificially decreases\")",
-        format!("reads higher ({:+.0} mm)", tm.mean_raw * 1e3),
-        "the slant range d = h/(cosφ cosθ) is longer than h: the write-up's sentence has the sign backwards",
+        format!(
+            "reads {} ({:+.0} mm)",
+            if tm.mean_raw > 0.0 { "higher" } else { "lower" },
+            tm.mean_raw * 1e3
+        ),
+        if tm.mean_raw > 0.0 {
+            "the slant range d = h/(cosφ cosθ) is longer than h: the write-up's sentence has the sign backwards"
+        } else {
+            "as the write-up says"
+        },
     );
     sec.row(
         "flying on the raw range: lowest true height in the tilts",
         "(\"controller adds thrust\" runaway)",
         format!("{} (corrected: {})", mm(dip_off), mm(dip_on)),
-        "the height loop sees the vehicle too high and descends; no runaway",
+        if dip_off < dip_on {
+            "the height loop sees the vehicle too high and descends; no runaway"
+        } else {
+            "no deeper than with the correction"
+        },
     );
     sec.row(
         "vertical velocity during the height test",
@@ -681,6 +693,25 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         vfigs.push(p);
     }
 
+    // the sentences whose truth depends on the run, chosen by its numbers
+    let sign_sentence = if tm.mean_raw > 0.0 {
+        "The uncorrected height reads *higher*, not lower as the write-up says: the slant range \
+         is longer than the height."
+    } else {
+        "The uncorrected height reads lower, as the write-up says."
+    };
+    let dip_sentence = if dip_off < dip_on {
+        "the height loop, seeing the vehicle too high, descends; no thrust runaway."
+    } else {
+        "the height loop does not descend more than with the correction."
+    };
+    let verdict = if fr.attitude > fr.gyro && ft.attitude > ft.gyro {
+        "In maneuvers the plain calibrated gyro is the better compensation, in both segments."
+    } else if fr.attitude > fr.gyro || ft.attitude > ft.gyro {
+        "In maneuvers the plain calibrated gyro is the better compensation in one segment only."
+    } else {
+        "In these maneuvers the attitude rate does no worse than the gyro."
+    };
     sec.text = format!(
         "Both tests fly the stack in a hall (the profile's room enlarged; a held 30° tilt \
          accelerates at 5.7 m/s²) at the write-up's {HOLD_H} m, with scripted attitude steps of the \
@@ -692,10 +723,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
          reads ≈ level and the complementary filter would pull a held tilt's estimate to 0°; the \
          write-up held the vehicle by hand, where it agrees with the tilt). At ≥ {AT_TILT_DEG}° of \
          true tilt the corrected estimate is off by {} RMS, the raw range by {} (mean {:+.0} mm; \
-         h(1/cos − 1) predicts {:+.0} mm). The uncorrected height reads *higher*, not lower as the \
-         write-up says: the slant range is longer than the height. Flying on the raw range, the \
-         height loop therefore descends during tilts (lowest true height {} vs {} with the \
-         correction); there is no thrust runaway.\n\n\
+         h(1/cos − 1) predicts {:+.0} mm). {sign_sentence} Flying on the raw range, the lowest \
+         true height during the tilts was {} against {} with the correction: {dip_sentence}\n\n\
          **Flow.** Translation: ±6° pairs, 0.4 s each (forward, stop, left, stop) and the \
          position hold's return, {:.0}–{:.0} s. Rotation: ±15° rocking every 0.2 s in pitch, then \
          roll, {:.0}–{:.1} s (gyro rate RMS {} rad/s). Velocity RMS error against the true \
@@ -703,18 +732,16 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
          rotation none {} / gyro {} / attitude-rate {}. Without compensation the rotation reads as \
          ω·Δ of velocity; the write-up's gyro compensation removes it ({:.0}× smaller error in the \
          rotation segment).\n\n\
-         **Finding: the attitude-rate compensation is worse than the gyro's in maneuvers.** \
+         **Attitude-rate against gyro compensation in maneuvers.** \
          `Compensation::Attitude` subtracts the rate of the attitude *estimate*, i.e. the gyro plus \
          the complementary filter's correction ρ/((1−ρ)dt)·(θ_acc − θ) ≈ 5 s⁻¹·(θ_acc − θ). In \
          accelerated flight the accelerometer reads ≈ level, so while the vehicle is tilted that \
          term is a false rotation of ≈ 5 s⁻¹ × the tilt, which becomes velocity error: {} vs the \
          gyro's {} in rotation, {} vs {} in translation (the attitude estimate itself is off by {:.1}° \
          / {:.1}° RMS in those segments, for the same reason). It removes a gyro bias from the \
-         velocity in steady hover (services/heightflow unit tests), where θ_acc ≈ θ; for \
-         maneuvering, the plain calibrated gyro is the better compensation, and since this \
-         experiment it is the stack's default (`height_flow.flow_rotation = \"gyro\"`; with the \
-         turn-on bias calibrated away both hold a 600 s hover in 20/20 seeds). The flow flight here \
-         flies the attitude-rate variant so that both are measured on the same data.\n",
+         velocity in steady hover (services/heightflow unit tests), where θ_acc ≈ θ. {verdict} The \
+         stack's default is the gyro (`height_flow.flow_rotation = \"gyro\"`). The flow flight \
+         here flies the attitude-rate variant so that both are measured on the same data.\n",
         mm(tm.rms_corrected),
         mm(tm.rms_raw),
         tm.mean_raw * 1e3,

@@ -327,19 +327,54 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 let v: serde_json::Value = serde_json::from_str(&text)?;
                 println!("pipeline {pipeline} at tick {}", v["tick"]);
-                println!(
-                    "{:<11} {:>8} {:>9} {:>10} {:>9}  {}",
-                    "stage", "pid", "instance", "last tick", "restarts", "health"
-                );
+                let cell = |v: &serde_json::Value| match v {
+                    serde_json::Value::String(s) => s.clone(),
+                    serde_json::Value::Null => "-".into(),
+                    other => other.to_string(),
+                };
+                let mut rows = vec![[
+                    "stage",
+                    "pid",
+                    "instance",
+                    "last tick",
+                    "restarts",
+                    "health",
+                ]
+                .map(String::from)];
                 for p in v["processes"].as_array().into_iter().flatten() {
+                    rows.push(
+                        [
+                            "stage",
+                            "pid",
+                            "instance",
+                            "last_tick",
+                            "restarts",
+                            "health",
+                        ]
+                        .map(|k| cell(&p[k])),
+                    );
+                }
+                // one width per column, over the header and every row
+                let mut w = [0usize; 6];
+                for r in &rows {
+                    for (w, c) in w.iter_mut().zip(r) {
+                        *w = (*w).max(c.chars().count());
+                    }
+                }
+                for r in &rows {
                     println!(
-                        "{:<11} {:>8} {:>9} {:>10} {:>9}  {}",
-                        p["stage"].as_str().unwrap_or(""),
-                        p["pid"],
-                        p["instance"],
-                        p["last_tick"],
-                        p["restarts"],
-                        p["health"].as_str().unwrap_or("")
+                        "{:<w0$}  {:>w1$}  {:>w2$}  {:>w3$}  {:>w4$}  {}",
+                        r[0],
+                        r[1],
+                        r[2],
+                        r[3],
+                        r[4],
+                        r[5],
+                        w0 = w[0],
+                        w1 = w[1],
+                        w2 = w[2],
+                        w3 = w[3],
+                        w4 = w[4]
                     );
                 }
             }
