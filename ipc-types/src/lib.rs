@@ -13,6 +13,7 @@
 
 use iceoryx2::prelude::*;
 
+pub mod python;
 pub mod schema;
 pub mod topics;
 pub use schema::{Field, FieldKind, Schema};

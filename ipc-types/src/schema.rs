@@ -50,6 +50,8 @@ pub trait Schema {
     const FIELDS: &'static [Field];
     /// ros2msg type name, e.g. `quad_msgs/msg/RawImu`.
     const ROS_NAME: &'static str;
+    /// Byte offset of each field of [`Schema::FIELDS`] in the `#[repr(C)]` struct.
+    const OFFSETS: &'static [usize];
 }
 
 /// Maps a Rust field type to its [`FieldKind`].
@@ -93,6 +95,7 @@ macro_rules! schema_struct {
                 $( $crate::schema::Field { name: stringify!($f), kind: <$t as $crate::schema::FieldType>::KIND } ),*
             ];
             const ROS_NAME: &'static str = concat!("quad_msgs/msg/", stringify!($name));
+            const OFFSETS: &'static [usize] = &[ $( ::core::mem::offset_of!($name, $f) ),* ];
         }
         impl $crate::schema::FieldType for $name {
             const KIND: $crate::schema::FieldKind =

@@ -328,6 +328,8 @@ fn realtime(
     // (QUAD_BELLS=0, QUAD_RT_BELLS=0) on its iceoryx2 event
     let bell_topic = [ipc_types::topic_index(&ipc_types::MOTOR_PWM)];
     outs.publish(plant.frame(), false)?;
+    // sensor samples published: the ticks a command is due for
+    let mut published = 1u64;
     let mut published_at = now_ns();
     loop {
         let k = plant.tick();
@@ -406,6 +408,7 @@ fn realtime(
             break;
         }
         outs.publish(plant.frame(), false)?;
+        published += 1;
         published_at = now_ns();
     }
     // the normal scheduler for what is left (files, the teardown): none of it at the priority
@@ -421,7 +424,7 @@ fn realtime(
     let text = format!("late={late} missed={missed} s2a_us={p50:.0}/{p99:.0}/{max:.0}");
     if let Some(path) = &cli.stats {
         let json = format!(
-            "{{\"ticks\": {}, \"late\": {late}, \"missed\": {missed}, \"sensor_to_actuator_us\": {{\"n\": {}, \"p50\": {p50:.2}, \"p99\": {p99:.2}, \"max\": {max:.2}}}}}\n",
+            "{{\"ticks\": {}, \"published\": {published}, \"late\": {late}, \"missed\": {missed}, \"sensor_to_actuator_us\": {{\"n\": {}, \"p50\": {p50:.2}, \"p99\": {p99:.2}, \"max\": {max:.2}}}}}\n",
             plant.tick(),
             latency.n()
         );

@@ -102,6 +102,17 @@ enum Cmd {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// The messages' schemas for other languages: `--python` the ctypes module
+    /// (python/quadstack/messages.py is its output), `--layout` the Rust layout as JSON.
+    Schema {
+        #[arg(long, conflicts_with = "layout", required_unless_present = "layout")]
+        python: bool,
+        #[arg(long)]
+        layout: bool,
+        /// Write here instead of standard output.
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
     /// Every QUAD_ setting of the runtime with its value in effect here, its default, the
     /// tuned profile's value, what it may hold and what it does.
     Settings,
@@ -304,6 +315,23 @@ fn run(cli: Cli) -> Result<()> {
                 .map_err(|e| anyhow::anyhow!("cannot run {}: {e}", rec.display()))?;
             if !st.success() {
                 std::process::exit(st.code().unwrap_or(1));
+            }
+            Ok(())
+        }
+        Cmd::Schema {
+            python,
+            layout: _,
+            output,
+        } => {
+            let text = if python {
+                ipc_types::python::module()
+            } else {
+                ipc_types::python::layout_json()
+            };
+            match output {
+                Some(p) => std::fs::write(&p, text)
+                    .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?,
+                None => print!("{text}"),
             }
             Ok(())
         }

@@ -261,7 +261,7 @@ fn latency_row(p: &Profile, record: bool, all: &[RtRun], r: &RtRun, compared: &s
         &format!(
             "IMU of tick k published → command of tick k received by the plant; {} of {} ticks, {} late, {} missed{}{}{}{}",
             l["n"],
-            r.plant["ticks"],
+            r.plant["published"],
             r.plant["late"],
             r.plant["missed"],
             r.steal

@@ -1,0 +1,314 @@
+"""The flight stack's messages as ctypes structures.
+
+Generated from ipc-types by `flightctl schema --python`; do not edit (a test compares this
+file with the generator's output and each class with the Rust layout).
+"""
+
+import ctypes
+
+LAYOUT_VERSION = 2
+
+
+class Header(ctypes.Structure):
+    """quad_msgs/Header (nested in the messages)."""
+
+    _fields_ = [
+        ("tick", ctypes.c_uint64),
+        ("sim_time_ns", ctypes.c_uint64),
+        ("instance_id", ctypes.c_uint64),
+        ("seq", ctypes.c_uint64),
+    ]
+
+
+class RawImu(ctypes.Structure):
+    """quad.RawImu.v1 on `quad/raw_imu` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("gyro_dps", ctypes.c_double * 3),
+        ("accel_g", ctypes.c_double * 3),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.RawImu.v1"
+
+
+class Range(ctypes.Structure):
+    """quad.Range.v1 on `quad/range` (every 10 ticks, 50 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("distance_m", ctypes.c_double),
+        ("status", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Range.v1"
+
+
+class Flow(ctypes.Structure):
+    """quad.Flow.v2 on `quad/flow` (every 5 ticks, 100 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("flow_rad_s", ctypes.c_double * 2),
+        ("window_s", ctypes.c_double),
+        ("counts", ctypes.c_int64 * 2),
+        ("valid", ctypes.c_uint64),
+        ("squal", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Flow.v2"
+
+
+class Truth(ctypes.Structure):
+    """quad.Truth.v1 on `quad/truth` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("position", ctypes.c_double * 3),
+        ("velocity", ctypes.c_double * 3),
+        ("quaternion", ctypes.c_double * 4),
+        ("euler", ctypes.c_double * 3),
+        ("body_rates", ctypes.c_double * 3),
+        ("rotor_speed", ctypes.c_double * 4),
+        ("rotor_thrust", ctypes.c_double * 4),
+        ("impact_speed", ctypes.c_double),
+        ("on_ground", ctypes.c_uint64),
+        ("events", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Truth.v1"
+
+
+class Battery(ctypes.Structure):
+    """quad.Battery.v1 on `quad/battery` (every 5 ticks, 100 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("voltage_v", ctypes.c_double),
+        ("status", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Battery.v1"
+
+
+class Tachometer(ctypes.Structure):
+    """quad.Tachometer.v1 on `quad/rig/tachometer` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("rotor_speed", ctypes.c_double * 4),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Tachometer.v1"
+
+
+class ImuCal(ctypes.Structure):
+    """quad.ImuCal.v1 on `quad/imu` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("gyro", ctypes.c_double * 3),
+        ("accel", ctypes.c_double * 3),
+        ("gyro_bias", ctypes.c_double * 3),
+        ("win_sum", ctypes.c_double * 3),
+        ("win_sumsq", ctypes.c_double * 3),
+        ("win_acc_min", ctypes.c_double),
+        ("win_acc_max", ctypes.c_double),
+        ("win_count", ctypes.c_uint64),
+        ("restarts", ctypes.c_uint64),
+        ("cal_state", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.ImuCal.v1"
+
+
+class AttitudeEst(ctypes.Structure):
+    """quad.Attitude.v1 on `quad/attitude` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("euler", ctypes.c_double * 3),
+        ("rates", ctypes.c_double * 3),
+        ("accel_angles", ctypes.c_double * 2),
+        ("rho", ctypes.c_double),
+        ("mode", ctypes.c_uint64),
+        ("valid", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Attitude.v1"
+
+
+class HeightEst(ctypes.Structure):
+    """quad.HeightFlow.v2 on `quad/height` (every 5 ticks, 100 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("height", ctypes.c_double),
+        ("vz", ctypes.c_double),
+        ("v_body", ctypes.c_double * 2),
+        ("position", ctypes.c_double * 2),
+        ("h_meas", ctypes.c_double),
+        ("range_raw", ctypes.c_double),
+        ("v_flow_meas", ctypes.c_double * 2),
+        ("last_range_tick", ctypes.c_uint64),
+        ("last_flow_tick", ctypes.c_uint64),
+        ("range_rejected", ctypes.c_uint64),
+        ("flow_rejected", ctypes.c_uint64),
+        ("height_valid", ctypes.c_uint64),
+        ("flow_squal", ctypes.c_uint64),
+        ("flow_outliers", ctypes.c_uint64),
+        ("range_outliers", ctypes.c_uint64),
+        ("range_gate_run", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.HeightFlow.v2"
+
+
+class Setpoint(ctypes.Structure):
+    """quad.Setpoint.v3 on `quad/setpoint` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("height", ctypes.c_double),
+        ("position", ctypes.c_double * 2),
+        ("yaw", ctypes.c_double),
+        ("attitude", ctypes.c_double * 2),
+        ("alt_integral", ctypes.c_double),
+        ("pos_integral", ctypes.c_double * 2),
+        ("phase", ctypes.c_uint64),
+        ("phase_tick", ctypes.c_uint64),
+        ("override_att", ctypes.c_uint64),
+        ("armed", ctypes.c_uint64),
+        ("torque_trim", ctypes.c_double * 3),
+        ("trim_rates", ctypes.c_double * 3),
+        ("trim_applied", ctypes.c_double * 3),
+        ("trim_applied_lp", ctypes.c_double * 3),
+        ("battery_v", ctypes.c_double),
+        ("low_battery_tick", ctypes.c_uint64),
+        ("land_reason", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Setpoint.v3"
+
+
+class AttitudeCmd(ctypes.Structure):
+    """quad.AttitudeCmd.v1 on `quad/attitude_cmd` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("euler", ctypes.c_double * 3),
+        ("rates", ctypes.c_double * 3),
+        ("accel", ctypes.c_double * 3),
+        ("thrust", ctypes.c_double),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.AttitudeCmd.v1"
+
+
+class ThrustMoments(ctypes.Structure):
+    """quad.ThrustMoments.v1 on `quad/thrust_moments` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("thrust", ctypes.c_double),
+        ("moments", ctypes.c_double * 3),
+        ("armed", ctypes.c_uint64),
+        ("phase", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.ThrustMoments.v1"
+
+
+class MotorPwm(ctypes.Structure):
+    """quad.MotorPwm.v2 on `quad/motor_pwm` (every tick, 500 Hz)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("pwm", ctypes.c_double * 4),
+        ("thrust", ctypes.c_double * 4),
+        ("flags", ctypes.c_uint64),
+        ("clamped", ctypes.c_uint64),
+        ("battery_v", ctypes.c_double),
+        ("compensation", ctypes.c_double),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.MotorPwm.v2"
+
+
+class StageStatus(ctypes.Structure):
+    """quad.StageStatus.v1 on `quad/lifecycle` (event-driven)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("stage", ctypes.c_uint64),
+        ("event", ctypes.c_uint64),
+        ("pid", ctypes.c_uint64),
+        ("status", ctypes.c_int64),
+        ("steps", ctypes.c_uint64),
+        ("rejected", ctypes.c_uint64),
+        ("layout_version", ctypes.c_uint64),
+        ("text", ctypes.c_uint64 * 8),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.StageStatus.v1"
+
+
+class ObserverAck(ctypes.Structure):
+    """quad.ObserverAck.v1 on `quad/observer_ack` (event-driven)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("lost", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.ObserverAck.v1"
+
+
+# topic name -> payload class
+TOPICS = {
+    "quad/raw_imu": RawImu,
+    "quad/range": Range,
+    "quad/flow": Flow,
+    "quad/truth": Truth,
+    "quad/battery": Battery,
+    "quad/rig/tachometer": Tachometer,
+    "quad/imu": ImuCal,
+    "quad/attitude": AttitudeEst,
+    "quad/height": HeightEst,
+    "quad/setpoint": Setpoint,
+    "quad/attitude_cmd": AttitudeCmd,
+    "quad/thrust_moments": ThrustMoments,
+    "quad/motor_pwm": MotorPwm,
+    "quad/lifecycle": StageStatus,
+    "quad/observer_ack": ObserverAck,
+}
