@@ -22,6 +22,8 @@ const LAST_KILL: u64 = (4 + HOVER_S) * 500 - 750;
 /// Ticks (2 ms) of late or missed motor commands one kill may cost: the dead stage's gap until
 /// its successor resumes, ~40 ticks here, with room for a loaded machine (0.3 s).
 const MAX_MISSED_PER_KILL: u64 = 150;
+/// Samples the supervisor's monitor may miss in a run (of ~100,000 it observes).
+const MAX_MONITOR_LOST: u64 = 200;
 
 #[derive(Debug)]
 struct Schedule {
@@ -184,12 +186,21 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         missed: s["missed_commands"].as_u64().unwrap_or(0),
     };
     eprintln!("chaos seed {seed}: {plan:?} -> {o:?}");
-    // the monitor saw every sample of the stack (a restarted stage resumes where its
+    // the recording holds every sample of the stack (a restarted stage resumes where its
     // predecessor stopped); a killed recorder is not restarted, so what it did not write after
-    // its kill is not a loss this count knows of
+    // its kill is not a loss this count knows of. The supervisor's monitor, an observer for the
+    // metrics, may miss a few samples on a loaded machine while it restarts a stage: bounded.
     if recorder_killed_at.is_none() {
-        assert_eq!(o.samples_lost, 0, "seed {seed} {plan:?}: {o:?}");
+        let recorder = &s["recorder"];
+        assert_eq!(
+            recorder["lost_total"], 0,
+            "seed {seed} {plan:?}: {recorder}"
+        );
     }
+    assert!(
+        o.samples_lost <= MAX_MONITOR_LOST,
+        "seed {seed} {plan:?}: {o:?}"
+    );
     // a restart costs the plant at most MAX_MISSED_PER_KILL ticks without a fresh command
     let bound = MAX_MISSED_PER_KILL * plan.kills.len() as u64;
     assert!(

@@ -67,7 +67,9 @@ impl Restarts {
         }
         std::thread::sleep(RESTART_BACKOFF * (1 << recent.min(4)) as u32);
         // state lives in outputs: hand the newest outputs to the new instance
-        save_resume(&spec.work_dir, st, &latest.lock().unwrap())?;
+        // (a copy: the monitor thread must not wait on the files being written)
+        let newest = latest.lock().unwrap().clone();
+        save_resume(&spec.work_dir, st, &newest)?;
         let mut resume_args = args.clone();
         resume_args.push("--resume".into());
         resume_args.push(spec.work_dir.display().to_string());
