@@ -20,8 +20,9 @@ const HOVER_S: u64 = 10;
 const FIRST_KILL: u64 = 3000;
 const LAST_KILL: u64 = (4 + HOVER_S) * 500 - 750;
 /// Ticks (2 ms) of late or missed motor commands one kill may cost: the dead stage's gap until
-/// its successor resumes, ~40 ticks here, with room for a loaded machine (0.3 s).
-const MAX_MISSED_PER_KILL: u64 = 150;
+/// its successor resumes, ~40 ticks on an idle machine and ~280 with a build beside it; 1 s
+/// catches a restart that does not resume, which misses every tick after it.
+const MAX_MISSED_PER_KILL: u64 = 500;
 /// Samples the supervisor's monitor may miss in a run (of ~100,000 it observes).
 const MAX_MONITOR_LOST: u64 = 200;
 

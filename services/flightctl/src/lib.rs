@@ -5,6 +5,7 @@ pub mod harness;
 pub mod launcher;
 pub mod monitor;
 pub mod replay;
+pub mod topic;
 pub mod trace;
 
 pub use harness::{fly, RunSpec, Stack, TickOut};

@@ -116,6 +116,9 @@ enum Cmd {
     /// Every QUAD_ setting of the runtime with its value in effect here, its default, the
     /// tuned profile's value, what it may hold and what it does.
     Settings,
+    /// A running pipeline's topics: `list` (type, rate, writer, readers, live ports), `hz TOPIC`,
+    /// `echo TOPIC [--field F]` (decoded by the recording's schema).
+    Topic(flightctl::topic::TopicArgs),
     /// Status of every process of a running pipeline (pid, instance, binary, last tick, health).
     Status {
         #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
@@ -335,6 +338,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Cmd::Topic(args) => flightctl::topic::run(&args),
         Cmd::Settings => {
             print!("{}", runtime::settings::table());
             Ok(())

@@ -51,6 +51,7 @@ pub mod lifecycle;
 pub mod logging;
 pub mod observer;
 pub mod pacing;
+pub mod peek;
 pub mod placement;
 pub mod ports;
 pub mod resume;
