@@ -1,6 +1,7 @@
 //! `flightctl`: the launcher and tools of the flight stack, and the in-process harness.
 
 pub mod bench;
+pub mod columns;
 pub mod harness;
 pub mod launcher;
 pub mod monitor;

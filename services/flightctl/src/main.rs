@@ -386,29 +386,7 @@ fn run(cli: Cli) -> Result<()> {
                         .map(|k| cell(&p[k])),
                     );
                 }
-                // one width per column, over the header and every row
-                let mut w = [0usize; 6];
-                for r in &rows {
-                    for (w, c) in w.iter_mut().zip(r) {
-                        *w = (*w).max(c.chars().count());
-                    }
-                }
-                for r in &rows {
-                    println!(
-                        "{:<w0$}  {:>w1$}  {:>w2$}  {:>w3$}  {:>w4$}  {}",
-                        r[0],
-                        r[1],
-                        r[2],
-                        r[3],
-                        r[4],
-                        r[5],
-                        w0 = w[0],
-                        w1 = w[1],
-                        w2 = w[2],
-                        w3 = w[3],
-                        w4 = w[4]
-                    );
-                }
+                print!("{}", flightctl::columns::render(&rows, &[1, 2, 3, 4]));
             }
             Ok(())
         }

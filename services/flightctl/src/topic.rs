@@ -154,27 +154,7 @@ fn list(pipeline: &str) -> Result<()> {
             s,
         ]);
     }
-    let mut w = [0usize; 7];
-    for r in &rows {
-        for (w, c) in w.iter_mut().zip(r) {
-            *w = (*w).max(c.chars().count());
-        }
-    }
-    for r in &rows {
-        let line: Vec<String> = r
-            .iter()
-            .zip(w)
-            .enumerate()
-            .map(|(i, (c, w))| {
-                if i >= 5 {
-                    format!("{c:>w$}")
-                } else {
-                    format!("{c:<w$}")
-                }
-            })
-            .collect();
-        println!("{}", line.join("  ").trim_end());
-    }
+    print!("{}", crate::columns::render(&rows, &[5, 6]));
     if open == 0 {
         runtime::domain::sweep_if_only_global_mgmt(pipeline);
         bail!("pipeline `{pipeline}` has none of its topics open (is it running?)");

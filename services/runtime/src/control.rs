@@ -1,6 +1,6 @@
 //! The supervisor's control service (request-response) and its client.
 
-use crate::domain::{domain_config, sweep_if_only_global_mgmt};
+use crate::domain::{client_node, sweep_if_only_global_mgmt};
 use crate::runtime::Runtime;
 use anyhow::{anyhow, Result};
 use iceoryx2::port::server::Server;
@@ -63,12 +63,7 @@ pub fn request(pipeline: &str, req: ControlRequest, timeout: Duration) -> Result
 }
 
 fn request_once(pipeline: &str, req: ControlRequest, timeout: Duration) -> Result<ControlResponse> {
-    let config = domain_config(pipeline)?;
-    let node = NodeBuilder::new()
-        .config(&config)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow!("{e:?}"))?;
+    let (_, node) = client_node(pipeline)?;
     let svc = open(&node)?;
     let client = svc
         .client_builder()

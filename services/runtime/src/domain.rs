@@ -81,6 +81,18 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     Ok(config)
 }
 
+/// A node in `pipeline`'s domain for a client from outside the pipeline (the control client,
+/// `flightctl topic`): its signals stay the program's. Returns the domain's config too.
+pub fn client_node(pipeline: &str) -> Result<(Config, Node<ipc::Service>)> {
+    let config = domain_config(pipeline)?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow!("{e:?}"))?;
+    Ok((config, node))
+}
+
 /// Connections of publishers that went away with samples still queued, which a subscriber
 /// keeps until it has read them: iceoryx2's default is 128, and every `receive` and every
 /// `has_samples` walks all of those slots plus one per possible publisher — 130 slots for a

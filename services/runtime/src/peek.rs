@@ -4,7 +4,7 @@
 //! one more reader, which no writer waits for (lockstep waits only for the stages and the
 //! observers that acknowledge ticks).
 
-use crate::domain::{domain_config, existing_type_name};
+use crate::domain::{client_node, existing_type_name};
 use anyhow::{anyhow, Result};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -24,12 +24,7 @@ impl<T: Message> Peek<T> {
     /// Opens `T`'s topic in `pipeline`; `None` when no process of the pipeline has it open.
     /// An error names both types when the running pipeline's differs from this binary's.
     pub fn open(pipeline: &str) -> Result<Option<Self>> {
-        let config = domain_config(pipeline)?;
-        let node = NodeBuilder::new()
-            .config(&config)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow!("{e:?}"))?;
+        let (config, node) = client_node(pipeline)?;
         let spec = T::TOPIC;
         let name: ServiceName = spec
             .name
