@@ -626,9 +626,7 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 
 /// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 512), so no
-/// sample is ever overwritten. `QUAD_OBSERVER_WINDOW` sets another (8–252); the bench's row
-/// "lockstep full stack, recorder on, before: iceoryx2 files on the disk, …, window 64" flies
-/// with 64. A wide window lets the recorder's bursts hold the plant up less often (~15 ms a
+/// sample is ever overwritten. A wide window lets the recorder's bursts hold the plant up less often (~15 ms a
 /// 125 s flight, ~50 ms at 120 ticks; lockstep with the recorder ~3 % faster), for ~0.9 MB more
 /// shared memory in use (the segments are sized by `max_buffer`). It relies on the launcher
 /// starting the plant only once every observer has started (`launcher::wait_started`):

@@ -32,13 +32,11 @@ const ALLOWED: &[(&str, &str)] = &[];
 
 /// Variables with the project's prefix that programs other than the runtime read, each with a
 /// file that reads it (checked: the file names it, and the runtime's table does not).
-const READ_ELSEWHERE: [(&str, &str); 16] = [
+const READ_ELSEWHERE: [(&str, &str); 14] = [
     ("QUAD_CONFIG", "services/config/src/lib.rs"),
     ("QUAD_PIN", "services/flightctl/src/launcher/placement.rs"),
     ("QUAD_PLANT_STATS", "plant/src/bin/plant.rs"),
     ("QUAD_PLANT_LATENCY_CSV", "plant/src/bin/plant.rs"),
-    ("QUAD_RECORDER_RT_IDLE", "services/recorder/src/yielding.rs"),
-    ("QUAD_RECORDER_WRITER_NICE", "services/recorder/src/main.rs"),
     ("QUAD_TEST_LOG_DIR", "tests/src/lib.rs"),
     ("QUAD_SKIP_BUILD", "scripts/launch.sh"),
     ("QUAD_APT_PACKAGES", "scripts/setup-python.sh"),

@@ -325,7 +325,7 @@ fn realtime(
         cli.latency_csv.as_ref().map(|_| Vec::new());
     let spin = runtime::anticipation_ns(Clock::Realtime);
     // the plant sleeps on the mixer's doorbell (one futex wake per tick), or without doorbells
-    // (QUAD_BELLS=0, QUAD_RT_BELLS=0) on its iceoryx2 event
+    // (QUAD_BELLS=0) on its iceoryx2 event
     let bell_topic = [ipc_types::topic_index(&ipc_types::MOTOR_PWM)];
     outs.publish(plant.frame(), false)?;
     // sensor samples published: the ticks a command is due for

@@ -435,7 +435,7 @@ fn record(
     // not, and lower writers only let their queues (and the heap) run deeper (the 10-minute
     // real-time soak's recorder grew 25.9 → 28.2 MB with them, over its 3 % + 1 MB bound)
     let nice = if common.clock == runtime::Clock::Lockstep {
-        writer_nice()
+        WRITER_NICE
     } else {
         0
     };
@@ -449,7 +449,7 @@ fn record(
     }
     // real time: under SCHED_IDLE while it keeps up, back to normal for good once it falls
     // behind (yielding.rs)
-    let watchdog = (common.clock != runtime::Clock::Lockstep && yielding::enabled())
+    let watchdog = (common.clock != runtime::Clock::Lockstep)
         .then(yielding::Watchdog::start)
         .flatten();
     let mut last_ack = None;
@@ -540,20 +540,9 @@ fn cpu_seconds() -> f64 {
 }
 
 /// Nice value of the writer threads (MCAP, Rerun columns, and the Rerun SDK's own batcher and
-/// file writer) in lockstep: `QUAD_RECORDER_WRITER_NICE`, default [`WRITER_NICE`]; 0 leaves
-/// them alone.
-fn writer_nice() -> i32 {
-    std::env::var("QUAD_RECORDER_WRITER_NICE")
-        .ok()
-        .and_then(|v| v.parse::<i32>().ok())
-        .unwrap_or(WRITER_NICE)
-        .clamp(0, 19)
-}
-
-/// The writers compress and write behind bounded queues and can wait; the main thread, whose
-/// acknowledgements the lockstep plant waits for, and the pipeline's stages cannot. At nice 10
-/// the writers yield the CPU to them (`flightctl bench`: the row "lockstep full stack, recorder
-/// on, before: writer threads at nice 0" flies with `QUAD_RECORDER_WRITER_NICE=0`).
+/// file writer) in lockstep. The writers compress and write behind bounded queues and can wait;
+/// the main thread, whose acknowledgements the lockstep plant waits for, and the pipeline's
+/// stages cannot. At nice 10 the writers yield the CPU to them.
 const WRITER_NICE: i32 = 10;
 
 /// Whether the writer threads were lowered (lockstep), and whether they were put back.

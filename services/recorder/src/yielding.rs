@@ -15,7 +15,6 @@
 //! every 10 ms in flight). The subscribers' buffers (512 samples, ≥ 1 s at the base rate) cover
 //! that.
 //!
-//! `QUAD_RECORDER_RT_IDLE=0` keeps the normal policy throughout (the bench's "before" row).
 //! Lockstep is unchanged: there the plant waits for the recorder's acknowledgements.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
@@ -101,11 +100,6 @@ impl Watchdog {
         }
         self.returned.load(Relaxed) != 0
     }
-}
-
-/// Whether real-time recording starts under SCHED_IDLE (`QUAD_RECORDER_RT_IDLE`, default on).
-pub fn enabled() -> bool {
-    std::env::var("QUAD_RECORDER_RT_IDLE").map_or(true, |v| v != "0")
 }
 
 /// Puts thread `tid` (0: the calling one) under `policy`.

@@ -37,8 +37,7 @@ pub fn iox_root() -> std::path::PathBuf {
 }
 
 /// iceoryx2 configuration of a pipeline's domain: its prefix and the management root
-/// ([`iox_root`], created owner-only if missing). An error on a bad `QUAD_IOX_CLEANUP` or
-/// `QUAD_IOX_EXPIRED_BUFFER`.
+/// ([`iox_root`], created owner-only if missing).
 pub fn domain_config(pipeline: &str) -> Result<Config> {
     check_pipeline_name(pipeline)?;
     let mut config = Config::default();
@@ -67,17 +66,13 @@ pub fn domain_config(pipeline: &str) -> Result<Config> {
     // again on node creation, on every service open (28 per stage) and on node drop — each
     // node state it builds formats the whole config — and would be most of a stage's start-up
     // (~60 M instructions, callgrind) and ~2 ms of its exit.
-    // (`QUAD_IOX_CLEANUP=iceoryx2` keeps iceoryx2's: the bench's "before" row)
-    if !settings::iox_cleanup_by_iceoryx2()? {
-        config.global.node.cleanup_dead_nodes_on_creation = false;
-        config.global.node.cleanup_dead_nodes_on_destruction = false;
-        config.global.service.cleanup_dead_nodes_on_open = false;
-    }
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
     config
         .defaults
         .publish_subscribe
-        .subscriber_expired_connection_buffer =
-        settings::iox_expired_buffer()?.unwrap_or_else(widest_publishers);
+        .subscriber_expired_connection_buffer = expired_connection_buffer();
     Ok(config)
 }
 
@@ -100,12 +95,9 @@ pub fn client_node(pipeline: &str) -> Result<(Config, Node<ipc::Service>)> {
 /// most of a lockstep stage's receive cost. A topic has at most `max_publishers` writers alive
 /// (16 on the lifecycle topic, 2 elsewhere), and our subscribers copy every sample out at once
 /// (no borrows outlive a `take`), so that many expired connections at once cover every
-/// publisher of a topic dying with data queued. `QUAD_IOX_EXPIRED_BUFFER` sets it (2..=1024;
-/// 128 restores iceoryx2's default, for the bench's "before" row).
+/// publisher of a topic dying with data queued.
 pub fn expired_connection_buffer() -> usize {
-    settings::IOX_EXPIRED_BUFFER
-        .int_or_default()
-        .map_or_else(widest_publishers, |n| n as usize)
+    widest_publishers()
 }
 
 /// The most publishers a topic of the table may have.

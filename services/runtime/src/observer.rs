@@ -4,7 +4,6 @@
 //! ([`drain_until_complete`]).
 
 use crate::pacing;
-use crate::settings;
 use crate::Clock;
 use anyhow::Result;
 use ipc_types::Stage;
@@ -32,12 +31,10 @@ pub fn drain_until_complete(mut drain: impl FnMut() -> Result<bool>) -> Result<(
 }
 
 /// How far the plant may run ahead of the slowest observer in lockstep, in ticks:
-/// [`ipc_types::OBSERVER_WINDOW`], or `QUAD_OBSERVER_WINDOW` (8 to 252, so that an observer's
-/// buffer of [`observer_buffer`] samples fits every topic's `max_buffer`; the bench's "before"
-/// rows). The plant and the observers must agree: the launcher passes its environment to all
-/// of them.
+/// [`ipc_types::OBSERVER_WINDOW`] (an observer's buffer of [`observer_buffer`] samples fits
+/// every topic's `max_buffer`).
 pub fn observer_window() -> u64 {
-    settings::observer_window()
+    ipc_types::OBSERVER_WINDOW
 }
 
 /// An observer's subscriber buffer: twice the window and a margin, so no sample is overwritten.
@@ -54,10 +51,9 @@ pub fn observer_buffer() -> usize {
 /// (it may have waited for us). In real time the plant does not wait for observers: they sleep
 /// a fixed [`ObserverBatch::REAL_TIME_SLEEP_NS`] after each batch (5 ticks), so that they wake
 /// 100 times a second instead of 500 and leave the CPUs to the control chain; their subscriber
-/// buffers hold more than 2 × [`observer_window`] samples. `QUAD_OBSERVER_BATCH=0`: no batching.
+/// buffers hold more than 2 × [`observer_window`] samples.
 #[derive(Debug, Clone)]
 pub struct ObserverBatch {
-    enabled: bool,
     clock: Clock,
     window: u64,
     sleep_ns: u64,
@@ -70,10 +66,8 @@ impl ObserverBatch {
     /// Real time: the sleep after each batch.
     pub const REAL_TIME_SLEEP_NS: u64 = 10_000_000;
 
-    /// Batching on, unless `QUAD_OBSERVER_BATCH=0`.
     pub fn new(clock: Clock) -> ObserverBatch {
         ObserverBatch {
-            enabled: settings::observer_batch(),
             clock,
             window: observer_window(),
             sleep_ns: match clock {
@@ -87,9 +81,6 @@ impl ObserverBatch {
     /// Call after a batch is drained and acknowledged up to `tick`: adapts the sleep to the
     /// ticks this batch held (lockstep), then sleeps.
     pub fn after(&mut self, tick: u64) {
-        if !self.enabled {
-            return;
-        }
         if self.clock != Clock::Lockstep {
             pacing::sleep_until(pacing::now_ns() + self.sleep_ns);
             return;

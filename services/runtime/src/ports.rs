@@ -38,13 +38,6 @@ pub struct Output<T: Message> {
     due_bell: Option<(usize, &'static TopicSpec)>,
 }
 
-/// Whether outputs loan their next sample ahead where the process has time to spare
-/// ([`Runtime::prepare_outputs`]: real time with anticipation, `QUAD_RT_SPIN_US`, the tuned
-/// profile), unless `QUAD_LOAN_AHEAD=0` (the bench's "before" row).
-pub(crate) fn loan_ahead() -> bool {
-    crate::settings::loan_ahead()
-}
-
 /// A sample of `T` loaned from its publisher, not yet written.
 type Loaned<T> =
     iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, std::mem::MaybeUninit<T>, ()>;
@@ -350,9 +343,6 @@ impl Runtime {
     /// processes wrote since the last tick: ~2 µs a topic in real time on the AMD EPYC host,
     /// 0.4 µs in lockstep, where it stays in the send (the CPU has no idle time to move it to).
     pub fn prepare_outputs(&self) {
-        if !self.loan_ahead {
-            return;
-        }
         self.prepares.borrow_mut().retain(|prepare| prepare());
     }
 }
@@ -415,8 +405,6 @@ mod tests {
         let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
         let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
         let mut tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
-        // (whatever QUAD_LOAN_AHEAD says)
-        tx.loan_ahead = true;
         let mut out = tx.publisher::<ImuCal>().unwrap();
         let _ = input.pending();
         // the lifecycle output and this one

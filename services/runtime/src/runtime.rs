@@ -8,7 +8,7 @@ use crate::handover;
 use crate::observer::is_observer;
 use crate::pacing;
 use crate::placement::{stages_share_a_cpu, tune_thread};
-use crate::ports::{loan_ahead, Output};
+use crate::ports::Output;
 use crate::settings;
 use crate::spin::{anticipation_ns, spin_budget_ns, spin_for_input, Schedule, SPIN_LOCKSTEP_US};
 use crate::wake::{bell_sleep_max, open_bells, Wake};
@@ -39,13 +39,10 @@ pub struct Runtime {
     pub(crate) rejected: u64,
     pub(crate) last_tick: u64,
     pub(crate) last_beat: Option<u64>,
-    /// The pipeline's doorbells ([`bell`]; `QUAD_BELLS=0`: none; `QUAD_RT_BELLS=0`: none in
-    /// real time).
+    /// The pipeline's doorbells ([`bell`]; `QUAD_BELLS=0`: none).
     pub(crate) bells: Option<std::sync::Arc<bell::Bells>>,
     /// Loans a sample ahead for one of this process's outputs; false once the output is gone.
     pub(crate) prepares: std::cell::RefCell<Vec<Box<dyn Fn() -> bool>>>,
-    /// [`crate::ports::loan_ahead`], read once.
-    pub(crate) loan_ahead: bool,
     /// Whether [`Runtime::enter_realtime`] is still to come (at the first loop's start).
     pub(crate) realtime_due: bool,
     /// Whether this thread is under SCHED_FIFO ([`Runtime::enter_realtime`] took it).
@@ -77,7 +74,7 @@ impl Runtime {
             })?;
         let _ = node.try_cleanup_dead_nodes();
         restrict_shm(&args.pipeline);
-        let bells = open_bells(&args.pipeline, args.clock);
+        let bells = open_bells(&args.pipeline);
         tune_thread(stage, args.clock, bells.is_some());
         let mut rt = Runtime {
             stage,
@@ -93,7 +90,6 @@ impl Runtime {
             last_beat: None,
             bells,
             prepares: Default::default(),
-            loan_ahead: loan_ahead(),
             realtime_due: true,
             fifo: false,
         };
@@ -227,10 +223,9 @@ impl Runtime {
                 if silent == SILENT_WARN {
                     silent += 1;
                     tracing::warn!(
-                        "{}: an input arrived without ringing its doorbell (a publisher started with {}=0 or {}=0, or built without doorbells): its samples are read up to {} ms late",
+                        "{}: an input arrived without ringing its doorbell (a publisher started with {}=0, or built without doorbells): its samples are read up to {} ms late",
                         self.stage.name(),
                         settings::BELLS.name,
-                        settings::RT_BELLS.name,
                         max / 1_000_000
                     );
                 }

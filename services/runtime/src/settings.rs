@@ -85,35 +85,10 @@ pub const IOX_ROOT: Setting = Setting {
     kind: Kind::Dir,
     doc: "iceoryx2's management root; unset or empty: /dev/shm/quadstack-iceoryx2-<uid>/ (`iox_root`)",
 };
-pub const IOX_CLEANUP: Setting = Setting {
-    name: "QUAD_IOX_CLEANUP",
-    kind: Kind::word(&["runtime", "iceoryx2"], "runtime"),
-    doc: "who cleans dead nodes: the runtime once per process, or iceoryx2 on every node creation, service open and node drop (`domain_config`)",
-};
-pub const IOX_EXPIRED_BUFFER: Setting = Setting {
-    name: "QUAD_IOX_EXPIRED_BUFFER",
-    kind: Kind::int(2, 1024, None),
-    doc: "expired publisher connections a subscriber keeps; unset: the widest topic's max_publishers; 128: iceoryx2's default (`expired_connection_buffer`)",
-};
 pub const BELLS: Setting = Setting {
     name: "QUAD_BELLS",
     kind: Kind::switch(true),
     doc: "futex doorbells for the plant and stages; off: they wait in the WaitSet (`bell`)",
-};
-pub const RT_BELLS: Setting = Setting {
-    name: "QUAD_RT_BELLS",
-    kind: Kind::switch(true),
-    doc: "the doorbells in real time too (`bells_enabled`)",
-};
-pub const DUE_BELLS: Setting = Setting {
-    name: "QUAD_DUE_BELLS",
-    kind: Kind::switch(true),
-    doc: "in lockstep, a stage wakes on its primary input only on its output's due ticks (`OnDueTicks`)",
-};
-pub const LOAN_AHEAD: Setting = Setting {
-    name: "QUAD_LOAN_AHEAD",
-    kind: Kind::switch(true),
-    doc: "outputs loan their next sample while the process waits (`Runtime::prepare_outputs`)",
 };
 pub const SPIN_US: Setting = Setting {
     name: "QUAD_SPIN_US",
@@ -165,16 +140,6 @@ pub const RT_CPU_LATENCY_US: Setting = Setting {
     kind: Kind::int(0, i32::MAX as i64, None),
     doc: "real time: the CPU wake-up latency asked of the kernel, µs (/dev/cpu_dma_latency, needs root); unset: none (`CpuLatencyRequest`)",
 };
-pub const OBSERVER_WINDOW: Setting = Setting {
-    name: "QUAD_OBSERVER_WINDOW",
-    kind: Kind::int(8, 252, Some(ipc_types::OBSERVER_WINDOW as i64)),
-    doc: "ticks the plant may run ahead of the slowest observer in lockstep (`observer_window`)",
-};
-pub const OBSERVER_BATCH: Setting = Setting {
-    name: "QUAD_OBSERVER_BATCH",
-    kind: Kind::switch(true),
-    doc: "observers wake in batches (`ObserverBatch`)",
-};
 
 /// Every setting of the runtime.
 pub const ALL: &[&Setting] = &[
@@ -182,12 +147,7 @@ pub const ALL: &[&Setting] = &[
     &CLOCK,
     &INSTANCE,
     &IOX_ROOT,
-    &IOX_CLEANUP,
-    &IOX_EXPIRED_BUFFER,
     &BELLS,
-    &RT_BELLS,
-    &DUE_BELLS,
-    &LOAN_AHEAD,
     &SPIN_US,
     &SPIN_OBSERVER_US,
     &HANDOVER,
@@ -198,8 +158,6 @@ pub const ALL: &[&Setting] = &[
     &RT_SPIN_US,
     &DUE_WAIT_US,
     &RT_CPU_LATENCY_US,
-    &OBSERVER_WINDOW,
-    &OBSERVER_BATCH,
 ];
 
 /// The real-time tuning profile (`flightctl run --realtime --tuned`, the bench's "tuned" rows):
@@ -468,34 +426,9 @@ pub fn iox_root() -> Option<PathBuf> {
     IOX_ROOT.dir()
 }
 
-/// `QUAD_IOX_CLEANUP=iceoryx2`: iceoryx2 cleans dead nodes itself.
-pub fn iox_cleanup_by_iceoryx2() -> Result<bool> {
-    Ok(IOX_CLEANUP.word()? == "iceoryx2")
-}
-
-/// `QUAD_IOX_EXPIRED_BUFFER`, if set.
-pub fn iox_expired_buffer() -> Result<Option<usize>> {
-    Ok(IOX_EXPIRED_BUFFER.int()?.map(|n| n as usize))
-}
-
 /// `QUAD_BELLS`.
 pub fn bells() -> bool {
     BELLS.switch_or_default()
-}
-
-/// `QUAD_RT_BELLS`.
-pub fn rt_bells() -> bool {
-    RT_BELLS.switch_or_default()
-}
-
-/// `QUAD_DUE_BELLS`.
-pub fn due_bells() -> bool {
-    DUE_BELLS.switch_or_default()
-}
-
-/// `QUAD_LOAN_AHEAD`.
-pub fn loan_ahead() -> bool {
-    LOAN_AHEAD.switch_or_default()
 }
 
 /// `QUAD_SPIN_OBSERVER_US` for an observer, else `QUAD_SPIN_US`, in µs, if set.
@@ -549,18 +482,6 @@ pub fn due_wait_us() -> u64 {
 /// `QUAD_RT_CPU_LATENCY_US`, µs, if set.
 pub fn rt_cpu_latency_us() -> Result<Option<i32>> {
     Ok(RT_CPU_LATENCY_US.int()?.map(|us| us as i32))
-}
-
-/// `QUAD_OBSERVER_WINDOW`, ticks.
-pub fn observer_window() -> u64 {
-    OBSERVER_WINDOW
-        .int_or_default()
-        .unwrap_or(ipc_types::OBSERVER_WINDOW as i64) as u64
-}
-
-/// `QUAD_OBSERVER_BATCH`.
-pub fn observer_batch() -> bool {
-    OBSERVER_BATCH.switch_or_default()
 }
 
 /// `RUST_LOG`, `tracing`'s filter, if set.

@@ -94,7 +94,7 @@ impl<'a> OnDueTicks<'a> {
     ) -> OnDueTicks<'a> {
         OnDueTicks {
             input,
-            due_bell: (clock == Clock::Lockstep && bells && due_ticks_enabled())
+            due_bell: (clock == Clock::Lockstep && bells)
                 .then(|| bell::due_bell(input_topic, output))
                 .flatten(),
             own: topic_index(input_topic),
@@ -116,22 +116,15 @@ impl<'a> OnDueTicks<'a> {
             Some((d, o)) if d == due => {
                 if own.wrapping_sub(o) as u64 > 4 * self.period && !self.warned.replace(true) {
                     tracing::warn!(
-                        "{}: its input {} rings its doorbell but not the due-tick one (a publisher built without due-tick doorbells): this stage wakes only on its timeout, and the run slows down; rebuild that stage against the same tree, or run with {}=0",
+                        "{}: its input {} rings its doorbell but not the due-tick one (a publisher built without due-tick doorbells): this stage wakes only on its timeout, and the run slows down; rebuild that stage against the same tree",
                         rt.stage.name(),
                         TOPICS[self.own].name,
-                        settings::DUE_BELLS.name
                     );
                 }
             }
             _ => self.mark.set(Some((due, own))),
         }
     }
-}
-
-/// `QUAD_DUE_BELLS=0`: stages wake on every sample of their primary input in lockstep (the
-/// bench's "before" row).
-fn due_ticks_enabled() -> bool {
-    settings::due_bells()
 }
 
 impl Wake for OnDueTicks<'_> {
@@ -164,17 +157,11 @@ pub fn bells_enabled() -> bool {
     settings::bells()
 }
 
-/// Doorbells in real time too, unless `QUAD_RT_BELLS=0` (the bench's "before" row). A hop
-/// through the WaitSet is a datagram, an `epoll_wait` and a `recvfrom`; through a doorbell one
-/// `futex` wake, which shortens the real-time sensor→actuator latency (`flightctl bench`, its
-/// real-time rows with and without).
-fn rt_bells_enabled() -> bool {
-    settings::rt_bells()
-}
-
-/// The pipeline's doorbells, if enabled and the kernel has them.
-pub(crate) fn open_bells(pipeline: &str, clock: Clock) -> Option<std::sync::Arc<bell::Bells>> {
-    if !bells_enabled() || (clock != Clock::Lockstep && !rt_bells_enabled()) {
+/// The pipeline's doorbells, if enabled and the kernel has them; in real time too: a hop
+/// through the WaitSet is a datagram, an `epoll_wait` and a `recvfrom`, through a doorbell one
+/// `futex` wake, which shortens the real-time sensor→actuator latency.
+pub(crate) fn open_bells(pipeline: &str) -> Option<std::sync::Arc<bell::Bells>> {
+    if !bells_enabled() {
         return None;
     }
     match bell::Bells::open(pipeline) {

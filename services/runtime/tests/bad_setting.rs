@@ -3,7 +3,7 @@
 //! call before a runtime exists fall back to the default. A test file of its own: it sets
 //! variables of its process's environment.
 
-use runtime::settings::{BELLS, OBSERVER_WINDOW, RT_SPIN_US};
+use runtime::settings::{BELLS, DUE_WAIT_US, RT_SPIN_US};
 use runtime::{prepare_domain, sweep_shm, Clock, CommonArgs, Runtime};
 
 #[test]
@@ -24,9 +24,9 @@ fn a_bad_value_refuses_the_process_and_names_the_variable() {
     // outside a runtime: the default, and a warning
     let bells = runtime::bells_enabled();
     let rt_spin = runtime::anticipation_ns(Clock::Realtime);
-    std::env::set_var(OBSERVER_WINDOW.name, "300");
-    let window = runtime::observer_window();
-    for s in [&BELLS, &RT_SPIN_US, &OBSERVER_WINDOW] {
+    std::env::set_var(DUE_WAIT_US.name, "5000");
+    let due_wait = runtime::settings::due_wait_us();
+    for s in [&BELLS, &RT_SPIN_US, &DUE_WAIT_US] {
         std::env::remove_var(s.name);
     }
     // valid again: it starts
@@ -50,6 +50,6 @@ fn a_bad_value_refuses_the_process_and_names_the_variable() {
     assert!(run_refused.contains(BELLS.name), "{run_refused}");
     assert!(bells, "the default: doorbells on");
     assert_eq!(rt_spin, 0, "the default: no anticipation");
-    assert_eq!(window, ipc_types::OBSERVER_WINDOW);
+    assert_eq!(due_wait, 200, "the default: 200 µs");
     started.expect("with valid settings the process starts");
 }

@@ -24,23 +24,10 @@ const SPLIT_NO_BELLS: Env = &[
     ("QUAD_BELLS", "0"),
 ];
 const SPLIT: Env = &[("QUAD_PIN_STAGES", "0"), ("QUAD_PIN_OBSERVERS", "1")];
-const UNBATCHED: Env = &[("QUAD_OBSERVER_BATCH", "0"), ("QUAD_PIN", "off")];
 const NOT_SPLIT: Env = &[("QUAD_PIN", "off")];
-const WRITERS_NICE_0: Env = &[("QUAD_RECORDER_WRITER_NICE", "0")];
-// iceoryx2's own defaults and a narrow observer window: iceoryx2's files on the disk with its
-// own dead-node cleanups, its 128 expired connections per subscriber, and the plant 64 ticks
-// ahead of the observers at most
-const IOX_DEFAULTS: Env = &[
-    ("QUAD_IOX_ROOT", "/tmp/iceoryx2/"),
-    ("QUAD_IOX_CLEANUP", "iceoryx2"),
-    ("QUAD_IOX_EXPIRED_BUFFER", "128"),
-    ("QUAD_OBSERVER_WINDOW", "64"),
-];
 // on the recording split's shared CPU: always sleep on the doorbells instead of the hand-over
 // the plant measures and chooses
 const SLEEP_HANDOVER: Env = &[("QUAD_HANDOVER", "sleep")];
-// heightflow woken by every attitude estimate instead of only by the due-tick doorbell
-const EVERY_TICK: Env = &[("QUAD_DUE_BELLS", "0")];
 
 /// One full-stack row: its label, whether the recorder runs, the CPU the whole pipeline is
 /// pinned to, and the environment it flies in.
@@ -65,7 +52,7 @@ const fn full_stack(
     }
 }
 
-const FULL_STACK: [FullStack; 16] = [
+const FULL_STACK: [FullStack; 11] = [
     full_stack(
         "lockstep full stack, recorder off, before: no spin",
         false,
@@ -79,28 +66,10 @@ const FULL_STACK: [FullStack; 16] = [
         NO_SPIN,
     ),
     full_stack(
-        "lockstep full stack, recorder off, before: observers not batched",
-        false,
-        None,
-        UNBATCHED,
-    ),
-    full_stack(
-        "lockstep full stack, recorder on, before: observers not batched",
-        true,
-        None,
-        UNBATCHED,
-    ),
-    full_stack(
         "lockstep full stack, recorder on, before: not split over the CPUs",
         true,
         None,
         NOT_SPLIT,
-    ),
-    full_stack(
-        "lockstep full stack, recorder on, before: writer threads at nice 0",
-        true,
-        None,
-        WRITERS_NICE_0,
     ),
     full_stack(
         "lockstep full stack, recorder on, before: no doorbells",
@@ -109,22 +78,10 @@ const FULL_STACK: [FullStack; 16] = [
         NO_BELLS,
     ),
     full_stack(
-        "lockstep full stack, recorder on, before: iceoryx2 files on the disk, its own cleanups, 128 expired connections, window 64",
-        true,
-        None,
-        IOX_DEFAULTS,
-    ),
-    full_stack(
         "lockstep full stack, recorder on, before: the hand-over always by sleeping",
         true,
         None,
         SLEEP_HANDOVER,
-    ),
-    full_stack(
-        "lockstep full stack, recorder on, before: heightflow woken on every tick",
-        true,
-        None,
-        EVERY_TICK,
     ),
     full_stack("lockstep full stack, recorder off", false, None, &[]),
     full_stack("lockstep full stack, recorder on", true, None, &[]),
@@ -153,10 +110,6 @@ const FULL_STACK: [FullStack; 16] = [
         SPLIT,
     ),
 ];
-
-/// The "before" row flown every round, like the default rows, so that it compares with them
-/// median to median.
-const LATEST_BEFORE: &str = "before: heightflow woken on every tick";
 
 /// What one lockstep flight of the full stack measured.
 struct Flight {
@@ -220,12 +173,12 @@ fn test_stage(bed: &Bed) -> Result<Row> {
 }
 
 /// Full stack, multi-process, lockstep: every row flown `rounds` times, the rows interleaved in
-/// each round (a load change hits them alike). The other "before" rows fly once, so that the
-/// bench stays within its 10 minutes on a slow host; [`LATEST_BEFORE`] flies every round.
+/// each round (a load change hits them alike). The "before" rows fly once, so that the
+/// bench stays within its 10 minutes on a slow host.
 fn fly_full_stack(bed: &Bed) -> Result<Vec<Vec<Flight>>> {
     let hover = if bed.quick { 5.0 } else { 120.0 };
     let rounds = if bed.quick { 1 } else { 3 };
-    let every_round = |label: &str| !label.contains(", before: ") || label.ends_with(LATEST_BEFORE);
+    let every_round = |label: &str| !label.contains(", before: ");
     let mut flights: Vec<Vec<Flight>> = FULL_STACK.iter().map(|_| Vec::new()).collect();
     for round in 0..rounds {
         for (i, run) in FULL_STACK.iter().enumerate() {

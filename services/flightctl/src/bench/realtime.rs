@@ -9,21 +9,18 @@ use crate::launcher::{self, RunOptions};
 use anyhow::Result;
 use runtime::Clock;
 
-/// The tuned profile with two of its measures off, a "before" row: [`RT_TUNED`] with the
-/// chain left to the kernel's placement (`QUAD_RT_PIN=off`) and no samples loaned ahead
-/// (`QUAD_LOAN_AHEAD=0`), both at once. A unit test keeps it [`RT_TUNED`] but for those two.
+/// The tuned profile with one of its measures off, a "before" row: [`RT_TUNED`] with the
+/// chain left to the kernel's placement (`QUAD_RT_PIN=off`). A unit test keeps it
+/// [`RT_TUNED`] but for that one.
 pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
     ("QUAD_RT_SPIN_US", "400"),
     ("QUAD_RT_PRIORITY", "10"),
     ("QUAD_RT_CPU_LATENCY_US", "0"),
     ("QUAD_RT_PIN", "off"),
-    ("QUAD_LOAN_AHEAD", "0"),
 ];
 
-// real time: the recorder at the normal policy throughout, not under SCHED_IDLE
-const RECORDER_RT_NORMAL: Env = &[("QUAD_RECORDER_RT_IDLE", "0")];
 // real time: the stages and the plant wake in the WaitSet, not on the doorbells
-const RT_NO_BELLS: Env = &[("QUAD_RT_BELLS", "0")];
+const RT_NO_BELLS: Env = &[("QUAD_BELLS", "0")];
 
 /// Runs of the tuned profile and of its "before" row, recorder off and on each (interleaved,
 /// round by round).
@@ -60,27 +57,22 @@ struct Profile {
     runs: usize,
 }
 
-/// Defaults first, then their "before" rows, then the tuned profile with the chain not pinned
-/// and no loans ahead, then the tuned profile; each profile flies recorder off then on, or the
+/// Defaults first, then their "before" row, then the tuned profile with the chain not pinned,
+/// then the tuned profile; each profile flies recorder off then on, or the
 /// one side [`sides_of`] gives it (the off row is the on/off reference of the on row). The
 /// tuned profile, whose p99s the goals judge, and its "before" row fly their pairs
 /// `RT_TUNED_RUNS` times, interleaved round by round (off, on, …) and report the run of median
 /// p99 of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
 /// which hit either side. Observer batching is compared by the lockstep rows only, to keep the
 /// bench within its 10 minutes.
-fn profiles(quick: bool) -> [Profile; 5] {
+fn profiles(quick: bool) -> [Profile; 4] {
     let tuned_runs = if quick { 1 } else { RT_TUNED_RUNS };
     let profile = |suffix, env, runs| Profile { suffix, env, runs };
     [
         profile("", &[], 1),
-        profile(", before: no doorbells in real time", RT_NO_BELLS, 1),
+        profile(", before: no doorbells", RT_NO_BELLS, 1),
         profile(
-            ", before: recorder at the normal policy",
-            RECORDER_RT_NORMAL,
-            1,
-        ),
-        profile(
-            ", tuned, before: the chain not pinned, no loans ahead",
+            ", tuned, before: the chain not pinned",
             RT_TUNED_BEFORE,
             tuned_runs,
         ),
@@ -88,12 +80,9 @@ fn profiles(quick: bool) -> [Profile; 5] {
     ]
 }
 
-/// The sides (recorder off, on) a profile flies: the normal-policy profile has no recorder-off
-/// row of its own (the defaults' is its reference).
+/// The sides (recorder off, on) a profile flies.
 fn sides_of(env: Env) -> &'static [bool] {
-    if env == RECORDER_RT_NORMAL {
-        &[true]
-    } else if env == RT_NO_BELLS {
+    if env == RT_NO_BELLS {
         // compared with the defaults' recorder-off row
         &[false]
     } else {
@@ -317,11 +306,11 @@ fn steal_ms() -> Option<u64> {
 mod tests {
     use super::*;
 
-    /// The tuned "before" row differs from the tuned profile in the two settings its label
-    /// names and nothing else, whatever the profile becomes.
+    /// The tuned "before" row differs from the tuned profile in the setting its label names
+    /// and nothing else, whatever the profile becomes.
     #[test]
-    fn the_tuned_before_row_is_the_tuned_profile_but_for_its_two_changes() {
-        let changed = [("QUAD_RT_PIN", "off"), ("QUAD_LOAN_AHEAD", "0")];
+    fn the_tuned_before_row_is_the_tuned_profile_but_for_its_change() {
+        let changed = [("QUAD_RT_PIN", "off")];
         let mut expected: Vec<(&str, &str)> = RT_TUNED
             .iter()
             .copied()

@@ -62,7 +62,6 @@ fn values_mean_what_the_table_says() {
         assert_eq!(BELLS.parse_switch(Some(v)).unwrap(), on, "{v}");
     }
     assert!(BELLS.parse_switch(None).unwrap());
-    assert!(OBSERVER_BATCH.parse_switch(None).unwrap());
     // numbers: in range, white space around them ignored; unset: the default or none
     assert_eq!(RT_CPU_LATENCY_US.parse_int(Some(" 20 ")).unwrap(), Some(20));
     assert_eq!(RT_CPU_LATENCY_US.parse_int(None).unwrap(), None);
@@ -70,20 +69,12 @@ fn values_mean_what_the_table_says() {
     assert_eq!(DUE_WAIT_US.parse_int(None).unwrap(), Some(200));
     assert_eq!(RT_SPIN_US.parse_int(None).unwrap(), Some(0));
     assert_eq!(RT_PRIORITY.parse_int(None).unwrap(), Some(0));
-    assert_eq!(
-        OBSERVER_WINDOW.parse_int(None).unwrap(),
-        Some(ipc_types::OBSERVER_WINDOW as i64)
-    );
     assert_eq!(PIN_STAGES.parse_int(Some("-1")).unwrap(), Some(-1));
     // words
     assert_eq!(HANDOVER.parse_word(None).unwrap(), "auto");
     assert_eq!(HANDOVER.parse_word(Some("yield")).unwrap(), "yield");
     assert_eq!(RT_PIN.parse_word(None).unwrap(), "off");
-    assert_eq!(IOX_CLEANUP.parse_word(None).unwrap(), "runtime");
-    assert_eq!(
-        IOX_CLEANUP.parse_word(Some("iceoryx2")).unwrap(),
-        "iceoryx2"
-    );
+    assert_eq!(RT_PIN.parse_word(Some("chain")).unwrap(), "chain");
     // a reader of another kind is an error, not a guess
     assert!(BELLS.parse_int(Some("1")).is_err());
     assert!(SPIN_US.parse_switch(Some("1")).is_err());
@@ -110,10 +101,10 @@ fn errors_name_the_variable_the_value_and_the_choices() {
             RT_SPIN_US.name
         )
     );
-    let e = format!("{:#}", LOAN_AHEAD.parse_switch(Some("yes")).unwrap_err());
+    let e = format!("{:#}", BELLS.parse_switch(Some("yes")).unwrap_err());
     assert_eq!(
         e,
-        format!("{}=`yes`: expected on, off, 1 or 0", LOAN_AHEAD.name)
+        format!("{}=`yes`: expected on, off, 1 or 0", BELLS.name)
     );
 }
 
