@@ -1,8 +1,9 @@
 //! Chaos: during a real-time hover, kill -9 random stages on a seeded schedule (ChaCha8). Each
 //! run must end without collision, tilt < 15°, every kill answered by a restart, no stale
 //! /dev/shm files and no message-version refusal (IncompatibleTypes) on restart. Some
-//! schedules also kill the recorder: its MCAP is then readable up to its last second and
-//! `rerun rrd verify` passes on what it wrote.
+//! schedules also kill the recorder: its MCAP is then readable up to its last second,
+//! `rerun rrd verify` passes on what it wrote, and the restarted recorder writes the next
+//! segment, whose gap `samples_lost` counts.
 //!
 //! Default: 2 schedules × 10 s hover (~40 s). The 20-schedule variant is `#[ignore]` (~6 min):
 //! `cargo test --release -p integration-tests --test chaos -- --ignored`.
@@ -154,15 +155,22 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     let tilt = m["max_tilt_deg"].as_f64().unwrap();
     assert!(tilt < 15.0, "seed {seed} {plan:?}: tilt {tilt}");
     // every kill answered by exactly one restart, of that stage, for that reason
-    let r = s["restarts"].as_array().unwrap();
+    let all = s["restarts"].as_array().unwrap();
+    let (rec, r): (Vec<_>, Vec<_>) = all.iter().partition(|r| r[0] == "recorder");
+    assert_eq!(rec.len(), plan.recorder.is_some() as usize, "seed {seed}: {all:?}");
     assert_eq!(r.len(), plan.kills.len(), "seed {seed} {plan:?}: {r:?}");
     for ((_, stage), r) in plan.kills.iter().zip(r) {
         assert_eq!(r[0], *stage, "seed {seed}: {r:?}");
         assert!(r[2].as_str().unwrap().contains("SIGKILL"), "{r:?}");
     }
+    // what no segment of the recording holds (a killed recorder's last chunk and its restart)
+    let mut unrecorded = 0;
     match recorder_killed_at {
         Some(t) => {
             check_killed_recording(&dir, t as f64 * TICK_S);
+            let rec = &s["recording"];
+            assert_eq!(rec["segments"].as_array().map(Vec::len), Some(2), "{rec}");
+            unrecorded = rec["unrecorded_total"].as_u64().unwrap();
         }
         None => {
             // the lifecycle topic as recorded shows every exit and restart
@@ -188,9 +196,9 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     };
     eprintln!("chaos seed {seed}: {plan:?} -> {o:?}");
     // the recording holds every sample of the stack (a restarted stage resumes where its
-    // predecessor stopped); a killed recorder is not restarted, so what it did not write after
-    // its kill is not a loss this count knows of. The supervisor's monitor, an observer for the
-    // metrics, may miss a few samples on a loaded machine while it restarts a stage: bounded.
+    // predecessor stopped) but for a killed recorder's gap, counted in `unrecorded`. The
+    // supervisor's monitor, an observer for the metrics, may miss a few samples on a loaded
+    // machine while it restarts a stage: bounded.
     if recorder_killed_at.is_none() {
         let recorder = &s["recorder"];
         assert_eq!(
@@ -199,8 +207,8 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         );
     }
     assert!(
-        o.samples_lost <= MAX_MONITOR_LOST,
-        "seed {seed} {plan:?}: {o:?}"
+        o.samples_lost >= unrecorded && o.samples_lost - unrecorded <= MAX_MONITOR_LOST,
+        "seed {seed} {plan:?}: {o:?}, {unrecorded} unrecorded"
     );
     // a restart costs the plant at most MAX_MISSED_PER_KILL ticks without a fresh command
     let bound = MAX_MISSED_PER_KILL * plan.kills.len() as u64;

@@ -237,19 +237,112 @@ fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
         .map(|(pid, _)| pid)
 }
 
+/// What a run whose recorder was killed once and restarted left: two segments, each readable on
+/// its own (the official MCAP reader, `rerun rrd verify`), one restart of the recorder, the gap
+/// between the segments measured, and `samples_lost` counting every sample that neither holds.
+/// Returns the summary's `recording`.
+fn check_segments(dir: &std::path::Path, s: &serde_json::Value) -> serde_json::Value {
+    let r = s["restarts"].as_array().unwrap();
+    assert_eq!(r.len(), 1, "{r:?}");
+    assert_eq!(r[0][0], "recorder");
+    let rec = s["recording"].clone();
+    let segs = rec["segments"].as_array().expect("segments reported");
+    assert_eq!(segs.len(), 2, "{rec}");
+    assert_eq!(segs[1]["file"], "run.1.mcap");
+    assert!(segs[1]["damaged"].is_null(), "{rec}");
+    let gaps = rec["gaps"].as_array().unwrap();
+    assert_eq!(gaps.len(), 1, "{rec}");
+    let gap_s = gaps[0]["unrecorded_s"].as_f64().unwrap();
+    // the kill loses the segment's unfinished chunk and the queue behind it, then the restart
+    assert!(gap_s > 0.0 && gap_s < 5.0, "{rec}");
+    let unrecorded = rec["unrecorded_total"].as_u64().unwrap();
+    // at 500 Hz, every topic of the chain misses the gap's ticks
+    let ticks = gap_s / TICK_S;
+    assert!(
+        unrecorded as f64 >= 8.0 * ticks,
+        "{unrecorded} unrecorded over {ticks} ticks: {rec}"
+    );
+    assert!(s["samples_lost"].as_u64().unwrap() >= unrecorded, "{s}");
+    let last = segs[1]["last_tick"].as_u64().unwrap();
+    assert!(last + 2 >= s["metrics"]["ticks"].as_u64().unwrap_or(last), "{s}");
+    let j = check("check_mcap.py", &[dir.join("run.1.mcap").to_str().unwrap()]);
+    assert!(j["quad/truth"]["count"].as_u64().unwrap() > 400, "{j}");
+    check(
+        "check_rrd.py",
+        &[
+            dir.join("run.1.rrd").to_str().unwrap(),
+            "--streamed",
+            "--verify",
+            "--expect-entity",
+            "/topics/truth/position:200",
+        ],
+    );
+    rec
+}
+
 #[test]
-fn kill_9_of_the_recorder_leaves_an_mcap_readable_to_its_last_second() {
+fn kill_9_of_the_recorder_restarts_it_into_the_next_segment() {
     let _cpus = cpus_shared();
     let (name, out, mut child, pid) =
         start_run_with_recorder("killrec", &["--realtime", "--duration", "4"]);
     std::thread::sleep(Duration::from_secs(4));
     unsafe { libc::kill(pid, libc::SIGKILL) };
     let st = child.wait().unwrap();
-    assert!(st.success(), "the flight goes on without its recorder");
+    assert!(st.success(), "the flight goes on while its recorder restarts");
     let dir = run_dir(&out);
     assert_no_shm(&name);
     // the recorder ran ~4 s of real time: all but the last second must be there
     check_killed_recording(&dir, 3.5);
+    let s = summary(&dir);
+    check_segments(&dir, &s);
+    // `convert` takes the segments as one run: one .rrd with the truth of both
+    let whole = dir.join("whole.rrd");
+    flightctl(&["convert", dir.to_str().unwrap(), "--output", whole.to_str().unwrap()]);
+    let truth_ticks = s["recording"]["segments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|g| g["last_tick"].as_u64().unwrap() - g["first_tick"].as_u64().unwrap())
+        .sum::<u64>();
+    check(
+        "check_rrd.py",
+        &[
+            whole.to_str().unwrap(),
+            "--verify",
+            "--expect-entity",
+            // a row per truth sample
+            &format!("/topics/truth/position:{truth_ticks}"),
+        ],
+    );
+}
+
+/// In lockstep a killed recorder is restarted into the next segment too, and a replay of each
+/// stage over the two segments is bit-identical: past the gap it resumes from the stage's first
+/// recorded output, as a restarted stage does.
+#[test]
+fn a_lockstep_run_with_a_restarted_recorder_replays_bit_for_bit_over_its_segments() {
+    let _cpus = cpus_shared();
+    let (name, out, mut child, pid) = start_run_with_recorder("segments", &["--duration", "120"]);
+    // well into the hover (the pipeline flies tens of times faster than real time)
+    wait_tick(&name, 20_000);
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    assert!(child.wait().unwrap().success());
+    assert_no_shm(&name);
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    assert_eq!(s["metrics"]["landed"], true, "{}", s["metrics"]);
+    check_segments(&dir, &s);
+    for stage in [
+        Stage::Sensors,
+        Stage::Attitude,
+        Stage::Heightflow,
+        Stage::Controller,
+        Stage::Mixer,
+    ] {
+        let r = flightctl::replay::replay_stage(&dir, stage, &[]).unwrap();
+        assert!(r.divergence.is_none(), "{stage:?}: {}", r.divergence.unwrap());
+        assert!(r.compared > 10_000, "{stage:?}: {}", r.compared);
+    }
 }
 
 #[test]
@@ -376,18 +469,21 @@ fn a_stalled_lockstep_recorder_is_waited_for_and_loses_nothing() {
 /// A lockstep recorder killed mid-flight does not hold the run up: its process is gone, so the
 /// plant flies on without it after its 2 s grace.
 #[test]
-fn a_killed_lockstep_recorder_does_not_hold_the_run_up() {
+fn a_recorder_killed_at_the_start_of_a_lockstep_run_does_not_hold_it_up() {
     let _cpus = cpus_shared();
     let (name, out, mut child, pid) = start_run_with_recorder("killedrec", &["--duration", "30"]);
     unsafe { libc::kill(pid, libc::SIGKILL) };
     assert!(
         child.wait().unwrap().success(),
-        "the flight goes on without its recorder"
+        "the flight goes on while its recorder restarts"
     );
     assert_no_shm(&name);
-    let s = summary(&run_dir(&out));
+    let dir = run_dir(&out);
+    let s = summary(&dir);
     assert_eq!(s["completed"], true);
     assert_eq!(s["metrics"]["landed"], true, "{}", s["metrics"]);
+    assert_eq!(s["restarts"][0][0], "recorder", "{}", s["restarts"]);
+    assert!(dir.join("run.1.mcap").exists());
 }
 
 #[test]

@@ -5,7 +5,7 @@ use anyhow::{anyhow, bail, Result};
 use ipc_types::*;
 use quad_config::StackConfig;
 pub use recording::topic;
-use recording::{decode, read_messages};
+use recording::{decode, read_run, Recorded};
 use runtime::{CommonArgs, Output, Runtime};
 use std::collections::HashMap;
 use std::path::Path;
@@ -110,67 +110,180 @@ fn compare<T: Message>(recorded: &[T], replayed: &[T]) -> (usize, Option<Diverge
     (n, None)
 }
 
+/// A stage's replay over a run's segments: the stage `new` for the first segment, and for each
+/// later one (the recording has a gap before it) `resume`d from that segment's first recorded
+/// output — state lives in outputs — with its tick; `run` steps it on a segment's inputs after
+/// that tick. Returns what it computed, every segment's in order.
+fn over_segments<S, O>(
+    segs: &[&[Recorded]],
+    new: impl Fn() -> S,
+    resume: impl Fn(&[Recorded]) -> Result<Option<(S, u64)>>,
+    run: impl Fn(&mut S, &[Recorded], Option<u64>) -> Result<Vec<O>>,
+) -> Result<Vec<O>> {
+    let mut out = Vec::new();
+    for (i, m) in segs.iter().enumerate() {
+        let (mut s, after) = if i == 0 {
+            (new(), None)
+        } else {
+            match resume(m)? {
+                Some((s, tick)) => (s, Some(tick)),
+                None => continue, // no output of the stage in this segment
+            }
+        };
+        out.extend(run(&mut s, m, after)?);
+    }
+    Ok(out)
+}
+
+/// Whether a message of tick `tick` is one a stage resumed after `after` steps on.
+fn after(tick: u64, after: Option<u64>) -> bool {
+    after.is_none_or(|a| tick > a)
+}
+
+/// The first recorded `T` of a segment.
+fn first<T: Message>(m: &[Recorded]) -> Result<Option<T>> {
+    match m.iter().find(|r| r.topic == T::TOPIC.name) {
+        Some(r) => decode::<T>(&r.data).map(Some),
+        None => Ok(None),
+    }
+}
+
 /// Re-runs `stage` on its recorded inputs with `cfg` and compares with its recorded outputs.
+/// `path` is a recording or a run's segments ([`recording::read_run`]): over a gap between
+/// segments the stage resumes from its first output after the gap, as a restarted stage does.
 pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageReplay> {
-    let read = read_messages(path)?;
+    let read = read_run(path)?;
     if let Some(e) = &read.error {
-        bail!("{e}");
+        if read.segment_starts.len() < 2 {
+            bail!("{e}");
+        }
+        // a recorder killed mid-write leaves its segment's last chunk unfinished
+        eprintln!("flightctl: warning: {e}; replaying what was readable");
     }
     let cfg = recorded_config(&read.metadata)?.with_overrides(sets)?;
     let m = &read.messages;
+    let mut bounds = read.segment_starts.clone();
+    bounds.push(m.len());
+    let segs: Vec<&[Recorded]> = bounds.windows(2).map(|w| &m[w[0]..w[1]]).collect();
     let by_tick = |v: Vec<Battery>| -> HashMap<u64, Battery> {
         v.into_iter().map(|r| (r.header.tick, r)).collect()
     };
     let (compared, divergence) = match stage {
         Stage::Sensors => {
-            let mut s = sensors::Frontend::new(&cfg);
-            let out: Vec<ImuCal> = topic::<RawImu>(m)?.iter().map(|x| s.step(x)).collect();
+            let out = over_segments(
+                &segs,
+                || sensors::Frontend::new(&cfg),
+                |m| Ok(first::<ImuCal>(m)?.map(|o| (sensors::Frontend::resume(&cfg, &o), o.header.tick))),
+                |s, m, a| {
+                    Ok(topic::<RawImu>(m)?
+                        .iter()
+                        .filter(|x| after(x.header.tick, a))
+                        .map(|x| s.step(x))
+                        .collect())
+                },
+            )?;
             compare(&topic::<ImuCal>(m)?, &out)
         }
         Stage::Attitude => {
-            let mut s = attitude::Estimator::new(&cfg);
-            let out: Vec<AttitudeEst> = topic::<ImuCal>(m)?.iter().map(|x| s.step(x)).collect();
+            let out = over_segments(
+                &segs,
+                || attitude::Estimator::new(&cfg),
+                |m| {
+                    Ok(first::<AttitudeEst>(m)?
+                        .map(|o| (attitude::Estimator::resume(&cfg, &o), o.header.tick)))
+                },
+                |s, m, a| {
+                    Ok(topic::<ImuCal>(m)?
+                        .iter()
+                        .filter(|x| after(x.header.tick, a))
+                        .map(|x| s.step(x))
+                        .collect())
+                },
+            )?;
             compare(&topic::<AttitudeEst>(m)?, &out)
         }
         Stage::Heightflow => {
-            let mut s = heightflow::Estimator::new(&cfg);
-            let range: HashMap<u64, Range> = topic::<Range>(m)?
-                .into_iter()
-                .map(|r| (r.header.tick, r))
-                .collect();
-            let flow: HashMap<u64, Flow> = topic::<Flow>(m)?
-                .into_iter()
-                .map(|r| (r.header.tick, r))
-                .collect();
-            let out: Vec<HeightEst> = topic::<AttitudeEst>(m)?
-                .iter()
-                .filter_map(|a| s.step(a, range.get(&a.header.tick), flow.get(&a.header.tick)))
-                .collect();
+            let out = over_segments(
+                &segs,
+                || heightflow::Estimator::new(&cfg),
+                |m| {
+                    Ok(first::<HeightEst>(m)?
+                        .map(|o| (heightflow::Estimator::resume(&cfg, &o), o.header.tick)))
+                },
+                |s, m, a| {
+                    let range: HashMap<u64, Range> = topic::<Range>(m)?
+                        .into_iter()
+                        .map(|r| (r.header.tick, r))
+                        .collect();
+                    let flow: HashMap<u64, Flow> = topic::<Flow>(m)?
+                        .into_iter()
+                        .map(|r| (r.header.tick, r))
+                        .collect();
+                    Ok(topic::<AttitudeEst>(m)?
+                        .iter()
+                        .filter(|x| after(x.header.tick, a))
+                        .filter_map(|x| {
+                            let k = x.header.tick;
+                            s.step(x, range.get(&k), flow.get(&k))
+                        })
+                        .collect())
+                },
+            )?;
             compare(&topic::<HeightEst>(m)?, &out)
         }
         Stage::Controller => {
-            let mut s = controller::Controller::new(&cfg);
-            let height: HashMap<u64, HeightEst> = topic::<HeightEst>(m)?
-                .into_iter()
-                .map(|r| (r.header.tick, r))
-                .collect();
-            let battery = by_tick(topic::<Battery>(m)?);
-            let out: Vec<ThrustMoments> = topic::<AttitudeEst>(m)?
-                .iter()
-                .map(|a| {
-                    let k = a.header.tick;
-                    s.step(a, height.get(&k), battery.get(&k)).thrust_moments
-                })
-                .collect();
+            let out = over_segments(
+                &segs,
+                || controller::Controller::new(&cfg),
+                |m| {
+                    // from the first setpoint with a height estimate before it, as a restarted
+                    // controller resumes (the height arrives at a lower rate)
+                    let heights = topic::<HeightEst>(m)?;
+                    let Some(h0) = heights.first().map(|h| h.header.tick) else {
+                        return Ok(None);
+                    };
+                    let Some(sp) = topic::<Setpoint>(m)?
+                        .into_iter()
+                        .find(|s| s.header.tick >= h0)
+                    else {
+                        return Ok(None);
+                    };
+                    let k = sp.header.tick;
+                    let height = heights.iter().filter(|h| h.header.tick <= k).last();
+                    Ok(Some((controller::Controller::resume(&cfg, &sp, height), k)))
+                },
+                |s, m, a| {
+                    let height: HashMap<u64, HeightEst> = topic::<HeightEst>(m)?
+                        .into_iter()
+                        .map(|r| (r.header.tick, r))
+                        .collect();
+                    let battery = by_tick(topic::<Battery>(m)?);
+                    Ok(topic::<AttitudeEst>(m)?
+                        .iter()
+                        .filter(|x| after(x.header.tick, a))
+                        .map(|x| {
+                            let k = x.header.tick;
+                            s.step(x, height.get(&k), battery.get(&k)).thrust_moments
+                        })
+                        .collect())
+                },
+            )?;
             compare(&topic::<ThrustMoments>(m)?, &out)
         }
         Stage::Mixer => {
-            let mut s = mixer::Mixer::new(&cfg);
-            let battery = by_tick(topic::<Battery>(m)?);
-            let out: Vec<MotorPwm> = topic::<ThrustMoments>(m)?
-                .iter()
-                .map(|x| s.step(x, battery.get(&x.header.tick)))
-                .collect();
+            let out = over_segments(
+                &segs,
+                || mixer::Mixer::new(&cfg),
+                |m| Ok(first::<MotorPwm>(m)?.map(|o| (mixer::Mixer::resume(&cfg, &o), o.header.tick))),
+                |s, m, a| {
+                    let battery = by_tick(topic::<Battery>(m)?);
+                    Ok(topic::<ThrustMoments>(m)?
+                        .iter()
+                        .filter(|x| after(x.header.tick, a))
+                        .map(|x| s.step(x, battery.get(&x.header.tick)))
+                        .collect())
+                },
+            )?;
             compare(&topic::<MotorPwm>(m)?, &out)
         }
         other => bail!(
@@ -194,7 +307,7 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
 /// Re-publishes every recorded topic over iceoryx2 in recorded order, as fast as possible or
 /// at recorded speed. Returns the number of messages published.
 pub fn republish(path: &Path, args: &CommonArgs, realtime: bool) -> Result<u64> {
-    let read = read_messages(path)?;
+    let read = read_run(path)?;
     if let Some(e) = &read.error {
         eprintln!("flightctl: warning: {e}; replaying what was readable");
     }

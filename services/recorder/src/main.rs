@@ -31,13 +31,18 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Cmd {
-    /// Record a running pipeline into DIR/run.mcap and DIR/run.rrd.
+    /// Record a running pipeline into DIR/run.mcap and DIR/run.rrd (segment N > 0:
+    /// DIR/run.N.mcap and DIR/run.N.rrd).
     Record {
         #[command(flatten)]
         common: CommonArgs,
         /// Run folder.
         #[arg(long)]
         out: PathBuf,
+        /// The segment of the run this recorder writes: 0 from the start; a recorder restarted
+        /// by the supervisor writes the next one.
+        #[arg(long, default_value_t = 0)]
+        segment: usize,
         /// Also stream live to a running viewer (gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy),
         /// or with `spawn`, start a viewer (needs `rerun` on PATH).
         #[arg(long)]
@@ -49,7 +54,8 @@ enum Cmd {
         #[arg(long, env = "QUAD_CONFIG")]
         config: Option<PathBuf>,
     },
-    /// Regenerate a Rerun recording from an MCAP file.
+    /// Regenerate a Rerun recording from an MCAP file, or from a run's segments (a run folder,
+    /// or its run.mcap) as one run.
     Convert {
         mcap: PathBuf,
         /// Output format (only `rrd`).
@@ -68,10 +74,17 @@ fn main() {
         Cmd::Record {
             common,
             out,
+            segment,
             viewer,
             meta,
             config,
-        } => record(&common, &out, viewer.as_deref(), &meta, config.as_deref()),
+        } => record(
+            &common,
+            &Segment { dir: out, n: segment },
+            viewer.as_deref(),
+            &meta,
+            config.as_deref(),
+        ),
         Cmd::Convert { mcap, to, output } => convert(&mcap, &to, output),
     };
     if let Err(e) = r {
@@ -286,16 +299,20 @@ trait AnyTap {
 /// gap check, which compares a sample with the one before, cannot see them). The lifecycle
 /// topic is left out: its publishers (every process) may announce START before the recorder
 /// subscribes.
+/// In a segment after the first, the samples before the first read are the earlier segments'
+/// (the supervisor's coverage of the run counts what none holds): not counted here.
 struct Tap<T: Message> {
     input: Input<T>,
     start: std::cell::RefCell<StartGaps>,
+    count_start: bool,
 }
 
 impl<T: Message> Tap<T> {
-    fn new(input: Input<T>) -> Tap<T> {
+    fn new(input: Input<T>, count_start: bool) -> Tap<T> {
         Tap {
             input,
             start: Default::default(),
+            count_start,
         }
     }
 }
@@ -326,7 +343,7 @@ impl<T: Message> AnyTap for Tap<T> {
     fn drain(&self, sink: &mut Sink) -> Result<usize> {
         let mut n = 0;
         while let Some(m) = self.input.take()? {
-            if T::TOPIC.name != STAGE_STATUS.name {
+            if self.count_start && T::TOPIC.name != STAGE_STATUS.name {
                 let h = m.header();
                 self.start.borrow_mut().see(h.instance_id, h.seq);
             }
@@ -346,7 +363,7 @@ impl<T: Message> AnyTap for Tap<T> {
     }
 }
 
-fn taps(rt: &Runtime) -> Result<Vec<Box<dyn AnyTap>>> {
+fn taps(rt: &Runtime, count_start: bool) -> Result<Vec<Box<dyn AnyTap>>> {
     let buf = runtime::observer_buffer();
     let mut taps: Vec<Box<dyn AnyTap>> = Vec::new();
     // every topic of the table but the observers' own acknowledgements
@@ -354,7 +371,7 @@ fn taps(rt: &Runtime) -> Result<Vec<Box<dyn AnyTap>>> {
         ($($t:path),*) => {
             $(
                 if <$t as Message>::TOPIC.name != OBSERVER_ACK.name {
-                    taps.push(Box::new(Tap::new(rt.subscriber::<$t>(buf, 0)?)));
+                    taps.push(Box::new(Tap::new(rt.subscriber::<$t>(buf, 0)?, count_start)));
                 }
             )*
         };
@@ -398,25 +415,41 @@ fn metadata(meta: &[String], config: Option<&Path>) -> Vec<(String, BTreeMap<Str
     out
 }
 
+/// The segment of a run a recorder writes: its folder and number.
+struct Segment {
+    dir: PathBuf,
+    n: usize,
+}
+
+impl Segment {
+    /// The segment's file `base.ext` ([`recording::segment_file`]).
+    fn file(&self, base: &str, ext: &str) -> PathBuf {
+        recording::segment_file(&self.dir, base, self.n, ext)
+    }
+}
+
 fn record(
     common: &CommonArgs,
-    out: &Path,
+    seg: &Segment,
     viewer: Option<&str>,
     meta: &[String],
     config: Option<&Path>,
 ) -> Result<()> {
+    let out = &seg.dir;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut rt = Runtime::new(Stage::Recorder, common)?;
-    let taps = taps(&rt)?;
+    let taps = taps(&rt, seg.n == 0)?;
     let mut ack = rt.publisher::<ObserverAck>()?;
+    // every segment's .rrd is of the same recording: the viewer shows them as one run
     let id = out
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "run".into());
-    let rec = recording_stream(&out.join("run.rrd"), viewer, &id, false)?;
+    let mcap_path = seg.file("run", "mcap");
+    let rec = recording_stream(&seg.file("run", "rrd"), viewer, &id, false)?;
     let mut sink = Sink {
         mcap: Some(mcap_worker::McapWorker::start(McapOut::create(
-            &out.join("run.mcap"),
+            &mcap_path,
             &metadata(meta, config),
         )?)?),
         batch: Default::default(),
@@ -511,7 +544,8 @@ fn record(
         "lost": lost,
         "lost_total": lost.values().sum::<u64>(),
         "mcap_messages": messages,
-        "mcap_bytes": std::fs::metadata(out.join("run.mcap")).map(|m| m.len()).unwrap_or(0),
+        "mcap_bytes": std::fs::metadata(&mcap_path).map(|m| m.len()).unwrap_or(0),
+        "segment": seg.n,
 
         "cpu_s": cpu_seconds() - cpu0,
         // lockstep: whether the writers fell behind and were put back at nice 0
@@ -523,7 +557,7 @@ fn record(
     });
     close(sink.rrd);
     std::fs::write(
-        out.join("recorder.json"),
+        seg.file("recorder", "json"),
         serde_json::to_string_pretty(&report)?,
     )?;
     Ok(())
@@ -582,12 +616,17 @@ fn convert(input: &Path, to: &str, output: Option<PathBuf>) -> Result<()> {
     if to != "rrd" {
         anyhow::bail!("unknown output format `{to}` (rrd)");
     }
-    let output = output.unwrap_or_else(|| input.with_extension("rrd"));
-    let read = recording::read_messages(input)?;
+    // a run's segments are one run: one .rrd of all of them, by default the first's name
+    let first = recording::segments(input)
+        .into_iter()
+        .next()
+        .unwrap_or_else(|| input.to_path_buf());
+    let output = output.unwrap_or_else(|| first.with_extension("rrd"));
+    let read = recording::read_run(input)?;
     if let Some(e) = &read.error {
         eprintln!("recorder: warning: {e}; converting what was readable");
     }
-    let id = input
+    let id = first
         .parent()
         .and_then(|p| p.file_name())
         .map(|s| s.to_string_lossy().into_owned())

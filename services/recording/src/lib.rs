@@ -18,6 +18,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
+mod segments;
+pub use segments::*;
+
 /// CDR little-endian encapsulation header.
 pub const CDR_HEADER: [u8; 4] = [0, 1, 0, 0];
 pub const TF_TOPIC: &str = "/tf";
@@ -319,6 +322,8 @@ pub struct ReadResult {
     /// Set when the file ended early or a record was corrupt: what went wrong and where.
     pub error: Option<String>,
     pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Where each segment's messages start ([`read_run`]; one file: `[0]`).
+    pub segment_starts: Vec<usize>,
 }
 
 /// The decoded messages of `T`'s topic, in recorded order.
@@ -333,33 +338,40 @@ pub fn topic<T: Message>(msgs: &[Recorded]) -> Result<Vec<T>> {
 /// messages before the damage and the error in [`ReadResult::error`]; a file that is not MCAP at
 /// all is an error.
 pub fn read_messages(path: &Path) -> Result<ReadResult> {
+    let mut out = ReadResult::default();
+    let mut messages = Vec::new();
+    let (metadata, error) = visit_messages(path, |topic, log_time, data| {
+        messages.push(Recorded {
+            topic: topic.to_string(),
+            log_time,
+            data: data.to_vec(),
+        })
+    })?;
+    out.messages = messages;
+    out.metadata = metadata;
+    out.error = error;
+    out.segment_starts = vec![0];
+    Ok(out)
+}
+
+/// Metadata records of a file, as (name, key → value).
+pub type Metadata = Vec<(String, BTreeMap<String, String>)>;
+
+/// Streams the messages of an MCAP file in file order to `each(topic, log_time, data)` without
+/// holding them: returns the file's metadata and, for a truncated or corrupt file, what went
+/// wrong (the messages before the damage were visited). A file that is not MCAP is an error.
+pub fn visit_messages(
+    path: &Path,
+    mut each: impl FnMut(&str, u64, &[u8]),
+) -> Result<(Metadata, Option<String>)> {
     let buf = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     if buf.len() < 8 || &buf[..8] != mcap::MAGIC {
         bail!("{} is not an MCAP file (bad magic)", path.display());
     }
-    let mut out = ReadResult::default();
+    let mut metadata = Vec::new();
     let mut channels: HashMap<u16, String> = HashMap::new();
+    let mut count = 0usize;
     use mcap::records::Record;
-    // channels and messages, whether at the top level or inside a chunk
-    let take =
-        |rec: Record<'_>, channels: &mut HashMap<u16, String>, out: &mut ReadResult| match rec {
-            Record::Channel(c) => {
-                channels.insert(c.id, c.topic.to_string());
-            }
-            Record::Message { header, data } => {
-                let topic = channels
-                    .get(&header.channel_id)
-                    .cloned()
-                    .unwrap_or_default();
-                out.messages.push(Recorded {
-                    topic,
-                    log_time: header.log_time,
-                    data: data.into_owned(),
-                });
-            }
-            Record::Metadata(m) => out.metadata.push((m.name.clone(), m.metadata.clone())),
-            _ => {}
-        };
     // the sans-io reader with a bound on every record and chunk: a corrupt length field is an
     // error, not a huge allocation (mcap's ChunkReader has no such bound); chunks are unpacked
     // by the reader itself (their CRCs checked)
@@ -382,19 +394,28 @@ pub fn read_messages(path: &Path) -> Result<ReadResult> {
             Ok(LinearReadEvent::Record { data, opcode }) => mcap::parse_record(opcode, data),
             Err(e) => Err(e),
         };
+        // channels and messages, whether at the top level or inside a chunk
         match record {
-            Ok(r) => take(r, &mut channels, &mut out),
+            Ok(Record::Channel(c)) => {
+                channels.insert(c.id, c.topic.to_string());
+            }
+            Ok(Record::Message { header, data }) => {
+                let topic = channels
+                    .get(&header.channel_id)
+                    .map(String::as_str)
+                    .unwrap_or_default();
+                each(topic, header.log_time, &data);
+                count += 1;
+            }
+            Ok(Record::Metadata(m)) => metadata.push((m.name.clone(), m.metadata.clone())),
+            Ok(_) => {}
             Err(e) => {
-                out.error = Some(format!(
-                    "{} after {} messages: {e}",
-                    path.display(),
-                    out.messages.len()
-                ));
-                break;
+                let error = format!("{} after {count} messages: {e}", path.display());
+                return Ok((metadata, Some(error)));
             }
         }
     }
-    Ok(out)
+    Ok((metadata, None))
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! The restart policy: a stage that exits is started again from the newest outputs of the
 //! pipeline (its resume files), after a backoff that doubles with each recent restart, at most
-//! [`MAX_RESTARTS`] times per [`RESTART_WINDOW`].
+//! [`MAX_RESTARTS`] times per [`RESTART_WINDOW`]. A recorder that fails is started again by the
+//! same policy, into the run's next segment (`run.N.mcap`, `run.N.rrd`).
 
 use super::spawn::{Launch, Proc};
 use crate::monitor;
@@ -58,6 +59,15 @@ impl Restarts {
             status.code().unwrap_or(-1) as i64,
             &status.to_string(),
         );
+        if recent >= MAX_RESTARTS && st == Stage::Recorder {
+            // the flight goes on unrecorded: the summary counts what no segment holds
+            tracing::warn!(
+                "the recorder exited with {status} and was restarted {recent} times in {:?}: the rest of the run is not recorded",
+                RESTART_WINDOW
+            );
+            procs[i].restarted = true;
+            return Ok(());
+        }
         if recent >= MAX_RESTARTS {
             bail!(
                 "stage {} exited with {status} and was restarted {recent} times in {:?}: giving up",
@@ -66,13 +76,18 @@ impl Restarts {
             );
         }
         std::thread::sleep(RESTART_BACKOFF * (1 << recent.min(4)) as u32);
-        // state lives in outputs: hand the newest outputs to the new instance
-        // (a copy: the monitor thread must not wait on the files being written)
-        let newest = latest.lock().unwrap().clone();
-        save_resume(&spec.work_dir, st, &newest)?;
         let mut resume_args = args.clone();
-        resume_args.push("--resume".into());
-        resume_args.push(spec.work_dir.display().to_string());
+        if st == Stage::Recorder {
+            let segment = 1 + self.events.iter().filter(|r| r.stage == st).count();
+            resume_args = next_segment_args(&args, segment);
+        } else {
+            // state lives in outputs: hand the newest outputs to the new instance
+            // (a copy: the monitor thread must not wait on the files being written)
+            let newest = latest.lock().unwrap().clone();
+            save_resume(&spec.work_dir, st, &newest)?;
+            resume_args.push("--resume".into());
+            resume_args.push(spec.work_dir.display().to_string());
+        }
         let instance = 1000 + self.events.len() as u64 + 1;
         let mut p = launch.spawn(st.name(), &program, &resume_args, instance)?;
         p.stage = Some((st, program, args));
@@ -119,6 +134,20 @@ pub(super) fn terminate_for_restart(procs: &mut [Proc], st: Stage) {
         p.restart_requested = true;
         p.terminate();
     }
+}
+
+/// The arguments of a restarted recorder: the first one's, writing segment `n`, and streaming
+/// to the viewer the first one spawned instead of spawning another (rerun's default port).
+fn next_segment_args(args: &[String], n: usize) -> Vec<String> {
+    let mut out: Vec<String> = args.to_vec();
+    if let Some(i) = out.iter().position(|a| a == "--viewer") {
+        if out.get(i + 1).is_some_and(|v| v == "spawn") {
+            out[i + 1] = "rerun+http://127.0.0.1:9876/proxy".into();
+        }
+    }
+    out.push("--segment".into());
+    out.push(n.to_string());
+    out
 }
 
 /// Writes the newest outputs a stage resumes from.

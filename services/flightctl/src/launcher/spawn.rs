@@ -284,7 +284,8 @@ pub(super) enum Reaped {
 }
 
 /// Polls the processes that fly (neither replaced nor shadows): the plant's exit ends the run;
-/// an observer's exit leaves the flight going; a stage's exit is for the restart policy.
+/// a stage's or the recorder's failure is for the restart policy (the flight goes on, and a
+/// restarted recorder writes the run's next segment).
 pub(super) fn reap(procs: &mut [Proc], latest: &Mutex<monitor::Latest>) -> Result<Reaped> {
     let mut exited = Vec::new();
     for (i, p) in procs.iter_mut().enumerate() {
@@ -312,10 +313,16 @@ pub(super) fn reap(procs: &mut [Proc], latest: &Mutex<monitor::Latest>) -> Resul
             return Ok(Reaped::Ended(latest.lock().unwrap().ended));
         }
         if p.observer {
-            if !s.success() && !p.reported {
-                // the run goes on; its recording ends here (loss shows in the summary)
-                tracing::warn!("{} exited with {s}; the flight goes on", p.name);
+            // a recorder that failed, or was asked to restart (`flightctl restart recorder`
+            // closes its segment), records on into the next segment
+            if (!s.success() || p.restart_requested) && !p.reported {
                 p.reported = true;
+                if p.stage() == Some(Stage::Recorder) {
+                    if !p.restart_requested {
+                        tracing::warn!("{} exited with {s}; the flight goes on", p.name);
+                    }
+                    exited.push((i, s));
+                }
             }
             continue;
         }

@@ -45,8 +45,12 @@ pub struct Summary {
     pub restarts: Vec<(String, u64, String)>,
     /// Hot swaps: stage, hand-over tick, binary, overrides, time from request to hand-over.
     pub swaps: Vec<SwapRecord>,
-    /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording.
+    /// The recorder's report (messages per topic, samples lost, bytes, CPU), when recording:
+    /// the first segment's.
     pub recorder: Option<serde_json::Value>,
+    /// A recording in more than one segment (the recorder restarted), or whose recorder wrote
+    /// no report: what its segments hold, read from the files.
+    pub recording: Option<RecordingReport>,
     /// Lockstep with the stages on one CPU (the recording split): how they hand a tick on.
     pub handover: Option<HandoverReport>,
     pub config: StackConfig,
@@ -68,13 +72,20 @@ impl Summary {
             std::fs::read_to_string(dir.join("recorder.json"))
                 .ok()
                 .and_then(|t| serde_json::from_str(&t).ok());
-        if opts.record && recorder.is_none() {
+        if opts.record && recorder.is_none() && recording::segments(dir).len() < 2 {
             tracing::warn!("the recorder wrote no report");
         }
-        let rec_lost = recorder
-            .as_ref()
-            .and_then(|r| r["lost_total"].as_u64())
-            .unwrap_or(0);
+        let recording = opts
+            .record
+            .then(|| RecordingReport::of_run(dir, recorder.is_none()))
+            .flatten();
+        let rec_lost = match &recording {
+            Some(r) => r.unrecorded_total,
+            None => recorder
+                .as_ref()
+                .and_then(|r| r["lost_total"].as_u64())
+                .unwrap_or(0),
+        };
         let metrics = observed.metrics.clone();
         let sim_s = metrics.sim_time_s;
         Summary {
@@ -102,6 +113,7 @@ impl Summary {
             restarts: observed.restarts.clone(),
             swaps: observed.swaps.clone(),
             recorder,
+            recording,
             handover: observed.handover.clone(),
             config: cfg,
         }
@@ -114,6 +126,72 @@ impl Summary {
             serde_json::to_string_pretty(self)?,
         )?;
         Ok(())
+    }
+}
+
+/// What the segments of a recording hold ([`recording::Coverage`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordingReport {
+    /// Each segment: file, messages, first and last truth tick, what was damaged.
+    pub segments: Vec<SegmentReport>,
+    /// Between consecutive segments: the last truth tick of one, the first of the next, and
+    /// the sim time between them that no segment holds.
+    pub gaps: Vec<GapReport>,
+    /// Samples published that no segment holds, per topic and in all.
+    pub unrecorded: std::collections::BTreeMap<String, u64>,
+    pub unrecorded_total: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SegmentReport {
+    pub file: String,
+    pub messages: u64,
+    pub first_tick: Option<u64>,
+    pub last_tick: Option<u64>,
+    pub damaged: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct GapReport {
+    pub after_tick: u64,
+    pub before_tick: u64,
+    pub unrecorded_s: f64,
+}
+
+impl RecordingReport {
+    /// The report of the recording in `dir`, if it has more than one segment or `unreported`
+    /// (its recorder wrote no report); `None` otherwise, or when the files cannot be read.
+    fn of_run(dir: &Path, unreported: bool) -> Option<RecordingReport> {
+        if recording::segments(dir).len() < 2 && !unreported {
+            return None;
+        }
+        let c = recording::Coverage::of_run(dir)
+            .map_err(|e| tracing::warn!("the recording's segments: {e:#}"))
+            .ok()?;
+        Some(RecordingReport {
+            gaps: c
+                .gaps()
+                .into_iter()
+                .map(|(after_tick, before_tick)| GapReport {
+                    after_tick,
+                    before_tick,
+                    unrecorded_s: before_tick.saturating_sub(after_tick + 1) as f64 * TICK_S,
+                })
+                .collect(),
+            unrecorded_total: c.unrecorded_total(),
+            unrecorded: c.unrecorded,
+            segments: c
+                .segments
+                .into_iter()
+                .map(|s| SegmentReport {
+                    file: s.file,
+                    messages: s.messages,
+                    first_tick: s.first_tick,
+                    last_tick: s.last_tick,
+                    damaged: s.damaged,
+                })
+                .collect(),
+        })
     }
 }
 
@@ -274,5 +352,15 @@ pub fn print_summary(dir: &Path, s: &Summary) {
     );
     if let Some(h) = &s.handover {
         println!("hand-over    {}", h.text());
+    }
+    if let Some(r) = &s.recording {
+        let files: Vec<&str> = r.segments.iter().map(|s| s.file.as_str()).collect();
+        let gap_s: f64 = r.gaps.iter().map(|g| g.unrecorded_s).sum();
+        println!(
+            "recording    {} segments ({}); {gap_s:.3} s of sim time between them, {} samples in no segment",
+            r.segments.len(),
+            files.join(", "),
+            r.unrecorded_total
+        );
     }
 }
