@@ -122,7 +122,14 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         let t0 = Instant::now();
         let pid = loop {
             let st = status(&name).expect("status");
-            let answered = st["restarts"].as_array().unwrap().len() == killed;
+            // (the recorder's restarts are not these kills')
+            let answered = st["restarts"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|r| r["stage"] != "recorder")
+                .count()
+                == killed;
             let row = stage_row(&st, victim).expect("stage listed");
             if answered && row["health"] == "running" {
                 break row["pid"].as_i64().unwrap() as i32;
@@ -159,7 +166,7 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     let (rec, r): (Vec<_>, Vec<_>) = all.iter().partition(|r| r[0] == "recorder");
     assert_eq!(rec.len(), plan.recorder.is_some() as usize, "seed {seed}: {all:?}");
     assert_eq!(r.len(), plan.kills.len(), "seed {seed} {plan:?}: {r:?}");
-    for ((_, stage), r) in plan.kills.iter().zip(r) {
+    for ((_, stage), r) in plan.kills.iter().zip(&r) {
         assert_eq!(r[0], *stage, "seed {seed}: {r:?}");
         assert!(r[2].as_str().unwrap().contains("SIGKILL"), "{r:?}");
     }

@@ -404,7 +404,7 @@ mod tests {
         let args = |instance| lockstep_args(&pipeline, instance);
         let rx = Runtime::new(Stage::Attitude, &args(1)).unwrap();
         let input = rx.subscriber::<ImuCal>(16, 0).unwrap();
-        let mut tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
+        let tx = Runtime::new(Stage::Sensors, &args(2)).unwrap();
         let mut out = tx.publisher::<ImuCal>().unwrap();
         let _ = input.pending();
         // the lifecycle output and this one
