@@ -13,9 +13,11 @@
 
 use iceoryx2::prelude::*;
 
+pub mod command;
 pub mod python;
 pub mod schema;
 pub mod topics;
+pub use command::*;
 pub use schema::{Field, FieldKind, Schema};
 pub use topics::*;
 
@@ -391,7 +393,23 @@ pub mod phase {
     pub const HOVER: u64 = 3;
     pub const LAND: u64 = 4;
     pub const LANDED: u64 = 5;
-    pub const NAMES: [&str; 6] = ["wait_cal", "spin_up", "take_off", "hover", "land", "landed"];
+    /// Calibrated, on the ground, motors off: waiting for a command (`mission.start =
+    /// "commanded"`, or after a commanded landing).
+    pub const IDLE: u64 = 6;
+    /// On the ground with the motors at idle, waiting for a take-off.
+    pub const ARMED: u64 = 7;
+    pub const NAMES: [&str; 8] = [
+        "wait_cal", "spin_up", "take_off", "hover", "land", "landed", "idle", "armed",
+    ];
+}
+
+/// Who gives the commander its targets ([`Setpoint::mode`]).
+pub mod mode {
+    /// The mission of the configuration: take off, fly its waypoints or hover its time, land.
+    pub const MISSION: u64 = 0;
+    /// Commands: the vehicle holds its last target until the next one.
+    pub const COMMANDED: u64 = 1;
+    pub const NAMES: [&str; 2] = ["mission", "commanded"];
 }
 
 /// Why the commander is landing ([`Setpoint::land_reason`]).
@@ -409,7 +427,7 @@ schema_struct! {
 /// The commander's setpoint and state.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.Setpoint.v3")]
+#[type_name("quad.Setpoint.v4")]
 pub struct Setpoint {
     pub header: Header,
     pub height: f64,
@@ -441,6 +459,27 @@ pub struct Setpoint {
     pub low_battery_tick: u64,
     /// One of [`land_reason`].
     pub land_reason: u64,
+    /// One of [`mode`].
+    pub mode: u64,
+    /// The id of the last command applied (accepted or refused).
+    pub last_command: u64,
+    /// Where the setpoint is going (x, y, height), at `speed` m/s; `position` and `height`
+    /// move towards it tick by tick.
+    pub target: [f64; 3],
+    pub speed: f64,
+    /// A velocity command: world-frame velocity, until this tick (0: none).
+    pub velocity: [f64; 3],
+    pub velocity_until: u64,
+    /// The mission's waypoints (x, y, height, yaw, hold s), the first `mission_len`; the one
+    /// flown to; the tick the vehicle reached it (0: not yet).
+    pub mission_len: u64,
+    pub mission_index: u64,
+    pub mission_reached: u64,
+    pub wp_x: [f64; MAX_WAYPOINTS],
+    pub wp_y: [f64; MAX_WAYPOINTS],
+    pub wp_z: [f64; MAX_WAYPOINTS],
+    pub wp_yaw: [f64; MAX_WAYPOINTS],
+    pub wp_hold: [f64; MAX_WAYPOINTS],
 }
 }
 message!(Setpoint, SETPOINT, |m| {
@@ -634,7 +673,7 @@ message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
 pub const OBSERVER_WINDOW: u64 = 248;
 
 /// Layout version of the whole message set (bumped with any `.vN` above).
-pub const LAYOUT_VERSION: u64 = 2;
+pub const LAYOUT_VERSION: u64 = 3;
 
 #[cfg(test)]
 mod tests;
@@ -650,7 +689,10 @@ pub mod control {
     pub const STOP: u64 = 2;
     /// Hot-swap a stage; the request's text is JSON `{"bin": path|null, "sets": ["k=v", ...]}`.
     pub const SWAP: u64 = 3;
-    pub const NAMES: [&str; 4] = ["status", "restart", "stop", "swap"];
+    /// A command to the commander; the text is the JSON of `flightctl::command::CommandText`,
+    /// the answer's `{"id": N, "apply_tick": T}`.
+    pub const COMMAND: u64 = 4;
+    pub const NAMES: [&str; 5] = ["status", "restart", "stop", "swap", "command"];
 }
 
 /// iceoryx2 request-response service of the supervisor.

@@ -134,6 +134,10 @@ pub static STAGE_STATUS: TopicSpec = TopicSpec {
     ..topic::<StageStatus>("quad/lifecycle", 0, Stage::Supervisor)
 };
 pub static OBSERVER_ACK: TopicSpec = topic::<ObserverAck>("quad/observer_ack", 0, Stage::Monitor);
+/// Commands from outside, through the supervisor (its one writer); the controller reads them.
+pub static COMMAND: TopicSpec = topic::<Command>("quad/command", 0, Stage::Supervisor);
+/// The commander's answer to each command.
+pub static COMMAND_ACK: TopicSpec = topic::<CommandAck>("quad/command_ack", 0, Stage::Controller);
 
 /// The position of a topic in [`TOPICS`] (for per-topic tables indexed without hashing).
 pub fn topic_index(t: &TopicSpec) -> usize {
@@ -144,7 +148,7 @@ pub fn topic_index(t: &TopicSpec) -> usize {
 }
 
 /// Every topic, in pipeline order.
-pub static TOPICS: [&TopicSpec; 15] = [
+pub static TOPICS: [&TopicSpec; 17] = [
     &RAW_IMU,
     &RANGE,
     &FLOW,
@@ -160,6 +164,8 @@ pub static TOPICS: [&TopicSpec; 15] = [
     &MOTOR_PWM,
     &STAGE_STATUS,
     &OBSERVER_ACK,
+    &COMMAND,
+    &COMMAND_ACK,
 ];
 
 /// A stage of the stack (one `quad-stage` process): the topics it reads and writes.
@@ -179,6 +185,9 @@ pub struct StageSpec {
     /// so that everything else of its tick is out first). The first is the stage's state: what
     /// a restarted instance resumes from and what a hot-swap shadow compares.
     pub outputs: &'static [&'static TopicSpec],
+    /// Commands it takes in both clocks, each applied on the first step at or after its apply
+    /// tick, and its answers to them (the controller's commander): `(commands, acks)`.
+    pub commands: Option<(&'static TopicSpec, &'static TopicSpec)>,
 }
 
 impl StageSpec {
@@ -209,6 +218,7 @@ pub static STACK: [StageSpec; 5] = [
         secondary: &[],
         realtime: &[],
         outputs: &[&IMU],
+        commands: None,
     },
     StageSpec {
         stage: Stage::Attitude,
@@ -216,6 +226,7 @@ pub static STACK: [StageSpec; 5] = [
         secondary: &[],
         realtime: &[],
         outputs: &[&ATTITUDE],
+        commands: None,
     },
     StageSpec {
         stage: Stage::Heightflow,
@@ -223,6 +234,7 @@ pub static STACK: [StageSpec; 5] = [
         secondary: &[&RANGE, &FLOW],
         realtime: &[],
         outputs: &[&HEIGHT],
+        commands: None,
     },
     StageSpec {
         stage: Stage::Controller,
@@ -230,6 +242,7 @@ pub static STACK: [StageSpec; 5] = [
         secondary: &[&HEIGHT, &BATTERY],
         realtime: &[],
         outputs: &[&SETPOINT, &ATTITUDE_CMD, &THRUST_MOMENTS],
+        commands: Some((&COMMAND, &COMMAND_ACK)),
     },
     StageSpec {
         stage: Stage::Mixer,
@@ -237,6 +250,7 @@ pub static STACK: [StageSpec; 5] = [
         secondary: &[&BATTERY],
         realtime: &[&ATTITUDE, &RAW_IMU],
         outputs: &[&MOTOR_PWM],
+        commands: None,
     },
 ];
 
@@ -263,6 +277,7 @@ pub fn stack_topics() -> Vec<&'static TopicSpec> {
                 .chain(s.secondary)
                 .chain(s.realtime)
                 .chain(s.outputs)
+                .chain(s.commands.iter().flat_map(|(c, a)| [c, a]))
                 .any(|x| x.name == t.name)
         })
     };
@@ -290,7 +305,9 @@ macro_rules! with_message_types {
             $crate::ThrustMoments,
             $crate::MotorPwm,
             $crate::StageStatus,
-            $crate::ObserverAck
+            $crate::ObserverAck,
+            $crate::Command,
+            $crate::CommandAck
         )
     };
 }

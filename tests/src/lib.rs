@@ -551,3 +551,34 @@ pub fn check_killed_recording(dir: &Path, until_s: f64) -> f64 {
     );
     last
 }
+
+/// The ground truth a run's monitor streamed to `dir/truth.bin`, sample by sample.
+pub fn truth_of(dir: &Path) -> Vec<ipc_types::Truth> {
+    let bytes = std::fs::read(dir.join("truth.bin")).expect("truth.bin");
+    let n = std::mem::size_of::<ipc_types::Truth>();
+    bytes
+        .chunks_exact(n)
+        .map(|c| {
+            let mut t = ipc_types::Truth::default();
+            // SAFETY: Truth is plain data of exactly `n` bytes; every bit pattern of its words
+            // is a valid value
+            unsafe {
+                std::ptr::copy_nonoverlapping(c.as_ptr(), (&mut t as *mut ipc_types::Truth) as *mut u8, n)
+            };
+            t
+        })
+        .collect()
+}
+
+/// The closest the true path in `truth` came to `p` (x, y, height), m.
+pub fn closest_pass(truth: &[ipc_types::Truth], p: [f64; 3]) -> f64 {
+    truth
+        .iter()
+        .map(|t| {
+            (0..3)
+                .map(|i| (t.position[i] - p[i]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .fold(f64::INFINITY, f64::min)
+}

@@ -7,6 +7,9 @@
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+mod commander;
+pub use commander::*;
+
 /// Loads a TOML file into `T`; errors name the file, the line and the offending key.
 pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
     let text = std::fs::read_to_string(path)
@@ -224,6 +227,20 @@ pub struct Mission {
     pub attitude_steps: Vec<[f64; 3]>,
     /// Duration of each scripted attitude step, s.
     pub step_hold_s: f64,
+    /// `mission`: take off after the calibration and fly this mission; `commanded`: wait on
+    /// the ground for commands.
+    pub start: MissionStart,
+    /// Waypoints flown after the take-off, in order, instead of the hover: [x, y, height m,
+    /// yaw deg, hold s] in the start point's frame (`flightctl run --mission FILE`); then land.
+    pub waypoints: Vec<[f64; 5]>,
+}
+
+/// How a run's commander starts ([`Mission::start`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MissionStart {
+    Mission,
+    Commanded,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -263,7 +280,12 @@ pub struct Gains {
     pub mission: Mission,
     pub mixer: Mixer,
     pub battery: BatteryGains,
+    pub commander: Commander,
 }
+
+/// The most waypoints a mission holds (the commander keeps them in its setpoint:
+/// `ipc_types::MAX_WAYPOINTS`, checked equal by the controller's tests).
+pub const MAX_MISSION_WAYPOINTS: usize = 16;
 
 /// Everything the stack flies on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -395,6 +417,26 @@ impl StackConfig {
             anyhow::bail!(
                 "key `gains.attitude_control.torque_trim_s` must hold numbers ≥ 0 (0: off)"
             );
+        }
+        g.commander.check()?;
+        if g.mission.waypoints.len() > MAX_MISSION_WAYPOINTS {
+            anyhow::bail!(
+                "key `gains.mission.waypoints` holds at most {MAX_MISSION_WAYPOINTS} waypoints"
+            );
+        }
+        for (i, w) in g.mission.waypoints.iter().enumerate() {
+            if w.iter().any(|v| !v.is_finite()) || w[2] <= 0.0 || w[4] < 0.0 {
+                anyhow::bail!(
+                    "key `gains.mission.waypoints`: waypoint {} must be finite, height > 0, hold ≥ 0",
+                    i + 1
+                );
+            }
+            if !g.commander.inside([w[0], w[1], w[2]]) {
+                anyhow::bail!(
+                    "key `gains.mission.waypoints`: waypoint {} is outside the flight area (`gains.commander.fence_*`)",
+                    i + 1
+                );
+            }
         }
         for (k, x) in [
             ("gains.hover.height_ki", g.hover.height_ki),

@@ -14,7 +14,9 @@
 //! write-up's 30° step overshoot 9-16 %).
 
 use ipc_types::*;
-use quad_config::{AttitudeGains, StackConfig};
+use quad_config::{AttitudeGains, MissionStart, StackConfig};
+
+mod commander;
 
 /// A height estimate older than this is ignored (the altitude loop holds hover thrust), s.
 pub const HEIGHT_STALE_S: f64 = 0.1;
@@ -71,7 +73,7 @@ fn wrap(a: f64) -> f64 {
 
 impl Controller {
     pub fn new(cfg: &StackConfig) -> Controller {
-        Controller {
+        let mut c = Controller {
             cfg: cfg.clone(),
             gains: cfg.attitude_gains(),
             trim: trim_limits(cfg),
@@ -79,7 +81,11 @@ impl Controller {
             sp: Setpoint::default(),
             height: None,
             hover_tick: None,
-        }
+        };
+        c.load_configured_mission();
+        c.sp.target[2] = cfg.gains.mission.takeoff_height;
+        c.sp.speed = cfg.gains.commander.speed;
+        c
     }
 
     /// A fresh instance that continues from the last published setpoint and height estimate.
@@ -102,6 +108,13 @@ impl Controller {
     fn land_from(&mut self, tick: u64, h_est: f64) {
         self.sp.height = self.sp.height.min(h_est.max(0.0));
         self.enter(phase::LAND, tick);
+    }
+
+    /// The take-off's duration: `mission.takeoff_s` for `mission.takeoff_height`, the same
+    /// climb rate to another height.
+    fn takeoff_s(&self) -> f64 {
+        let m = &self.cfg.gains.mission;
+        m.takeoff_s * (self.sp.target[2] / m.takeoff_height)
     }
 
     fn enter(&mut self, p: u64, tick: u64) {
@@ -177,7 +190,14 @@ impl Controller {
             phase::WAIT_CAL if att.valid == 1 => {
                 self.sp.yaw = att.euler[2];
                 self.sp.position = h.map(|h| h.position).unwrap_or([0.0; 2]);
-                self.enter(phase::SPIN_UP, tick);
+                self.sp.target[0] = self.sp.position[0];
+                self.sp.target[1] = self.sp.position[1];
+                if m.start == MissionStart::Commanded {
+                    self.sp.mode = mode::COMMANDED;
+                    self.enter(phase::IDLE, tick);
+                } else {
+                    self.enter(phase::SPIN_UP, tick);
+                }
             }
             phase::SPIN_UP if t_phase >= m.spin_up_s => self.enter(phase::TAKE_OFF, tick),
             phase::TAKE_OFF | phase::HOVER if low_for >= bg.land_after_s => {
@@ -188,26 +208,31 @@ impl Controller {
                 self.sp.land_reason = land_reason::FLOW_LOST;
                 self.land_from(tick, h_est);
             }
-            phase::TAKE_OFF if t_phase >= m.takeoff_s => self.enter(phase::HOVER, tick),
-            phase::HOVER if t_phase >= m.hover_s => self.enter(phase::LAND, tick),
+            phase::TAKE_OFF if t_phase >= self.takeoff_s() => self.enter(phase::HOVER, tick),
+            phase::HOVER if self.sp.mode == mode::MISSION && self.sp.mission_len == 0 && t_phase >= m.hover_s => {
+                self.enter(phase::LAND, tick)
+            }
+            phase::HOVER if self.sp.mode == mode::MISSION && self.mission_flown() => {
+                self.enter(phase::LAND, tick)
+            }
             phase::LAND if self.sp.height <= 0.0 && h_est < 0.03 => self.enter(phase::LANDED, tick),
             _ => {}
         }
         let t_phase = self.secs(tick, self.sp.phase_tick);
         let p = self.sp.phase;
+        // the setpoint's own velocity (a go-to, a velocity command, a mission): feed-forward
+        let mut ff = [0.0; 3];
         let (h_des, hdot_des) = match p {
             phase::TAKE_OFF => {
-                let r = (t_phase / m.takeoff_s).min(1.0);
-                (
-                    m.takeoff_height * r,
-                    if r < 1.0 {
-                        m.takeoff_height / m.takeoff_s
-                    } else {
-                        0.0
-                    },
-                )
+                let (top, t_up) = (self.sp.target[2], self.takeoff_s());
+                let r = (t_phase / t_up).min(1.0);
+                (top * r, if r < 1.0 { top / t_up } else { 0.0 })
             }
-            phase::HOVER => (m.takeoff_height, 0.0),
+            phase::HOVER => {
+                let est = h.map(|h| [h.position[0], h.position[1], h.height]);
+                ff = self.guide(tick, est);
+                (self.sp.height, ff[2])
+            }
             phase::LAND => {
                 // down from wherever the landing began (the setpoint of the tick before)
                 let hd = self.sp.height - m.land_speed * TICK_S;
@@ -218,7 +243,7 @@ impl Controller {
         self.sp.height = h_des;
         self.sp.armed = matches!(
             p,
-            phase::SPIN_UP | phase::TAKE_OFF | phase::HOVER | phase::LAND
+            phase::SPIN_UP | phase::TAKE_OFF | phase::HOVER | phase::LAND | phase::ARMED
         ) as u64;
         let flying = matches!(p, phase::TAKE_OFF | phase::HOVER | phase::LAND);
 
@@ -263,9 +288,11 @@ impl Controller {
                     acc[1] = -self.sp.pos_integral[1];
                 } else if he.height > 0.08 {
                     let (s, c) = yaw.sin_cos();
+                    // the setpoint's velocity in the body-yaw frame
+                    let vd = [c * ff[0] + s * ff[1], -s * ff[0] + c * ff[1]];
                     let mut a = [
-                        -he.v_body[0] / hv.tau_velocity,
-                        -he.v_body[1] / hv.tau_velocity,
+                        -(he.v_body[0] - vd[0]) / hv.tau_velocity,
+                        -(he.v_body[1] - vd[1]) / hv.tau_velocity,
                     ];
                     if hv.position_hold {
                         let ew = [
@@ -278,7 +305,8 @@ impl Controller {
                         // from a gyro bias or a CoG offset lives); integrates on ticks with a
                         // fresh estimate only, so that a held estimate cannot wind it up
                         let ki = kp / hv.tau_position;
-                        let fresh_tick = height.is_some();
+                        // (and not while the setpoint moves: the lag behind it is no offset)
+                        let fresh_tick = height.is_some() && ff == [0.0; 3];
                         for i in 0..2 {
                             if fresh_tick && p == phase::HOVER {
                                 let dt = HEIGHT.divider as f64 * TICK_S;

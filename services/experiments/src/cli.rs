@@ -43,6 +43,9 @@ pub enum Which {
     Heightflow,
     /// Phase 6: hover endurance over seeds, default vs tuned.
     Hover,
+    /// Beyond the write-up: a mission of waypoints (config/square.toml) flown by the
+    /// commander: the true path against the waypoints.
+    Mission,
     /// Beyond the write-up: endurance over a grid of (mass error, κ error, wind, CoM offset),
     /// a heat map and the envelope in which the stack holds.
     Robustness,
@@ -121,6 +124,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
                 Which::Control,
                 Which::Heightflow,
                 Which::Hover,
+                Which::Mission,
                 Which::Robustness,
             ]
         } else {
@@ -177,6 +181,7 @@ fn one(w: Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
         Which::Control => crate::control::run(ctx),
         Which::Heightflow => crate::heightflow::run(ctx),
         Which::Hover => crate::hover::run(ctx),
+        Which::Mission => crate::mission::run(ctx),
         Which::Robustness => crate::robustness::run(ctx),
         Which::All | Which::Inputs => unreachable!("{w:?} is run by `run`"),
     }

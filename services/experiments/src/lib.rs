@@ -19,6 +19,7 @@ pub mod control;
 pub mod flight;
 pub mod heightflow;
 pub mod hover;
+pub mod mission;
 pub mod stepmetrics;
 
 // Beyond the write-up: how far the stack's hold reaches

@@ -116,6 +116,31 @@ pub fn mixed(
     y_label: &str,
     series: &[(Series, Style)],
 ) -> Result<()> {
+    mixed_in(path, title, x_label, y_label, series, (WIDTH, HEIGHT), None)
+}
+
+/// A view from above, 640 × 640 with equal axes over `x`, `y` (m): paths as lines, places
+/// as markers.
+pub fn top_view(
+    path: &Path,
+    title: &str,
+    x: (f64, f64),
+    y: (f64, f64),
+    series: &[(Series, Style)],
+) -> Result<()> {
+    mixed_in(path, title, "x [m]", "y [m]", series, (640, 640), Some((x, y)))
+}
+
+/// [`mixed`] at `size`, over `range` (x, y) or the series' own.
+fn mixed_in(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(Series, Style)],
+    size: (u32, u32),
+    range: Option<((f64, f64), (f64, f64))>,
+) -> Result<()> {
     ensure_font();
     if let Some(dir) = path.parent() {
         if !dir.as_os_str().is_empty() {
@@ -129,8 +154,8 @@ pub fn mixed(
             points: s.points,
         })
         .collect();
-    let ((x0, x1), (y0, y1)) = bounds(&plain);
-    let root = BitMapBackend::new(path, (WIDTH, HEIGHT)).into_drawing_area();
+    let ((x0, x1), (y0, y1)) = range.unwrap_or_else(|| bounds(&plain));
+    let root = BitMapBackend::new(path, size).into_drawing_area();
     let e = |e: &dyn std::fmt::Display| anyhow!("plot {}: {e}", path.display());
     root.fill(&WHITE).map_err(|x| e(&x))?;
     let mut chart = ChartBuilder::on(&root)

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod columns;
+pub mod command;
 pub mod harness;
 pub mod launcher;
 pub mod monitor;

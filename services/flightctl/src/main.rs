@@ -42,6 +42,95 @@ struct MissionArgs {
     sets: Vec<String>,
 }
 
+/// The commands of `flightctl cmd` (x, y, height in m from the start point; x ahead, y left
+/// of the start heading).
+#[derive(Debug, Subcommand)]
+enum CmdWhat {
+    /// Spin the motors up on the ground.
+    Arm,
+    /// Stop the motors (on the ground).
+    Disarm,
+    /// Take off to HEIGHT m (arming first).
+    Takeoff { height: f64 },
+    /// Land where the vehicle is.
+    Land,
+    /// Hold the position and height.
+    Hold,
+    /// Fly to (X, Y, Z) and hold there.
+    Goto {
+        #[arg(allow_hyphen_values = true)]
+        x: f64,
+        #[arg(allow_hyphen_values = true)]
+        y: f64,
+        z: f64,
+        /// Heading to face, degrees from the start heading.
+        #[arg(long, allow_hyphen_values = true)]
+        yaw: Option<f64>,
+        /// Speed, m/s (default: the commander's).
+        #[arg(long)]
+        speed: Option<f64>,
+    },
+    /// Fly at (VX, VY, VZ) m/s for a time, then hold.
+    Vel {
+        #[arg(allow_hyphen_values = true)]
+        vx: f64,
+        #[arg(allow_hyphen_values = true)]
+        vy: f64,
+        #[arg(allow_hyphen_values = true)]
+        vz: f64,
+        /// For this long, s.
+        #[arg(long = "for")]
+        duration: f64,
+        /// In the vehicle's frame (x ahead, y left) instead of the start point's.
+        #[arg(long)]
+        body: bool,
+    },
+    /// Fly a mission file's waypoints, then hold at the last (e.g. config/square.toml).
+    Mission { file: PathBuf },
+}
+
+impl CmdWhat {
+    fn text(&self) -> Result<flightctl::command::CommandText> {
+        use flightctl::command::CommandText;
+        Ok(match self {
+            CmdWhat::Arm => CommandText::of("arm"),
+            CmdWhat::Disarm => CommandText::of("disarm"),
+            CmdWhat::Land => CommandText::of("land"),
+            CmdWhat::Hold => CommandText::of("hold"),
+            CmdWhat::Takeoff { height } => CommandText {
+                target: Some([0.0, 0.0, *height]),
+                ..CommandText::of("takeoff")
+            },
+            CmdWhat::Goto { x, y, z, yaw, speed } => CommandText {
+                target: Some([*x, *y, *z]),
+                yaw_deg: *yaw,
+                speed: *speed,
+                ..CommandText::of("goto")
+            },
+            CmdWhat::Vel {
+                vx,
+                vy,
+                vz,
+                duration,
+                body,
+            } => CommandText {
+                velocity: Some([*vx, *vy, *vz]),
+                duration_s: Some(*duration),
+                frame: Some(if *body { "body" } else { "world" }.into()),
+                ..CommandText::of("velocity")
+            },
+            CmdWhat::Mission { file } => {
+                let m = quad_config::MissionFile::load(file, ipc_types::MAX_WAYPOINTS)?;
+                CommandText {
+                    speed: m.speed,
+                    waypoints: m.rows(),
+                    ..CommandText::of("mission")
+                }
+            }
+        })
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Fly the default mission in the multi-process pipeline and write a run folder.
@@ -76,6 +165,26 @@ enum Cmd {
         /// Pin every process of the pipeline to this CPU (faster lockstep on few cores).
         #[arg(long)]
         pin_cpu: Option<usize>,
+        /// Fly this mission file's waypoints after the take-off instead of the hover, then
+        /// land (e.g. config/square.toml); `--duration` then caps the run (it ends at most 60 s
+        /// after it).
+        #[arg(long, conflicts_with = "commanded")]
+        mission: Option<PathBuf>,
+        /// Calibrate, then wait on the ground for commands (`flightctl cmd`); the run ends after
+        /// the landing, on `flightctl stop`, or 60 s after `--duration`.
+        #[arg(long)]
+        commanded: bool,
+    },
+    /// Command a running pipeline's vehicle; prints the commander's answer (exit status 1 if
+    /// it refused).
+    Cmd {
+        #[command(subcommand)]
+        what: CmdWhat,
+        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        pipeline: String,
+        /// Seconds to wait for the answer.
+        #[arg(long, default_value_t = 5.0)]
+        timeout: f64,
     },
     /// Replay a recorded run: re-publish it over iceoryx2, or with --stage re-run one stage on
     /// its recorded inputs and compare with its recorded outputs (first divergence reported).
@@ -211,6 +320,25 @@ fn config_dir(m: &MissionArgs) -> PathBuf {
     m.config.clone().unwrap_or_else(StackConfig::default_dir)
 }
 
+/// The overrides that fly a mission file: its waypoints, and its take-off height and speed
+/// where it gives them.
+fn mission_sets(file: &std::path::Path) -> Result<Vec<String>> {
+    let m = quad_config::MissionFile::load(file, quad_config::MAX_MISSION_WAYPOINTS)?;
+    let rows: Vec<String> = m
+        .rows()
+        .iter()
+        .map(|r| format!("[{}]", r.map(|v| format!("{v:?}")).join(", ")))
+        .collect();
+    let mut sets = vec![format!("mission.waypoints=[{}]", rows.join(", "))];
+    if let Some(h) = m.takeoff_height {
+        sets.push(format!("mission.takeoff_height={h:?}"));
+    }
+    if let Some(s) = m.speed {
+        sets.push(format!("commander.speed={s:?}"));
+    }
+    Ok(sets)
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Run {
@@ -223,7 +351,16 @@ fn run(cli: Cli) -> Result<()> {
             no_record,
             viewer,
             pin_cpu,
+            mission: mission_file,
+            commanded,
         } => {
+            let mut mission = mission;
+            if let Some(f) = &mission_file {
+                mission.sets.extend(mission_sets(f)?);
+            }
+            if commanded {
+                mission.sets.push("mission.start=\"commanded\"".into());
+            }
             if tuned {
                 // the processes of the pipeline inherit it
                 for (k, v) in runtime::RT_TUNED {
@@ -415,6 +552,22 @@ fn run(cli: Cli) -> Result<()> {
             pipeline,
             timeout,
         } => swap(&stage, bin, sets, &pipeline, timeout),
+        Cmd::Cmd {
+            what,
+            pipeline,
+            timeout,
+        } => {
+            let a = flightctl::command::send(
+                &pipeline,
+                &what.text()?,
+                std::time::Duration::from_secs_f64(timeout),
+            )?;
+            println!("{}", flightctl::command::describe(&a));
+            if a.accepted == 0 {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
         Cmd::Stop { pipeline } => {
             let r = runtime::control::request(
                 &pipeline,

@@ -232,6 +232,17 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
             compare(&topic::<HeightEst>(m)?, &out)
         }
         Stage::Controller => {
+            // the commands, each applied on the tick its ack says the commander applied it
+            let commands: HashMap<u64, Command> = topic::<Command>(m)?
+                .into_iter()
+                .map(|c| (c.id, c))
+                .collect();
+            let mut applied: HashMap<u64, Vec<Command>> = HashMap::new();
+            for a in topic::<CommandAck>(m)? {
+                if let Some(c) = commands.get(&a.id) {
+                    applied.entry(a.header.tick).or_default().push(*c);
+                }
+            }
             let out = over_segments(
                 &segs,
                 || controller::Controller::new(&cfg),
@@ -263,6 +274,9 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                         .filter(|x| after(x.header.tick, a))
                         .map(|x| {
                             let k = x.header.tick;
+                            for c in applied.get(&k).into_iter().flatten() {
+                                s.command(c, k);
+                            }
                             s.step(x, height.get(&k), battery.get(&k)).thrust_moments
                         })
                         .collect())

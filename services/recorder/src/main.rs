@@ -144,8 +144,11 @@ fn blueprint() -> rerun::blueprint::Blueprint {
                 TextLogView::new("lifecycle")
                     .with_origin("/lifecycle")
                     .into(),
+                TextLogView::new("commands")
+                    .with_origin("/commands")
+                    .into(),
             ])
-            .with_row_shares([3.0, 1.0])
+            .with_row_shares([3.0, 1.0, 1.0])
             .into(),
         ])
         .with_column_shares([3.0, 2.0]),
@@ -266,6 +269,10 @@ impl Sink {
             );
         } else if let Some(s) = any.downcast_ref::<StageStatus>() {
             self.rrd.lifecycle(s)?;
+        } else if let Some(c) = any.downcast_ref::<Command>() {
+            self.rrd.command(c)?;
+        } else if let Some(a) = any.downcast_ref::<CommandAck>() {
+            self.rrd.command_ack(a)?;
         }
         Ok(())
     }

@@ -45,6 +45,11 @@ fn component_names(field: &str, n: usize) -> Vec<String> {
         .collect()
 }
 
+/// Whether a top-level field is plotted as a time series.
+fn plotted(name: &str) -> bool {
+    name != "header" && name != "text" && !name.starts_with("wp_")
+}
+
 struct Series {
     entity: std::sync::Arc<str>,
     /// word offset in the message and number of words
@@ -125,8 +130,9 @@ impl RrdOut {
             let mut offset = 0;
             for (name, kind, _) in top_level_fields(t) {
                 let len = kind.words();
-                // the header is the timeline; packed text is not a number to plot
-                if name != "header" && name != "text" {
+                // the header is the timeline; packed text is not a number to plot; a mission's
+                // waypoints are drawn in the room, not plotted
+                if plotted(&name) {
                     series.push(Series {
                         entity: format!("{}/{}", topic_entity(t.name), name).into(),
                         offset,
@@ -198,7 +204,7 @@ impl RrdOut {
         for t in TOPICS.iter() {
             for (name, kind, _) in top_level_fields(t) {
                 let n = kind.words();
-                if name == "header" || name == "text" || n < 2 {
+                if !plotted(&name) || n < 2 {
                     continue;
                 }
                 r.log_static(
@@ -357,6 +363,42 @@ impl RrdOut {
                 .map_err(|e| anyhow!("{e}"))?;
         }
         Ok(())
+    }
+
+    /// A command and the commander's answer, as lines of the `commands` log.
+    pub fn command(&mut self, c: &Command) -> Result<()> {
+        self.at(&c.header);
+        let kind = command_kind::NAMES.get(c.kind as usize).copied().unwrap_or("?");
+        let args = match c.kind {
+            command_kind::TAKEOFF => format!(" to {:.2} m", c.target[2]),
+            command_kind::GOTO => format!(" ({:.2}, {:.2}, {:.2})", c.target[0], c.target[1], c.target[2]),
+            command_kind::VELOCITY => format!(
+                " ({:.2}, {:.2}, {:.2}) m/s for {:.1} s",
+                c.velocity[0], c.velocity[1], c.velocity[2], c.duration_s
+            ),
+            command_kind::MISSION => format!(" of {} waypoints", c.count),
+            _ => String::new(),
+        };
+        let text = format!("#{} {kind}{args}, from tick {}", c.id, c.apply_tick);
+        self.rec
+            .log("commands", &rerun::TextLog::new(text))
+            .map_err(|e| anyhow!("{e}"))
+    }
+
+    pub fn command_ack(&mut self, a: &CommandAck) -> Result<()> {
+        self.at(&a.header);
+        let kind = command_kind::NAMES.get(a.kind as usize).copied().unwrap_or("?");
+        let level = if a.accepted == 1 {
+            rerun::TextLogLevel::INFO
+        } else {
+            rerun::TextLogLevel::WARN
+        };
+        self.rec
+            .log(
+                "commands",
+                &rerun::TextLog::new(format!("#{} {kind}: {}", a.id, a.text())).with_level(level),
+            )
+            .map_err(|e| anyhow!("{e}"))
     }
 
     pub fn lifecycle(&mut self, s: &StageStatus) -> Result<()> {

@@ -211,6 +211,14 @@ impl StageLogic for Controller<'_> {
         let o = c.step(a, h.as_ref(), b.as_ref());
         Some(self.out(o))
     }
+    fn command(
+        &mut self,
+        c: &mut controller::Controller,
+        cmd: &Command,
+        tick: u64,
+    ) -> Option<CommandAck> {
+        c.command(cmd, tick)
+    }
     fn reject(
         &mut self,
         _: &mut controller::Controller,
@@ -366,6 +374,7 @@ pub static CONSTANT: StageSpec = StageSpec {
     secondary: &[],
     realtime: &[],
     outputs: &[&MOTOR_PWM],
+    commands: None,
 };
 
 pub struct Constant {

@@ -79,6 +79,11 @@ pub trait StageLogic {
     fn announce(&mut self, _rt: &mut Runtime, _out: &Self::Out) {}
     /// Real time, every turn: the samples taken off the extra inputs.
     fn observe(&mut self, _rt: &mut Runtime, _extra: <Self::Extra as Inputs>::Taken) {}
+    /// A stage with commands (the table's `commands`): applies `c` on `tick`, before that
+    /// tick's step; its answer, or `None` for a command a predecessor applied already.
+    fn command(&mut self, _lib: &mut Self::Library, _c: &Command, _tick: u64) -> Option<CommandAck> {
+        None
+    }
     /// Every turn with state, before the steps.
     fn before_steps(&mut self, _lib: &mut Self::Library) {}
     /// Every turn with state, after the steps (outputs of the stage's own besides the steps').
@@ -171,6 +176,24 @@ pub fn run<L: StageLogic>(rt: &mut Runtime, start: &Start, mut logic: L) -> Resu
         .then(|| L::Extra::open(rt, L::history))
         .transpose()?;
     let mut out = L::Out::open(rt)?;
+    // commands and their answers, where the table gives the stage some
+    let commands = match spec.commands {
+        Some((c, a)) => {
+            ensure!(
+                c.name == COMMAND.name && a.name == COMMAND_ACK.name,
+                "{}: commands are {} and {}",
+                spec.name(),
+                COMMAND.name,
+                COMMAND_ACK.name
+            );
+            Some((
+                rt.subscriber::<Command>(BUF, L::history(&COMMAND))?,
+                rt.publisher::<CommandAck>()?,
+            ))
+        }
+        None => None,
+    };
+    let mut commands_in: Vec<Command> = Vec::new();
     let retire = Retire::new(rt)?;
     let shadow = start
         .shadow_of
@@ -221,6 +244,11 @@ pub fn run<L: StageLogic>(rt: &mut Runtime, start: &Start, mut logic: L) -> Resu
     let r = drive(rt, &inputs, &retire, shadow.as_ref(), |rt, sh| {
         primary_wake.watch(rt);
         let n = primary_in.drain_into(&mut primary)? + L::Joined::drain(&joined_in, &mut joined)?;
+        if let Some((cin, _)) = &commands {
+            while let Some(c) = cin.take()? {
+                commands_in.push(c);
+            }
+        }
         if let Some(x) = &extra_in {
             logic.observe(rt, L::Extra::take_all(x)?);
         }
@@ -251,6 +279,20 @@ pub fn run<L: StageLogic>(rt: &mut Runtime, start: &Start, mut logic: L) -> Resu
             }
             let got = L::Joined::join(&mut joined, k, rt.clock);
             let p = primary.pop().expect("queued");
+            // the commands due by this tick, in the order they were sent
+            if let Some((_, acks)) = commands.as_mut() {
+                let (due, later): (Vec<Command>, Vec<Command>) = std::mem::take(&mut commands_in)
+                    .into_iter()
+                    .partition(|c| c.apply_tick <= k);
+                commands_in = later;
+                for c in due {
+                    if let Some(a) = logic.command(state, &c, k) {
+                        if sh.is_none() {
+                            acks.publish(a)?;
+                        }
+                    }
+                }
+            }
             // secondary samples that fail validation count as absent
             let got = L::Joined::valid(rt, got);
             let o = if valid(rt, &p) {

@@ -29,9 +29,11 @@ pub(super) fn serve(
     latest: &Mutex<monitor::Latest>,
     restarts: &[RestartEvent],
     swaps: &[SwapRecord],
+    commands: &mut super::commands::Commands,
 ) -> Result<Requested> {
     let mut asked = Requested::default();
     server.serve(|req| match req.command {
+        control::COMMAND => commands.answer(req, latest.lock().unwrap().truth_tick),
         control::STATUS => ControlResponse::new(
             true,
             &status_json(procs, &latest.lock().unwrap(), restarts, swaps),

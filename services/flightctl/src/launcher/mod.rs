@@ -5,6 +5,7 @@
 //! (`spawn`), their CPUs (`placement`), the control requests (`control`), the hot swap
 //! (`swap`), the restart policy (`restart`) and the run's summary (`summary`).
 
+mod commands;
 mod control;
 mod placement;
 mod restart;
@@ -154,6 +155,8 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
         procs.push(launch.spawn_plant()?);
         // answer control requests from here on (before, clients are told no supervisor runs)
         let control_server = runtime::control::ControlServer::new(&sup)?;
+        let cfg = quad_config::StackConfig::load_dir(&spec.config_dir)?;
+        let mut commands = commands::Commands::new(&sup, spec.clock, cfg.gains.commander.lead_s)?;
         std::fs::write(
             spec.work_dir.join("supervisor.json"),
             serde_json::json!({"pipeline": spec.pipeline, "pid": std::process::id()}).to_string(),
@@ -172,6 +175,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
                 &latest,
                 &restarts.events,
                 &swaps.done,
+                &mut commands,
             )?;
             if asked.stop {
                 runtime::signals::request();
