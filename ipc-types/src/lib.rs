@@ -13,11 +13,9 @@
 
 use iceoryx2::prelude::*;
 
-pub mod command;
 pub mod python;
 pub mod schema;
 pub mod topics;
-pub use command::*;
 pub use schema::{Field, FieldKind, Schema};
 pub use topics::*;
 
@@ -120,6 +118,10 @@ macro_rules! message {
         }
     };
 }
+
+// (after `message!`, which it uses)
+pub mod command;
+pub use command::*;
 
 // ---------------------------------------------------------------------------------------------
 // Plant → stack

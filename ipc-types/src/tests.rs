@@ -16,7 +16,7 @@ fn sizes_and_alignment_are_fixed() {
         (ImuCal::versioned_name(), size_of::<ImuCal>(), 192),
         (AttitudeEst::versioned_name(), size_of::<AttitudeEst>(), 120),
         (HeightEst::versioned_name(), size_of::<HeightEst>(), 184),
-        (Setpoint::versioned_name(), size_of::<Setpoint>(), 256),
+        (Setpoint::versioned_name(), size_of::<Setpoint>(), 1000),
         (AttitudeCmd::versioned_name(), size_of::<AttitudeCmd>(), 112),
         (
             ThrustMoments::versioned_name(),
@@ -26,6 +26,8 @@ fn sizes_and_alignment_are_fixed() {
         (MotorPwm::versioned_name(), size_of::<MotorPwm>(), 128),
         (StageStatus::versioned_name(), size_of::<StageStatus>(), 152),
         (ObserverAck::versioned_name(), size_of::<ObserverAck>(), 40),
+        (Command::versioned_name(), size_of::<Command>(), 792),
+        (CommandAck::versioned_name(), size_of::<CommandAck>(), 72),
     ];
     for (name, got, want) in expect {
         assert_eq!(got, want, "size of {name}");
@@ -180,7 +182,13 @@ fn the_stack_table_agrees_with_the_topic_table() {
             .filter(|t| t.writer == s.stage)
             .map(|t| t.name)
             .collect();
-        let mut outputs: Vec<&str> = s.outputs.iter().map(|t| t.name).collect();
+        // (and its answers to commands)
+        let mut outputs: Vec<&str> = s
+            .outputs
+            .iter()
+            .chain(s.commands.iter().map(|(_, a)| a))
+            .map(|t| t.name)
+            .collect();
         written.sort();
         outputs.sort();
         assert_eq!(written, outputs, "{}: outputs", s.name());
@@ -214,9 +222,15 @@ fn the_stack_table_agrees_with_the_topic_table() {
     let topics = stack_topics();
     assert!(topics.iter().any(|t| t.name == BATTERY.name));
     for t in &topics {
+        // a stage's outputs and answers; the plant's topics and the supervisor's commands
         let writers = STACK
             .iter()
-            .filter(|s| s.outputs.iter().any(|o| o.name == t.name))
+            .filter(|s| {
+                s.outputs
+                    .iter()
+                    .chain(s.commands.iter().map(|(_, a)| a))
+                    .any(|o| o.name == t.name)
+            })
             .count()
             + usize::from(position(t.writer).is_none());
         assert_eq!(writers, 1, "{}: {writers} writers", t.name);

@@ -6,7 +6,7 @@ file with the generator's output and each class with the Rust layout).
 
 import ctypes
 
-LAYOUT_VERSION = 2
+LAYOUT_VERSION = 3
 
 
 class Header(ctypes.Structure):
@@ -183,7 +183,7 @@ class HeightEst(ctypes.Structure):
 
 
 class Setpoint(ctypes.Structure):
-    """quad.Setpoint.v3 on `quad/setpoint` (every tick, 500 Hz)."""
+    """quad.Setpoint.v4 on `quad/setpoint` (every tick, 500 Hz)."""
 
     _fields_ = [
         ("header", Header),
@@ -204,11 +204,25 @@ class Setpoint(ctypes.Structure):
         ("battery_v", ctypes.c_double),
         ("low_battery_tick", ctypes.c_uint64),
         ("land_reason", ctypes.c_uint64),
+        ("mode", ctypes.c_uint64),
+        ("last_command", ctypes.c_uint64),
+        ("target", ctypes.c_double * 3),
+        ("speed", ctypes.c_double),
+        ("velocity", ctypes.c_double * 3),
+        ("velocity_until", ctypes.c_uint64),
+        ("mission_len", ctypes.c_uint64),
+        ("mission_index", ctypes.c_uint64),
+        ("mission_reached", ctypes.c_uint64),
+        ("wp_x", ctypes.c_double * 16),
+        ("wp_y", ctypes.c_double * 16),
+        ("wp_z", ctypes.c_double * 16),
+        ("wp_yaw", ctypes.c_double * 16),
+        ("wp_hold", ctypes.c_double * 16),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "quad.Setpoint.v3"
+        return "quad.Setpoint.v4"
 
 
 class AttitudeCmd(ctypes.Structure):
@@ -294,6 +308,51 @@ class ObserverAck(ctypes.Structure):
         return "quad.ObserverAck.v1"
 
 
+class Command(ctypes.Structure):
+    """quad.Command.v1 on `quad/command` (event-driven)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("id", ctypes.c_uint64),
+        ("kind", ctypes.c_uint64),
+        ("apply_tick", ctypes.c_uint64),
+        ("target", ctypes.c_double * 3),
+        ("yaw", ctypes.c_double),
+        ("yaw_set", ctypes.c_uint64),
+        ("speed", ctypes.c_double),
+        ("velocity", ctypes.c_double * 3),
+        ("frame", ctypes.c_uint64),
+        ("duration_s", ctypes.c_double),
+        ("count", ctypes.c_uint64),
+        ("wp_x", ctypes.c_double * 16),
+        ("wp_y", ctypes.c_double * 16),
+        ("wp_z", ctypes.c_double * 16),
+        ("wp_yaw", ctypes.c_double * 16),
+        ("wp_hold", ctypes.c_double * 16),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.Command.v1"
+
+
+class CommandAck(ctypes.Structure):
+    """quad.CommandAck.v1 on `quad/command_ack` (event-driven)."""
+
+    _fields_ = [
+        ("header", Header),
+        ("id", ctypes.c_uint64),
+        ("kind", ctypes.c_uint64),
+        ("accepted", ctypes.c_uint64),
+        ("reason", ctypes.c_uint64),
+        ("apply_tick", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "quad.CommandAck.v1"
+
+
 # topic name -> payload class
 TOPICS = {
     "quad/raw_imu": RawImu,
@@ -311,4 +370,6 @@ TOPICS = {
     "quad/motor_pwm": MotorPwm,
     "quad/lifecycle": StageStatus,
     "quad/observer_ack": ObserverAck,
+    "quad/command": Command,
+    "quad/command_ack": CommandAck,
 }

@@ -475,9 +475,11 @@ mod tests {
     #[test]
     fn altitude_law_and_tilt_compensation() {
         let (mut c, cfg) = hover_ctrl();
-        // jump to hover: h_des 0.5, estimate 0.4 rising at 0.1 m/s, level
+        // jump to hover: h_des 0.5 (the setpoint at its target), estimate 0.4 rising at 0.1 m/s,
+        // level
         c.sp.phase = phase::HOVER;
         c.sp.phase_tick = 1;
+        c.sp.height = 0.5;
         let h = HeightEst {
             header: Header::at(5),
             height: 0.4,
@@ -521,6 +523,7 @@ mod tests {
         c.sp.phase = phase::HOVER;
         c.sp.phase_tick = 0;
         c.sp.position = [0.0; 2];
+        c.sp.height = 0.5; // at its target: the setpoint stands still
         let hv = cfg.gains.hover.clone();
         // estimated 0.2 m ahead (+x) at yaw 0: the integrator grows at e/(τv τp²) per second
         let h = |k| HeightEst {

@@ -168,8 +168,8 @@ enum Cmd {
         /// Fly this mission file's waypoints after the take-off instead of the hover, then
         /// land (e.g. config/square.toml); `--duration` then caps the run (it ends at most 60 s
         /// after it).
-        #[arg(long, conflicts_with = "commanded")]
-        mission: Option<PathBuf>,
+        #[arg(long = "mission", value_name = "FILE", conflicts_with = "commanded")]
+        mission_file: Option<PathBuf>,
         /// Calibrate, then wait on the ground for commands (`flightctl cmd`); the run ends after
         /// the landing, on `flightctl stop`, or 60 s after `--duration`.
         #[arg(long)]
@@ -180,10 +180,10 @@ enum Cmd {
     Cmd {
         #[command(subcommand)]
         what: CmdWhat,
-        #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
+        #[arg(long, global = true, env = "QUAD_PIPELINE", default_value = "quad")]
         pipeline: String,
         /// Seconds to wait for the answer.
-        #[arg(long, default_value_t = 5.0)]
+        #[arg(long, global = true, default_value_t = 5.0)]
         timeout: f64,
     },
     /// Replay a recorded run: re-publish it over iceoryx2, or with --stage re-run one stage on
@@ -351,7 +351,7 @@ fn run(cli: Cli) -> Result<()> {
             no_record,
             viewer,
             pin_cpu,
-            mission: mission_file,
+            mission_file,
             commanded,
         } => {
             let mut mission = mission;

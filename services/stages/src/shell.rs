@@ -177,7 +177,7 @@ pub fn run<L: StageLogic>(rt: &mut Runtime, start: &Start, mut logic: L) -> Resu
         .transpose()?;
     let mut out = L::Out::open(rt)?;
     // commands and their answers, where the table gives the stage some
-    let commands = match spec.commands {
+    let mut commands = match spec.commands {
         Some((c, a)) => {
             ensure!(
                 c.name == COMMAND.name && a.name == COMMAND_ACK.name,
