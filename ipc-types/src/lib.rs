@@ -472,6 +472,9 @@ pub struct Setpoint {
     /// A velocity command: world-frame velocity, until this tick (0: none).
     pub velocity: [f64; 3],
     pub velocity_until: u64,
+    /// The setpoint's own velocity (world frame, m/s): it speeds up and slows down at
+    /// `commander.accel` at most, and it is the velocity loop's feed-forward.
+    pub guide_v: [f64; 3],
     /// The mission's waypoints (x, y, height, yaw, hold s), the first `mission_len`; the one
     /// flown to; the tick the vehicle reached it (0: not yet).
     pub mission_len: u64,

@@ -16,7 +16,7 @@ fn sizes_and_alignment_are_fixed() {
         (ImuCal::versioned_name(), size_of::<ImuCal>(), 192),
         (AttitudeEst::versioned_name(), size_of::<AttitudeEst>(), 120),
         (HeightEst::versioned_name(), size_of::<HeightEst>(), 184),
-        (Setpoint::versioned_name(), size_of::<Setpoint>(), 1000),
+        (Setpoint::versioned_name(), size_of::<Setpoint>(), 1024),
         (AttitudeCmd::versioned_name(), size_of::<AttitudeCmd>(), 112),
         (
             ThrustMoments::versioned_name(),

@@ -210,6 +210,7 @@ class Setpoint(ctypes.Structure):
         ("speed", ctypes.c_double),
         ("velocity", ctypes.c_double * 3),
         ("velocity_until", ctypes.c_uint64),
+        ("guide_v", ctypes.c_double * 3),
         ("mission_len", ctypes.c_uint64),
         ("mission_index", ctypes.c_uint64),
         ("mission_reached", ctypes.c_uint64),

@@ -17,6 +17,8 @@ pub struct Commander {
     pub speed: f64,
     /// The largest speed a command may ask for, m/s.
     pub max_speed: f64,
+    /// How fast the setpoint speeds up and slows down, m/s².
+    pub accel: f64,
     /// A waypoint is reached once the estimated position is this close, m.
     pub reach_m: f64,
     /// The longest velocity command, s.
@@ -36,6 +38,7 @@ impl Commander {
         for (k, x) in [
             ("gains.commander.speed", self.speed),
             ("gains.commander.max_speed", self.max_speed),
+            ("gains.commander.accel", self.accel),
             ("gains.commander.reach_m", self.reach_m),
             ("gains.commander.max_duration_s", self.max_duration_s),
         ] {

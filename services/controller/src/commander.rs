@@ -124,8 +124,14 @@ impl Controller {
                     return refused(reject::NOT_FLYING);
                 }
                 let here = [self.sp.position[0], self.sp.position[1], self.sp.height];
+                // where the setpoint stops from its speed: a hold brakes there
+                let v = self.sp.guide_v;
+                let stop: [f64; 3] = std::array::from_fn(|i| {
+                    let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    here[i] + v[i] * speed / k.accel
+                });
                 let target = match c.kind {
-                    HOLD => here,
+                    HOLD => stop,
                     GOTO => c.target,
                     _ => here,
                 };
@@ -190,39 +196,64 @@ impl Controller {
     }
 
     /// In the hover: moves the setpoint one tick towards its target (a mission's waypoint, a
-    /// go-to's target, or along a velocity command), advancing the mission once a waypoint is
-    /// reached and held. Returns the setpoint's velocity (world frame, m/s), the feed-forward
-    /// of the velocity loop. `est`: the estimated position (x, y, height), if any.
-    pub(super) fn guide(&mut self, tick: u64, est: Option<[f64; 3]>) -> [f64; 3] {
-        let reach = self.cfg.gains.commander.reach_m;
+    /// go-to's target) or at a velocity command's velocity, speeding up and slowing down at
+    /// `commander.accel` (stopping on the target), and advances the mission once a waypoint is
+    /// reached and held. Returns the setpoint's velocity (m/s) and acceleration (m/s²), world
+    /// frame: the feed-forward of the velocity loop. `est`: the estimated position (x, y,
+    /// height), if any.
+    pub(super) fn guide(&mut self, tick: u64, est: Option<[f64; 3]>) -> ([f64; 3], [f64; 3]) {
         let k = &self.cfg.gains.commander;
+        let (reach, accel) = (k.reach_m, k.accel);
         let sp = &mut self.sp;
-        let before = [sp.position[0], sp.position[1], sp.height];
-        if sp.velocity_until > tick {
-            let v = sp.velocity;
-            for i in 0..3 {
-                sp.target[i] = (sp.target[i] + v[i] * TICK_S).clamp(k.fence_min[i], k.fence_max[i]);
-            }
-        } else {
-            sp.velocity = [0.0; 3];
-            sp.velocity_until = 0;
-        }
-        let active = sp.mission_index < sp.mission_len;
-        if active {
+        let v_before = sp.guide_v;
+        let here = [sp.position[0], sp.position[1], sp.height];
+        let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        let commanded = sp.velocity_until > tick;
+        let mission = sp.mission_index < sp.mission_len;
+        if mission {
             let i = sp.mission_index as usize;
             sp.target = [sp.wp_x[i], sp.wp_y[i], sp.wp_z[i]];
         }
-        // towards the target at `speed` at most
-        let d: [f64; 3] = std::array::from_fn(|i| sp.target[i] - before[i]);
-        let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        let step = sp.speed * TICK_S;
-        let after = if dist <= step {
+        if !commanded && sp.velocity_until != 0 {
+            // the command's time is up: brake to where the setpoint stops
+            let v = sp.guide_v;
+            let speed = norm(v);
+            sp.target = std::array::from_fn(|i| here[i] + v[i] * speed / accel);
+            sp.velocity = [0.0; 3];
+            sp.velocity_until = 0;
+        }
+        let d: [f64; 3] = std::array::from_fn(|i| sp.target[i] - here[i]);
+        let dist = norm(d);
+        // the velocity wanted: the command's, or towards the target, no faster than stops on it
+        let want: [f64; 3] = if commanded {
+            sp.velocity
+        } else if dist > 0.0 {
+            // (braking at half the limit: the limit leaves room to follow the profile)
+            let v = sp.speed.min((accel * dist).sqrt());
+            std::array::from_fn(|i| d[i] / dist * v)
+        } else {
+            [0.0; 3]
+        };
+        let dv: [f64; 3] = std::array::from_fn(|i| want[i] - sp.guide_v[i]);
+        let (n, most) = (norm(dv), accel * TICK_S);
+        let scale = if n > most { most / n } else { 1.0 };
+        let v: [f64; 3] = std::array::from_fn(|i| sp.guide_v[i] + dv[i] * scale);
+        let step: [f64; 3] = std::array::from_fn(|i| v[i] * TICK_S);
+        let arrived = !commanded && (dist <= norm(step) || (dist < 1e-4 && norm(v) < 2.0 * most));
+        let after = if arrived {
+            sp.guide_v = [0.0; 3];
             sp.target
         } else {
-            std::array::from_fn(|i| before[i] + d[i] * step / dist)
+            sp.guide_v = v;
+            let p: [f64; 3] = std::array::from_fn(|i| here[i] + step[i]);
+            // a velocity command stays inside the flight area
+            std::array::from_fn(|i| p[i].clamp(k.fence_min[i], k.fence_max[i]))
         };
+        if commanded {
+            sp.target = after;
+        }
         (sp.position, sp.height) = ([after[0], after[1]], after[2]);
-        if active && dist <= step {
+        if mission && arrived {
             // there: once the estimate is too, hold, then on to the next waypoint
             let i = sp.mission_index as usize;
             let close = est.is_some_and(|e| {
@@ -242,7 +273,10 @@ impl Controller {
                 }
             }
         }
-        std::array::from_fn(|i| (after[i] - before[i]) / TICK_S)
+        (
+            std::array::from_fn(|i| (after[i] - here[i]) / TICK_S),
+            std::array::from_fn(|i| (sp.guide_v[i] - v_before[i]) / TICK_S),
+        )
     }
 
     /// Whether the configured mission (mode [`mode::MISSION`]) flew its last waypoint.
@@ -386,26 +420,37 @@ mod tests {
         g.yaw_set = 1;
         assert_eq!(c.command(&g, 3000).unwrap().accepted, 1);
         assert_eq!(c.sp.yaw, 0.5);
-        // 1.12 m at 0.5 m/s (from 0, 0, 0.5): 0.5 m after 1 s, there after 2.24 s
-        let o = fly(&mut c, 3000, 3500);
-        let moved = (o.setpoint.position[0].powi(2) + o.setpoint.position[1].powi(2)
-            + (o.setpoint.height - 0.5).powi(2))
-        .sqrt();
-        assert!((moved - 0.5).abs() < 2e-3, "{moved}");
-        let o = fly(&mut c, 3500, 5000);
-        assert_eq!(
-            [o.setpoint.position[0], o.setpoint.position[1], o.setpoint.height],
-            [0.6, -0.8, 1.0]
-        );
-        // a hold stops where the setpoint is
+        // 1.12 m, no faster than 0.5 m/s, speeding up and slowing down at `accel` at most
+        let accel = c.cfg.gains.commander.accel;
+        let (mut top, mut worst_a, mut last_v) = (0.0f64, 0.0f64, [0.0; 3]);
+        for k in 3000..6000 {
+            let before = [c.sp.position[0], c.sp.position[1], c.sp.height];
+            let o = fly(&mut c, k, k + 1);
+            let after = [o.setpoint.position[0], o.setpoint.position[1], o.setpoint.height];
+            let v: [f64; 3] = std::array::from_fn(|i| (after[i] - before[i]) / TICK_S);
+            let n = |x: [f64; 3]| (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+            top = top.max(n(v));
+            // (but the last steps onto the target, which stop from a few mm/s)
+            if n(v).min(n(last_v)) > 0.01 {
+                worst_a = worst_a.max(n(std::array::from_fn(|i| (v[i] - last_v[i]) / TICK_S)));
+            }
+            last_v = v;
+        }
+        assert!(top <= 0.5 + 1e-9 && top > 0.45, "{top}");
+        assert!(worst_a <= accel * 1.0001, "{worst_a}");
+        assert_eq!([c.sp.position[0], c.sp.position[1], c.sp.height], [0.6, -0.8, 1.0]);
+        // a hold brakes and stays where it stopped
         let mut g2 = cmd(3, command_kind::GOTO);
         g2.target = [-0.6, -0.8, 1.0];
-        c.command(&g2, 5000).unwrap();
-        fly(&mut c, 5000, 5250);
-        let here = c.sp.position;
-        assert_eq!(c.command(&cmd(4, command_kind::HOLD), 5250).unwrap().accepted, 1);
-        let o = fly(&mut c, 5250, 6000);
-        assert_eq!(o.setpoint.position, here);
+        c.command(&g2, 6000).unwrap();
+        fly(&mut c, 6000, 7000);
+        assert!(c.sp.guide_v[0] < -0.3, "moving: {:?}", c.sp.guide_v);
+        assert_eq!(c.command(&cmd(4, command_kind::HOLD), 7000).unwrap().accepted, 1);
+        let stopped = fly(&mut c, 7000, 9000).setpoint;
+        assert_eq!(stopped.guide_v, [0.0; 3]);
+        let o = fly(&mut c, 9000, 9500);
+        assert_eq!(o.setpoint.position, stopped.position);
+        assert!(stopped.position[0] > -0.6, "{:?}", stopped.position);
     }
 
     #[test]
@@ -419,7 +464,11 @@ mod tests {
         assert_eq!(c.command(&v, 3000).unwrap().accepted, 1);
         let o = fly(&mut c, 3000, 6000);
         assert!(o.setpoint.position[0].abs() < 1e-9, "{:?}", o.setpoint.position);
-        assert!((o.setpoint.position[1] - 0.4).abs() < 2e-3, "{:?}", o.setpoint.position);
+        // 0.2 m/s for 2 s, less what speeding up at `accel` cost, plus the braking (at half
+        // of it) after: v T + v²/2a
+        let a = c.cfg.gains.commander.accel;
+        let want = 0.2 * 2.0 + 0.04 / (2.0 * a);
+        assert!((o.setpoint.position[1] - want).abs() < 2e-3, "{:?}", o.setpoint.position);
         assert_eq!(o.setpoint.velocity_until, 0);
         let mut too_long = cmd(3, command_kind::VELOCITY);
         too_long.velocity = [0.1, 0.0, 0.0];

@@ -220,8 +220,9 @@ impl Controller {
         }
         let t_phase = self.secs(tick, self.sp.phase_tick);
         let p = self.sp.phase;
-        // the setpoint's own velocity (a go-to, a velocity command, a mission): feed-forward
-        let mut ff = [0.0; 3];
+        // the setpoint's own velocity and acceleration (a go-to, a velocity command, a
+        // mission): the feed-forward
+        let (mut ff, mut ffa) = ([0.0; 3], [0.0; 3]);
         let (h_des, hdot_des) = match p {
             phase::TAKE_OFF => {
                 let (top, t_up) = (self.sp.target[2], self.takeoff_s());
@@ -230,7 +231,7 @@ impl Controller {
             }
             phase::HOVER => {
                 let est = h.map(|h| [h.position[0], h.position[1], h.height]);
-                ff = self.guide(tick, est);
+                (ff, ffa) = self.guide(tick, est);
                 (self.sp.height, ff[2])
             }
             phase::LAND => {
@@ -278,7 +279,7 @@ impl Controller {
                     self.sp.alt_integral =
                         (self.sp.alt_integral + hv.height_ki * e * TICK_S).clamp(lo, hi);
                 }
-                acc[2] = pd + self.sp.alt_integral;
+                acc[2] = pd + self.sp.alt_integral + ffa[2];
                 // without flow (older than flow_hold_s in the hover or the landing): hold the
                 // trimmed attitude, no velocity damping on a velocity nobody measures
                 let flow_held =
@@ -288,7 +289,11 @@ impl Controller {
                     acc[1] = -self.sp.pos_integral[1];
                 } else if he.height > 0.08 {
                     let (s, c) = yaw.sin_cos();
-                    // the setpoint's velocity in the body-yaw frame
+                    // the setpoint's velocity in the body-yaw frame. (Not its acceleration: a
+                    // sustained tilt shows in the accelerometer as level, so the complementary
+                    // filter's estimate lags the true tilt and a horizontal acceleration
+                    // feed-forward over-accelerates: `experiment mission` flew config/square.toml
+                    // about twice as far from the setpoint with it.)
                     let vd = [c * ff[0] + s * ff[1], -s * ff[0] + c * ff[1]];
                     let mut a = [
                         -(he.v_body[0] - vd[0]) / hv.tau_velocity,

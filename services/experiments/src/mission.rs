@@ -43,11 +43,17 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     let (mut truth, mut est, mut height, mut height_sp) = (vec![], vec![], vec![], vec![]);
     let mut all_truth: Vec<[f64; 3]> = vec![];
     let mut reached: Vec<f64> = vec![];
+    // in the hover, the true position's distance from the setpoint (where it was told to be)
+    let mut off: Vec<f64> = vec![];
     let mut last_index = 0;
     let (end, t_end) = Flight::new(world(ctx)?, options, cfg, 120.0).fly(|k| {
         let p = k.frame.truth.position;
         all_truth.push(p);
         let sp = &k.out.control.setpoint;
+        if sp.phase == phase::HOVER {
+            let want = [sp.position[0], sp.position[1], sp.height];
+            off.push((0..3).map(|i| (p[i] - want[i]).powi(2)).sum::<f64>().sqrt());
+        }
         if sp.mission_index > last_index {
             reached.push(k.t);
             last_index = sp.mission_index;
@@ -112,6 +118,13 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         End::Collision => "hit a wall",
         End::Crash => "crashed",
     };
+    let worst_off = off.iter().cloned().fold(0.0, f64::max);
+    s.row(
+        "distance from the setpoint in the hover, RMS / largest",
+        "—",
+        format!("{:.3} / {worst_off:.3} m", crate::rms(&off)),
+        "the true position against where the commander put the setpoint",
+    );
     s.row("end", "—", format!("{ended} at {t_end:.1} s"), "");
     s.text = format!(
         "The commander flies `config/square.toml` on plant `{}` (seed {}): take-off to {:.1} m, \
