@@ -110,15 +110,31 @@ fn compare<T: Message>(recorded: &[T], replayed: &[T]) -> (usize, Option<Diverge
     (n, None)
 }
 
+/// The ticks of a segment a stage's replay steps on: after the output it resumed from, and,
+/// in a run of several segments, up to the segment's last truth tick (a recorder killed
+/// mid-write leaves the tail of its last batch incomplete: the truth of a tick is written after
+/// everything else of it).
+#[derive(Debug, Clone, Copy)]
+struct Span {
+    after: Option<u64>,
+    until: Option<u64>,
+}
+
+impl Span {
+    fn has(&self, tick: u64) -> bool {
+        self.after.is_none_or(|a| tick > a) && self.until.is_none_or(|u| tick <= u)
+    }
+}
+
 /// A stage's replay over a run's segments: the stage `new` for the first segment, and for each
 /// later one (the recording has a gap before it) `resume`d from that segment's first recorded
-/// output — state lives in outputs — with its tick; `run` steps it on a segment's inputs after
-/// that tick. Returns what it computed, every segment's in order.
+/// output — state lives in outputs — with its tick; `run` steps it on a segment's inputs of
+/// its [`Span`]. Returns what it computed, every segment's in order.
 fn over_segments<S, O>(
     segs: &[&[Recorded]],
     new: impl Fn() -> S,
     resume: impl Fn(&[Recorded]) -> Result<Option<(S, u64)>>,
-    run: impl Fn(&mut S, &[Recorded], Option<u64>) -> Result<Vec<O>>,
+    run: impl Fn(&mut S, &[Recorded], Span) -> Result<Vec<O>>,
 ) -> Result<Vec<O>> {
     let mut out = Vec::new();
     for (i, m) in segs.iter().enumerate() {
@@ -130,14 +146,14 @@ fn over_segments<S, O>(
                 None => continue, // no output of the stage in this segment
             }
         };
-        out.extend(run(&mut s, m, after)?);
+        let until = if segs.len() > 1 {
+            topic::<Truth>(m)?.iter().map(|t| t.header.tick).max()
+        } else {
+            None
+        };
+        out.extend(run(&mut s, m, Span { after, until })?);
     }
     Ok(out)
-}
-
-/// Whether a message of tick `tick` is one a stage resumed after `after` steps on.
-fn after(tick: u64, after: Option<u64>) -> bool {
-    after.is_none_or(|a| tick > a)
 }
 
 /// The first recorded `T` of a segment.
@@ -177,7 +193,7 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                 |s, m, a| {
                     Ok(topic::<RawImu>(m)?
                         .iter()
-                        .filter(|x| after(x.header.tick, a))
+                        .filter(|x| a.has(x.header.tick))
                         .map(|x| s.step(x))
                         .collect())
                 },
@@ -195,7 +211,7 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                 |s, m, a| {
                     Ok(topic::<ImuCal>(m)?
                         .iter()
-                        .filter(|x| after(x.header.tick, a))
+                        .filter(|x| a.has(x.header.tick))
                         .map(|x| s.step(x))
                         .collect())
                 },
@@ -221,7 +237,7 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                         .collect();
                     Ok(topic::<AttitudeEst>(m)?
                         .iter()
-                        .filter(|x| after(x.header.tick, a))
+                        .filter(|x| a.has(x.header.tick))
                         .filter_map(|x| {
                             let k = x.header.tick;
                             s.step(x, range.get(&k), flow.get(&k))
@@ -271,7 +287,7 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                     let battery = by_tick(topic::<Battery>(m)?);
                     Ok(topic::<AttitudeEst>(m)?
                         .iter()
-                        .filter(|x| after(x.header.tick, a))
+                        .filter(|x| a.has(x.header.tick))
                         .map(|x| {
                             let k = x.header.tick;
                             for c in applied.get(&k).into_iter().flatten() {
@@ -293,7 +309,7 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
                     let battery = by_tick(topic::<Battery>(m)?);
                     Ok(topic::<ThrustMoments>(m)?
                         .iter()
-                        .filter(|x| after(x.header.tick, a))
+                        .filter(|x| a.has(x.header.tick))
                         .map(|x| s.step(x, battery.get(&x.header.tick)))
                         .collect())
                 },
