@@ -267,6 +267,8 @@ impl Sink {
                 self.last_motor
                     .map_or(mp.header.tick, |l| l.max(mp.header.tick)),
             );
+        } else if let Some(s) = any.downcast_ref::<Setpoint>() {
+            self.rrd.setpoint(s);
         } else if let Some(s) = any.downcast_ref::<StageStatus>() {
             self.rrd.lifecycle(s)?;
         } else if let Some(c) = any.downcast_ref::<Command>() {

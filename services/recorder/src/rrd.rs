@@ -1,6 +1,8 @@
 //! The Rerun side of the recorder: one entity per topic field (arrays as one multi-series
 //! entity), batched into columns (`send_columns`: ~30× cheaper than per-row logging), plus the 3D
-//! scene (room, true and estimated pose, trajectory, thrust arrows) and lifecycle text logs.
+//! scene (the room's floor, the true and the estimated vehicle drawn as a body with four rotors,
+//! their trails, thrust arrows, the setpoint and a mission's waypoints) and the lifecycle and
+//! command text logs.
 
 use crate::worker::Worker;
 use anyhow::{anyhow, Result};
@@ -112,8 +114,13 @@ pub struct RrdOut {
     topics: Vec<TopicCols>,
     columns: Worker<ColumnJob>,
     trajectory: std::collections::VecDeque<[f32; 3]>,
+    /// The trail of the estimated position, as `trajectory`.
+    estimated: std::collections::VecDeque<[f32; 3]>,
     estimate: Option<(AttitudeEst, Option<HeightEst>)>,
     last_motor: Option<MotorPwm>,
+    /// The newest setpoint, and the mission last drawn (length and first waypoint's x).
+    setpoint: Option<Setpoint>,
+    mission_drawn: Option<(u64, u64, [u64; 2])>,
     pub rows: u64,
 }
 
@@ -155,7 +162,10 @@ impl RrdOut {
             rec,
             topics,
             trajectory: std::collections::VecDeque::with_capacity(TRAIL_POINTS + 1),
+            estimated: std::collections::VecDeque::with_capacity(TRAIL_POINTS + 1),
             estimate: None,
+            setpoint: None,
+            mission_drawn: None,
             last_motor: None,
             rows: 0,
         };
@@ -167,19 +177,56 @@ impl RrdOut {
         let r = &self.rec;
         r.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
             .map_err(|e| anyhow!("{e}"))?;
+        // the room: its floor's outline and the wall corners' foot (the whole box would frame
+        // the default camera on the empty room instead of the flight)
+        let (hx, hy) = ((room[0] / 2.0) as f32, (room[1] / 2.0) as f32);
+        let floor = [[hx, hy, 0.0], [-hx, hy, 0.0], [-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0]];
         r.log_static(
             "world/room",
-            &rerun::Boxes3D::from_centers_and_half_sizes(
-                [(0.0, 0.0, (room[2] / 2.0) as f32)],
-                [(
-                    (room[0] / 2.0) as f32,
-                    (room[1] / 2.0) as f32,
-                    (room[2] / 2.0) as f32,
-                )],
-            )
-            .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
+            &rerun::LineStrips3D::new([floor])
+                .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
         )
         .map_err(|e| anyhow!("{e}"))?;
+        // the vehicles: a body with four rotors, drawn 3× the size of the reference vehicle so
+        // that its attitude shows in a room-sized view; the true one solid, the estimate faint
+        for (e, alpha) in [("world/vehicle/body", 255u8), ("world/estimate/body", 110u8)] {
+            let (arm, rotor) = (0.1f32, 0.045f32);
+            let tips: Vec<[f32; 2]> = [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)]
+                .iter()
+                .map(|(x, y)| [x * arm, y * arm])
+                .collect();
+            let mut strips: Vec<Vec<[f32; 3]>> = vec![
+                vec![[tips[0][0], tips[0][1], 0.0], [tips[2][0], tips[2][1], 0.0]],
+                vec![[tips[1][0], tips[1][1], 0.0], [tips[3][0], tips[3][1], 0.0]],
+            ];
+            for t in &tips {
+                strips.push(
+                    (0..=24)
+                        .map(|i| {
+                            let a = i as f32 / 24.0 * std::f32::consts::TAU;
+                            [t[0] + rotor * a.cos(), t[1] + rotor * a.sin(), 0.01]
+                        })
+                        .collect(),
+                );
+            }
+            // front rotors red, back ones grey: the heading
+            let c = |r: u8, g: u8, b: u8| rerun::Color::from_unmultiplied_rgba(r, g, b, alpha);
+            let colours = [
+                c(60, 60, 60),
+                c(60, 60, 60),
+                c(220, 40, 40),
+                c(220, 40, 40),
+                c(90, 90, 90),
+                c(90, 90, 90),
+            ];
+            r.log_static(
+                e,
+                &rerun::LineStrips3D::new(strips)
+                    .with_colors(colours)
+                    .with_radii([rerun::Radius::new_ui_points(2.0)]),
+            )
+            .map_err(|e| anyhow!("{e}"))?;
+        }
         // body axes (x red, y green, z blue) under the true and the estimated pose
         for (e, alpha) in [
             ("world/vehicle/axes", 255u8),
@@ -188,9 +235,9 @@ impl RrdOut {
             r.log_static(
                 e,
                 &rerun::Arrows3D::from_vectors([
-                    [0.08f32, 0.0, 0.0],
-                    [0.0, 0.08, 0.0],
-                    [0.0, 0.0, 0.08],
+                    [0.15f32, 0.0, 0.0],
+                    [0.0, 0.15, 0.0],
+                    [0.0, 0.0, 0.15],
                 ])
                 .with_colors([
                     rerun::Color::from_unmultiplied_rgba(230, 40, 40, alpha),
@@ -305,6 +352,62 @@ impl RrdOut {
         self.last_motor = Some(*m);
     }
 
+    pub fn setpoint(&mut self, s: &Setpoint) {
+        self.setpoint = Some(*s);
+    }
+
+    /// Where the commander puts the vehicle (the setpoint, and its target while one is set),
+    /// and a mission's waypoints whenever the mission changes.
+    fn guidance(&mut self, sp: &Setpoint) -> Result<()> {
+        let at = |p: [f64; 3]| [p[0] as f32, p[1] as f32, p[2] as f32];
+        let here = at([sp.position[0], sp.position[1], sp.height]);
+        let mut points = vec![here];
+        let mut colours = vec![rerun::Color::from_rgb(40, 200, 40)];
+        let flying = matches!(sp.phase, phase::TAKE_OFF | phase::HOVER);
+        if flying && at(sp.target) != here {
+            points.push(at(sp.target));
+            colours.push(rerun::Color::from_rgb(40, 120, 40));
+        }
+        self.rec
+            .log(
+                "world/setpoint",
+                &rerun::Points3D::new(points)
+                    .with_colors(colours)
+                    .with_radii([rerun::Radius::new_ui_points(6.0)]),
+            )
+            .map_err(|e| anyhow!("{e}"))?;
+        let n = (sp.mission_len as usize).min(MAX_WAYPOINTS);
+        let key = (
+            sp.mission_len,
+            sp.last_command,
+            [sp.wp_x[0].to_bits(), sp.wp_y[0].to_bits()],
+        );
+        if self.mission_drawn != Some(key) {
+            self.mission_drawn = Some(key);
+            let wps: Vec<[f32; 3]> = (0..n)
+                .map(|i| at([sp.wp_x[i], sp.wp_y[i], sp.wp_z[i]]))
+                .collect();
+            let labels: Vec<String> = (1..=n).map(|i| i.to_string()).collect();
+            self.rec
+                .log(
+                    "world/waypoints",
+                    &rerun::Points3D::new(wps.clone())
+                        .with_labels(labels)
+                        .with_colors([rerun::Color::from_rgb(200, 60, 200)])
+                        .with_radii([rerun::Radius::new_ui_points(7.0)]),
+                )
+                .map_err(|e| anyhow!("{e}"))?;
+            self.rec
+                .log(
+                    "world/waypoints/route",
+                    &rerun::LineStrips3D::new([wps])
+                        .with_colors([rerun::Color::from_unmultiplied_rgba(200, 60, 200, 120)]),
+                )
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        Ok(())
+    }
+
     /// The 3D scene at a truth sample.
     pub fn scene(&mut self, t: &Truth) -> Result<()> {
         if t.header.tick % SCENE_EVERY != 0 {
@@ -327,6 +430,15 @@ impl RrdOut {
                 self.trajectory.pop_front();
             }
         }
+        if t.header.tick % TRAIL_EVERY == 0 {
+            if let Some((_, Some(h))) = self.estimate {
+                let p = [h.position[0] as f32, h.position[1] as f32, h.height as f32];
+                self.estimated.push_back(p);
+                if self.estimated.len() > TRAIL_POINTS {
+                    self.estimated.pop_front();
+                }
+            }
+        }
         if t.header.tick % TRAIL_LOG_EVERY == 0 {
             self.rec
                 .log(
@@ -335,10 +447,21 @@ impl RrdOut {
                         .with_colors([rerun::Color::from_rgb(255, 170, 0)]),
                 )
                 .map_err(|e| anyhow!("{e}"))?;
+            self.rec
+                .log(
+                    "world/estimated_trajectory",
+                    &rerun::LineStrips3D::new([self.estimated.iter().copied()])
+                        .with_colors([rerun::Color::from_rgb(60, 120, 230)]),
+                )
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+        if let Some(sp) = self.setpoint {
+            self.guidance(&sp)?;
         }
         if let Some(m) = self.last_motor {
-            // rotor positions (x forward, y left): 1 (+,+), 2 (+,−), 3 (−,−), 4 (−,+)
-            let l = 0.033f32;
+            // rotor positions (x forward, y left): 1 (+,+), 2 (+,−), 3 (−,−), 4 (−,+), on the
+            // drawn body
+            let l = 0.1f32;
             let origins = [[l, l, 0.0], [l, -l, 0.0], [-l, -l, 0.0], [-l, l, 0.0]];
             let vectors: Vec<[f32; 3]> = (0..4)
                 .map(|i| [0.0, 0.0, (m.thrust[i] * 2.0) as f32])
