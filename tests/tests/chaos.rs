@@ -61,6 +61,10 @@ fn schedule(seed: u64, kill_recorder: bool) -> Schedule {
 struct Outcome {
     restarts: usize,
     samples_lost: u64,
+    /// Of `samples_lost`: those in no segment of the recording (a killed recorder's gap), and
+    /// that gap's sim time.
+    unrecorded: u64,
+    gap_s: f64,
     max_tilt_deg: f64,
     late: u64,
     missed: u64,
@@ -171,13 +175,14 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         assert!(r[2].as_str().unwrap().contains("SIGKILL"), "{r:?}");
     }
     // what no segment of the recording holds (a killed recorder's last chunk and its restart)
-    let mut unrecorded = 0;
+    let (mut unrecorded, mut gap_s) = (0, 0.0);
     match recorder_killed_at {
         Some(t) => {
             check_killed_recording(&dir, t as f64 * TICK_S);
             let rec = &s["recording"];
             assert_eq!(rec["segments"].as_array().map(Vec::len), Some(2), "{rec}");
             unrecorded = rec["unrecorded_total"].as_u64().unwrap();
+            gap_s = rec["gaps"][0]["unrecorded_s"].as_f64().unwrap();
         }
         None => {
             // the lifecycle topic as recorded shows every exit and restart
@@ -197,6 +202,8 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     let o = Outcome {
         restarts: r.len(),
         samples_lost: s["samples_lost"].as_u64().unwrap(),
+        unrecorded,
+        gap_s,
         max_tilt_deg: tilt,
         late: s["late_commands"].as_u64().unwrap_or(0),
         missed: s["missed_commands"].as_u64().unwrap_or(0),
@@ -231,18 +238,22 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
 
 fn run_schedules(n: u64) {
     let mut total = (0, 0, 0u64, 0.0f64, 0u64, 0u64);
+    let (mut recorder_kills, mut unrecorded, mut worst_gap) = (0, 0u64, 0.0f64);
     for seed in 0..n {
         // every other schedule kills the recorder too
         let o = fly(seed, seed % 2 == 1);
         total.0 += 1;
         total.1 += o.restarts;
-        total.2 += o.samples_lost;
+        total.2 += o.samples_lost - o.unrecorded;
         total.3 = total.3.max(o.max_tilt_deg);
         total.4 += o.late;
         total.5 += o.missed;
+        recorder_kills += (seed % 2 == 1) as u64;
+        unrecorded += o.unrecorded;
+        worst_gap = worst_gap.max(o.gap_s);
     }
     eprintln!(
-        "chaos: {} runs, {} stage kills answered, {} samples lost, {} late and {} missed commands, max tilt {:.1} deg",
+        "chaos: {} runs, {} stage kills answered, {} samples lost besides the recorder's gaps, {} late and {} missed commands, max tilt {:.1} deg; {recorder_kills} recorder kills restarted into a second segment, {unrecorded} samples in no segment, largest gap {worst_gap:.2} s",
         total.0, total.1, total.2, total.4, total.5, total.3
     );
 }
