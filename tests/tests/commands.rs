@@ -49,6 +49,29 @@ fn a_mission_flown_twice_in_lockstep_is_the_same_run_and_its_controller_replays_
     let sp: Vec<Setpoint> = recording::topic(&read.messages).unwrap();
     let last = sp.iter().map(|s| s.mission_index).max().unwrap();
     assert_eq!(last, 4, "every waypoint flown");
+    // the room in the viewer: the drawn vehicle and its estimate, both trails, the setpoint,
+    // the waypoints and their route
+    check(
+        "check_rrd.py",
+        &[
+            a.join("run.rrd").to_str().unwrap(),
+            "--streamed",
+            "--expect-entity",
+            "/world/vehicle/body",
+            "--expect-entity",
+            "/world/estimate/body",
+            "--expect-entity",
+            "/world/trajectory:10",
+            "--expect-entity",
+            "/world/estimated_trajectory:10",
+            "--expect-entity",
+            "/world/setpoint:100",
+            "--expect-entity",
+            "/world/waypoints",
+            "--expect-entity",
+            "/world/waypoints/route",
+        ],
+    );
 }
 
 /// `flightctl cmd` with `args`: its exit status and its line.
@@ -131,4 +154,14 @@ fn in_real_time_flightctl_cmd_takes_off_flies_a_square_and_lands() {
     for c in &sent {
         assert!(acks.iter().any(|a| a.id == c.id), "no ack of command {}", c.id);
     }
+    // and in the viewer's commands log: each command and each answer a line
+    check(
+        "check_rrd.py",
+        &[
+            dir.join("run.rrd").to_str().unwrap(),
+            "--streamed",
+            "--expect-entity",
+            &format!("/commands:{}", 2 * sent.len()),
+        ],
+    );
 }

@@ -154,7 +154,13 @@ fn blueprint() -> rerun::blueprint::Blueprint {
         .with_column_shares([3.0, 2.0]),
     )
     .with_auto_views(false)
-    .with_time_panel(TimePanel::new().with_timeline("sim_time"))
+    // following the newest data: a finished run opens on its end (the whole flight's trails),
+    // a live one follows the flight
+    .with_time_panel(
+        TimePanel::new()
+            .with_timeline("sim_time")
+            .with_play_state(rerun::blueprint::components::PlayState::Following),
+    )
 }
 
 /// An .rrd file sink, plus a live viewer when asked: a gRPC URL, or `spawn` to start one.
