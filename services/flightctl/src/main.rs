@@ -42,95 +42,6 @@ struct MissionArgs {
     sets: Vec<String>,
 }
 
-/// The commands of `flightctl cmd` (x, y, height in m from the start point; x ahead, y left
-/// of the start heading).
-#[derive(Debug, Subcommand)]
-enum CmdWhat {
-    /// Spin the motors up on the ground.
-    Arm,
-    /// Stop the motors (on the ground).
-    Disarm,
-    /// Take off to HEIGHT m (arming first).
-    Takeoff { height: f64 },
-    /// Land where the vehicle is.
-    Land,
-    /// Hold the position and height.
-    Hold,
-    /// Fly to (X, Y, Z) and hold there.
-    Goto {
-        #[arg(allow_hyphen_values = true)]
-        x: f64,
-        #[arg(allow_hyphen_values = true)]
-        y: f64,
-        z: f64,
-        /// Heading to face, degrees from the start heading.
-        #[arg(long, allow_hyphen_values = true)]
-        yaw: Option<f64>,
-        /// Speed, m/s (default: the commander's).
-        #[arg(long)]
-        speed: Option<f64>,
-    },
-    /// Fly at (VX, VY, VZ) m/s for a time, then hold.
-    Vel {
-        #[arg(allow_hyphen_values = true)]
-        vx: f64,
-        #[arg(allow_hyphen_values = true)]
-        vy: f64,
-        #[arg(allow_hyphen_values = true)]
-        vz: f64,
-        /// For this long, s.
-        #[arg(long = "for")]
-        duration: f64,
-        /// In the vehicle's frame (x ahead, y left) instead of the start point's.
-        #[arg(long)]
-        body: bool,
-    },
-    /// Fly a mission file's waypoints, then hold at the last (e.g. config/square.toml).
-    Mission { file: PathBuf },
-}
-
-impl CmdWhat {
-    fn text(&self) -> Result<flightctl::command::CommandText> {
-        use flightctl::command::CommandText;
-        Ok(match self {
-            CmdWhat::Arm => CommandText::of("arm"),
-            CmdWhat::Disarm => CommandText::of("disarm"),
-            CmdWhat::Land => CommandText::of("land"),
-            CmdWhat::Hold => CommandText::of("hold"),
-            CmdWhat::Takeoff { height } => CommandText {
-                target: Some([0.0, 0.0, *height]),
-                ..CommandText::of("takeoff")
-            },
-            CmdWhat::Goto { x, y, z, yaw, speed } => CommandText {
-                target: Some([*x, *y, *z]),
-                yaw_deg: *yaw,
-                speed: *speed,
-                ..CommandText::of("goto")
-            },
-            CmdWhat::Vel {
-                vx,
-                vy,
-                vz,
-                duration,
-                body,
-            } => CommandText {
-                velocity: Some([*vx, *vy, *vz]),
-                duration_s: Some(*duration),
-                frame: Some(if *body { "body" } else { "world" }.into()),
-                ..CommandText::of("velocity")
-            },
-            CmdWhat::Mission { file } => {
-                let m = quad_config::MissionFile::load(file, ipc_types::MAX_WAYPOINTS)?;
-                CommandText {
-                    speed: m.speed,
-                    waypoints: m.rows(),
-                    ..CommandText::of("mission")
-                }
-            }
-        })
-    }
-}
-
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Fly the default mission in the multi-process pipeline and write a run folder.
@@ -179,7 +90,7 @@ enum Cmd {
     /// it refused).
     Cmd {
         #[command(subcommand)]
-        what: CmdWhat,
+        what: flightctl::command::CmdWhat,
         #[arg(long, global = true, env = "QUAD_PIPELINE", default_value = "quad")]
         pipeline: String,
         /// Seconds to wait for the answer.
