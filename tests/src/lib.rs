@@ -563,7 +563,11 @@ pub fn truth_of(dir: &Path) -> Vec<ipc_types::Truth> {
             // SAFETY: Truth is plain data of exactly `n` bytes; every bit pattern of its words
             // is a valid value
             unsafe {
-                std::ptr::copy_nonoverlapping(c.as_ptr(), (&mut t as *mut ipc_types::Truth) as *mut u8, n)
+                std::ptr::copy_nonoverlapping(
+                    c.as_ptr(),
+                    (&mut t as *mut ipc_types::Truth) as *mut u8,
+                    n,
+                )
             };
             t
         })

@@ -168,7 +168,11 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     // every kill answered by exactly one restart, of that stage, for that reason
     let all = s["restarts"].as_array().unwrap();
     let (rec, r): (Vec<_>, Vec<_>) = all.iter().partition(|r| r[0] == "recorder");
-    assert_eq!(rec.len(), plan.recorder.is_some() as usize, "seed {seed}: {all:?}");
+    assert_eq!(
+        rec.len(),
+        plan.recorder.is_some() as usize,
+        "seed {seed}: {all:?}"
+    );
     assert_eq!(r.len(), plan.kills.len(), "seed {seed} {plan:?}: {r:?}");
     for ((_, stage), r) in plan.kills.iter().zip(&r) {
         assert_eq!(r[0], *stage, "seed {seed}: {r:?}");

@@ -23,7 +23,10 @@ fn passes_every_corner(dir: &std::path::Path) -> f64 {
     let truth = truth_of(dir);
     let misses: Vec<f64> = SQUARE.iter().map(|c| closest_pass(&truth, *c)).collect();
     for (c, m) in SQUARE.iter().zip(&misses) {
-        assert!(*m <= 0.15, "corner {c:?} missed by {m:.3} m (all: {misses:?})");
+        assert!(
+            *m <= 0.15,
+            "corner {c:?} missed by {m:.3} m (all: {misses:?})"
+        );
     }
     misses.iter().cloned().fold(0.0, f64::max)
 }
@@ -37,12 +40,19 @@ fn a_mission_flown_twice_in_lockstep_is_the_same_run_and_its_controller_replays_
     assert_eq!(m["collision"], false, "{m}");
     assert_eq!(m["landed"], true, "{m}");
     let ta = std::fs::read(a.join("truth.bin")).unwrap();
-    assert!(ta == std::fs::read(b.join("truth.bin")).unwrap(), "two runs of one mission differ");
+    assert!(
+        ta == std::fs::read(b.join("truth.bin")).unwrap(),
+        "two runs of one mission differ"
+    );
     let miss = passes_every_corner(&a);
     eprintln!("lockstep square: largest corner miss {miss:.3} m");
     for stage in [Stage::Controller, Stage::Mixer] {
         let r = flightctl::replay::replay_stage(&a.join("run.mcap"), stage, &[]).unwrap();
-        assert!(r.divergence.is_none(), "{stage:?}: {}", r.divergence.unwrap());
+        assert!(
+            r.divergence.is_none(),
+            "{stage:?}: {}",
+            r.divergence.unwrap()
+        );
     }
     // the recording holds the mission in the setpoint, waypoint by waypoint
     let read = recording::read_run(&a).unwrap();
@@ -79,8 +89,8 @@ fn cmd(name: &str, args: &[&str]) -> (bool, String) {
     let mut c = std::process::Command::new(bin_dir().join("flightctl"));
     c.arg("cmd").args(args).args(["--pipeline", name]);
     let out = output_within(&mut c, Duration::from_secs(20), None);
-    let text = String::from_utf8_lossy(&out.stdout).to_string()
-        + &String::from_utf8_lossy(&out.stderr);
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
     (out.status.success(), text)
 }
 
@@ -114,7 +124,10 @@ fn in_real_time_flightctl_cmd_takes_off_flies_a_square_and_lands() {
     loop {
         let (ok, text) = cmd(&name, &["takeoff", "0.8"]);
         if ok {
-            assert!(text.contains("takeoff (id") && text.contains("accepted"), "{text}");
+            assert!(
+                text.contains("takeoff (id") && text.contains("accepted"),
+                "{text}"
+            );
             break;
         }
         assert!(text.contains("the calibration is not done"), "{text}");
@@ -131,14 +144,21 @@ fn in_real_time_flightctl_cmd_takes_off_flies_a_square_and_lands() {
     assert!(!ok && text.contains("refused: flying"), "{text}");
     let bad = ControlRequest::with_text(control::COMMAND, 0, "{\"kind\": \"flip\"}").unwrap();
     let r = runtime::control::request(&name, bad, Duration::from_secs(3)).unwrap();
-    assert!(r.ok == 0 && r.text().contains("unknown command `flip`"), "{}", r.text());
+    assert!(
+        r.ok == 0 && r.text().contains("unknown command `flip`"),
+        "{}",
+        r.text()
+    );
     // the square, then land
     let (ok, text) = cmd(&name, &["mission", &square_file()]);
     assert!(ok, "{text}");
     wait_setpoint(&name, Duration::from_secs(60), |s| s.mission_index == 4);
     let (ok, text) = cmd(&name, &["land"]);
     assert!(ok, "{text}");
-    assert!(child.wait().unwrap().success(), "the run ends after the landing");
+    assert!(
+        child.wait().unwrap().success(),
+        "the run ends after the landing"
+    );
     assert_no_shm(&name);
     let dir = run_dir(&out);
     let s = summary(&dir);
@@ -152,7 +172,11 @@ fn in_real_time_flightctl_cmd_takes_off_flies_a_square_and_lands() {
     let acks: Vec<CommandAck> = recording::topic(&read.messages).unwrap();
     assert!(sent.len() >= 6, "{}", sent.len());
     for c in &sent {
-        assert!(acks.iter().any(|a| a.id == c.id), "no ack of command {}", c.id);
+        assert!(
+            acks.iter().any(|a| a.id == c.id),
+            "no ack of command {}",
+            c.id
+        );
     }
     // and in the viewer's commands log: each command and each answer a line
     check(

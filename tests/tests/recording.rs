@@ -264,7 +264,10 @@ fn check_segments(dir: &std::path::Path, s: &serde_json::Value) -> serde_json::V
     );
     assert!(s["samples_lost"].as_u64().unwrap() >= unrecorded, "{s}");
     let last = segs[1]["last_tick"].as_u64().unwrap();
-    assert!(last + 2 >= s["metrics"]["ticks"].as_u64().unwrap_or(last), "{s}");
+    assert!(
+        last + 2 >= s["metrics"]["ticks"].as_u64().unwrap_or(last),
+        "{s}"
+    );
     let j = check("check_mcap.py", &[dir.join("run.1.mcap").to_str().unwrap()]);
     assert!(j["quad/truth"]["count"].as_u64().unwrap() > 400, "{j}");
     check(
@@ -288,7 +291,10 @@ fn kill_9_of_the_recorder_restarts_it_into_the_next_segment() {
     std::thread::sleep(Duration::from_secs(4));
     unsafe { libc::kill(pid, libc::SIGKILL) };
     let st = child.wait().unwrap();
-    assert!(st.success(), "the flight goes on while its recorder restarts");
+    assert!(
+        st.success(),
+        "the flight goes on while its recorder restarts"
+    );
     let dir = run_dir(&out);
     assert_no_shm(&name);
     // the recorder ran ~4 s of real time: all but the last second must be there
@@ -297,7 +303,12 @@ fn kill_9_of_the_recorder_restarts_it_into_the_next_segment() {
     check_segments(&dir, &s);
     // `convert` takes the segments as one run: one .rrd with the truth of both
     let whole = dir.join("whole.rrd");
-    flightctl(&["convert", dir.to_str().unwrap(), "--output", whole.to_str().unwrap()]);
+    flightctl(&[
+        "convert",
+        dir.to_str().unwrap(),
+        "--output",
+        whole.to_str().unwrap(),
+    ]);
     let truth_ticks = s["recording"]["segments"]
         .as_array()
         .unwrap()
@@ -340,7 +351,11 @@ fn a_lockstep_run_with_a_restarted_recorder_replays_bit_for_bit_over_its_segment
         Stage::Mixer,
     ] {
         let r = flightctl::replay::replay_stage(&dir, stage, &[]).unwrap();
-        assert!(r.divergence.is_none(), "{stage:?}: {}", r.divergence.unwrap());
+        assert!(
+            r.divergence.is_none(),
+            "{stage:?}: {}",
+            r.divergence.unwrap()
+        );
         assert!(r.compared > 10_000, "{stage:?}: {}", r.compared);
     }
 }

@@ -47,7 +47,10 @@ impl Commander {
             }
         }
         if !(self.lead_s.is_finite() && self.lead_s >= 0.0) {
-            anyhow::bail!("key `gains.commander.lead_s` must be a number ≥ 0, got {}", self.lead_s);
+            anyhow::bail!(
+                "key `gains.commander.lead_s` must be a number ≥ 0, got {}",
+                self.lead_s
+            );
         }
         if self.speed > self.max_speed {
             anyhow::bail!("key `gains.commander.speed` must not exceed `max_speed`");
@@ -122,7 +125,10 @@ impl MissionFile {
                 );
             }
         }
-        for (k, v) in [("takeoff_height", self.takeoff_height), ("speed", self.speed)] {
+        for (k, v) in [
+            ("takeoff_height", self.takeoff_height),
+            ("speed", self.speed),
+        ] {
             if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
                 anyhow::bail!("`{k}` must be a positive number");
             }
@@ -153,7 +159,10 @@ mod tests {
             ("[[waypoint]]\nx = 0\ny = 0\n", "missing field `height`"),
             ("waypoint = []\n", "1 to 16 waypoints"),
             ("[[waypoint]]\nx = 0\ny = 0\nheight = -1\n", "waypoint 1"),
-            ("[[waypoint]]\nx = 0\ny = 0\nheight = 1\nspeed = 2\n", "unknown field `speed`"),
+            (
+                "[[waypoint]]\nx = 0\ny = 0\nheight = 1\nspeed = 2\n",
+                "unknown field `speed`",
+            ),
         ] {
             std::fs::write(&tmp, text).unwrap();
             let e = format!("{:#}", MissionFile::load(&tmp, 16).unwrap_err());

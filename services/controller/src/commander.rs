@@ -373,10 +373,18 @@ mod tests {
         poisoned.target[0] = f64::NAN;
         assert_eq!(c.command(&poisoned, 10).unwrap().reason, reject::BAD_VALUE);
         // arm, disarm, take off
-        assert_eq!(c.command(&cmd(13, command_kind::ARM), 10).unwrap().accepted, 1);
+        assert_eq!(
+            c.command(&cmd(13, command_kind::ARM), 10).unwrap().accepted,
+            1
+        );
         assert_eq!(c.sp.phase, phase::ARMED);
         assert_eq!(fly(&mut c, 10, 20).thrust_moments.armed, 1);
-        assert_eq!(c.command(&cmd(14, command_kind::DISARM), 20).unwrap().accepted, 1);
+        assert_eq!(
+            c.command(&cmd(14, command_kind::DISARM), 20)
+                .unwrap()
+                .accepted,
+            1
+        );
         assert_eq!(fly(&mut c, 20, 30).thrust_moments.armed, 0);
         takeoff.id = 15;
         assert_eq!(c.command(&takeoff, 30).unwrap().accepted, 1);
@@ -392,10 +400,20 @@ mod tests {
         // no timer lands a commanded vehicle: it holds until told
         fly(&mut c, 3000, 3000 + 40 * 500);
         assert_eq!(c.sp.phase, phase::HOVER);
-        assert_eq!(c.command(&cmd(18, command_kind::LAND), 23000).unwrap().accepted, 1);
+        assert_eq!(
+            c.command(&cmd(18, command_kind::LAND), 23000)
+                .unwrap()
+                .accepted,
+            1
+        );
         fly(&mut c, 23000, 30000);
         assert_eq!(c.sp.phase, phase::LANDED);
-        assert_eq!(c.command(&cmd(19, command_kind::ARM), 30000).unwrap().reason, reject::DONE);
+        assert_eq!(
+            c.command(&cmd(19, command_kind::ARM), 30000)
+                .unwrap()
+                .reason,
+            reject::DONE
+        );
     }
 
     /// In the air from a commanded start, at tick 3000.
@@ -426,7 +444,11 @@ mod tests {
         for k in 3000..6000 {
             let before = [c.sp.position[0], c.sp.position[1], c.sp.height];
             let o = fly(&mut c, k, k + 1);
-            let after = [o.setpoint.position[0], o.setpoint.position[1], o.setpoint.height];
+            let after = [
+                o.setpoint.position[0],
+                o.setpoint.position[1],
+                o.setpoint.height,
+            ];
             let v: [f64; 3] = std::array::from_fn(|i| (after[i] - before[i]) / TICK_S);
             let n = |x: [f64; 3]| (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
             top = top.max(n(v));
@@ -438,14 +460,22 @@ mod tests {
         }
         assert!(top <= 0.5 + 1e-9 && top > 0.45, "{top}");
         assert!(worst_a <= accel * 1.0001, "{worst_a}");
-        assert_eq!([c.sp.position[0], c.sp.position[1], c.sp.height], [0.6, -0.8, 1.0]);
+        assert_eq!(
+            [c.sp.position[0], c.sp.position[1], c.sp.height],
+            [0.6, -0.8, 1.0]
+        );
         // a hold brakes and stays where it stopped
         let mut g2 = cmd(3, command_kind::GOTO);
         g2.target = [-0.6, -0.8, 1.0];
         c.command(&g2, 6000).unwrap();
         fly(&mut c, 6000, 7000);
         assert!(c.sp.guide_v[0] < -0.3, "moving: {:?}", c.sp.guide_v);
-        assert_eq!(c.command(&cmd(4, command_kind::HOLD), 7000).unwrap().accepted, 1);
+        assert_eq!(
+            c.command(&cmd(4, command_kind::HOLD), 7000)
+                .unwrap()
+                .accepted,
+            1
+        );
         let stopped = fly(&mut c, 7000, 9000).setpoint;
         assert_eq!(stopped.guide_v, [0.0; 3]);
         let o = fly(&mut c, 9000, 9500);
@@ -463,17 +493,28 @@ mod tests {
         c.sp.yaw = std::f64::consts::FRAC_PI_2; // facing +y: body x is world y
         assert_eq!(c.command(&v, 3000).unwrap().accepted, 1);
         let o = fly(&mut c, 3000, 6000);
-        assert!(o.setpoint.position[0].abs() < 1e-9, "{:?}", o.setpoint.position);
+        assert!(
+            o.setpoint.position[0].abs() < 1e-9,
+            "{:?}",
+            o.setpoint.position
+        );
         // 0.2 m/s for 2 s, less what speeding up at `accel` cost, plus the braking (at half
         // of it) after: v T + v²/2a
         let a = c.cfg.gains.commander.accel;
         let want = 0.2 * 2.0 + 0.04 / (2.0 * a);
-        assert!((o.setpoint.position[1] - want).abs() < 2e-3, "{:?}", o.setpoint.position);
+        assert!(
+            (o.setpoint.position[1] - want).abs() < 2e-3,
+            "{:?}",
+            o.setpoint.position
+        );
         assert_eq!(o.setpoint.velocity_until, 0);
         let mut too_long = cmd(3, command_kind::VELOCITY);
         too_long.velocity = [0.1, 0.0, 0.0];
         too_long.duration_s = 1000.0;
-        assert_eq!(c.command(&too_long, 6000).unwrap().reason, reject::BAD_VALUE);
+        assert_eq!(
+            c.command(&too_long, 6000).unwrap().reason,
+            reject::BAD_VALUE
+        );
     }
 
     #[test]
@@ -489,7 +530,10 @@ mod tests {
         outside.id = 3;
         outside.wp_x[1] = 5.0;
         assert_eq!(c.command(&m, 3000).unwrap().accepted, 1);
-        assert_eq!(c.command(&outside, 3000).unwrap().reason, reject::OUTSIDE_FENCE);
+        assert_eq!(
+            c.command(&outside, 3000).unwrap().reason,
+            reject::OUTSIDE_FENCE
+        );
         let mut visits = vec![];
         for k in 3000..10_000 {
             let o = fly(&mut c, k, k + 1);
@@ -509,7 +553,9 @@ mod tests {
     #[test]
     fn the_configured_mission_flies_its_waypoints_then_lands() {
         let cfg = StackConfig::defaults()
-            .with_overrides(&["mission.waypoints=[[0.3, 0.0, 0.5, 0.0, 0.5], [0.3, 0.3, 0.6, 90.0, 0.5]]".into()])
+            .with_overrides(&[
+                "mission.waypoints=[[0.3, 0.0, 0.5, 0.0, 0.5], [0.3, 0.3, 0.6, 90.0, 0.5]]".into(),
+            ])
             .unwrap();
         let mut c = Controller::new(&cfg);
         let mut seen = vec![];

@@ -209,7 +209,11 @@ impl Controller {
                 self.land_from(tick, h_est);
             }
             phase::TAKE_OFF if t_phase >= self.takeoff_s() => self.enter(phase::HOVER, tick),
-            phase::HOVER if self.sp.mode == mode::MISSION && self.sp.mission_len == 0 && t_phase >= m.hover_s => {
+            phase::HOVER
+                if self.sp.mode == mode::MISSION
+                    && self.sp.mission_len == 0
+                    && t_phase >= m.hover_s =>
+            {
                 self.enter(phase::LAND, tick)
             }
             phase::HOVER if self.sp.mode == mode::MISSION && self.mission_flown() => {

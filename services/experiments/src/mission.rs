@@ -67,7 +67,11 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             height_sp.push((k.t, sp.height));
         }
     });
-    let wp: Vec<[f64; 3]> = mission.waypoints.iter().map(|w| [w.x, w.y, w.height]).collect();
+    let wp: Vec<[f64; 3]> = mission
+        .waypoints
+        .iter()
+        .map(|w| [w.x, w.y, w.height])
+        .collect();
     let miss: Vec<f64> = wp
         .iter()
         .map(|w| {
@@ -87,9 +91,27 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         (-1.2, 1.2),
         (-1.2, 1.2),
         &[
-            (Series { label: "true path", points: &truth }, Style::Lines),
-            (Series { label: "estimated path", points: &est }, Style::Lines),
-            (Series { label: "waypoints", points: &places }, Style::Points),
+            (
+                Series {
+                    label: "true path",
+                    points: &truth,
+                },
+                Style::Lines,
+            ),
+            (
+                Series {
+                    label: "estimated path",
+                    points: &est,
+                },
+                Style::Lines,
+            ),
+            (
+                Series {
+                    label: "waypoints",
+                    points: &places,
+                },
+                Style::Points,
+            ),
         ],
     )?;
     let hfig = ctx.out_dir.join("mission_height.png");
@@ -99,17 +121,33 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         "t [s]",
         "height [m]",
         &[
-            Series { label: "true", points: &height },
-            Series { label: "setpoint", points: &height_sp },
+            Series {
+                label: "true",
+                points: &height,
+            },
+            Series {
+                label: "setpoint",
+                points: &height_sp,
+            },
         ],
     )?;
     s.figures = vec!["mission_path.png".into(), "mission_height.png".into()];
     for (i, (w, m)) in wp.iter().zip(&miss).enumerate() {
         s.row(
-            &format!("closest pass of waypoint {} ({:+.1}, {:+.1}, {:.1}) m", i + 1, w[0], w[1], w[2]),
+            &format!(
+                "closest pass of waypoint {} ({:+.1}, {:+.1}, {:.1}) m",
+                i + 1,
+                w[0],
+                w[1],
+                w[2]
+            ),
             "—",
             format!("{m:.3} m"),
-            if *m <= PASS_M { "within 0.15 m" } else { "MISSED (> 0.15 m)" },
+            if *m <= PASS_M {
+                "within 0.15 m"
+            } else {
+                "MISSED (> 0.15 m)"
+            },
         );
     }
     let ended = match end {

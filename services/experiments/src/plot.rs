@@ -128,7 +128,15 @@ pub fn top_view(
     y: (f64, f64),
     series: &[(Series, Style)],
 ) -> Result<()> {
-    mixed_in(path, title, "x [m]", "y [m]", series, (640, 640), Some((x, y)))
+    mixed_in(
+        path,
+        title,
+        "x [m]",
+        "y [m]",
+        series,
+        (640, 640),
+        Some((x, y)),
+    )
 }
 
 /// [`mixed`] at `size`, over `range` (x, y) or the series' own.

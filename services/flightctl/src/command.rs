@@ -168,7 +168,13 @@ impl CmdWhat {
                 target: Some([0.0, 0.0, *height]),
                 ..CommandText::of("takeoff")
             },
-            CmdWhat::Goto { x, y, z, yaw, speed } => CommandText {
+            CmdWhat::Goto {
+                x,
+                y,
+                z,
+                yaw,
+                speed,
+            } => CommandText {
                 target: Some([*x, *y, *z]),
                 yaw_deg: *yaw,
                 speed: *speed,
@@ -213,8 +219,12 @@ pub fn send(pipeline: &str, cmd: &CommandText, timeout: Duration) -> Result<Comm
     let acks = runtime::peek::Peek::<CommandAck>::open(pipeline)?
         .ok_or_else(|| anyhow!("pipeline `{pipeline}` has no commander (is it running?)"))?;
     let text = serde_json::to_string(cmd)?;
-    let req = ControlRequest::with_text(control::COMMAND, 0, &text)
-        .ok_or_else(|| anyhow!("the command is too long for a request ({} bytes)", text.len()))?;
+    let req = ControlRequest::with_text(control::COMMAND, 0, &text).ok_or_else(|| {
+        anyhow!(
+            "the command is too long for a request ({} bytes)",
+            text.len()
+        )
+    })?;
     let r = runtime::control::request(pipeline, req, Duration::from_secs(3))?;
     if r.ok == 0 {
         bail!("{}", r.text());
@@ -286,6 +296,10 @@ mod tests {
         let mut full = CommandText::of("mission");
         full.waypoints = vec![[-0.999, -0.999, 1.799, -179.9, 10.5]; MAX_WAYPOINTS];
         let text = serde_json::to_string(&full).unwrap();
-        assert!(ControlRequest::with_text(control::COMMAND, 0, &text).is_some(), "{}", text.len());
+        assert!(
+            ControlRequest::with_text(control::COMMAND, 0, &text).is_some(),
+            "{}",
+            text.len()
+        );
     }
 }

@@ -189,7 +189,10 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
             let out = over_segments(
                 &segs,
                 || sensors::Frontend::new(&cfg),
-                |m| Ok(first::<ImuCal>(m)?.map(|o| (sensors::Frontend::resume(&cfg, &o), o.header.tick))),
+                |m| {
+                    Ok(first::<ImuCal>(m)?
+                        .map(|o| (sensors::Frontend::resume(&cfg, &o), o.header.tick)))
+                },
                 |s, m, a| {
                     Ok(topic::<RawImu>(m)?
                         .iter()
@@ -304,7 +307,10 @@ pub fn replay_stage(path: &Path, stage: Stage, sets: &[String]) -> Result<StageR
             let out = over_segments(
                 &segs,
                 || mixer::Mixer::new(&cfg),
-                |m| Ok(first::<MotorPwm>(m)?.map(|o| (mixer::Mixer::resume(&cfg, &o), o.header.tick))),
+                |m| {
+                    Ok(first::<MotorPwm>(m)?
+                        .map(|o| (mixer::Mixer::resume(&cfg, &o), o.header.tick)))
+                },
                 |s, m, a| {
                     let battery = by_tick(topic::<Battery>(m)?);
                     Ok(topic::<ThrustMoments>(m)?

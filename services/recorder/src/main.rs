@@ -80,7 +80,10 @@ fn main() {
             config,
         } => record(
             &common,
-            &Segment { dir: out, n: segment },
+            &Segment {
+                dir: out,
+                n: segment,
+            },
             viewer.as_deref(),
             &meta,
             config.as_deref(),
@@ -144,9 +147,7 @@ fn blueprint() -> rerun::blueprint::Blueprint {
                 TextLogView::new("lifecycle")
                     .with_origin("/lifecycle")
                     .into(),
-                TextLogView::new("commands")
-                    .with_origin("/commands")
-                    .into(),
+                TextLogView::new("commands").with_origin("/commands").into(),
             ])
             .with_row_shares([3.0, 1.0, 1.0])
             .into(),

@@ -180,16 +180,24 @@ impl RrdOut {
         // the room: its floor's outline and the wall corners' foot (the whole box would frame
         // the default camera on the empty room instead of the flight)
         let (hx, hy) = ((room[0] / 2.0) as f32, (room[1] / 2.0) as f32);
-        let floor = [[hx, hy, 0.0], [-hx, hy, 0.0], [-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0]];
+        let floor = [
+            [hx, hy, 0.0],
+            [-hx, hy, 0.0],
+            [-hx, -hy, 0.0],
+            [hx, -hy, 0.0],
+            [hx, hy, 0.0],
+        ];
         r.log_static(
             "world/room",
-            &rerun::LineStrips3D::new([floor])
-                .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
+            &rerun::LineStrips3D::new([floor]).with_colors([rerun::Color::from_rgb(120, 120, 120)]),
         )
         .map_err(|e| anyhow!("{e}"))?;
         // the vehicles: a body with four rotors, drawn 3× the size of the reference vehicle so
         // that its attitude shows in a room-sized view; the true one solid, the estimate faint
-        for (e, alpha) in [("world/vehicle/body", 255u8), ("world/estimate/body", 110u8)] {
+        for (e, alpha) in [
+            ("world/vehicle/body", 255u8),
+            ("world/estimate/body", 110u8),
+        ] {
             let (arm, rotor) = (0.1f32, 0.045f32);
             let tips: Vec<[f32; 2]> = [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)]
                 .iter()
@@ -491,10 +499,16 @@ impl RrdOut {
     /// A command and the commander's answer, as lines of the `commands` log.
     pub fn command(&mut self, c: &Command) -> Result<()> {
         self.at(&c.header);
-        let kind = command_kind::NAMES.get(c.kind as usize).copied().unwrap_or("?");
+        let kind = command_kind::NAMES
+            .get(c.kind as usize)
+            .copied()
+            .unwrap_or("?");
         let args = match c.kind {
             command_kind::TAKEOFF => format!(" to {:.2} m", c.target[2]),
-            command_kind::GOTO => format!(" ({:.2}, {:.2}, {:.2})", c.target[0], c.target[1], c.target[2]),
+            command_kind::GOTO => format!(
+                " ({:.2}, {:.2}, {:.2})",
+                c.target[0], c.target[1], c.target[2]
+            ),
             command_kind::VELOCITY => format!(
                 " ({:.2}, {:.2}, {:.2}) m/s for {:.1} s",
                 c.velocity[0], c.velocity[1], c.velocity[2], c.duration_s
@@ -510,7 +524,10 @@ impl RrdOut {
 
     pub fn command_ack(&mut self, a: &CommandAck) -> Result<()> {
         self.at(&a.header);
-        let kind = command_kind::NAMES.get(a.kind as usize).copied().unwrap_or("?");
+        let kind = command_kind::NAMES
+            .get(a.kind as usize)
+            .copied()
+            .unwrap_or("?");
         let level = if a.accepted == 1 {
             rerun::TextLogLevel::INFO
         } else {

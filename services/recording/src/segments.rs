@@ -191,7 +191,9 @@ impl Coverage {
             }
             let lost = covered_to.saturating_sub(held);
             if lost > 0 {
-                *out.unrecorded.entry(TOPICS[t].name.to_string()).or_default() += lost;
+                *out.unrecorded
+                    .entry(TOPICS[t].name.to_string())
+                    .or_default() += lost;
             }
         }
         Ok(out)
@@ -223,7 +225,13 @@ mod tests {
         assert_eq!(segment_file(d, "run", 2, "rrd"), Path::new("/r/run.2.rrd"));
         assert_eq!(segment_number("run.mcap"), Some(0));
         assert_eq!(segment_number("run.12.mcap"), Some(12));
-        for other in ["run.0.mcap", "run.x.mcap", "run.rrd", "other.mcap", "run.1.mcap.bak"] {
+        for other in [
+            "run.0.mcap",
+            "run.x.mcap",
+            "run.rrd",
+            "other.mcap",
+            "run.1.mcap.bak",
+        ] {
             assert_eq!(segment_number(other), None, "{other}");
         }
     }
@@ -235,7 +243,12 @@ mod tests {
             let names: Vec<String> = (t.flat_fields)().into_iter().map(|f| f.0).take(4).collect();
             assert_eq!(
                 names,
-                ["header.tick", "header.sim_time_ns", "header.instance_id", "header.seq"],
+                [
+                    "header.tick",
+                    "header.sim_time_ns",
+                    "header.instance_id",
+                    "header.seq"
+                ],
                 "{}",
                 t.name
             );
@@ -275,7 +288,10 @@ mod tests {
         let c = Coverage::of_run(&dir).unwrap();
         assert_eq!(c.segments.len(), 3);
         assert_eq!(c.gaps(), vec![(99, 149), (199, 199)]);
-        assert_eq!(c.unrecorded[TRUTH.name], 49, "ticks 100..149 are in no segment");
+        assert_eq!(
+            c.unrecorded[TRUTH.name], 49,
+            "ticks 100..149 are in no segment"
+        );
         assert_eq!(c.unrecorded_total(), 49);
         // a file of its own is a run of one
         let lone = dir.join("copy.mcap");

@@ -81,7 +81,12 @@ pub trait StageLogic {
     fn observe(&mut self, _rt: &mut Runtime, _extra: <Self::Extra as Inputs>::Taken) {}
     /// A stage with commands (the table's `commands`): applies `c` on `tick`, before that
     /// tick's step; its answer, or `None` for a command a predecessor applied already.
-    fn command(&mut self, _lib: &mut Self::Library, _c: &Command, _tick: u64) -> Option<CommandAck> {
+    fn command(
+        &mut self,
+        _lib: &mut Self::Library,
+        _c: &Command,
+        _tick: u64,
+    ) -> Option<CommandAck> {
         None
     }
     /// Every turn with state, before the steps.

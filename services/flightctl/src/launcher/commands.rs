@@ -32,14 +32,16 @@ impl Commands {
     /// as no command at all.
     pub fn answer(&mut self, req: &ControlRequest, tick: u64) -> ControlResponse {
         match self.send(&req.text(), tick) {
-            Ok(sent) => ControlResponse::new(true, &serde_json::to_string(&sent).unwrap_or_default()),
+            Ok(sent) => {
+                ControlResponse::new(true, &serde_json::to_string(&sent).unwrap_or_default())
+            }
             Err(e) => ControlResponse::new(false, &format!("{e:#}")),
         }
     }
 
     fn send(&mut self, text: &str, tick: u64) -> Result<Sent> {
-        let asked: CommandText = serde_json::from_str(text)
-            .map_err(|e| anyhow::anyhow!("bad command request: {e}"))?;
+        let asked: CommandText =
+            serde_json::from_str(text).map_err(|e| anyhow::anyhow!("bad command request: {e}"))?;
         let apply_tick = match self.clock {
             Clock::Lockstep => tick + OBSERVER_WINDOW + self.lead_ticks,
             _ => 0,

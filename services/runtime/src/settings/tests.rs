@@ -102,10 +102,7 @@ fn errors_name_the_variable_the_value_and_the_choices() {
         )
     );
     let e = format!("{:#}", BELLS.parse_switch(Some("yes")).unwrap_err());
-    assert_eq!(
-        e,
-        format!("{}=`yes`: expected on, off, 1 or 0", BELLS.name)
-    );
+    assert_eq!(e, format!("{}=`yes`: expected on, off, 1 or 0", BELLS.name));
 }
 
 #[test]
