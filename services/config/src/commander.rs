@@ -136,6 +136,24 @@ impl MissionFile {
         Ok(())
     }
 
+    /// The configuration overrides (`--set`) that fly it as the configured mission: its
+    /// waypoints, and its take-off height and speed where it gives them.
+    pub fn overrides(&self) -> Vec<String> {
+        let rows: Vec<String> = self
+            .rows()
+            .iter()
+            .map(|r| format!("[{}]", r.map(|v| format!("{v:?}")).join(", ")))
+            .collect();
+        let mut sets = vec![format!("mission.waypoints=[{}]", rows.join(", "))];
+        if let Some(h) = self.takeoff_height {
+            sets.push(format!("mission.takeoff_height={h:?}"));
+        }
+        if let Some(s) = self.speed {
+            sets.push(format!("commander.speed={s:?}"));
+        }
+        sets
+    }
+
     /// The waypoints as the gains' `mission.waypoints` rows: [x, y, height, yaw deg, hold s].
     pub fn rows(&self) -> Vec<[f64; 5]> {
         self.waypoints

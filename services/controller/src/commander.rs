@@ -12,6 +12,17 @@ fn refused(why: u64) -> Result<(), u64> {
     Err(why)
 }
 
+fn norm(v: [f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+/// Where a setpoint at `here` moving at `v` comes to rest when it brakes along the guide's
+/// profile (at half of `accel`, see [`Controller::guide`]).
+fn stopping_point(here: [f64; 3], v: [f64; 3], accel: f64) -> [f64; 3] {
+    let speed = norm(v);
+    std::array::from_fn(|i| here[i] + v[i] * speed / accel)
+}
+
 impl Controller {
     /// The mission of the configuration (`mission.waypoints`) into the setpoint.
     pub(super) fn load_configured_mission(&mut self) {
@@ -124,14 +135,9 @@ impl Controller {
                     return refused(reject::NOT_FLYING);
                 }
                 let here = [self.sp.position[0], self.sp.position[1], self.sp.height];
-                // where the setpoint stops from its speed: a hold brakes there
-                let v = self.sp.guide_v;
-                let stop: [f64; 3] = std::array::from_fn(|i| {
-                    let speed = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                    here[i] + v[i] * speed / k.accel
-                });
                 let target = match c.kind {
-                    HOLD => stop,
+                    // where the setpoint stops from its speed: a hold brakes there
+                    HOLD => stopping_point(here, self.sp.guide_v, k.accel),
                     GOTO => c.target,
                     _ => here,
                 };
@@ -142,8 +148,7 @@ impl Controller {
                 let mut until = 0;
                 if c.kind == VELOCITY {
                     let v = c.velocity;
-                    let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                    if norm > k.max_speed
+                    if norm(v) > k.max_speed
                         || !(c.duration_s > 0.0 && c.duration_s <= k.max_duration_s)
                         || c.frame > frame::BODY
                     {
@@ -207,7 +212,6 @@ impl Controller {
         let sp = &mut self.sp;
         let v_before = sp.guide_v;
         let here = [sp.position[0], sp.position[1], sp.height];
-        let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
         let commanded = sp.velocity_until > tick;
         let mission = sp.mission_index < sp.mission_len;
         if mission {
@@ -216,9 +220,7 @@ impl Controller {
         }
         if !commanded && sp.velocity_until != 0 {
             // the command's time is up: brake to where the setpoint stops
-            let v = sp.guide_v;
-            let speed = norm(v);
-            sp.target = std::array::from_fn(|i| here[i] + v[i] * speed / accel);
+            sp.target = stopping_point(here, sp.guide_v, accel);
             sp.velocity = [0.0; 3];
             sp.velocity_until = 0;
         }
@@ -256,10 +258,8 @@ impl Controller {
         if mission && arrived {
             // there: once the estimate is too, hold, then on to the next waypoint
             let i = sp.mission_index as usize;
-            let close = est.is_some_and(|e| {
-                let e2: f64 = (0..3).map(|j| (e[j] - sp.target[j]).powi(2)).sum();
-                e2.sqrt() <= reach
-            });
+            let close =
+                est.is_some_and(|e| norm(std::array::from_fn(|j| e[j] - sp.target[j])) <= reach);
             if sp.mission_reached == 0 && close {
                 sp.mission_reached = tick.max(1);
             }

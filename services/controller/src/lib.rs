@@ -26,7 +26,9 @@ pub const POS_INTEGRAL_MAX: f64 = 0.5;
 
 #[derive(Debug, Clone)]
 pub struct Controller {
-    cfg: StackConfig,
+    /// Shared, so that a step borrows its sections without copying them (the mission's
+    /// waypoints are a vector).
+    cfg: std::sync::Arc<StackConfig>,
     /// The attitude loops' time constants for this vehicle (scaled by its motor lag).
     gains: AttitudeGains,
     /// Thrust-trim limits (lower, upper), m/s².
@@ -74,7 +76,7 @@ fn wrap(a: f64) -> f64 {
 impl Controller {
     pub fn new(cfg: &StackConfig) -> Controller {
         let mut c = Controller {
-            cfg: cfg.clone(),
+            cfg: std::sync::Arc::new(cfg.clone()),
             gains: cfg.attitude_gains(),
             trim: trim_limits(cfg),
             torque_trim: torque_trim_limits(cfg),
@@ -158,9 +160,8 @@ impl Controller {
             self.battery(b);
         }
         let tick = att.header.tick;
-        let m = self.cfg.gains.mission.clone();
-        let hv = self.cfg.gains.hover.clone();
-        let bg = self.cfg.gains.battery.clone();
+        let cfg = std::sync::Arc::clone(&self.cfg);
+        let (m, hv, bg) = (&cfg.gains.mission, &cfg.gains.hover, &cfg.gains.battery);
         let g = self.cfg.vehicle.gravity;
         let h = self
             .height

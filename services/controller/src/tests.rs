@@ -75,7 +75,7 @@ fn altitude_law_and_tilt_compensation() {
         height_valid: 1,
         ..Default::default()
     };
-    c.cfg.gains.hover.height_ki = 0.0;
+    std::sync::Arc::make_mut(&mut c.cfg).gains.hover.height_ki = 0.0;
     let o = c.step(&att(5, [0.0; 3], [0.0; 3]), Some(&h), None);
     let hv = &cfg.gains.hover;
     let az = hv.height_omega_n.powi(2) * 0.1 - 2.0 * hv.height_zeta * hv.height_omega_n * 0.1;
@@ -90,7 +90,10 @@ fn altitude_law_and_tilt_compensation() {
 fn velocity_damping_commands_opposite_tilt() {
     let (mut c, _) = hover_ctrl();
     c.sp.phase = phase::HOVER;
-    c.cfg.gains.hover.position_hold = false;
+    std::sync::Arc::make_mut(&mut c.cfg)
+        .gains
+        .hover
+        .position_hold = false;
     // drifting +x and +y: pitch back (negative) and roll towards +x rotation (positive φ → −y)
     let h = HeightEst {
         header: Header::at(5),
@@ -176,7 +179,7 @@ fn stale_height_is_ignored() {
     let (mut c, _) = hover_ctrl();
     c.sp.phase = phase::HOVER;
     c.sp.alt_integral = 0.0;
-    c.cfg.gains.hover.height_ki = 0.0;
+    std::sync::Arc::make_mut(&mut c.cfg).gains.hover.height_ki = 0.0;
     let h = HeightEst {
         header: Header::at(5),
         height: 0.2,
@@ -497,7 +500,10 @@ fn a_commanded_manoeuvre_does_not_wind_the_torque_trim_up() {
             ..Default::default()
         };
         if k == 500 {
-            c.cfg.gains.mission.attitude_steps = vec![];
+            std::sync::Arc::make_mut(&mut c.cfg)
+                .gains
+                .mission
+                .attitude_steps = vec![];
         }
         let mut a = att(k, [th, 0.0, 0.0], [w, 0.0, 0.0]);
         a.euler[0] = th - if k >= 500 { 30f64.to_radians() } else { 0.0 };

@@ -19,21 +19,7 @@ pub const PASS_M: f64 = 0.15;
 pub fn run(ctx: &Ctx) -> Result<Section> {
     let file = ctx.config_dir.join("square.toml");
     let mission = MissionFile::load(&file, MAX_WAYPOINTS)?;
-    let mut sets = vec![format!(
-        "mission.waypoints=[{}]",
-        mission
-            .rows()
-            .iter()
-            .map(|r| format!("[{}]", r.map(|v| format!("{v:?}")).join(", ")))
-            .collect::<Vec<_>>()
-            .join(", ")
-    )];
-    if let Some(h) = mission.takeoff_height {
-        sets.push(format!("mission.takeoff_height={h:?}"));
-    }
-    if let Some(s) = mission.speed {
-        sets.push(format!("commander.speed={s:?}"));
-    }
+    let sets = mission.overrides();
     let cfg = stack_config(ctx)?.with_overrides(&sets)?;
     let options = PlantOptions {
         seed: ctx.seed,

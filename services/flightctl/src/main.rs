@@ -231,25 +231,6 @@ fn config_dir(m: &MissionArgs) -> PathBuf {
     m.config.clone().unwrap_or_else(StackConfig::default_dir)
 }
 
-/// The overrides that fly a mission file: its waypoints, and its take-off height and speed
-/// where it gives them.
-fn mission_sets(file: &std::path::Path) -> Result<Vec<String>> {
-    let m = quad_config::MissionFile::load(file, quad_config::MAX_MISSION_WAYPOINTS)?;
-    let rows: Vec<String> = m
-        .rows()
-        .iter()
-        .map(|r| format!("[{}]", r.map(|v| format!("{v:?}")).join(", ")))
-        .collect();
-    let mut sets = vec![format!("mission.waypoints=[{}]", rows.join(", "))];
-    if let Some(h) = m.takeoff_height {
-        sets.push(format!("mission.takeoff_height={h:?}"));
-    }
-    if let Some(s) = m.speed {
-        sets.push(format!("commander.speed={s:?}"));
-    }
-    Ok(sets)
-}
-
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Run {
@@ -267,7 +248,10 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let mut mission = mission;
             if let Some(f) = &mission_file {
-                mission.sets.extend(mission_sets(f)?);
+                mission.sets.extend(
+                    quad_config::MissionFile::load(f, quad_config::MAX_MISSION_WAYPOINTS)?
+                        .overrides(),
+                );
             }
             if commanded {
                 mission.sets.push("mission.start=\"commanded\"".into());

@@ -89,7 +89,7 @@ pub fn read_run(path: &Path) -> Result<ReadResult> {
 /// One segment of a run: its file, how many messages it holds, the first and last truth tick
 /// in it, and what went wrong reading it (a recorder killed mid-write leaves its last chunk
 /// unfinished).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct Segment {
     pub file: String,
     pub messages: u64,

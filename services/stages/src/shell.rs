@@ -285,7 +285,7 @@ pub fn run<L: StageLogic>(rt: &mut Runtime, start: &Start, mut logic: L) -> Resu
             let got = L::Joined::join(&mut joined, k, rt.clock);
             let p = primary.pop().expect("queued");
             // the commands due by this tick, in the order they were sent
-            if let Some((_, acks)) = commands.as_mut() {
+            if let Some((_, acks)) = commands.as_mut().filter(|_| !commands_in.is_empty()) {
                 let (due, later): (Vec<Command>, Vec<Command>) = std::mem::take(&mut commands_in)
                     .into_iter()
                     .partition(|c| c.apply_tick <= k);

@@ -133,22 +133,13 @@ impl Summary {
 #[derive(Debug, Clone, Serialize)]
 pub struct RecordingReport {
     /// Each segment: file, messages, first and last truth tick, what was damaged.
-    pub segments: Vec<SegmentReport>,
+    pub segments: Vec<recording::Segment>,
     /// Between consecutive segments: the last truth tick of one, the first of the next, and
     /// the sim time between them that no segment holds.
     pub gaps: Vec<GapReport>,
     /// Samples published that no segment holds, per topic and in all.
     pub unrecorded: std::collections::BTreeMap<String, u64>,
     pub unrecorded_total: u64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct SegmentReport {
-    pub file: String,
-    pub messages: u64,
-    pub first_tick: Option<u64>,
-    pub last_tick: Option<u64>,
-    pub damaged: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -180,17 +171,7 @@ impl RecordingReport {
                 .collect(),
             unrecorded_total: c.unrecorded_total(),
             unrecorded: c.unrecorded,
-            segments: c
-                .segments
-                .into_iter()
-                .map(|s| SegmentReport {
-                    file: s.file,
-                    messages: s.messages,
-                    first_tick: s.first_tick,
-                    last_tick: s.last_tick,
-                    damaged: s.damaged,
-                })
-                .collect(),
+            segments: c.segments,
         })
     }
 }
