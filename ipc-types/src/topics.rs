@@ -76,6 +76,7 @@ stages! {
     Recorder = 6 "recorder",
     Supervisor = 7 "supervisor",
     Monitor = 8 "monitor",
+    Mavlink = 9 "mavlink",
 }
 
 impl Stage {

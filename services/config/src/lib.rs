@@ -8,7 +8,9 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 mod commander;
+mod mavlink;
 pub use commander::*;
+pub use mavlink::*;
 
 /// Loads a TOML file into `T`; errors name the file, the line and the offending key.
 pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
@@ -281,6 +283,7 @@ pub struct Gains {
     pub mixer: Mixer,
     pub battery: BatteryGains,
     pub commander: Commander,
+    pub mavlink: MavlinkLink,
 }
 
 /// The most waypoints a mission holds (the commander keeps them in its setpoint:
@@ -419,6 +422,7 @@ impl StackConfig {
             );
         }
         g.commander.check()?;
+        g.mavlink.check()?;
         if g.mission.waypoints.len() > MAX_MISSION_WAYPOINTS {
             anyhow::bail!(
                 "key `gains.mission.waypoints` holds at most {MAX_MISSION_WAYPOINTS} waypoints"

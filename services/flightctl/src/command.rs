@@ -218,6 +218,16 @@ pub fn send(pipeline: &str, cmd: &CommandText, timeout: Duration) -> Result<Comm
     // listen before asking: the answer may come at once
     let acks = runtime::peek::Peek::<CommandAck>::open(pipeline)?
         .ok_or_else(|| anyhow!("pipeline `{pipeline}` has no commander (is it running?)"))?;
+    send_with(&acks, pipeline, cmd, timeout)
+}
+
+/// [`send`] with the ack topic already open (a client that sends many keeps it open).
+pub fn send_with(
+    acks: &runtime::peek::Peek<CommandAck>,
+    pipeline: &str,
+    cmd: &CommandText,
+    timeout: Duration,
+) -> Result<CommandAck> {
     let text = serde_json::to_string(cmd)?;
     let req = ControlRequest::with_text(control::COMMAND, 0, &text).ok_or_else(|| {
         anyhow!(

@@ -5,8 +5,10 @@ pub mod columns;
 pub mod command;
 pub mod harness;
 pub mod launcher;
+pub mod mavlink;
 pub mod monitor;
 pub mod replay;
+pub mod swap_request;
 pub mod topic;
 pub mod trace;
 

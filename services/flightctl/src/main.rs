@@ -85,7 +85,24 @@ enum Cmd {
         /// the landing, on `flightctl stop`, or 60 s after `--duration`.
         #[arg(long)]
         commanded: bool,
+        /// Also run the MAVLink bridge to a ground station at `udpout:HOST:PORT` (QGroundControl
+        /// listens on udpout:127.0.0.1:14550).
+        #[arg(long, value_name = "URL")]
+        mavlink: Option<String>,
+        /// With --mavlink: the address the bridge binds (default: the loopback address).
+        #[arg(long, requires = "mavlink")]
+        mavlink_bind: Option<String>,
+        /// With --mavlink: take commands from any sender, not only the ground station.
+        #[arg(long, requires = "mavlink")]
+        mavlink_accept_any_sender: bool,
+        /// With --mavlink: MAVLink 2 signing with this key file (64 hex digits); unsigned or
+        /// wrongly signed frames are then refused and counted.
+        #[arg(long, requires = "mavlink", value_name = "FILE")]
+        mavlink_signing_key: Option<PathBuf>,
     },
+    /// The MAVLink bridge process (`run --mavlink` starts it; internal).
+    #[command(hide = true)]
+    Mavlink(flightctl::mavlink::BridgeArgs),
     /// Command a running pipeline's vehicle; prints the commander's answer (exit status 1 if
     /// it refused).
     Cmd {
@@ -245,6 +262,10 @@ fn run(cli: Cli) -> Result<()> {
             pin_cpu,
             mission_file,
             commanded,
+            mavlink,
+            mavlink_bind,
+            mavlink_accept_any_sender,
+            mavlink_signing_key,
         } => {
             let mut mission = mission;
             if let Some(f) = &mission_file {
@@ -283,6 +304,12 @@ fn run(cli: Cli) -> Result<()> {
                 record: !no_record,
                 viewer,
                 pin_cpu,
+                mavlink: mavlink.map(|url| launcher::MavlinkOptions {
+                    url,
+                    bind: mavlink_bind,
+                    accept_any_sender: mavlink_accept_any_sender,
+                    signing_key: mavlink_signing_key,
+                }),
             };
             let (dir, summary) = launcher::run(&opts)?;
             launcher::print_summary(&dir, &summary);
@@ -371,6 +398,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Topic(args) => flightctl::topic::run(&args),
+        Cmd::Mavlink(args) => flightctl::mavlink::run(&args),
         Cmd::Settings => {
             print!("{}", runtime::settings::table());
             Ok(())
@@ -419,6 +447,26 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
                 print!("{}", flightctl::columns::render(&rows, &[1, 2, 3, 4]));
+                for w in v["swaps"].as_array().into_iter().flatten() {
+                    let sets: Vec<&str> = w["sets"]
+                        .as_array()
+                        .into_iter()
+                        .flatten()
+                        .filter_map(|s| s.as_str())
+                        .collect();
+                    println!(
+                        "swapped {} at tick {} (pid {} -> {}){}",
+                        w["stage"].as_str().unwrap_or("?"),
+                        w["tick"],
+                        w["old_pid"],
+                        w["new_pid"],
+                        if sets.is_empty() {
+                            String::new()
+                        } else {
+                            format!(" with {}", sets.join(" "))
+                        }
+                    );
+                }
             }
             Ok(())
         }
@@ -559,7 +607,6 @@ fn swap(
     pipeline: &str,
     timeout: f64,
 ) -> Result<()> {
-    use std::time::{Duration, Instant};
     let st = ipc_types::Stage::from_name(stage)
         .ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}`"))?;
     let bin = match bin {
@@ -571,56 +618,21 @@ fn swap(
         ),
         None => None,
     };
-    let args = launcher::SwapArgs { bin, sets };
-    let status = |pipeline: &str| -> Result<serde_json::Value> {
-        let r = runtime::control::request(
-            pipeline,
-            ipc_types::ControlRequest {
-                command: ipc_types::control::STATUS,
-                ..Default::default()
-            },
-            Duration::from_secs(3),
-        )?;
-        Ok(serde_json::from_str(&r.text())?)
-    };
-    let before = status(pipeline)?["swaps"].as_array().map_or(0, |a| a.len());
-    let req = ipc_types::ControlRequest::with_text(
-        ipc_types::control::SWAP,
-        st as u64,
-        &serde_json::to_string(&args)?,
-    )
-    .ok_or_else(|| anyhow::anyhow!("swap arguments too long (1024 bytes at most)"))?;
-    let r = runtime::control::request(pipeline, req, Duration::from_secs(3))?;
-    if r.ok == 0 {
-        anyhow::bail!("supervisor refused: {}", r.text());
-    }
-    let t0 = Instant::now();
-    loop {
-        let v = status(pipeline)?;
-        if let Some(rec) = v["swaps"].as_array().and_then(|a| a.get(before)) {
-            println!(
-                "{} swapped at tick {} in {:.1} ms (pid {} -> {}, {}; shadow: {})",
-                rec["stage"].as_str().unwrap_or(""),
-                rec["tick"],
-                rec["request_to_handover_ms"].as_f64().unwrap_or(0.0),
-                rec["old_pid"],
-                rec["new_pid"],
-                rec["binary"].as_str().unwrap_or(""),
-                rec["shadow"].as_str().unwrap_or("")
-            );
-            return Ok(());
-        }
-        let shadowing = v["processes"]
-            .as_array()
-            .is_some_and(|p| p.iter().any(|p| p["health"] == "shadow"));
-        if !shadowing && t0.elapsed() > Duration::from_secs(2) {
-            anyhow::bail!(
-                "the swap of {stage} failed (see the supervisor's log; the old instance flies on)"
-            );
-        }
-        if t0.elapsed().as_secs_f64() > timeout {
-            anyhow::bail!("no hand-over within {timeout} s");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let rec = flightctl::swap_request::swap(
+        pipeline,
+        st,
+        &launcher::SwapArgs { bin, sets },
+        std::time::Duration::from_secs_f64(timeout),
+    )?;
+    println!(
+        "{} swapped at tick {} in {:.1} ms (pid {} -> {}, {}; shadow: {})",
+        rec.stage,
+        rec.tick,
+        rec.request_to_handover_ms,
+        rec.old_pid,
+        rec.new_pid,
+        rec.binary,
+        rec.shadow
+    );
+    Ok(())
 }

@@ -9,10 +9,14 @@ use anyhow::Result;
 use ipc_types::Stage;
 use std::time::Duration;
 
-/// The processes that watch the pipeline (monitor, recorder, supervisor) rather than fly it: they
+/// The processes that watch the pipeline (monitor, recorder, supervisor, the MAVLink bridge)
+/// rather than fly it: they
 /// wake in batches, never run under SCHED_FIFO and are pinned with the observers.
 pub(crate) fn is_observer(stage: Stage) -> bool {
-    matches!(stage, Stage::Monitor | Stage::Recorder | Stage::Supervisor)
+    matches!(
+        stage,
+        Stage::Monitor | Stage::Recorder | Stage::Supervisor | Stage::Mavlink
+    )
 }
 
 /// How long an observer waits after the plant's END for the last tick's stage outputs (it

@@ -116,6 +116,7 @@ impl Bed {
             record,
             viewer: None,
             pin_cpu,
+            mavlink: None,
         }
     }
 }

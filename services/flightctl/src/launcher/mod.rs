@@ -50,6 +50,17 @@ pub struct RunOptions {
     pub viewer: Option<String>,
     /// Pin the whole pipeline to one CPU (cross-core wake-ups cost more than sharing a core).
     pub pin_cpu: Option<usize>,
+    /// Start the MAVLink bridge with these arguments (`flightctl mavlink ...` after `--url`).
+    pub mavlink: Option<MavlinkOptions>,
+}
+
+/// `run --mavlink URL` and its flags: the bridge process's arguments.
+#[derive(Debug, Clone, Default)]
+pub struct MavlinkOptions {
+    pub url: String,
+    pub bind: Option<String>,
+    pub accept_any_sender: bool,
+    pub signing_key: Option<PathBuf>,
 }
 
 /// A pipeline to fly: the stage processes and the plant's arguments.
@@ -255,6 +266,9 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         // first, so that it sees as much of the start-up as it can
         stages.insert(0, recorder_process(opts, &dir)?);
     }
+    if let Some(m) = &opts.mavlink {
+        stages.push(mavlink_process(opts, m, &dir)?);
+    }
     let spec = PipelineSpec {
         pipeline: opts.pipeline.clone(),
         clock: opts.clock,
@@ -331,6 +345,45 @@ fn recorder_process(opts: &RunOptions, dir: &Path) -> Result<(Stage, PathBuf, Ve
         args.push(v.clone());
     }
     Ok((Stage::Recorder, rec_bin, args))
+}
+
+/// (stage, program, args) of the MAVLink bridge (`flightctl mavlink`), reading the run's
+/// effective configuration in `dir` and writing its counts there.
+fn mavlink_process(
+    opts: &RunOptions,
+    m: &MavlinkOptions,
+    dir: &Path,
+) -> Result<(Stage, PathBuf, Vec<String>)> {
+    let bin = opts.bin_dir.join("flightctl");
+    if !bin.exists() {
+        bail!(
+            "binary flightctl not found in {} (run `cargo build --release`)",
+            opts.bin_dir.display()
+        );
+    }
+    // a bad URL or key: an error before anything flies
+    crate::mavlink::link::parse_url(&m.url)?;
+    let mut args: Vec<String> = vec![
+        "mavlink".into(),
+        "--url".into(),
+        m.url.clone(),
+        "--config".into(),
+        dir.display().to_string(),
+        "--out".into(),
+        dir.display().to_string(),
+    ];
+    if let Some(b) = &m.bind {
+        args.extend(["--bind".into(), b.clone()]);
+    }
+    if m.accept_any_sender {
+        args.push("--accept-any-sender".into());
+    }
+    if let Some(k) = &m.signing_key {
+        crate::mavlink::link::load_key(k)?;
+        let k = std::fs::canonicalize(k)?;
+        args.extend(["--signing-key".into(), k.display().to_string()]);
+    }
+    Ok((Stage::Mavlink, bin, args))
 }
 
 /// The plant's arguments: the vehicle, the noise, the observers it waits for, and a tick limit

@@ -1,7 +1,8 @@
 //! The restart policy: a stage that exits is started again from the newest outputs of the
 //! pipeline (its resume files), after a backoff that doubles with each recent restart, at most
 //! [`MAX_RESTARTS`] times per [`RESTART_WINDOW`]. A recorder that fails is started again by the
-//! same policy, into the run's next segment (`run.N.mcap`, `run.N.rrd`).
+//! same policy, into the run's next segment (`run.N.mcap`, `run.N.rrd`), and so is the MAVLink
+//! bridge; when either gives up, the flight goes on without it.
 
 use super::spawn::{Launch, Proc};
 use crate::monitor;
@@ -59,10 +60,12 @@ impl Restarts {
             status.code().unwrap_or(-1) as i64,
             &status.to_string(),
         );
-        if recent >= MAX_RESTARTS && st == Stage::Recorder {
-            // the flight goes on unrecorded: the summary counts what no segment holds
+        if recent >= MAX_RESTARTS && matches!(st, Stage::Recorder | Stage::Mavlink) {
+            // the flight goes on unrecorded (the summary counts what no segment holds), or
+            // without its ground-station link
             tracing::warn!(
-                "the recorder exited with {status} and was restarted {recent} times in {:?}: the rest of the run is not recorded",
+                "the {} exited with {status} and was restarted {recent} times in {:?}: the rest of the run goes on without it",
+                st.name(),
                 RESTART_WINDOW
             );
             procs[i].restarted = true;
@@ -80,7 +83,8 @@ impl Restarts {
         if st == Stage::Recorder {
             let segment = 1 + self.events.iter().filter(|r| r.stage == st).count();
             resume_args = next_segment_args(&args, segment);
-        } else {
+        } else if st != Stage::Mavlink {
+            // (the MAVLink bridge keeps no state: it starts again as it started)
             // state lives in outputs: hand the newest outputs to the new instance
             // (a copy: the monitor thread must not wait on the files being written)
             let newest = latest.lock().unwrap().clone();
