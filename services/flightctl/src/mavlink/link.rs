@@ -6,7 +6,7 @@
 //! (MAVLink 2 signing: SHA-256 over key, header, payload and a timestamp that must increase);
 //! unsigned and wrongly signed frames are refused and counted.
 
-use ::mavlink::dialects::common::MavMessage;
+use ::mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_ACK_DATA};
 use ::mavlink::{
     MAVLinkMessageRaw, MavHeader, MavlinkVersion, Message as _, SigningConfig, SigningData,
 };
@@ -40,8 +40,24 @@ pub struct Counts {
 pub struct Incoming {
     pub from: SocketAddr,
     pub header: MavHeader,
-    pub message: MavMessage,
+    pub message: Payload,
 }
+
+pub enum Payload {
+    Message(MavMessage),
+    /// A COMMAND_LONG whose command number the dialect does not have (it is answered
+    /// UNSUPPORTED like any command the vehicle does not carry out).
+    UnknownCommand {
+        command: u16,
+        target_system: u8,
+        target_component: u8,
+    },
+}
+
+/// COMMAND_LONG's message id, and where its command and target sit in the payload (after seven
+/// floats).
+const COMMAND_LONG_ID: u32 = 76;
+const COMMAND_AT: usize = 28;
 
 pub struct Link {
     socket: UdpSocket,
@@ -161,16 +177,32 @@ impl Link {
                         }
                     }
                 }
+                let header = MavHeader {
+                    system_id: raw.system_id(),
+                    component_id: raw.component_id(),
+                    sequence: raw.sequence(),
+                };
                 match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
-                    Ok(message) => out.push(Incoming {
+                    Ok(m) => out.push(Incoming {
                         from,
-                        header: MavHeader {
-                            system_id: raw.system_id(),
-                            component_id: raw.component_id(),
-                            sequence: raw.sequence(),
-                        },
-                        message,
+                        header,
+                        message: Payload::Message(m),
                     }),
+                    Err(_) if raw.message_id() == COMMAND_LONG_ID => {
+                        // (MAVLink 2 drops trailing zero bytes of a payload)
+                        let mut p = [0u8; 33];
+                        let n = raw.payload().len().min(33);
+                        p[..n].copy_from_slice(&raw.payload()[..n]);
+                        out.push(Incoming {
+                            from,
+                            header,
+                            message: Payload::UnknownCommand {
+                                command: u16::from_le_bytes([p[COMMAND_AT], p[COMMAND_AT + 1]]),
+                                target_system: p[COMMAND_AT + 2],
+                                target_component: p[COMMAND_AT + 3],
+                            },
+                        });
+                    }
                     Err(_) => self.counts.unknown += 1,
                 }
             }
@@ -202,6 +234,48 @@ impl Link {
             let _ = self.socket.send_to(&bytes, to);
             self.counts.frames_out += 1;
         }
+    }
+}
+
+impl Link {
+    /// COMMAND_ACK of a command number the dialect has no name for (so no [`MavMessage`] can
+    /// carry it): an ACK of another command with its number written in, the checksum and the
+    /// signature made again.
+    pub fn send_ack_of_number(&mut self, to: SocketAddr, command: u16, result: MavResult) {
+        use ::mavlink::MessageData;
+        let header = MavHeader {
+            system_id: self.system_id as u32,
+            component_id: COMPONENT_ID,
+            sequence: self.sequence,
+        };
+        self.sequence = self.sequence.wrapping_add(1);
+        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: MavCmd::MAV_CMD_NAV_WAYPOINT,
+            result,
+        });
+        let mut raw = ::mavlink::MAVLinkV2MessageRaw::new();
+        if self.signing.is_some() {
+            raw.serialize_message_for_signing(header, &ack);
+        } else {
+            raw.serialize_message(header, &ack);
+        }
+        // STX, 9 header bytes, then the payload: the command first (u16), then the result
+        let len = raw.payload_length() as usize;
+        if len < 3 {
+            return; // (a result of 0, ACCEPTED, is never sent this way)
+        }
+        let b = raw.as_mut_slice();
+        b[10..12].copy_from_slice(&command.to_le_bytes());
+        let crc = ::mavlink::calculate_crc(&b[1..10 + len], COMMAND_ACK_DATA::EXTRA_CRC);
+        b[10 + len..12 + len].copy_from_slice(&crc.to_le_bytes());
+        if let Some(sig) = &self.signing {
+            sig.sign_message(&mut raw);
+        }
+        let signature = if self.signing.is_some() { 13 } else { 0 };
+        let _ = self
+            .socket
+            .send_to(&raw.as_slice()[..12 + len + signature], to);
+        self.counts.frames_out += 1;
     }
 }
 

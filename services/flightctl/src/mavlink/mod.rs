@@ -296,7 +296,25 @@ impl Bridge {
 
     fn handle(&mut self, m: Incoming) {
         let to = m.from;
-        match m.message {
+        let message = match m.message {
+            link::Payload::Message(message) => message,
+            link::Payload::UnknownCommand {
+                command,
+                target_system,
+                target_component,
+            } => {
+                if self.for_us(target_system, target_component) {
+                    *self
+                        .answered
+                        .entry("MAV_RESULT_UNSUPPORTED".into())
+                        .or_default() += 1;
+                    self.link
+                        .send_ack_of_number(to, command, MavResult::MAV_RESULT_UNSUPPORTED);
+                }
+                return;
+            }
+        };
+        match message {
             MavMessage::HEARTBEAT(_) => self.gcs_heartbeats += 1,
             MavMessage::PARAM_REQUEST_LIST(r)
                 if self.for_us(r.target_system, r.target_component) =>

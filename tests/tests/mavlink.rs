@@ -1,0 +1,107 @@
+//! The MAVLink bridge with a real ground station (pymavlink, tests/python/ground_station.py):
+//! telemetry, parameters through a hot swap, arm / take-off / position target / land, bad
+//! input and a command flood, and signing.
+
+use integration_tests::*;
+
+/// A UDP port free on the loopback address now.
+fn free_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn counts(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("mavlink.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_in_once_signing_is_on(
+) {
+    let flightctl = bin_dir().join("flightctl");
+    let flightctl = flightctl.to_str().unwrap();
+
+    // signing: a key file, a pipeline that waits on the ground, a ground station without the
+    // key, with a wrong one, and with the right one
+    let port = free_port();
+    let key = scratch("mavlink-key").join("key.hex");
+    std::fs::create_dir_all(key.parent().unwrap()).unwrap();
+    std::fs::write(&key, "5a".repeat(32)).unwrap();
+    let url = format!("udpout:127.0.0.1:{port}");
+    let (name, out, mut child) = start_run(
+        "mavlink-signed",
+        &[
+            "--realtime",
+            "--commanded",
+            "--duration",
+            "30",
+            "--mavlink",
+            &url,
+            "--mavlink-signing-key",
+            key.to_str().unwrap(),
+        ],
+    );
+    let j = check(
+        "ground_station.py",
+        &["signing", &port.to_string(), key.to_str().unwrap()],
+    );
+    assert_eq!(j["signed"], "accepted", "{j}");
+    flightctl(&["stop", "--pipeline", &name]);
+    child.wait().unwrap();
+    assert_no_shm(&name);
+    let c = counts(&run_dir(&out));
+    eprintln!("signing: {}", c["link"]);
+    assert!(c["link"]["unsigned"].as_u64().unwrap() >= 1, "{c}");
+    assert!(c["link"]["bad_signature"].as_u64().unwrap() >= 1, "{c}");
+
+    // the flight
+    let port = free_port();
+    let url = format!("udpout:127.0.0.1:{port}");
+    let (name, out, mut child) = start_run(
+        "mavlink-fly",
+        &[
+            "--realtime",
+            "--commanded",
+            "--duration",
+            "120",
+            "--mavlink",
+            &url,
+        ],
+    );
+    let j = check(
+        "ground_station.py",
+        &["fly", &port.to_string(), &name, flightctl],
+    );
+    eprintln!("ground station: {j}");
+    assert!(
+        child.wait().unwrap().success(),
+        "the run ends after the landing"
+    );
+    assert_no_shm(&name);
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    assert_eq!(s["metrics"]["landed"], true, "{}", s["metrics"]);
+    assert_eq!(s["metrics"]["collision"], false, "{}", s["metrics"]);
+    // the parameter set was a hot swap of the controller with the new value
+    let swaps = s["swaps"].as_array().expect("swaps in the summary");
+    assert!(
+        swaps.iter().any(|w| w["stage"] == "controller"
+            && w["sets"]
+                .as_array()
+                .is_some_and(|a| a.iter().any(|x| x == "hover.tau_velocity=0.8"))),
+        "{swaps:?}"
+    );
+    // the bad input was seen and refused, the flood mostly refused as busy
+    let c = counts(&dir);
+    eprintln!("mavlink counts: {c}");
+    assert!(c["link"]["malformed"].as_u64().unwrap() >= 4, "{c}");
+    assert!(c["link"]["foreign"].as_u64().unwrap() >= 1, "{c}");
+    assert!(c["targets"].as_u64().unwrap() >= 10, "{c}");
+    assert!(
+        c["commands"]["MAV_RESULT_UNSUPPORTED"].as_u64().unwrap() >= 500,
+        "{c}"
+    );
+    assert!(c["refused_busy"].as_u64().unwrap() >= 1, "{c}");
+}
