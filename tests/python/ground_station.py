@@ -26,6 +26,7 @@ from pymavlink import mavutil  # noqa: E402
 M = mavutil.mavlink
 ORIGIN_ALT = 488.0  # gains.toml [mavlink] origin altitude
 result = {}
+received = set()  # every message type that came in
 
 
 def log(*a):
@@ -57,8 +58,10 @@ def recv(c, types, timeout, cond=lambda m: True):
     end = time.time() + timeout
     while time.time() < end:
         m = c.recv_match(type=types, blocking=True, timeout=max(0.01, end - time.time()))
-        if m is not None and cond(m):
-            return m
+        if m is not None:
+            received.add("PROTOCOL_VERSION" if m.get_type() == "UNKNOWN_300" else m.get_type())
+            if cond(m):
+                return m
     return None
 
 
@@ -96,6 +99,7 @@ def fly(port, pipeline, flightctl):
         m = c.recv_match(type=stream, blocking=True, timeout=0.5)
         if m is not None:
             seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+            received.add(m.get_type())
     check(set(seen) == set(stream), f"every telemetry message: saw {sorted(seen)}")
     # the messages sent on request
     requested = {}
@@ -111,7 +115,6 @@ def fly(port, pipeline, flightctl):
             version = int.from_bytes(payload[0:2], "little")
             check(version == 200, f"PROTOCOL_VERSION says MAVLink {version}")
         requested[name] = True
-    result["messages"] = sorted(list(seen) + list(requested))
 
     # the whole parameter list
     c.mav.param_request_list_send(1, 1)
@@ -245,6 +248,7 @@ def fly(port, pipeline, flightctl):
     check(r == M.MAV_RESULT_ACCEPTED, f"land accepted: {r}")
     m = recv(c, "EXTENDED_SYS_STATE", 5.0, lambda m: m.landed_state == M.MAV_LANDED_STATE_LANDING)
     check(m is not None, "landing")
+    result["messages"] = sorted(received)
     # down: on the ground, or the run is over (a commanded run ends after its landing)
     t0 = time.time()
     while time.time() - t0 < 30.0:

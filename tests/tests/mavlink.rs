@@ -13,6 +13,26 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// The messages of the README's ground-station table (its first column).
+fn readme_messages() -> Vec<String> {
+    let text = std::fs::read_to_string(repo_root().join("README.md")).unwrap();
+    let at = text
+        .find("### From a ground station (MAVLink)")
+        .expect("the README's ground-station section");
+    text[at..]
+        .lines()
+        .skip_while(|l| !l.starts_with("| message |"))
+        .skip(2)
+        .take_while(|l| l.starts_with('|'))
+        .map(|l| {
+            l.split('`')
+                .nth(1)
+                .expect("a message in backticks")
+                .to_string()
+        })
+        .collect()
+}
+
 fn counts(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("mavlink.json")).unwrap()).unwrap()
 }
@@ -20,8 +40,7 @@ fn counts(dir: &std::path::Path) -> serde_json::Value {
 #[test]
 fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_in_once_signing_is_on(
 ) {
-    let flightctl = bin_dir().join("flightctl");
-    let flightctl = flightctl.to_str().unwrap();
+    let flightctl_bin = bin_dir().join("flightctl");
 
     // signing: a key file, a pipeline that waits on the ground, a ground station without the
     // key, with a wrong one, and with the right one
@@ -72,9 +91,26 @@ fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_
     );
     let j = check(
         "ground_station.py",
-        &["fly", &port.to_string(), &name, flightctl],
+        &[
+            "fly",
+            &port.to_string(),
+            &name,
+            flightctl_bin.to_str().unwrap(),
+        ],
     );
     eprintln!("ground station: {j}");
+    // every message the README says a ground station needs came in
+    let listed = readme_messages();
+    assert!(listed.len() >= 14, "{listed:?}");
+    let got: Vec<&str> = j["messages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|m| m.as_str())
+        .collect();
+    for m in &listed {
+        assert!(got.contains(&m.as_str()), "{m} never arrived: {got:?}");
+    }
     assert!(
         child.wait().unwrap().success(),
         "the run ends after the landing"

@@ -150,6 +150,14 @@ enum Cmd {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// The MAVLink parameters (gains.toml's numbers): id, key, value, the stages a set swaps.
+    Params {
+        #[arg(long, env = "QUAD_CONFIG")]
+        config: Option<PathBuf>,
+        /// Override a configuration value first.
+        #[arg(long = "set")]
+        sets: Vec<String>,
+    },
     /// Every QUAD_ setting of the runtime with its value in effect here, its default, the
     /// tuned profile's value, what it may hold and what it does.
     Settings,
@@ -399,6 +407,13 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Topic(args) => flightctl::topic::run(&args),
         Cmd::Mavlink(args) => flightctl::mavlink::run(&args),
+        Cmd::Params { config, sets } => {
+            let dir = config.unwrap_or_else(StackConfig::default_dir);
+            let cfg = StackConfig::load_dir(&dir)?.with_overrides(&sets)?;
+            let p = flightctl::mavlink::params::Params::of(&cfg.gains)?;
+            print!("{}", p.table());
+            Ok(())
+        }
         Cmd::Settings => {
             print!("{}", runtime::settings::table());
             Ok(())

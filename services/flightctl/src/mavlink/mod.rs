@@ -10,6 +10,7 @@
 //! | `commands.rs` | COMMAND_LONG and position targets as the commander's commands |
 //! | `params.rs` | gains.toml as MAVLink parameters |
 //! | `requests.rs` | the thread that carries out commands, parameter sets and the setpoint stream |
+//! | `topics.rs` | the stack's topics it reports from |
 //!
 //! It reads the stack's topics like `flightctl topic` does (no writer waits for it), sends
 //! commands through the supervisor like `flightctl cmd` (the one writer of `quad/command`), and
@@ -21,6 +22,7 @@ pub mod ned;
 pub mod params;
 pub mod requests;
 pub mod telemetry;
+mod topics;
 
 use ::mavlink::dialects::common::*;
 use anyhow::{Context, Result};
@@ -33,6 +35,7 @@ use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use telemetry::Latest;
+use topics::Topics;
 
 /// `flightctl mavlink`: the bridge process (the supervisor starts it for `run --mavlink`).
 #[derive(Debug, Clone, clap::Args)]
@@ -112,57 +115,6 @@ pub fn run(args: &BridgeArgs) -> Result<()> {
     rt.finish(0)
 }
 
-/// Topics the bridge reads, opened once their writers exist.
-struct Topics {
-    pipeline: String,
-    imu: Option<runtime::peek::Peek<ImuCal>>,
-    attitude: Option<runtime::peek::Peek<AttitudeEst>>,
-    height: Option<runtime::peek::Peek<HeightEst>>,
-    setpoint: Option<runtime::peek::Peek<Setpoint>>,
-    range: Option<runtime::peek::Peek<Range>>,
-    flow: Option<runtime::peek::Peek<Flow>>,
-    tried: Option<Instant>,
-}
-
-fn newest<T: Message>(p: &Option<runtime::peek::Peek<T>>, into: &mut Option<T>) -> Result<()> {
-    if let Some(p) = p {
-        while let Some(m) = p.take()? {
-            *into = Some(m);
-        }
-    }
-    Ok(())
-}
-
-impl Topics {
-    fn read(&mut self, l: &mut Latest) -> Result<()> {
-        if self
-            .tried
-            .is_none_or(|t| t.elapsed() > Duration::from_secs(1))
-        {
-            self.tried = Some(Instant::now());
-            fn open<T: Message>(pl: &str, p: &mut Option<runtime::peek::Peek<T>>) -> Result<()> {
-                if p.is_none() {
-                    *p = runtime::peek::Peek::<T>::open(pl)?;
-                }
-                Ok(())
-            }
-            let pl = self.pipeline.clone();
-            open(&pl, &mut self.imu)?;
-            open(&pl, &mut self.attitude)?;
-            open(&pl, &mut self.height)?;
-            open(&pl, &mut self.setpoint)?;
-            open(&pl, &mut self.range)?;
-            open(&pl, &mut self.flow)?;
-        }
-        newest(&self.imu, &mut l.imu)?;
-        newest(&self.attitude, &mut l.attitude)?;
-        newest(&self.height, &mut l.height)?;
-        newest(&self.setpoint, &mut l.setpoint)?;
-        newest(&self.range, &mut l.range)?;
-        newest(&self.flow, &mut l.flow)
-    }
-}
-
 struct Bridge {
     link: Link,
     config: StackConfig,
@@ -196,16 +148,7 @@ impl Bridge {
                 &args.common.pipeline,
                 Duration::from_secs_f64(m.setpoint_timeout_s),
             ),
-            topics: Topics {
-                pipeline: args.common.pipeline.clone(),
-                imu: None,
-                attitude: None,
-                height: None,
-                setpoint: None,
-                range: None,
-                flow: None,
-                tried: None,
-            },
+            topics: Topics::new(&args.common.pipeline),
             latest: Latest::default(),
             geo: ned::Geodetic { origin: m.origin },
             out: args.out.clone(),

@@ -149,6 +149,32 @@ impl Params {
     }
 }
 
+impl Params {
+    /// `flightctl params`: index, id, key, value and owners, one parameter a row.
+    pub fn table(&self) -> String {
+        let mut rows = vec![["index", "id", "key", "value", "swaps"].map(String::from)];
+        for (i, p) in self.list.iter().enumerate() {
+            let owners: Vec<&str> = p.owners.iter().map(|s| s.name()).collect();
+            rows.push([
+                i.to_string(),
+                p.id.clone(),
+                p.name(),
+                match p.kind {
+                    Kind::Float => format!("{}", wire(p.value)),
+                    Kind::Int => format!("{}", p.value as i64),
+                    Kind::Bool => format!("{} ({})", p.value, p.value != 0.0),
+                },
+                owners.join(" "),
+            ]);
+        }
+        format!(
+            "{}{} parameters\n",
+            crate::columns::render(&rows, &[0]),
+            self.list.len()
+        )
+    }
+}
+
 /// An id of at most [`MAX_ID`] characters from its words: joined by `_`, the longest word
 /// (the first of equals) shortened by a letter until it fits.
 fn short_id(mut words: Vec<String>) -> String {
