@@ -67,6 +67,31 @@ fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_
         &["signing", &port.to_string(), key.to_str().unwrap()],
     );
     assert_eq!(j["signed"], "accepted", "{j}");
+    // a bridge that dies is restarted by the supervisor, and the ground station gets it back
+    let pid = stage_row(&status(&name).unwrap(), "mavlink").unwrap()["pid"]
+        .as_i64()
+        .unwrap();
+    unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    let t0 = std::time::Instant::now();
+    loop {
+        let row = status(&name).and_then(|s| stage_row(&s, "mavlink"));
+        if row
+            .as_ref()
+            .is_some_and(|r| r["restarts"] == 1 && r["health"] == "running")
+        {
+            break;
+        }
+        assert!(
+            t0.elapsed().as_secs() < 20,
+            "the bridge was not restarted: {row:?}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let j = check(
+        "ground_station.py",
+        &["signing", &port.to_string(), key.to_str().unwrap()],
+    );
+    assert_eq!(j["signed"], "accepted", "after the restart: {j}");
     flightctl(&["stop", "--pipeline", &name]);
     child.wait().unwrap();
     assert_no_shm(&name);
