@@ -135,7 +135,65 @@ pub fn module() -> String {
         out.push_str(&format!("    \"{}\": {},\n", e.topic, e.class));
     }
     out.push_str("}\n");
+    protocol(&mut out);
     out
+}
+
+/// What a stage needs of the runtime's protocol besides the messages: the tick, the stage
+/// numbers, the lifecycle events, each topic's rate and QoS (a service opened with other
+/// settings is refused) and the stack's stage graph.
+fn protocol(out: &mut String) {
+    use crate::topics::*;
+    out.push_str(&format!(
+        "\n# the base rate and the stage protocol's constants\nBASE_RATE_HZ = {}\nTICK_S = {:?}\n\
+         HEARTBEAT_TICKS = {HEARTBEAT_TICKS}\nRESUME_HISTORY = {RESUME_HISTORY}\n",
+        crate::BASE_RATE_HZ,
+        crate::TICK_S
+    ));
+    out.push_str("\n# stage name -> number (StageStatus.stage)\nSTAGES = {\n");
+    for st in Stage::ALL {
+        out.push_str(&format!("    \"{}\": {},\n", st.name(), st as u64));
+    }
+    out.push_str("}\n\n# lifecycle event name -> number (StageStatus.event)\nLIFECYCLE = {\n");
+    for (i, n) in crate::lifecycle::NAMES.iter().enumerate() {
+        out.push_str(&format!("    \"{n}\": {i},\n"));
+    }
+    out.push_str(
+        "}\n\n# topic name -> (divider: published on ticks k % divider == 0, 0: event-driven,\n\
+         #   history, max_buffer, max_publishers, max_subscribers, max_nodes)\nQOS = {\n",
+    );
+    for t in crate::TOPICS.iter() {
+        out.push_str(&format!(
+            "    \"{}\": ({}, {}, {}, {}, {}, {}),\n",
+            t.name,
+            t.divider,
+            t.history,
+            t.max_buffer,
+            t.max_publishers,
+            t.max_subscribers,
+            t.max_nodes
+        ));
+    }
+    out.push_str(
+        "}\n\n# the stack's stages: the input each steps on, the inputs joined by tick, the\n\
+         # outputs (the first is its state)\nSTACK = {\n",
+    );
+    let names = |v: &[&TopicSpec]| {
+        v.iter()
+            .map(|t| format!("\"{}\"", t.name))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    for s in STACK.iter() {
+        out.push_str(&format!(
+            "    \"{}\": {{\"primary\": \"{}\", \"secondary\": [{}], \"outputs\": [{}]}},\n",
+            s.name(),
+            s.primary.name,
+            names(s.secondary),
+            names(s.outputs)
+        ));
+    }
+    out.push_str("}\n");
 }
 
 /// The Rust layout of every message as JSON: `{"layout_version": N, "messages": [{"class",

@@ -374,3 +374,71 @@ TOPICS = {
     "quad/command": Command,
     "quad/command_ack": CommandAck,
 }
+
+# the base rate and the stage protocol's constants
+BASE_RATE_HZ = 500
+TICK_S = 0.002
+HEARTBEAT_TICKS = 250
+RESUME_HISTORY = 128
+
+# stage name -> number (StageStatus.stage)
+STAGES = {
+    "plant": 0,
+    "sensors": 1,
+    "attitude": 2,
+    "heightflow": 3,
+    "controller": 4,
+    "mixer": 5,
+    "recorder": 6,
+    "supervisor": 7,
+    "monitor": 8,
+    "mavlink": 9,
+}
+
+# lifecycle event name -> number (StageStatus.event)
+LIFECYCLE = {
+    "start": 0,
+    "heartbeat": 1,
+    "exit": 2,
+    "restart": 3,
+    "swap": 4,
+    "rejected_input": 5,
+    "swap_ready": 6,
+    "swap_failed": 7,
+    "failsafe": 8,
+    "handover": 9,
+    "low_battery": 10,
+    "flow_lost": 11,
+}
+
+# topic name -> (divider: published on ticks k % divider == 0, 0: event-driven,
+#   history, max_buffer, max_publishers, max_subscribers, max_nodes)
+QOS = {
+    "quad/raw_imu": (1, 128, 512, 2, 10, 16),
+    "quad/range": (10, 128, 512, 2, 10, 16),
+    "quad/flow": (5, 128, 512, 2, 10, 16),
+    "quad/truth": (1, 128, 512, 2, 10, 16),
+    "quad/battery": (5, 128, 512, 2, 10, 16),
+    "quad/rig/tachometer": (1, 128, 512, 2, 10, 16),
+    "quad/imu": (1, 128, 512, 2, 10, 16),
+    "quad/attitude": (1, 128, 512, 2, 10, 16),
+    "quad/height": (5, 128, 512, 2, 10, 16),
+    "quad/setpoint": (1, 128, 512, 2, 10, 16),
+    "quad/attitude_cmd": (1, 128, 512, 2, 10, 16),
+    "quad/thrust_moments": (1, 128, 512, 2, 10, 16),
+    "quad/motor_pwm": (1, 128, 512, 2, 10, 16),
+    "quad/lifecycle": (0, 128, 512, 16, 16, 32),
+    "quad/observer_ack": (0, 128, 512, 2, 10, 16),
+    "quad/command": (0, 128, 512, 2, 10, 16),
+    "quad/command_ack": (0, 128, 512, 2, 10, 16),
+}
+
+# the stack's stages: the input each steps on, the inputs joined by tick, the
+# outputs (the first is its state)
+STACK = {
+    "sensors": {"primary": "quad/raw_imu", "secondary": [], "outputs": ["quad/imu"]},
+    "attitude": {"primary": "quad/imu", "secondary": [], "outputs": ["quad/attitude"]},
+    "heightflow": {"primary": "quad/attitude", "secondary": ["quad/range", "quad/flow"], "outputs": ["quad/height"]},
+    "controller": {"primary": "quad/attitude", "secondary": ["quad/height", "quad/battery"], "outputs": ["quad/setpoint", "quad/attitude_cmd", "quad/thrust_moments"]},
+    "mixer": {"primary": "quad/thrust_moments", "secondary": ["quad/battery"], "outputs": ["quad/motor_pwm"]},
+}

@@ -95,6 +95,11 @@ enum Cmd {
         /// With --mavlink: take commands from any sender, not only the ground station.
         #[arg(long, requires = "mavlink")]
         mavlink_accept_any_sender: bool,
+        /// Run a stage from a Python file instead of its Rust binary, e.g.
+        /// `--stage-python attitude=examples/python/attitude.py` (python3 on PATH, with the
+        /// project's virtual environment: `source scripts/setup-python.sh`).
+        #[arg(long = "stage-python", value_name = "STAGE=FILE")]
+        stage_python: Vec<String>,
         /// With --mavlink: MAVLink 2 signing with this key file (64 hex digits); unsigned or
         /// wrongly signed frames are then refused and counted.
         #[arg(long, requires = "mavlink", value_name = "FILE")]
@@ -274,6 +279,7 @@ fn run(cli: Cli) -> Result<()> {
             mavlink_bind,
             mavlink_accept_any_sender,
             mavlink_signing_key,
+            stage_python,
         } => {
             let mut mission = mission;
             if let Some(f) = &mission_file {
@@ -312,6 +318,18 @@ fn run(cli: Cli) -> Result<()> {
                 record: !no_record,
                 viewer,
                 pin_cpu,
+                python_stages: stage_python
+                    .iter()
+                    .map(|a| {
+                        let (st, file) = a.split_once('=').ok_or_else(|| {
+                            anyhow::anyhow!("--stage-python {a}: expected STAGE=FILE")
+                        })?;
+                        let st = ipc_types::Stage::from_name(st).ok_or_else(|| {
+                            anyhow::anyhow!("--stage-python: unknown stage `{st}`")
+                        })?;
+                        Ok((st, PathBuf::from(file)))
+                    })
+                    .collect::<Result<Vec<_>>>()?,
                 mavlink: mavlink.map(|url| launcher::MavlinkOptions {
                     url,
                     bind: mavlink_bind,

@@ -54,6 +54,8 @@ impl Runtime {
     /// settings hold a bad value ([`settings::check`]) is refused before anything is opened.
     pub fn new(stage: Stage, args: &CommonArgs) -> Result<Runtime> {
         settings::check().with_context(|| format!("{} cannot start", stage.name()))?;
+        settings::check_layout_version()
+            .with_context(|| format!("{} cannot start", stage.name()))?;
         let config = domain_config(&args.pipeline)?;
         let instance = if args.instance != 0 {
             args.instance

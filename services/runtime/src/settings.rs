@@ -85,6 +85,11 @@ pub const IOX_ROOT: Setting = Setting {
     kind: Kind::Dir,
     doc: "iceoryx2's management root; unset or empty: /dev/shm/quadstack-iceoryx2-<uid>/ (`iox_root`)",
 };
+pub const LAYOUT_VERSION: Setting = Setting {
+    name: "QUAD_LAYOUT_VERSION",
+    kind: Kind::int(1, i32::MAX as i64, None),
+    doc: "the pipeline's message layout version, set by the supervisor for every process; a process of another build (a Python stage's generated messages among them) refuses to start; unset: not checked (`check_layout_version`)",
+};
 pub const BELLS: Setting = Setting {
     name: "QUAD_BELLS",
     kind: Kind::switch(true),
@@ -147,6 +152,7 @@ pub const ALL: &[&Setting] = &[
     &CLOCK,
     &INSTANCE,
     &IOX_ROOT,
+    &LAYOUT_VERSION,
     &BELLS,
     &SPIN_US,
     &SPIN_OBSERVER_US,
@@ -482,6 +488,18 @@ pub fn due_wait_us() -> u64 {
 /// `QUAD_RT_CPU_LATENCY_US`, µs, if set.
 pub fn rt_cpu_latency_us() -> Result<Option<i32>> {
     Ok(RT_CPU_LATENCY_US.int()?.map(|us| us as i32))
+}
+
+/// `QUAD_LAYOUT_VERSION`: an error naming both versions when the pipeline's layout version is
+/// not this build's.
+pub fn check_layout_version() -> Result<()> {
+    match LAYOUT_VERSION.int()? {
+        Some(v) if v as u64 != ipc_types::LAYOUT_VERSION => anyhow::bail!(
+            "this binary's messages are layout version {}, the pipeline's are layout version {v}",
+            ipc_types::LAYOUT_VERSION
+        ),
+        _ => Ok(()),
+    }
 }
 
 /// `RUST_LOG`, `tracing`'s filter, if set.

@@ -117,6 +117,7 @@ impl Bed {
             viewer: None,
             pin_cpu,
             mavlink: None,
+            python_stages: vec![],
         }
     }
 }

@@ -105,6 +105,10 @@ impl<'a> Launch<'a> {
             )
             .env("QUAD_CONFIG", &opts.config_dir)
             .env("QUAD_INSTANCE", instance.to_string())
+            .env(
+                runtime::settings::LAYOUT_VERSION.name,
+                ipc_types::LAYOUT_VERSION.to_string(),
+            )
             .envs(self.env.iter().map(|(k, v)| (k, v)));
         if opts.quiet {
             cmd.env(
