@@ -30,7 +30,12 @@ What the driver does, as the Rust shell does:
   rung by Python, so a pipeline with a Python stage runs with ``QUAD_BELLS=0`` (the supervisor
   sets it), where every stage wakes on these events;
 * **resume**: from the supervisor's resume file of the state output (``--resume DIR``); samples
-  up to its tick are dropped.
+  up to its tick are dropped;
+* **shadow** (``--shadow-of INSTANCE``, a hot swap): starts from the old instance's newest state
+  output, steps with its outputs held back, compares them with the old instance's, announces
+  SWAP_READY after ``IN_STEP_TICKS`` compared, and on the old instance's SWAP (the hand-over
+  tick) sends its held outputs from that tick on and goes live; a live Python stage answers a
+  shadow's SWAP_READY the same way (``runtime::swap``).
 """
 
 import ctypes
@@ -118,12 +123,12 @@ class Output:
 class Input:
     """A topic's reader: samples copied out of shared memory, and the listener of its events."""
 
-    def __init__(self, node, config, topic, history):
+    def __init__(self, node, config, topic, history, buffer=BUF):
         self.topic = topic
         self.cls = m.TOPICS[topic]
         svc = open_pubsub(node, config, topic)
         self.subscriber = (
-            svc.subscriber_builder().buffer_size(BUF).history_request(history).create()
+            svc.subscriber_builder().buffer_size(buffer).history_request(history).create()
         )
         self.listener = open_event(node, topic).listener_builder().create()
 
@@ -180,7 +185,7 @@ def load_resume(folder, stage, topic):
 
 
 def parse_args(argv):
-    sets, resume, i = [], None, 0
+    sets, resume, shadow_of, i = [], None, None, 0
     while i < len(argv):
         a = argv[i]
         if a == "--set":
@@ -190,10 +195,36 @@ def parse_args(argv):
             resume = argv[i + 1]
             i += 2
         elif a == "--shadow-of":
-            raise SystemExit("a Python stage cannot run as a hot-swap shadow yet")
+            shadow_of = int(argv[i + 1])
+            i += 2
         else:
             i += 1  # the stage's name, as the supervisor passes it
-    return sets, resume
+    return sets, resume, shadow_of
+
+
+def same(a, b):
+    """Bitwise equality of two messages, the transport fields (instance, sequence) aside."""
+    x, y = type(a).from_buffer_copy(a), type(b).from_buffer_copy(b)
+    for msg in (x, y):
+        msg.header.instance_id = 0
+        msg.header.seq = 0
+    return bytes(x) == bytes(y)
+
+
+def diff(a, b):
+    """Largest absolute difference of the f64 words after the header (for the report)."""
+    import struct
+
+    n = ctypes.sizeof(a) // 8
+    xa, xb = struct.unpack(f"<{n}d", bytes(a)), struct.unpack(f"<{n}d", bytes(b))
+    d = 0.0
+    for x, y in zip(xa[4:], xb[4:]):
+        if x == x and y == y and abs(x) != float("inf") and abs(y) != float("inf"):
+            d = max(d, abs(x - y))
+    return d
+
+
+IN_STEP_TICKS = 50  # runtime::swap::IN_STEP_TICKS
 
 
 def main(stage, fresh, resume, step):
@@ -207,7 +238,7 @@ def main(stage, fresh, resume, step):
             f"are layout version {theirs}: regenerate python/quadstack/messages.py with "
             f"`flightctl schema --python` from the pipeline's build"
         )
-    sets, resume_dir = parse_args(sys.argv[1:])
+    sets, resume_dir, shadow_of = parse_args(sys.argv[1:])
     config = load_config(sets)
     pipeline = os.environ.get("QUAD_PIPELINE", "quad")
     lockstep = os.environ.get("QUAD_CLOCK", "lockstep") == "lockstep"
@@ -243,17 +274,41 @@ def main(stage, fresh, resume, step):
     primary = Input(node, cfg, spec["primary"], m.RESUME_HISTORY)
     secondary = [Input(node, cfg, t, m.RESUME_HISTORY) for t in spec["secondary"]]
     outputs = [Output(node, cfg, t, instance) for t in spec["outputs"]]
+    # the hand-over: as the old instance, a shadow's SWAP_READY; as a shadow, the old one's
+    # state outputs and its SWAP
+    life = Input(node, cfg, "quad/lifecycle", 0, 64)
+    watch = None
+    if shadow_of is not None:
+        watch = Input(node, cfg, spec["outputs"][0], 1, m.QOS[spec["outputs"][0]][2])
+    held = [] if shadow_of is not None else None  # a shadow's outputs, not sent
+    live_from = None
+    seen, mine = [], []  # the old instance's state outputs and ours, not yet compared
+    compared = identical = 0
+    max_diff = 0.0
+    ready = False
     last = load_resume(resume_dir, stage, spec["outputs"][0]) if resume_dir else None
-    state = resume(config, last) if last is not None else fresh(config)
-    done = last.header.tick if last is not None else None
+    if shadow_of is not None:
+        state, done = None, None
+    else:
+        state = resume(config, last) if last is not None else fresh(config)
+        done = last.header.tick if last is not None else None
     queue = []  # primary samples, in tick order
     joined = {t: [] for t in spec["secondary"]}
     announce("start", text=f"{sys.executable} {os.path.abspath(sys.argv[0])}")
-    print(f"{stage} (python) started (instance {instance}, pipeline {pipeline})", file=sys.stderr)
+    role = f", shadow of {shadow_of}" if shadow_of is not None else ""
+    print(f"{stage} (python) started (instance {instance}, pipeline {pipeline}{role})",
+          file=sys.stderr)
 
     def due(topic, k):
         divider = m.QOS[topic][0]
         return divider != 0 and k % divider == 0
+
+    def send(port, msg):
+        if held is not None:
+            held.append((port, msg))
+            del held[: max(0, len(held) - 64 * len(outputs))]
+        elif live_from is None or msg.header.tick >= live_from:
+            port.publish(msg)
 
     try:
         while not stop:
@@ -263,26 +318,47 @@ def main(stage, fresh, resume, step):
                 if "InterruptSignal" not in repr(e) and "InterruptSignal" not in str(e):
                     raise
                 continue
-            for inp in secondary:
+            for inp in secondary + [life] + ([watch] if watch else []):
                 inp.listener.try_wait()
             got = primary.take_all()
             queue.extend(got)
             for inp in secondary:
                 joined[inp.topic].extend(inp.take_all())
+            queue.sort(key=lambda p: p.header.tick)
+            news = life.take_all()
+            if held is None:
+                # a shadow of this instance is ready: hand over at the next tick, and stop
+                mine_ready = [x for x in news if x.event == m.LIFECYCLE["swap_ready"]
+                              and x.stage == m.STAGES[stage] and x.status == instance]
+                if mine_ready and steps > 0:
+                    h = last_tick + 1
+                    announce("swap", h, f"to {mine_ready[0].header.instance_id} at {h}")
+                    print(f"{stage} (python): handing over at tick {h}", file=sys.stderr)
+                    break
+            else:
+                seen.extend(x for x in watch.take_all() if x.header.instance_id == shadow_of)
+                if state is None:
+                    # start from the old instance's newest output whose next tick is at hand
+                    front = queue[0].header.tick if queue else None
+                    pick = [x for x in seen if front is not None and front <= x.header.tick + 1]
+                    if not pick:
+                        continue
+                    last = pick[-1]
+                    state, done = resume(config, last), last.header.tick
+                    seen = [x for x in seen if x.header.tick > done]
             if done is not None:
                 queue = [p for p in queue if p.header.tick > done]
-            queue.sort(key=lambda p: p.header.tick)
             while queue:
                 k = queue[0].header.tick
                 samples = {}
-                ready = True
+                ready_k = True
                 for t, q in joined.items():
                     q.sort(key=lambda s: s.header.tick)
                     if lockstep:
                         if due(t, k):
                             at = [s for s in q if s.header.tick == k]
                             if not at:
-                                ready = False
+                                ready_k = False
                                 break
                             samples[t] = at[0]
                         else:
@@ -290,18 +366,58 @@ def main(stage, fresh, resume, step):
                     else:
                         upto = [s for s in q if s.header.tick <= k]
                         samples[t] = upto[-1] if upto else None
-                if not ready:
+                if not ready_k:
                     break
                 for t in joined:
                     joined[t] = [s for s in joined[t] if s.header.tick > k]
                 p = queue.pop(0)
-                for port, msg in zip(outputs, step(state, p, samples)):
-                    port.publish(msg)
+                outs = step(state, p, samples)
+                if held is not None:
+                    mine.append(outs[0])
+                for port, msg in zip(outputs, outs):
+                    send(port, msg)
                 steps += 1
                 done = last_tick = k
                 if last_beat is None or k >= last_beat + m.HEARTBEAT_TICKS:
                     last_beat = k
                     announce("heartbeat")
+            if held is not None:
+                # compare our state outputs with the old instance's, tick by tick
+                while mine and seen:
+                    a, b = mine[0], seen[0]
+                    if a.header.tick < b.header.tick:
+                        mine.pop(0)
+                    elif b.header.tick < a.header.tick:
+                        seen.pop(0)
+                    else:
+                        compared += 1
+                        if same(a, b):
+                            identical += 1
+                        else:
+                            max_diff = max(max_diff, diff(a, b))
+                        mine.pop(0)
+                        seen.pop(0)
+                if not ready and compared >= IN_STEP_TICKS and not queue:
+                    ready = True
+                    text = f"{identical}/{compared} same, max diff {max_diff:.3e}"
+                    announce("swap_ready", shadow_of, text)
+                    print(f"{stage} (python): in step with {shadow_of} ({text}); ready",
+                          file=sys.stderr)
+                for x in news if ready else []:
+                    if x.stage != m.STAGES[stage] or x.header.instance_id != shadow_of:
+                        continue
+                    if x.event == m.LIFECYCLE["exit"]:
+                        raise RuntimeError("the instance being replaced exited without handing over")
+                    if x.event == m.LIFECYCLE["swap"]:
+                        h = x.status
+                        kept, held = held, None
+                        live_from = h
+                        for port, msg in kept:
+                            send(port, msg)
+                        print(f"{stage} (python): took over from instance {shadow_of} at tick {h} "
+                              f"({identical}/{compared} shadow outputs identical)", file=sys.stderr)
+                        shadow_of = None
+                        break
             if not got:
                 for o in outputs:
                     o.refresh()

@@ -189,8 +189,12 @@ enum Cmd {
     Swap {
         stage: String,
         /// The new binary (default: the one the stage runs now).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "python")]
         bin: Option<PathBuf>,
+        /// A Python stage file instead (e.g. examples/python/attitude.py; the pipeline must run
+        /// with QUAD_BELLS=0).
+        #[arg(long)]
+        python: Option<PathBuf>,
         /// Configuration overrides for the new instance, e.g. `attitude_estimator.rho=0.02`.
         #[arg(long = "set")]
         sets: Vec<String>,
@@ -524,10 +528,11 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Swap {
             stage,
             bin,
+            python,
             sets,
             pipeline,
             timeout,
-        } => swap(&stage, bin, sets, &pipeline, timeout),
+        } => swap(&stage, bin, python, sets, &pipeline, timeout),
         Cmd::Cmd {
             what,
             pipeline,
@@ -636,25 +641,29 @@ fn run(cli: Cli) -> Result<()> {
 fn swap(
     stage: &str,
     bin: Option<PathBuf>,
+    python: Option<PathBuf>,
     sets: Vec<String>,
     pipeline: &str,
     timeout: f64,
 ) -> Result<()> {
     let st = ipc_types::Stage::from_name(stage)
         .ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}`"))?;
-    let bin = match bin {
-        Some(b) => Some(
+    let full = |p: Option<PathBuf>, what: &str| -> Result<Option<String>> {
+        p.map(|b| {
             std::fs::canonicalize(&b)
-                .map_err(|e| anyhow::anyhow!("--bin {}: {e}", b.display()))?
-                .display()
-                .to_string(),
-        ),
-        None => None,
+                .map(|p| p.display().to_string())
+                .map_err(|e| anyhow::anyhow!("--{what} {}: {e}", b.display()))
+        })
+        .transpose()
     };
     let rec = flightctl::swap_request::swap(
         pipeline,
         st,
-        &launcher::SwapArgs { bin, sets },
+        &launcher::SwapArgs {
+            bin: full(bin, "bin")?,
+            sets,
+            python: full(python, "python")?,
+        },
         std::time::Duration::from_secs_f64(timeout),
     )?;
     println!(

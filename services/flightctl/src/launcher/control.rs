@@ -90,6 +90,16 @@ fn answer_swap(
                     return refuse(&format!("no binary at {b}"));
                 }
             }
+            if let Some(f) = &a.python {
+                if !Path::new(f).is_file() {
+                    return refuse(&format!("no Python stage at {f}"));
+                }
+                if runtime::settings::bells() {
+                    return refuse(
+                        "this pipeline wakes its stages through futex doorbells, which a Python stage does not ring: start it with QUAD_BELLS=0 (as --stage-python does) to swap a Python stage in",
+                    );
+                }
+            }
             if let Err(e) =
                 StackConfig::load_dir(&spec.config_dir).and_then(|c| c.with_overrides(&a.sets))
             {

@@ -19,6 +19,9 @@ pub struct SwapArgs {
     /// Configuration overrides for the new instance (on top of the run's).
     #[serde(default)]
     pub sets: Vec<String>,
+    /// A Python stage file to run instead (with [`super::PYTHON`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub python: Option<String>,
 }
 
 /// One completed hot swap.
@@ -116,8 +119,25 @@ impl Swaps {
                 !p.restarted && p.done.is_none() && p.shadow_for.is_none() && p.stage() == Some(st)
             })
             .expect("checked live");
-        let (_, program, base_args) = procs[i].stage.clone().unwrap();
-        let program = a.bin.as_ref().map(PathBuf::from).unwrap_or(program);
+        let (_, program, mut base_args) = procs[i].stage.clone().unwrap();
+        // a Python stage's first argument is its file
+        let was_python = program == Path::new(super::PYTHON);
+        let program = match (&a.python, &a.bin) {
+            (Some(file), _) => {
+                if was_python {
+                    base_args.remove(0);
+                }
+                base_args.insert(0, file.clone());
+                PathBuf::from(super::PYTHON)
+            }
+            (None, Some(bin)) => {
+                if was_python {
+                    base_args.remove(0);
+                }
+                PathBuf::from(bin)
+            }
+            (None, None) => program,
+        };
         let mut args = base_args.clone();
         for kv in &a.sets {
             args.push("--set".into());

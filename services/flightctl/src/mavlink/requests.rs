@@ -148,8 +148,8 @@ fn serve(
                 let mut result = Ok(());
                 for st in owners {
                     let args = SwapArgs {
-                        bin: None,
                         sets: vec![set.clone()],
+                        ..Default::default()
                     };
                     match crate::swap_request::swap(pipeline, *st, &args, Duration::from_secs(30)) {
                         Ok(rec) => done.push(format!("{} at tick {}", rec.stage, rec.tick)),
