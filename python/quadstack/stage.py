@@ -50,6 +50,13 @@ import iceoryx2 as iox2
 from . import messages as m
 
 BUF = 2 * m.RESUME_HISTORY
+# the Rust processes' log filter: `warn` (flightctl run --quiet) or quieter hides the info lines
+QUIET = os.environ.get("RUST_LOG", "info").lower() in ("warn", "error", "off")
+
+
+def info(text):
+    if not QUIET:
+        print(text, file=sys.stderr, flush=True)
 IDLE_S = 0.1
 
 
@@ -296,8 +303,7 @@ def main(stage, fresh, resume, step):
     joined = {t: [] for t in spec["secondary"]}
     announce("start", text=f"{sys.executable} {os.path.abspath(sys.argv[0])}")
     role = f", shadow of {shadow_of}" if shadow_of is not None else ""
-    print(f"{stage} (python) started (instance {instance}, pipeline {pipeline}{role})",
-          file=sys.stderr)
+    info(f"{stage} (python) started (instance {instance}, pipeline {pipeline}{role})")
 
     def due(topic, k):
         divider = m.QOS[topic][0]
@@ -333,7 +339,7 @@ def main(stage, fresh, resume, step):
                 if mine_ready and steps > 0:
                     h = last_tick + 1
                     announce("swap", h, f"to {mine_ready[0].header.instance_id} at {h}")
-                    print(f"{stage} (python): handing over at tick {h}", file=sys.stderr)
+                    info(f"{stage} (python): handing over at tick {h}")
                     break
             else:
                 seen.extend(x for x in watch.take_all() if x.header.instance_id == shadow_of)
@@ -401,8 +407,7 @@ def main(stage, fresh, resume, step):
                     ready = True
                     text = f"{identical}/{compared} same, max diff {max_diff:.3e}"
                     announce("swap_ready", shadow_of, text)
-                    print(f"{stage} (python): in step with {shadow_of} ({text}); ready",
-                          file=sys.stderr)
+                    info(f"{stage} (python): in step with {shadow_of} ({text}); ready")
                 for x in news if ready else []:
                     if x.stage != m.STAGES[stage] or x.header.instance_id != shadow_of:
                         continue
@@ -414,8 +419,8 @@ def main(stage, fresh, resume, step):
                         live_from = h
                         for port, msg in kept:
                             send(port, msg)
-                        print(f"{stage} (python): took over from instance {shadow_of} at tick {h} "
-                              f"({identical}/{compared} shadow outputs identical)", file=sys.stderr)
+                        info(f"{stage} (python): took over from instance {shadow_of} at tick {h} "
+                             f"({identical}/{compared} shadow outputs identical)")
                         shadow_of = None
                         break
             if not got:
@@ -425,4 +430,4 @@ def main(stage, fresh, resume, step):
         announce("exit", 1, f"{type(e).__name__}: {e}"[:63])
         raise
     announce("exit")
-    print(f"{stage} (python) exits after {steps} steps", file=sys.stderr)
+    info(f"{stage} (python) exits after {steps} steps")

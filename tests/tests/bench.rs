@@ -4,7 +4,10 @@ use integration_tests::*;
 
 #[test]
 fn bench_runs_and_reports_every_row() {
-    let text = flightctl(&["bench", "--quick"]);
+    // python3 with iceoryx2's bindings first on PATH: the Python stage's rows are measured
+    let venv = python().parent().unwrap().display().to_string();
+    let path = format!("{venv}:{}", std::env::var("PATH").unwrap_or_default());
+    let text = flightctl_env(&["bench", "--quick"], &[("PATH", &path)]);
     for row in [
         "plant step",
         "stack step",
@@ -49,9 +52,16 @@ fn bench_runs_and_reports_every_row() {
         "shared memory in use",
         "stage restart (attitude)",
         "stage swap (controller)",
+        "per hop through the attitude stage, Rust",
+        "per hop through the attitude stage, Python",
+        "lockstep full stack, Rust attitude stage",
+        "lockstep full stack, Python attitude stage",
+        "real-time sensor→actuator, Rust attitude stage",
+        "real-time sensor→actuator, Python attitude stage",
     ] {
         assert!(text.contains(row), "row `{row}` missing:\n{text}");
     }
+    assert!(!text.contains("not measured: `python3`"), "{text}");
 }
 
 #[test]

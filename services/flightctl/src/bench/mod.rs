@@ -5,7 +5,8 @@
 //!
 //! Each group of rows has its module: one hop between processes (`hop`, over `pingpong`), the
 //! in-process step and harness (`harness`), lockstep pipelines (`lockstep`), real time
-//! (`realtime`, with `memory`), and restart and swap (`ops`); `table` formats them.
+//! (`realtime`, with `memory`), a stage written in Python beside the Rust one (`python`), and
+//! restart and swap (`ops`); `table` formats them.
 
 mod harness;
 mod hop;
@@ -13,6 +14,7 @@ mod lockstep;
 pub mod memory;
 mod ops;
 pub mod pingpong;
+mod python;
 mod realtime;
 mod table;
 
@@ -140,6 +142,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     std::fs::create_dir_all(&bed.scratch)?;
     rows.extend(lockstep::rows(&bed)?);
     rows.extend(realtime::rows(&bed)?);
+    rows.extend(python::rows(&bed)?);
     rows.extend(ops::rows(&bed)?);
     let _ = std::fs::remove_dir_all(&bed.scratch);
     table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;

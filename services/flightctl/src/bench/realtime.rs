@@ -108,7 +108,11 @@ pub(super) fn options(bed: &Bed, record: bool, hover: f64) -> RunOptions {
 
 /// Flies `opts` with the plant's statistics written to the scratch folder (`tag` names the
 /// file); returns the summary and the statistics.
-fn fly(bed: &Bed, opts: &RunOptions, tag: &str) -> Result<(launcher::Summary, serde_json::Value)> {
+pub(super) fn fly(
+    bed: &Bed,
+    opts: &RunOptions,
+    tag: &str,
+) -> Result<(launcher::Summary, serde_json::Value)> {
     let stats = bed.scratch.join(format!("plant-{tag}.json"));
     std::env::set_var("QUAD_PLANT_STATS", &stats);
     let r = launcher::run(opts);
