@@ -132,7 +132,13 @@ fn status_json(
             "stage": p.name,
             "pid": p.child.id(),
             "instance": p.instance,
-            "binary": p.program.display().to_string(),
+            // (a Python stage: the interpreter and its file)
+            "binary": match &p.stage {
+                Some((_, prog, args)) if prog == Path::new(super::PYTHON) => {
+                    format!("{} {}", prog.display(), args.first().map_or("", String::as_str))
+                }
+                _ => p.program.display().to_string(),
+            },
             "last_tick": beat.map(|b| b.header.tick),
             "binary_hash": binary_hash(&p.program),
             "health": match (p.done, p.shadow_for.is_some(), p.swapped_out) {
