@@ -311,41 +311,59 @@ pub fn stage_runtime(n: usize, cross_cpu: bool) -> Result<Vec<u64>> {
 }
 
 fn stage_runtime_here(n: usize, cross_cpu: bool) -> Result<Vec<u64>> {
-    use runtime::{CommonArgs, Next, Runtime};
     let pipeline = format!("bench-rt-{}", std::process::id());
-    runtime::sweep_shm(&pipeline);
     let mut cmd = std::process::Command::new(launcher::bin_dir().join("quad-stage"));
-    cmd.args(["constant", "--pwm", "0"])
-        .env("QUAD_PIPELINE", &pipeline)
-        .env("QUAD_CLOCK", "lockstep")
-        .env("RUST_LOG", "warn");
+    cmd.args(["constant", "--pwm", "0"]);
     if cross_cpu {
         cmd.env("QUAD_PIN_STAGES", PONG_CPU.to_string());
     }
-    let mut child = cmd.spawn()?;
+    through_stage::<RawImu, MotorPwm>(&pipeline, cmd, n, Stage::Plant, cross_cpu, |k| RawImu {
+        header: Header::at(k),
+        ..Default::default()
+    })
+}
+
+/// Round trips (ns) through the stage process `peer` (started in `pipeline`, lockstep): this
+/// process, as `side`, publishes `make(k)` on `I`'s topic and waits in `Runtime::run` for the
+/// answer of tick `k` on `O`'s; 200 round trips of warm-up, then `n` measured. `pin`: this side
+/// on CPU 0.
+pub(super) fn through_stage<I: Message, O: Message>(
+    pipeline: &str,
+    mut peer: std::process::Command,
+    n: usize,
+    side: Stage,
+    pin: bool,
+    make: impl Fn(u64) -> I,
+) -> Result<Vec<u64>> {
+    use runtime::{CommonArgs, Next, Runtime};
+    runtime::sweep_shm(pipeline);
+    peer.env("QUAD_PIPELINE", pipeline)
+        .env("QUAD_CLOCK", "lockstep")
+        .env("RUST_LOG", "warn");
+    let mut child = peer.spawn()?;
     let warm = 200u64;
     let mut rtt = Vec::with_capacity(n);
     let res = (|| -> Result<()> {
         let mut rt = Runtime::new(
-            Stage::Plant,
+            side,
             &CommonArgs {
-                pipeline: pipeline.clone(),
+                pipeline: pipeline.to_string(),
                 clock: Clock::Lockstep,
                 instance: 0,
             },
         )?;
-        if cross_cpu {
+        if pin {
             launcher::pin_to(PING_CPU);
         }
-        let mut imu = rt.publisher::<RawImu>()?;
-        let motor = rt.subscriber::<MotorPwm>(16, 0)?;
+        let mut input = rt.publisher::<I>()?;
+        let answer = rt.subscriber::<O>(16, 0)?;
         let (mut k, mut sent_at) = (0u64, 0u64);
         let t_start = std::time::Instant::now();
         let total = n as u64 + warm;
-        rt.run(&[&motor], Duration::from_millis(10), |_| {
+        rt.run(&[&answer], Duration::from_millis(10), |_| {
             let mut got = false;
-            while let Some(m) = motor.take()? {
-                got |= m.header.tick == k;
+            while let Some(m) = answer.take()? {
+                got |= m.header().tick == k;
             }
             if got {
                 if k >= warm {
@@ -356,21 +374,19 @@ fn stage_runtime_here(n: usize, cross_cpu: bool) -> Result<Vec<u64>> {
                     return Ok(Next::Stop);
                 }
             }
+            // (until the stage is up: again every 10 ms)
             if got || now_ns() - sent_at > 10_000_000 {
                 sent_at = now_ns();
-                imu.publish(RawImu {
-                    header: Header::at(k),
-                    ..Default::default()
-                })?;
+                input.publish(make(k))?;
             }
             if t_start.elapsed() > Duration::from_secs(60) {
-                anyhow::bail!("runtime ping-pong: no answer");
+                anyhow::bail!("ping-pong through {}: no answer", O::TOPIC.name);
             }
             Ok(Next::Continue)
         })
     })();
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let _ = child.wait();
-    runtime::sweep_shm(&pipeline);
+    runtime::sweep_shm(pipeline);
     res.map(|_| rtt)
 }

@@ -4,16 +4,15 @@
 //! (`QUAD_BELLS=0`: a Python stage rings no futex doorbell), so these Rust rows, not the table's
 //! default ones, are the comparison.
 
+use super::pingpong::through_stage;
 use super::table::{fmt3, percentiles_us, row, Row};
 use super::{realtime, with_env, Bed, Env};
 use crate::launcher;
 use anyhow::{bail, Result};
 use ipc_types::*;
-use runtime::pacing::now_ns;
-use runtime::{Clock, CommonArgs, Next, Runtime};
+use runtime::Clock;
 use std::path::PathBuf;
 use std::process::Command;
-use std::time::Duration;
 
 const NO_BELLS: Env = &[("QUAD_BELLS", "0")];
 
@@ -130,7 +129,6 @@ fn hop(bed: &Bed, n: usize, python: bool) -> Result<Vec<u64>> {
 
 fn hop_here(bed: &Bed, n: usize, python: bool) -> Result<Vec<u64>> {
     let pipeline = format!("bench-py-{}", std::process::id());
-    runtime::sweep_shm(&pipeline);
     let mut cmd = if python {
         let mut c = Command::new(launcher::PYTHON);
         c.arg(example());
@@ -138,59 +136,10 @@ fn hop_here(bed: &Bed, n: usize, python: bool) -> Result<Vec<u64>> {
     } else {
         Command::new(bed.bins.join("quad-stage"))
     };
-    cmd.arg("attitude")
-        .env("QUAD_PIPELINE", &pipeline)
-        .env("QUAD_CLOCK", "lockstep")
-        .env("QUAD_CONFIG", &bed.config_dir)
-        .env("RUST_LOG", "warn");
-    let mut child = cmd.spawn()?;
-    let warm = 200u64;
-    let mut rtt = Vec::with_capacity(n);
-    let res = (|| -> Result<()> {
-        let mut rt = Runtime::new(
-            Stage::Sensors,
-            &CommonArgs {
-                pipeline: pipeline.clone(),
-                clock: Clock::Lockstep,
-                instance: 0,
-            },
-        )?;
-        let mut imu = rt.publisher::<ImuCal>()?;
-        let att = rt.subscriber::<AttitudeEst>(16, 0)?;
-        let (mut k, mut sent_at) = (0u64, 0u64);
-        let t_start = std::time::Instant::now();
-        let total = n as u64 + warm;
-        rt.run(&[&att], Duration::from_millis(10), |_| {
-            let mut got = false;
-            while let Some(m) = att.take()? {
-                got |= m.header.tick == k;
-            }
-            if got {
-                if k >= warm {
-                    rtt.push(now_ns() - sent_at);
-                }
-                k += 1;
-                if k == total {
-                    return Ok(Next::Stop);
-                }
-            }
-            // (until the stage is up: again every 10 ms)
-            if got || now_ns() - sent_at > 10_000_000 {
-                sent_at = now_ns();
-                imu.publish(ImuCal {
-                    header: Header::at(k),
-                    accel: [0.0, 0.0, 9.81],
-                    ..Default::default()
-                })?;
-            }
-            if t_start.elapsed() > Duration::from_secs(60) {
-                bail!("attitude ping-pong: no answer");
-            }
-            Ok(Next::Continue)
-        })
-    })();
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let _ = child.wait();
-    runtime::sweep_shm(&pipeline);
-    res.map(|_| rtt)
+    cmd.arg("attitude").env("QUAD_CONFIG", &bed.config_dir);
+    through_stage::<ImuCal, AttitudeEst>(&pipeline, cmd, n, Stage::Sensors, false, |k| ImuCal {
+        header: Header::at(k),
+        accel: [0.0, 0.0, 9.81],
+        ..Default::default()
+    })
 }
