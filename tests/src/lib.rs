@@ -281,8 +281,9 @@ pub fn processes_of(pipeline: &str) -> Vec<(i32, String)> {
     found
 }
 
-/// `flightctl run` in its own pipeline (named after `tag`) and scratch folder, with `extra`.
-fn run_args(tag: &str, extra: &[&str]) -> (String, PathBuf, Vec<String>) {
+/// `flightctl run` in its own pipeline (named after `tag`) and scratch folder, with `extra`:
+/// the pipeline's name, the scratch folder and the arguments.
+pub fn run_args(tag: &str, extra: &[&str]) -> (String, PathBuf, Vec<String>) {
     let out = scratch(tag);
     let name = pipeline(tag);
     let mut args: Vec<String> = [

@@ -169,25 +169,13 @@ fn a_python_stage_that_raises_is_restarted_and_one_of_another_layout_is_refused(
         "py-layout",
         "messages.LAYOUT_VERSION = 2\nstage.main('attitude', attitude.fresh, attitude.resume, attitude.step)",
     );
-    let out = scratch("py-layout-run");
-    let name = pipeline("py-layout-run");
-    let o = std::process::Command::new(bin_dir().join("flightctl"))
-        .args([
-            "run",
-            "--pipeline",
-            &name,
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-            "--duration",
-            "5",
-            "--stage-python",
-            &format!("attitude={}", f.display()),
-        ])
+    let py = format!("attitude={}", f.display());
+    let (name, _, args) = run_args("py-layout-run", &["--duration", "5", "--stage-python", &py]);
+    let mut cmd = std::process::Command::new(bin_dir().join("flightctl"));
+    cmd.args(&args)
         .env("PATH", &path)
-        .env("QUAD_CONFIG", repo_root().join("config"))
-        .output()
-        .unwrap();
+        .env("QUAD_CONFIG", repo_root().join("config"));
+    let o = output_within(&mut cmd, COMMAND_LIMIT, Some(&name));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     let ours = format!("layout version {}", ipc_types::LAYOUT_VERSION);

@@ -7,9 +7,7 @@
 //! unsigned and wrongly signed frames are refused and counted.
 
 use ::mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_ACK_DATA};
-use ::mavlink::{
-    MAVLinkMessageRaw, MavHeader, MavlinkVersion, Message as _, SigningConfig, SigningData,
-};
+use ::mavlink::{MAVLinkMessageRaw, MavHeader, Message as _, SigningConfig, SigningData};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, ToSocketAddrs, UdpSocket};
@@ -278,9 +276,6 @@ impl Link {
         self.counts.frames_out += 1;
     }
 }
-
-/// The MAVLink version the frames out are written in.
-pub const VERSION: MavlinkVersion = MavlinkVersion::V2;
 
 #[cfg(test)]
 mod tests {

@@ -170,7 +170,8 @@ impl Bridge {
         for m in self.link.receive()? {
             self.handle(m);
         }
-        for a in requests::drain(&self.worker.answers) {
+        let answers: Vec<Answer> = self.worker.answers.try_iter().collect();
+        for a in answers {
             self.answer(a);
         }
         let now = Instant::now();

@@ -9,7 +9,7 @@ use super::commands::Target;
 use crate::command::{self, CommandText};
 use crate::launcher::SwapArgs;
 use anyhow::Result;
-use crossbeam_channel::{bounded, Receiver, Sender, TryRecvError, TrySendError};
+use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use ipc_types::{CommandAck, Stage};
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -217,17 +217,6 @@ fn serve(
             Err(e) => {
                 let _ = answers.send(Answer::Note(format!("target not sent: {e}")));
             }
-        }
-    }
-}
-
-/// The worker's answers waiting (never blocks).
-pub fn drain(rx: &Receiver<Answer>) -> Vec<Answer> {
-    let mut out = Vec::new();
-    loop {
-        match rx.try_recv() {
-            Ok(a) => out.push(a),
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => return out,
         }
     }
 }

@@ -141,18 +141,20 @@ pub fn attitude(a: &AttitudeEst) -> MavMessage {
     })
 }
 
-/// The estimated position and velocity (world frame, the stack's axes): the dead-reckoned
-/// horizontal position, the height, the flow velocity turned by the estimated yaw.
-fn state(h: &HeightEst, a: Option<&AttitudeEst>) -> ([f64; 3], [f64; 3]) {
+/// The estimated position and velocity, north-east-down from the start point: the
+/// dead-reckoned horizontal position, the height, the flow velocity turned by the estimated yaw.
+fn ned_state(h: &HeightEst, a: Option<&AttitudeEst>) -> ([f64; 3], [f64; 3]) {
     let yaw = a.map_or(0.0, |a| a.euler[2]);
     let v = ned::yaw_to_world(h.v_body, yaw);
-    ([h.position[0], h.position[1], h.height], [v[0], v[1], h.vz])
+    (
+        ned::vector([h.position[0], h.position[1], h.height]),
+        ned::vector([v[0], v[1], h.vz]),
+    )
 }
 
 /// LOCAL_POSITION_NED: the estimate from the start point, north-east-down.
 pub fn local_position(h: &HeightEst, a: Option<&AttitudeEst>) -> MavMessage {
-    let (p, v) = state(h, a);
-    let (p, v) = (ned::vector(p), ned::vector(v));
+    let (p, v) = ned_state(h, a);
     MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
         time_boot_ms: boot_ms(&h.header),
         x: p[0] as f32,
@@ -166,8 +168,7 @@ pub fn local_position(h: &HeightEst, a: Option<&AttitudeEst>) -> MavMessage {
 
 /// GLOBAL_POSITION_INT: the estimate on the globe around the configured origin.
 pub fn global_position(h: &HeightEst, a: Option<&AttitudeEst>, geo: &ned::Geodetic) -> MavMessage {
-    let (p, v) = state(h, a);
-    let (p, v) = (ned::vector(p), ned::vector(v));
+    let (p, v) = ned_state(h, a);
     let g = geo.of(p);
     let heading = a.map_or(0.0, |a| ned::euler(a.euler)[2]).to_degrees();
     MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
