@@ -122,7 +122,10 @@ fn in_real_time_rust_python_rust_hot_swaps_lose_no_tick() {
     // every tick's attitude estimate once, across both hand-overs
     let read = recording::read_run(&dir).unwrap();
     let att: Vec<ipc_types::AttitudeEst> = recording::topic(&read.messages).unwrap();
-    let ticks: Vec<u64> = att.iter().map(|a| a.header.tick).collect();
+    // (in tick order: the recorder takes the two writers' samples of a hand-over in either
+    // order, and logs a late one at the newest time it has seen)
+    let mut ticks: Vec<u64> = att.iter().map(|a| a.header.tick).collect();
+    ticks.sort_unstable();
     for w in ticks.windows(2) {
         assert_eq!(w[1], w[0] + 1, "attitude ticks {} then {}", w[0], w[1]);
     }
