@@ -3,7 +3,7 @@
 //! /dev/shm files and no message-version refusal (IncompatibleTypes) on restart. Some
 //! schedules also kill the recorder: its MCAP is then readable up to its last second,
 //! `rerun rrd verify` passes on what it wrote, and the restarted recorder writes the next
-//! segment, whose gap `samples_lost` counts.
+//! segment, whose gap `recording_samples_lost` counts.
 //!
 //! Default: 2 schedules × 10 s hover (~40 s). The 20-schedule variant is `#[ignore]` (~6 min):
 //! `cargo test --release -p integration-tests --test chaos -- --ignored`.
@@ -25,7 +25,7 @@ const LAST_KILL: u64 = (4 + HOVER_S) * 500 - 750;
 /// catches a restart that does not resume, which misses every tick after it.
 const MAX_MISSED_PER_KILL: u64 = 500;
 /// Samples the supervisor's monitor may miss in a run (of ~100,000 it observes).
-const MAX_MONITOR_LOST: u64 = 200;
+const MAX_MONITOR_MISSED: u64 = 200;
 
 #[derive(Debug)]
 struct Schedule {
@@ -60,9 +60,11 @@ fn schedule(seed: u64, kill_recorder: bool) -> Schedule {
 #[derive(Debug)]
 struct Outcome {
     restarts: usize,
-    samples_lost: u64,
-    /// Of `samples_lost`: those in no segment of the recording (a killed recorder's gap), and
-    /// that gap's sim time.
+    /// Samples the recording lacks (`recording_samples_lost`), and the monitor's misses.
+    recording_lost: u64,
+    monitor_missed: u64,
+    /// Samples in no segment of the recording (a killed recorder's gap), and that gap's sim
+    /// time.
     unrecorded: u64,
     gap_s: f64,
     max_tilt_deg: f64,
@@ -205,7 +207,8 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
     }
     let o = Outcome {
         restarts: r.len(),
-        samples_lost: s["samples_lost"].as_u64().unwrap(),
+        recording_lost: s["recording_samples_lost"].as_u64().unwrap(),
+        monitor_missed: s["monitor_samples_missed"].as_u64().unwrap(),
         unrecorded,
         gap_s,
         max_tilt_deg: tilt,
@@ -224,9 +227,10 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
             "seed {seed} {plan:?}: {recorder}"
         );
     }
+    assert_eq!(o.recording_lost, unrecorded, "seed {seed} {plan:?}: {o:?}");
     assert!(
-        o.samples_lost >= unrecorded && o.samples_lost - unrecorded <= MAX_MONITOR_LOST,
-        "seed {seed} {plan:?}: {o:?}, {unrecorded} unrecorded"
+        o.monitor_missed <= MAX_MONITOR_MISSED,
+        "seed {seed} {plan:?}: {o:?}"
     );
     // a restart costs the plant at most MAX_MISSED_PER_KILL ticks without a fresh command
     let bound = MAX_MISSED_PER_KILL * plan.kills.len() as u64;
@@ -248,7 +252,7 @@ fn run_schedules(n: u64) {
         let o = fly(seed, seed % 2 == 1);
         total.0 += 1;
         total.1 += o.restarts;
-        total.2 += o.samples_lost - o.unrecorded;
+        total.2 += o.monitor_missed + (o.recording_lost - o.unrecorded);
         total.3 = total.3.max(o.max_tilt_deg);
         total.4 += o.late;
         total.5 += o.missed;
@@ -257,7 +261,7 @@ fn run_schedules(n: u64) {
         worst_gap = worst_gap.max(o.gap_s);
     }
     eprintln!(
-        "chaos: {} runs, {} stage kills answered, {} samples lost besides the recorder's gaps, {} late and {} missed commands, max tilt {:.1} deg; {recorder_kills} recorder kills restarted into a second segment, {unrecorded} samples in no segment, largest gap {worst_gap:.2} s",
+        "chaos: {} runs, {} stage kills answered, {} samples lost or missed by the monitor besides the recorder's gaps, {} late and {} missed commands, max tilt {:.1} deg; {recorder_kills} recorder kills restarted into a second segment, {unrecorded} samples in no segment, largest gap {worst_gap:.2} s",
         total.0, total.1, total.2, total.4, total.5, total.3
     );
 }

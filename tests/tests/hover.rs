@@ -37,7 +37,8 @@ fn check_hover(seed: u64) {
         f("rms_roll_deg") <= 1.0 && f("rms_pitch_deg") <= 1.0,
         "seed {seed}: {m}"
     );
-    assert_eq!(s["samples_lost"], 0);
+    assert_eq!(s["recording_samples_lost"], 0, "seed {seed}");
+    assert_eq!(s["monitor_samples_missed"], 0, "seed {seed}");
 }
 
 #[test]
@@ -86,7 +87,8 @@ fn wake_mechanisms_give_the_same_trajectory() {
     let flight = |tag: &str, env: &[(&str, &str)]| {
         let (dir, s) = fly_run_env(tag, &["--duration", "3", "--seed", "9"], env);
         assert_eq!(s["completed"], true, "{tag}");
-        assert_eq!(s["samples_lost"], 0, "{tag}");
+        assert_eq!(s["recording_samples_lost"], 0, "{tag}");
+        assert_eq!(s["monitor_samples_missed"], 0, "{tag}");
         (std::fs::read(dir.join("truth.bin")).unwrap(), s)
     };
     let (measured, s) = flight("wake-bells", &[]);

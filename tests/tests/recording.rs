@@ -34,7 +34,8 @@ fn recorded_run() -> &'static (PathBuf, serde_json::Value) {
 fn zero_loss_in_a_60s_lockstep_run_with_everything_recorded() {
     let _cpus = cpus_shared();
     let (dir, s) = recorded_run();
-    assert_eq!(s["samples_lost"], 0, "{s}");
+    assert_eq!(s["recording_samples_lost"], 0, "{s}");
+    assert_eq!(s["monitor_samples_missed"], 0, "{s}");
     assert_eq!(s["recorder"]["lost_total"], 0);
     // every published sample is in the MCAP: per topic, the count equals the publisher's last
     // sequence number (one publisher instance per topic in this run)
@@ -239,7 +240,8 @@ fn pid_of(pipeline: &str, exe: &str) -> Option<i32> {
 
 /// What a run whose recorder was killed once and restarted left: two segments, each readable on
 /// its own (the official MCAP reader, `rerun rrd verify`), one restart of the recorder, the gap
-/// between the segments measured, and `samples_lost` counting every sample that neither holds.
+/// between the segments measured, and `recording_samples_lost` counting every sample that
+/// neither holds.
 /// Returns the summary's `recording`.
 fn check_segments(dir: &std::path::Path, s: &serde_json::Value) -> serde_json::Value {
     let r = s["restarts"].as_array().unwrap();
@@ -262,7 +264,7 @@ fn check_segments(dir: &std::path::Path, s: &serde_json::Value) -> serde_json::V
         unrecorded as f64 >= 8.0 * ticks,
         "{unrecorded} unrecorded over {ticks} ticks: {rec}"
     );
-    assert!(s["samples_lost"].as_u64().unwrap() >= unrecorded, "{s}");
+    assert_eq!(s["recording_samples_lost"], unrecorded, "{s}");
     let last = segs[1]["last_tick"].as_u64().unwrap();
     assert!(
         last + 2 >= s["metrics"]["ticks"].as_u64().unwrap_or(last),
@@ -577,23 +579,9 @@ fn a_real_time_recorder_under_sched_idle_loses_nothing_when_the_cpus_are_busy() 
     // Two busy loops keep both CPUs runnable for the whole flight: a recorder left under
     // SCHED_IDLE would get almost no CPU and lose thousands of samples (29,310 in a 21 s run);
     // its watchdog must put it back under the normal policy in time.
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let burners: Vec<_> = (0..2)
-        .map(|_| {
-            let stop = stop.clone();
-            std::thread::spawn(move || {
-                let mut x = 0u64;
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
-                }
-            })
-        })
-        .collect();
+    let busy = BusyLoops::start(2);
     let (dir, _) = fly_run("rt-idle-busy", &["--realtime", "--duration", "6"]);
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    for b in burners {
-        b.join().unwrap();
-    }
+    drop(busy);
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
     assert_eq!(rec["lost_total"], 0, "{rec}");

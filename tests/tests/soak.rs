@@ -1,5 +1,6 @@
-//! Soak: a long real-time hover with the recorder. No sample lost (the monitor's sequence
-//! counters, `summary.json` samples_lost, and the recorder's own, `recorder.json` lost_total),
+//! Soak: a long real-time hover with the recorder. No sample lost or missed (`summary.json`
+//! monitor_samples_missed, the monitor's sequence counters, and recording_samples_lost, the
+//! recorder's own, `recorder.json` lost_total),
 //! no restart, the resident memory (VmRSS from /proc) of every process flat — the mean of the
 //! first window against the mean of the last, with a small margin — and no growth of the
 //! pipeline's /dev/shm (file count and total size).
@@ -106,7 +107,8 @@ fn soak(p: Soak) {
         "{}",
         s["restarts"]
     );
-    assert_eq!(s["samples_lost"], 0, "monitor: samples lost");
+    assert_eq!(s["monitor_samples_missed"], 0, "monitor: samples missed");
+    assert_eq!(s["recording_samples_lost"], 0, "recording: samples lost");
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
     assert_eq!(

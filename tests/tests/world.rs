@@ -75,7 +75,8 @@ fn every_stage_of_a_recorded_gusty_run_replays_bit_for_bit() {
         "world-replay",
         &["--duration", "10", "--seed", "2", "--vehicle", "gusty"],
     );
-    assert_eq!(s["samples_lost"], 0);
+    assert_eq!(s["recording_samples_lost"], 0, "{s}");
+    assert_eq!(s["monitor_samples_missed"], 0, "{s}");
     let mcap = dir.join("run.mcap");
     for stage in [
         ipc_types::Stage::Sensors,

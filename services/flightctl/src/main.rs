@@ -54,11 +54,13 @@ enum Cmd {
         /// Pipeline name (the iceoryx2 domain).
         #[arg(long, env = "QUAD_PIPELINE", default_value = "quad")]
         pipeline: String,
-        /// Pace by the wall clock instead of lockstep.
+        /// Pace by the wall clock instead of lockstep. The plant and stages run under SCHED_FIFO
+        /// priority 5 and the monitor 4 (QUAD_RT_PRIORITY) when the system allows it (root,
+        /// CAP_SYS_NICE or RLIMIT_RTPRIO); a warning says when not.
         #[arg(long)]
         realtime: bool,
-        /// With --realtime: the low-latency profile (stages anticipate their inputs, SCHED_FIFO,
-        /// idle CPUs poll, the chain dealt over the CPUs; root for SCHED_FIFO and the polling).
+        /// With --realtime: the low-latency profile (stages anticipate their inputs, SCHED_FIFO
+        /// 10, idle CPUs poll, the chain dealt over the CPUs; root for the polling).
         /// Sets QUAD_RT_SPIN_US=400, QUAD_RT_PRIORITY=10, QUAD_RT_CPU_LATENCY_US=0 and
         /// QUAD_RT_PIN=chain where they are not set. Costs CPU.
         #[arg(long, requires = "realtime")]

@@ -61,7 +61,9 @@ pub struct Observed {
     /// Lifecycle events other than heartbeats (they are only counted).
     pub lifecycle: Vec<StageStatus>,
     pub lifecycle_events: usize,
-    /// Samples lost per topic (sequence gaps).
+    /// Samples the monitor did not read, over its topics (sequence gaps: overwritten in its
+    /// buffers before it woke); those of the truth topic are missing from truth.bin and the
+    /// metrics.
     pub lost: u64,
     /// The plant published its last sample (END).
     pub ended: bool,
@@ -76,6 +78,8 @@ pub struct Observed {
     pub shutdown_s: f64,
     /// Set by the launcher: the hand-over on the stages' shared CPU, when they share one.
     pub handover: Option<crate::launcher::HandoverReport>,
+    /// Set by the launcher, in real time: the scheduling each process got.
+    pub scheduling: Option<crate::launcher::SchedulingReport>,
 }
 
 /// Runs the monitor until the plant's END sample, `stop` is set, or a termination request.
@@ -227,12 +231,36 @@ pub fn run(
         }
         Ok(matches!((last_truth, last_motor), (Some(t), Some(m)) if m >= t))
     })?;
+    // real time: the plant's EXIT, which carries its late and missed commands, comes after its
+    // END sample, once its statistics are written (on the normal scheduler, which a busy machine
+    // slows): wait for it too, for at most EXIT_GRACE
+    if args.clock == runtime::Clock::Realtime && obs.ended {
+        let start = std::time::Instant::now();
+        while !plant_exited(&obs.lifecycle) && start.elapsed() < EXIT_GRACE {
+            std::thread::sleep(Duration::from_millis(1));
+            while let Some(m) = life.take()? {
+                keep_event(&mut obs, m);
+            }
+        }
+    }
+    // (real time: off SCHED_FIFO before the file is written and the ports close)
+    rt.leave_realtime();
     truth_file
         .flush()
         .with_context(|| format!("cannot write {}", truth_out.display()))?;
     obs.ticks = score.ticks();
     obs.metrics = score.finish();
     Ok(obs)
+}
+
+/// How long the monitor waits, in real time, for the plant's EXIT after its END sample.
+const EXIT_GRACE: Duration = Duration::from_secs(2);
+
+/// Whether the plant's EXIT is among `events`.
+fn plant_exited(events: &[StageStatus]) -> bool {
+    events
+        .iter()
+        .any(|e| e.stage == Stage::Plant as u64 && e.event == lifecycle::EXIT)
 }
 
 fn valid<T: Message>(m: &T) -> bool {

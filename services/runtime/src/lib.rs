@@ -75,7 +75,10 @@ pub use logging::init_logging;
 pub use observer::{
     drain_until_complete, observer_buffer, observer_window, ObserverBatch, END_GRACE,
 };
-pub use placement::{allowed_cpus, chain_cpu, rt_pin_chain, CpuLatencyRequest};
+pub use placement::{
+    allowed_cpus, chain_cpu, may_take_rt_priority, policy_name, rt_pin_chain, rt_priority_of,
+    scheduling_of, thread_id, CpuLatencyRequest,
+};
 pub use ports::{Input, Output};
 pub use runtime::{Next, Runtime, StageContext};
 pub use settings::RT_TUNED;

@@ -11,7 +11,8 @@ use std::time::Duration;
 
 /// The processes that watch the pipeline (monitor, recorder, supervisor, the MAVLink bridge)
 /// rather than fly it: they
-/// wake in batches, never run under SCHED_FIFO and are pinned with the observers.
+/// wake in batches, are pinned with the observers and, but for the monitor (one below the
+/// stages, [`crate::rt_priority_of`]), never run under SCHED_FIFO.
 pub(crate) fn is_observer(stage: Stage) -> bool {
     matches!(
         stage,

@@ -1,8 +1,8 @@
 //! Where and how a process runs: its CPU (`QUAD_PIN_STAGES`, `QUAD_PIN_OBSERVERS`, the control
 //! chain dealt over the CPUs), its scheduling class (SCHED_BATCH on the stages' shared CPU,
-//! SCHED_FIFO in real time, taken when the loop starts and given up when it ends) and the CPU
-//! wake-up latency it asks of the kernel. Every `sched_*` and affinity call of the runtime is
-//! here.
+//! SCHED_FIFO in real time for the plant, the stages and the monitor, taken when the loop starts and given up when it ends) and the CPU
+//! wake-up latency it asks of the kernel, and what the kernel gave a thread. Every `sched_*`
+//! and affinity call of the runtime is here.
 
 use crate::observer::is_observer;
 use crate::runtime::Runtime;
@@ -50,17 +50,25 @@ fn pinned_cpu(stage: Stage) -> Option<i32> {
 /// Real-time priority of the calling thread, taken when its loop starts rather than when the
 /// process does (a stage started in flight, a hot swap's shadow or a restart, that opened its
 /// topics under SCHED_FIFO on a chain CPU would hold that CPU from the chain for 4–6 ticks;
-/// RELIABILITY.md): `QUAD_RT_PRIORITY=N` (1–99) runs the plant and stages under
-/// SCHED_FIFO in real time (needs CAP_SYS_NICE; the kernel's RT throttling still applies), and
-/// then `QUAD_RT_PIN=chain` ([`rt_pin_chain`]) deals them over the CPUs unless
-/// `QUAD_PIN_STAGES` placed them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn
-/// it off).
+/// RELIABILITY.md): in real time the plant and stages run under SCHED_FIFO at
+/// `QUAD_RT_PRIORITY` (default 5; the tuned profile 10) and the monitor one below it
+/// ([`rt_priority_of`]), when the system allows it (root, CAP_SYS_NICE or RLIMIT_RTPRIO; the
+/// kernel's RT throttling still applies). The stages sleep on their inputs there: nothing spins
+/// under that priority but the tuned profile's anticipation. Then `QUAD_RT_PIN=chain`
+/// ([`rt_pin_chain`]) deals the plant and stages over the CPUs unless `QUAD_PIN_STAGES` placed
+/// them (`QUAD_PIN=off`, the launcher's lockstep split, does not turn it off).
 /// Whether SCHED_FIFO was taken.
 fn go_realtime(stage: Stage, clock: Clock) -> bool {
-    if clock != Clock::Realtime || is_observer(stage) || !set_rt_priority(stage) {
+    if clock != Clock::Realtime {
         return false;
     }
-    if pinned_cpu(stage).is_some() {
+    let Some(prio) = rt_priority_of(stage) else {
+        return false;
+    };
+    if !set_rt_priority(stage, prio) {
+        return false;
+    }
+    if is_observer(stage) || pinned_cpu(stage).is_some() {
         return true;
     }
     let chain = rt_pin_chain()
@@ -72,6 +80,68 @@ fn go_realtime(stage: Stage, clock: Clock) -> bool {
         }
     }
     true
+}
+
+/// The SCHED_FIFO priority `stage` takes in real time: `QUAD_RT_PRIORITY` for the plant and
+/// stages, one below it (at least 1) for the monitor, which reads every sample of the run and
+/// must not be starved by the machine's other work, nor delay the chain; none for the other
+/// observers (the recorder yields under SCHED_IDLE while it keeps up, the bridge and the
+/// supervisor are not on the control path) and none with `QUAD_RT_PRIORITY=0`.
+pub fn rt_priority_of(stage: Stage) -> Option<i32> {
+    let prio = settings::rt_priority()?;
+    match stage {
+        Stage::Monitor => Some((prio - 1).max(1)),
+        s if is_observer(s) => None,
+        _ => Some(prio),
+    }
+}
+
+/// Whether this process may take SCHED_FIFO at `prio` (tried on a thread of its own, which ends
+/// with it): the error the kernel gives when not (EPERM: neither root, CAP_SYS_NICE nor an
+/// RLIMIT_RTPRIO of `prio`). The launcher asks once for the whole pipeline, whose processes
+/// inherit its credentials and limits, and says what it means.
+pub fn may_take_rt_priority(prio: i32) -> std::io::Result<()> {
+    std::thread::spawn(move || {
+        let param = libc::sched_param {
+            sched_priority: prio,
+        };
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
+        }
+    })
+    .join()
+    .unwrap_or_else(|_| Err(std::io::Error::other("the probe thread panicked")))
+}
+
+/// The scheduling policy and priority of thread (or process) `tid`, as the kernel has them
+/// now; `None` when it is gone.
+pub fn scheduling_of(tid: i32) -> Option<(i32, i32)> {
+    let policy = unsafe { libc::sched_getscheduler(tid) };
+    let mut param = libc::sched_param { sched_priority: 0 };
+    if policy < 0 || unsafe { libc::sched_getparam(tid, &mut param) } != 0 {
+        return None;
+    }
+    Some((policy & !libc::SCHED_RESET_ON_FORK, param.sched_priority))
+}
+
+/// The name of a scheduling policy (`SCHED_FIFO`, …).
+pub fn policy_name(policy: i32) -> &'static str {
+    match policy {
+        libc::SCHED_OTHER => "SCHED_OTHER",
+        libc::SCHED_FIFO => "SCHED_FIFO",
+        libc::SCHED_RR => "SCHED_RR",
+        libc::SCHED_BATCH => "SCHED_BATCH",
+        libc::SCHED_IDLE => "SCHED_IDLE",
+        6 => "SCHED_DEADLINE",
+        _ => "unknown",
+    }
+}
+
+/// The calling thread's id (what [`scheduling_of`] takes).
+pub fn thread_id() -> i32 {
+    unsafe { libc::gettid() }
 }
 
 /// Back to the normal scheduler once the loop is over, before the process closes its ports
@@ -99,17 +169,15 @@ fn set_affinity(cpus: &[usize]) -> bool {
     }
 }
 
-/// `QUAD_RT_PRIORITY=N` (1–99; 0: none): SCHED_FIFO at priority N for the calling thread.
-/// Whether it was set (a warning when it could not be: no CAP_SYS_NICE).
-fn set_rt_priority(stage: Stage) -> bool {
-    let Some(prio) = settings::rt_priority() else {
-        return false;
-    };
+/// SCHED_FIFO at priority `prio` for the calling thread; whether it was set. Not allowed (no
+/// CAP_SYS_NICE, RLIMIT_RTPRIO below `prio`): a debug line only, since the launcher says it once
+/// for the pipeline ([`may_take_rt_priority`]) and the summary records what each process got.
+fn set_rt_priority(stage: Stage, prio: i32) -> bool {
     let param = libc::sched_param {
         sched_priority: prio,
     };
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
-        tracing::warn!(
+        tracing::debug!(
             "{}: cannot set SCHED_FIFO priority {prio}: {}",
             stage.name(),
             std::io::Error::last_os_error()

@@ -122,8 +122,8 @@ pub const PIN_OBSERVERS: Setting = Setting {
 };
 pub const RT_PRIORITY: Setting = Setting {
     name: "QUAD_RT_PRIORITY",
-    kind: Kind::int(0, 99, Some(0)),
-    doc: "SCHED_FIFO priority of the plant and stages in real time; 0: the normal scheduler (`placement`)",
+    kind: Kind::int(0, 99, Some(5)),
+    doc: "real time: SCHED_FIFO priority of the plant and stages, the monitor one below (at least 1), when the system allows it (root, CAP_SYS_NICE or RLIMIT_RTPRIO); 0: the normal scheduler (`placement`)",
 };
 pub const RT_PIN: Setting = Setting {
     name: "QUAD_RT_PIN",
@@ -172,7 +172,8 @@ pub const ALL: &[&Setting] = &[
 ///   reference VM wakes 30–200 µs late (p50–p99, with the CPU latency request; 50–270 µs
 ///   without): with 100–150 µs one tick in ~50 overran the anticipation and paid a full wake-up
 ///   (p99 400–1600 µs), with 250 p99 was 210–230 µs, with 400 110–125 µs.
-/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages ([`crate::placement`]).
+/// * `QUAD_RT_PRIORITY=10`: SCHED_FIFO for the plant and stages ([`crate::placement`]), above
+///   the defaults' 5, so that a tuned pipeline keeps its CPUs beside a default one.
 /// * `QUAD_RT_CPU_LATENCY_US=0`: [`crate::CpuLatencyRequest`].
 /// * `QUAD_RT_PIN=chain`: [`crate::rt_pin_chain`].
 pub const RT_TUNED: &[(&str, &str)] = &[
@@ -462,7 +463,7 @@ pub fn pin_cpu(observer: bool) -> Option<i32> {
     s.int_or_default().map(|c| c as i32)
 }
 
-/// `QUAD_RT_PRIORITY`, unless 0.
+/// `QUAD_RT_PRIORITY`, unless 0: the plant's and stages' SCHED_FIFO priority in real time.
 pub fn rt_priority() -> Option<i32> {
     RT_PRIORITY
         .int_or_default()

@@ -71,8 +71,11 @@ pub(super) fn rows(bed: &Bed) -> Result<Vec<Row>> {
                 opts.python_stages = vec![(Stage::Attitude, example())];
             }
             let (_, s) = with_env(NO_BELLS, || launcher::run(&opts))?;
-            if s.samples_lost != 0 {
-                bail!("lockstep run lost {} samples", s.samples_lost);
+            if s.monitor_samples_missed != 0 {
+                bail!(
+                    "the monitor of a lockstep run missed {} samples",
+                    s.monitor_samples_missed
+                );
             }
             if python { &mut py } else { &mut rust }.push(s.speed);
         }

@@ -1,6 +1,6 @@
 //! The real-time rows: sensor→actuator latency measured by the plant, recorder off and on,
-//! under the defaults and each tuning profile; the recorder's CPU; and the memory of the
-//! pipeline's processes.
+//! under the defaults and each tuning profile, on the quiet machine and beside two busy loops;
+//! the recorder's CPU; and the memory of the pipeline's processes.
 
 use super::memory;
 use super::table::{fmt3, row, Row};
@@ -21,6 +21,47 @@ pub const RT_TUNED_BEFORE: &[(&str, &str)] = &[
 
 // real time: the stages and the plant wake in the WaitSet, not on the doorbells
 const RT_NO_BELLS: Env = &[("QUAD_BELLS", "0")];
+// real time: the plant, the stages and the monitor on the normal scheduler
+const RT_NORMAL_SCHEDULER: Env = &[("QUAD_RT_PRIORITY", "0")];
+
+/// Busy loops, one thread each at the normal priority, that keep CPUs runnable until dropped:
+/// the machine doing other work beside a flight.
+struct BusyLoops {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl BusyLoops {
+    fn start(n: usize) -> BusyLoops {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let threads = (0..n)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let mut x = 0u64;
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        x = std::hint::black_box(
+                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
+                        );
+                    }
+                })
+            })
+            .collect();
+        BusyLoops { stop, threads }
+    }
+}
+
+impl Drop for BusyLoops {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Busy loops beside the busy profiles' flights: one per CPU of the reference machine.
+const BUSY_LOOPS: usize = 2;
 
 /// Runs of the tuned profile and of its "before" row, recorder off and on each (interleaved,
 /// round by round).
@@ -49,45 +90,72 @@ impl RtRun {
     }
 }
 
-/// A profile of the real-time rows: the label's suffix, the environment, and how many times
-/// it flies.
+/// A profile of the real-time rows: the label's suffix, the environment, how many times it
+/// flies, the sides it flies (recorder off, on; the off row is the on/off reference of the on
+/// row) and whether [`BUSY_LOOPS`] busy loops run beside it.
 struct Profile {
     suffix: &'static str,
     env: Env,
     runs: usize,
+    sides: &'static [bool],
+    busy: bool,
 }
 
-/// Defaults first, then their "before" row, then the tuned profile with the chain not pinned,
-/// then the tuned profile; each profile flies recorder off then on, or the
-/// one side [`sides_of`] gives it (the off row is the on/off reference of the on row). The
+impl Profile {
+    /// The defaults on the quiet machine (the memory rows sample their recording run).
+    fn plain(&self) -> bool {
+        self.env.is_empty() && !self.busy
+    }
+}
+
+/// Defaults first, then their "before" rows, then the tuned profile with the chain not pinned,
+/// then the tuned profile; each profile flies recorder off then on, or the one side its
+/// `sides` give it. Then, beside two busy loops, recorder on as `flightctl run` flies: the
+/// defaults, the defaults on the normal scheduler, the tuned profile (one run each). The
 /// tuned profile, whose p99s the goals judge, and its "before" row fly their pairs
 /// `RT_TUNED_RUNS` times, interleaved round by round (off, on, …) and report the run of median
 /// p99 of each side: one 21 s run's p99 (its ~107th-slowest tick) follows the host's stalls,
 /// which hit either side. Observer batching is compared by the lockstep rows only, to keep the
 /// bench within its 10 minutes.
-fn profiles(quick: bool) -> [Profile; 4] {
+fn profiles(quick: bool) -> [Profile; 8] {
     let tuned_runs = if quick { 1 } else { RT_TUNED_RUNS };
-    let profile = |suffix, env, runs| Profile { suffix, env, runs };
+    let both: &[bool] = &[false, true];
+    let profile = |suffix, env, runs, sides, busy| Profile {
+        suffix,
+        env,
+        runs,
+        sides,
+        busy,
+    };
     [
-        profile("", &[], 1),
-        profile(", before: no doorbells", RT_NO_BELLS, 1),
+        profile("", &[], 1, both, false),
+        // compared with the defaults' recorder-off row
+        profile(", before: no doorbells", RT_NO_BELLS, 1, &[false], false),
+        profile(
+            ", before: the normal scheduler",
+            RT_NORMAL_SCHEDULER,
+            1,
+            &[false],
+            false,
+        ),
         profile(
             ", tuned, before: the chain not pinned",
             RT_TUNED_BEFORE,
             tuned_runs,
+            both,
+            false,
         ),
-        profile(", tuned", RT_TUNED, tuned_runs),
+        profile(", tuned", RT_TUNED, tuned_runs, both, false),
+        profile(", two busy loops", &[], 1, &[true], true),
+        profile(
+            ", two busy loops, before: the normal scheduler",
+            RT_NORMAL_SCHEDULER,
+            1,
+            &[true],
+            true,
+        ),
+        profile(", two busy loops, tuned", RT_TUNED, 1, &[true], true),
     ]
-}
-
-/// The sides (recorder off, on) a profile flies.
-fn sides_of(env: Env) -> &'static [bool] {
-    if env == RT_NO_BELLS {
-        // compared with the defaults' recorder-off row
-        &[false]
-    } else {
-        &[false, true]
-    }
 }
 
 pub(super) fn rows(bed: &Bed) -> Result<Vec<Row>> {
@@ -140,8 +208,8 @@ fn fly_profiles(bed: &Bed, profiles: &[Profile]) -> Result<(Flown, Option<(memor
             if rep >= p.runs {
                 continue;
             }
-            let plain = p.env.is_empty();
-            for &record in sides_of(p.env) {
+            let plain = p.plain();
+            for &record in p.sides {
                 let hover = if record && bed.long && plain {
                     600.0
                 } else {
@@ -156,9 +224,11 @@ fn fly_profiles(bed: &Bed, profiles: &[Profile]) -> Result<(Flown, Option<(memor
                     )
                 });
                 let tag = format!("{i}-{record}-{rep}");
+                let busy = p.busy.then(|| BusyLoops::start(BUSY_LOOPS));
                 let steal0 = steal_ms();
                 let r = with_env(p.env, || fly(bed, &options(bed, record, hover), &tag));
                 let steal = steal_ms().zip(steal0).map(|(b, a)| b.saturating_sub(a));
+                drop(busy);
                 if let Some(s) = sampler {
                     mem = Some((s.finish(), hover));
                 }
@@ -180,31 +250,54 @@ fn latency_rows(profiles: &[Profile], flown: &Flown) -> Vec<Row> {
     let mut reference_p99 = 0.0;
     let mut default_off: Option<[f64; 3]> = None;
     for (p, flown) in profiles.iter().zip(flown) {
-        for &record in sides_of(p.env) {
+        for &record in p.sides {
             let all = &flown[record as usize];
             let r = RtRun::median_p99(all);
             let lat = r.latency();
-            let vs_default = match (p.env == RT_NO_BELLS, default_off) {
-                (true, Some(d)) => format!(
-                    "; the defaults' (doorbells) p50 {:.2}×, p99 {:.2}× this",
+            // the defaults' recorder-off row against the rows with one of their mechanisms off
+            let what = if p.env == RT_NO_BELLS {
+                Some("doorbells")
+            } else if p.env == RT_NORMAL_SCHEDULER && !p.busy {
+                Some("SCHED_FIFO")
+            } else {
+                None
+            };
+            let vs_default = match (what, default_off) {
+                (Some(what), Some(d)) => format!(
+                    "; the defaults' ({what}) p50 {:.2}×, p99 {:.2}× this",
                     d[0] / lat[0].max(1e-9),
                     d[1] / lat[1].max(1e-9)
                 ),
                 _ => String::new(),
             };
-            if !record && p.env != RT_NO_BELLS {
+            let busy = if p.busy {
+                format!(
+                    "; {BUSY_LOOPS} busy loops beside it; {} samples lost from the recording, {} missed by the monitor",
+                    r.summary.recording_samples_lost.unwrap_or(0),
+                    r.summary.monitor_samples_missed
+                )
+            } else {
+                String::new()
+            };
+            if !record && p.sides.len() > 1 {
                 reference_p99 = lat[1];
                 if p.env.is_empty() {
                     default_off = Some(lat);
                 }
             }
-            let on_off = if record {
+            let on_off = if record && !p.busy {
                 format!("; p99 on/off = {:.2}", lat[1] / reference_p99.max(1e-9))
             } else {
                 String::new()
             };
-            rows.push(latency_row(p, record, all, r, &(vs_default + &on_off)));
-            if record {
+            rows.push(latency_row(
+                p,
+                record,
+                all,
+                r,
+                &(vs_default + &on_off + &busy),
+            ));
+            if record && !p.busy {
                 if let Some(rec) = &r.summary.recorder {
                     let cpu = rec["cpu_s"].as_f64().unwrap_or(0.0);
                     rows.push(row(

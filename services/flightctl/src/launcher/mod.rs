@@ -9,12 +9,14 @@ mod commands;
 mod control;
 mod placement;
 mod restart;
+mod scheduling;
 mod spawn;
 mod summary;
 mod swap;
 
 pub use placement::pin_to;
 pub use restart::{MAX_RESTARTS, RESTART_BACKOFF, RESTART_WINDOW};
+pub use scheduling::{ProcessScheduling, SchedulingReport};
 pub use summary::{print_summary, HandoverReport, Summary};
 pub use swap::{binary_hash, SwapArgs, SwapRecord, SWAP_TIMEOUT};
 
@@ -150,6 +152,9 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     let _restore = AffinityGuard::save();
     // real time, `QUAD_RT_CPU_LATENCY_US`: held until the run ends
     let _latency = runtime::CpuLatencyRequest::from_env(spec.clock);
+    // real time: whether the plant, the stages and the monitor may take their priority (one
+    // line when not), and what each process gets
+    let mut scheduling = scheduling::Scheduling::check(spec.clock);
     if let Some(cpu) = spec.pin_cpu {
         pin_to(cpu); // the monitor thread inherits it
     }
@@ -184,7 +189,14 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
             if runtime::signals::terminated() {
                 return Ok(false);
             }
-            sup.set_tick(latest.lock().unwrap().truth_tick);
+            let (tick, ended) = {
+                let l = latest.lock().unwrap();
+                (l.truth_tick, l.ended)
+            };
+            sup.set_tick(tick);
+            if let Some(s) = &mut scheduling {
+                s.sample(&mut procs, monitor.tid(), tick > 0 && !ended);
+            }
             let asked = control::serve(
                 &control_server,
                 spec,
@@ -227,6 +239,7 @@ pub fn fly_pipeline(spec: &PipelineSpec) -> Result<(monitor::Observed, bool)> {
     observed.failed_swaps = swaps.failed;
     observed.startup_s = plant_spawned.map_or(0.0, |t| (t - t_start).as_secs_f64());
     observed.handover = summary::handover_report(shared_cpu, fixed_handover, &observed.lifecycle);
+    observed.scheduling = scheduling.map(scheduling::Scheduling::report);
     drop(life);
     drop(sup);
     runtime::sweep_shm(&spec.pipeline);

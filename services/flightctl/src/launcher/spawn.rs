@@ -185,6 +185,8 @@ impl<'a> Launch<'a> {
 /// The monitor, on a thread of this process.
 pub(super) struct MonitorThread {
     stop: Arc<AtomicBool>,
+    /// Its thread id, once it runs (0 before).
+    tid: Arc<std::sync::atomic::AtomicI32>,
     pub latest: Arc<Mutex<monitor::Latest>>,
     handle: JoinHandle<Result<monitor::Observed>>,
 }
@@ -200,11 +202,14 @@ impl MonitorThread {
         let stop = Arc::new(AtomicBool::new(false));
         let latest = Arc::new(Mutex::new(monitor::Latest::default()));
         let (ready_tx, ready_rx) = mpsc::channel();
+        let tid = Arc::new(std::sync::atomic::AtomicI32::new(0));
         let handle = {
             let common = common.clone();
             let stop = stop.clone();
             let latest = latest.clone();
+            let tid = tid.clone();
             std::thread::spawn(move || {
+                tid.store(runtime::thread_id(), Ordering::SeqCst);
                 if let Some((_, observers)) = split {
                     pin_to(observers);
                 }
@@ -220,9 +225,15 @@ impl MonitorThread {
             .map_err(|_| anyhow!("monitor did not start"))?;
         Ok(MonitorThread {
             stop,
+            tid,
             latest,
             handle,
         })
+    }
+
+    /// The monitor thread's id (0 before it runs).
+    pub fn tid(&self) -> i32 {
+        self.tid.load(Ordering::SeqCst)
     }
 
     /// Gives the monitor the last samples (at most `wait`), then tells it to stop.

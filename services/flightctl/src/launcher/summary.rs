@@ -31,7 +31,13 @@ pub struct Summary {
     pub sim_s: f64,
     /// Sim seconds per wall second.
     pub speed: f64,
-    pub samples_lost: u64,
+    /// Samples published that the recording does not hold (the recorder's `lost_total`, or,
+    /// when it restarted or wrote no report, what no segment holds); `None` without recording.
+    pub recording_samples_lost: Option<u64>,
+    /// Samples the supervisor's monitor did not read (overwritten in its buffers before it
+    /// woke): those of the truth topic are missing from truth.bin and from the metrics. Not a
+    /// loss of the recording.
+    pub monitor_samples_missed: u64,
     pub completed: bool,
     pub metrics: Metrics,
     pub lifecycle_events: usize,
@@ -41,6 +47,9 @@ pub struct Summary {
     /// Real time only: commands that arrived after their tick, and ticks without a fresh command.
     pub late_commands: Option<u64>,
     pub missed_commands: Option<u64>,
+    /// Real time only: the SCHED_FIFO priority asked for, whether the system allowed it, and
+    /// the policy and priority each process had in flight.
+    pub scheduling: Option<super::SchedulingReport>,
     /// Stage restarts by the supervisor: (stage, tick, reason).
     pub restarts: Vec<(String, u64, String)>,
     /// Hot swaps: stage, hand-over tick, binary, overrides, time from request to hand-over.
@@ -80,11 +89,8 @@ impl Summary {
             .then(|| RecordingReport::of_run(dir, recorder.is_none()))
             .flatten();
         let rec_lost = match &recording {
-            Some(r) => r.unrecorded_total,
-            None => recorder
-                .as_ref()
-                .and_then(|r| r["lost_total"].as_u64())
-                .unwrap_or(0),
+            Some(r) => Some(r.unrecorded_total),
+            None => recorder.as_ref().and_then(|r| r["lost_total"].as_u64()),
         };
         let metrics = observed.metrics.clone();
         let sim_s = metrics.sim_time_s;
@@ -103,13 +109,15 @@ impl Summary {
             shutdown_s: observed.shutdown_s,
             sim_s,
             speed: if wall > 0.0 { sim_s / wall } else { 0.0 },
-            samples_lost: observed.lost + rec_lost,
+            recording_samples_lost: rec_lost,
+            monitor_samples_missed: observed.lost,
             completed,
             metrics,
             lifecycle_events: observed.lifecycle_events,
             flight_events: flight_events(&observed.lifecycle),
             late_commands: plant_count(observed, "late"),
             missed_commands: plant_count(observed, "missed"),
+            scheduling: observed.scheduling.clone(),
             restarts: observed.restarts.clone(),
             swaps: observed.swaps.clone(),
             recorder,
@@ -328,9 +336,23 @@ pub fn print_summary(dir: &Path, s: &Summary) {
         m.rms_roll_deg, m.rms_pitch_deg, m.rms_yaw_deg, m.rms_height_m * 1e3, m.rms_vz_m_s, m.rms_vxy_m_s, m.rms_position_m
     );
     println!(
-        "speed        {:.1} s sim in {:.1} s wall ({:.0}x real time, {}), {} samples lost",
-        s.sim_s, s.wall_s, s.speed, s.clock, s.samples_lost
+        "speed        {:.1} s sim in {:.1} s wall ({:.0}x real time, {})",
+        s.sim_s, s.wall_s, s.speed, s.clock
     );
+    println!(
+        "samples      {}, {} missed by the monitor",
+        match s.recording_samples_lost {
+            Some(n) => format!("{n} lost from the recording"),
+            None => "not recorded".to_string(),
+        },
+        s.monitor_samples_missed
+    );
+    if let (Some(late), Some(missed)) = (s.late_commands, s.missed_commands) {
+        println!("commands     {late} late, {missed} missed");
+    }
+    if let Some(sch) = &s.scheduling {
+        println!("scheduling   {}", sch.text());
+    }
     if let Some(h) = &s.handover {
         println!("hand-over    {}", h.text());
     }

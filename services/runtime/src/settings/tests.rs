@@ -68,7 +68,7 @@ fn values_mean_what_the_table_says() {
     assert_eq!(SPIN_US.parse_int(None).unwrap(), None);
     assert_eq!(DUE_WAIT_US.parse_int(None).unwrap(), Some(200));
     assert_eq!(RT_SPIN_US.parse_int(None).unwrap(), Some(0));
-    assert_eq!(RT_PRIORITY.parse_int(None).unwrap(), Some(0));
+    assert_eq!(RT_PRIORITY.parse_int(None).unwrap(), Some(5));
     assert_eq!(PIN_STAGES.parse_int(Some("-1")).unwrap(), Some(-1));
     // words
     assert_eq!(HANDOVER.parse_word(None).unwrap(), "auto");
