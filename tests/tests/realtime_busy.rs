@@ -1,6 +1,7 @@
 //! Real time on a busy machine: beside two busy loops (a build, a browser) the default profile's
 //! plant, stages and monitor take their SCHED_FIFO priority, so the flight keeps its deadlines
-//! (missed commands ≤ 0.1 % of the ticks), the monitor reads every sample (truth.bin whole) and
+//! (missed commands ≤ 0.1 % of the ticks, plus what the host's steal took), the monitor reads
+//! every sample (truth.bin whole) and
 //! the recording loses none; without the permission, one line says so and the summary records
 //! the normal scheduler each process got. The tests of this file run one at a time: the busy
 //! loops would disturb the other's flight.
@@ -14,6 +15,20 @@ static ALONE: Mutex<()> = Mutex::new(());
 
 /// The default real-time priority of the plant and stages (`QUAD_RT_PRIORITY`'s default).
 const PRIORITY: i64 = 5;
+
+/// CPU time the hypervisor took from this machine's CPUs so far (the `steal` column of
+/// /proc/stat, all CPUs), ms.
+fn steal_ms() -> u64 {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let ticks: u64 = stat
+        .lines()
+        .find(|l| l.starts_with("cpu "))
+        .and_then(|l| l.split_whitespace().nth(8))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+    ticks * 1000 / hz
+}
 
 /// The scheduling summary.json recorded for `process`: (policy, priority).
 fn scheduling_of(s: &serde_json::Value, process: &str) -> (String, i64) {
@@ -37,10 +52,12 @@ fn a_real_time_hover_beside_two_busy_loops_keeps_its_deadlines_and_misses_no_sam
         return;
     }
     let busy = BusyLoops::start(2);
+    let steal0 = steal_ms();
     let (dir, s) = fly_run(
         "rt-busy",
         &["--realtime", "--duration", "10", "--seed", "81"],
     );
+    let stolen_ms = steal_ms().saturating_sub(steal0);
     drop(busy);
     assert_eq!(s["completed"], true, "{s}");
     // every process of the control chain under SCHED_FIFO, the monitor one below
@@ -63,16 +80,21 @@ fn a_real_time_hover_beside_two_busy_loops_keeps_its_deadlines_and_misses_no_sam
         scheduling_of(&s, "monitor"),
         ("SCHED_FIFO".into(), PRIORITY - 1)
     );
-    // the deadlines: at most 0.1 % of the ticks without a fresh command
+    // the deadlines: at most 0.1 % of the ticks without a fresh command, and a tick for each
+    // 2 ms the hypervisor took from this machine's CPUs meanwhile (its steal: no priority in
+    // the guest gets that time back; none on a quiet host)
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("recorder.json")).unwrap()).unwrap();
     let ticks = rec["counts"]["quad/truth"].as_u64().unwrap();
     let missed = s["missed_commands"].as_u64().unwrap();
     let late = s["late_commands"].as_u64().unwrap();
-    eprintln!("beside two busy loops: {late} late, {missed} missed commands of {ticks} ticks");
+    let bound = ticks / 1000 + stolen_ms / 2;
+    eprintln!(
+        "beside two busy loops: {late} late, {missed} missed commands of {ticks} ticks; host steal {stolen_ms} ms; bound {bound}"
+    );
     assert!(
-        missed * 1000 <= ticks,
-        "{missed} missed commands of {ticks} ticks ({late} late)"
+        missed <= bound,
+        "{missed} missed commands of {ticks} ticks ({late} late), more than 0.1 % + {stolen_ms} ms of host steal / 2 ms"
     );
     // nothing lost from the recording, nothing missed by the monitor
     assert_eq!(s["recording_samples_lost"], 0, "{s}");
