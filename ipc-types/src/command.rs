@@ -79,17 +79,7 @@ pub struct Command {
     pub wp_hold: [f64; MAX_WAYPOINTS],
 }
 }
-message!(Command, COMMAND, |m| {
-    check_all("target", &m.target, 1.0e3)?;
-    check("yaw", m.yaw, 1.0e3)?;
-    check("speed", m.speed, 1.0e3)?;
-    check_all("velocity", &m.velocity, 1.0e3)?;
-    check("duration_s", m.duration_s, 1.0e6)?;
-    for w in [&m.wp_x, &m.wp_y, &m.wp_z, &m.wp_yaw, &m.wp_hold] {
-        check_all("waypoints", w, 1.0e6)?;
-    }
-    Ok(())
-});
+message!(Command, COMMAND, [target: 1.0e3, yaw: 1.0e3, speed: 1.0e3, velocity: 1.0e3, duration_s: 1.0e6, wp_x as "waypoints": 1.0e6, wp_y as "waypoints": 1.0e6, wp_z as "waypoints": 1.0e6, wp_yaw as "waypoints": 1.0e6, wp_hold as "waypoints": 1.0e6]);
 
 /// Why the commander refused a command ([`CommandAck::reason`]).
 pub mod reject {
@@ -139,7 +129,7 @@ pub struct CommandAck {
     pub apply_tick: u64,
 }
 }
-message!(CommandAck, COMMAND_ACK, |_m| { Ok(()) });
+message!(CommandAck, COMMAND_ACK, []);
 
 impl CommandAck {
     /// The answer in words: `accepted` or `refused: <reason>`.

@@ -66,6 +66,9 @@ pub trait Message:
     const TOPIC: &'static TopicSpec;
     fn header(&self) -> &Header;
     fn header_mut(&mut self) -> &mut Header;
+    /// The bounds [`Message::validate`] checks, field by field (the stack's messages: their
+    /// whole rule, which the Python messages carry too, `flightctl schema --python`).
+    const LIMITS: &'static [Limit] = &[];
     /// Rejects NaN, ±Inf and physically absurd values. Consumers call this on every input.
     fn validate(&self) -> Result<(), Invalid>;
     /// The versioned type name checked by iceoryx2 when a service is opened.
@@ -101,10 +104,41 @@ fn check_all(field: &'static str, v: &[f64], limit: f64) -> Result<(), Invalid> 
     v.iter().try_for_each(|x| check(field, *x, limit))
 }
 
+/// One bound of a message's validation: every value of `field` (an f64 or an array of them)
+/// must be finite with `|v| <= limit`; a violation is reported under `label`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limit {
+    pub field: &'static str,
+    pub label: &'static str,
+    pub limit: f64,
+}
+
+/// The f64 values of a field (a scalar or an array), for [`Limit`]s.
+pub trait Values {
+    fn values(&self) -> &[f64];
+}
+impl Values for f64 {
+    fn values(&self) -> &[f64] {
+        core::slice::from_ref(self)
+    }
+}
+impl<const N: usize> Values for [f64; N] {
+    fn values(&self) -> &[f64] {
+        self
+    }
+}
+
+/// `impl Message` for a message type on its topic, validated by its list of bounds
+/// (`field: limit` or `field as "label": limit`), in order.
 macro_rules! message {
-    ($ty:ident, $topic:ident, |$s:ident| $body:block) => {
+    ($ty:ident, $topic:ident, [$($field:ident $(as $label:literal)?: $limit:expr),* $(,)?]) => {
         impl Message for $ty {
             const TOPIC: &'static TopicSpec = &$topic;
+            const LIMITS: &'static [Limit] = &[$(Limit {
+                field: stringify!($field),
+                label: message!(@label $field $($label)?),
+                limit: $limit,
+            }),*];
             fn header(&self) -> &Header {
                 &self.header
             }
@@ -112,11 +146,13 @@ macro_rules! message {
                 &mut self.header
             }
             fn validate(&self) -> Result<(), Invalid> {
-                let $s = self;
-                $body
+                $(check_all(message!(@label $field $($label)?), Values::values(&self.$field), $limit)?;)*
+                Ok(())
             }
         }
     };
+    (@label $field:ident) => { stringify!($field) };
+    (@label $field:ident $label:literal) => { $label };
 }
 
 // (after `message!`, which it uses)
@@ -139,10 +175,7 @@ pub struct RawImu {
     pub accel_g: [f64; 3],
 }
 }
-message!(RawImu, RAW_IMU, |m| {
-    check_all("gyro_dps", &m.gyro_dps, 1.0e5)?;
-    check_all("accel_g", &m.accel_g, 1.0e3)
-});
+message!(RawImu, RAW_IMU, [gyro_dps: 1.0e5, accel_g: 1.0e3]);
 
 /// Range sensor status codes.
 pub mod range_status {
@@ -168,9 +201,7 @@ pub struct Range {
     pub status: u64,
 }
 }
-message!(Range, RANGE, |m| {
-    check("distance_m", m.distance_m, 100.0)
-});
+message!(Range, RANGE, [distance_m: 100.0]);
 
 schema_struct! {
 /// Optical flow over one window: integer counts, delivered also in rad/s.
@@ -189,10 +220,7 @@ pub struct Flow {
     pub squal: u64,
 }
 }
-message!(Flow, FLOW, |m| {
-    check_all("flow_rad_s", &m.flow_rad_s, 1.0e3)?;
-    check("window_s", m.window_s, 1.0)
-});
+message!(Flow, FLOW, [flow_rad_s: 1.0e3, window_s: 1.0]);
 
 /// Event bits in [`Truth::events`].
 pub mod truth_events {
@@ -232,7 +260,7 @@ pub struct Truth {
     pub events: u64,
 }
 }
-message!(Truth, TRUTH, |_m| { Ok(()) });
+message!(Truth, TRUTH, []);
 
 /// Battery sample status codes.
 pub mod battery_status {
@@ -254,9 +282,7 @@ pub struct Battery {
     pub status: u64,
 }
 }
-message!(Battery, BATTERY, |m| {
-    check("voltage_v", m.voltage_v, 100.0)
-});
+message!(Battery, BATTERY, [voltage_v: 100.0]);
 
 schema_struct! {
 /// Rotor tachometer of the motor-stand rig.
@@ -268,9 +294,7 @@ pub struct Tachometer {
     pub rotor_speed: [f64; 4],
 }
 }
-message!(Tachometer, TACHOMETER, |m| {
-    check_all("rotor_speed", &m.rotor_speed, 1.0e5)
-});
+message!(Tachometer, TACHOMETER, [rotor_speed: 1.0e5]);
 
 // ---------------------------------------------------------------------------------------------
 // Stack
@@ -310,11 +334,7 @@ pub struct ImuCal {
     pub cal_state: u64,
 }
 }
-message!(ImuCal, IMU, |m| {
-    check_all("gyro", &m.gyro, 1.0e3)?;
-    check_all("accel", &m.accel, 1.0e4)?;
-    check_all("gyro_bias", &m.gyro_bias, 10.0)
-});
+message!(ImuCal, IMU, [gyro: 1.0e3, accel: 1.0e4, gyro_bias: 10.0]);
 
 schema_struct! {
 /// Attitude estimate with the filter's full state.
@@ -337,13 +357,7 @@ pub struct AttitudeEst {
     pub valid: u64,
 }
 }
-message!(AttitudeEst, ATTITUDE, |m| {
-    check_all("euler", &m.euler, 1.0e4)?;
-    check_all("rates", &m.rates, 1.0e3)?;
-    // the height estimator's flow compensation uses these too
-    check_all("accel_angles", &m.accel_angles, 1.0e4)?;
-    check("rho", m.rho, 1.0)
-});
+message!(AttitudeEst, ATTITUDE, [euler: 1.0e4, rates: 1.0e3, accel_angles: 1.0e4, rho: 1.0]);
 
 schema_struct! {
 /// Height, vertical and horizontal velocity, dead-reckoned position.
@@ -380,12 +394,7 @@ pub struct HeightEst {
     pub range_gate_run: u64,
 }
 }
-message!(HeightEst, HEIGHT, |m| {
-    check("height", m.height, 1.0e3)?;
-    check("vz", m.vz, 1.0e3)?;
-    check_all("v_body", &m.v_body, 1.0e3)?;
-    check_all("position", &m.position, 1.0e4)
-});
+message!(HeightEst, HEIGHT, [height: 1.0e3, vz: 1.0e3, v_body: 1.0e3, position: 1.0e4]);
 
 /// Mission phases of the commander.
 pub mod phase {
@@ -487,11 +496,7 @@ pub struct Setpoint {
     pub wp_hold: [f64; MAX_WAYPOINTS],
 }
 }
-message!(Setpoint, SETPOINT, |m| {
-    check("height", m.height, 1.0e3)?;
-    check_all("position", &m.position, 1.0e4)?;
-    check("yaw", m.yaw, 1.0e4)
-});
+message!(Setpoint, SETPOINT, [height: 1.0e3, position: 1.0e4, yaw: 1.0e4]);
 
 schema_struct! {
 /// Output of the outer loops: desired attitude and total thrust.
@@ -510,10 +515,7 @@ pub struct AttitudeCmd {
     pub thrust: f64,
 }
 }
-message!(AttitudeCmd, ATTITUDE_CMD, |m| {
-    check_all("euler", &m.euler, 1.0e3)?;
-    check("thrust", m.thrust, 1.0e3)
-});
+message!(AttitudeCmd, ATTITUDE_CMD, [euler: 1.0e3, thrust: 1.0e3]);
 
 schema_struct! {
 /// Total thrust and body moments for the mixer.
@@ -530,10 +532,7 @@ pub struct ThrustMoments {
     pub phase: u64,
 }
 }
-message!(ThrustMoments, THRUST_MOMENTS, |m| {
-    check("thrust", m.thrust, 100.0)?;
-    check_all("moments", &m.moments, 10.0)
-});
+message!(ThrustMoments, THRUST_MOMENTS, [thrust: 100.0, moments: 10.0]);
 
 /// Bits of [`MotorPwm::flags`].
 pub mod motor_flags {
@@ -569,10 +568,7 @@ pub struct MotorPwm {
     pub compensation: f64,
 }
 }
-message!(MotorPwm, MOTOR_PWM, |m| {
-    check_all("pwm", &m.pwm, 1.0e4)?;
-    check_all("thrust", &m.thrust, 1.0e3)
-});
+message!(MotorPwm, MOTOR_PWM, [pwm: 1.0e4, thrust: 1.0e3]);
 
 // ---------------------------------------------------------------------------------------------
 // Infrastructure
@@ -637,7 +633,7 @@ pub struct StageStatus {
     pub text: [u64; 8],
 }
 }
-message!(StageStatus, STAGE_STATUS, |_m| { Ok(()) });
+message!(StageStatus, STAGE_STATUS, []);
 
 impl StageStatus {
     pub fn set_text(&mut self, s: &str) {
@@ -666,7 +662,7 @@ pub struct ObserverAck {
     pub lost: u64,
 }
 }
-message!(ObserverAck, OBSERVER_ACK, |_m| { Ok(()) });
+message!(ObserverAck, OBSERVER_ACK, []);
 
 /// How far (in ticks) the plant may run ahead of the slowest observer in lockstep. Observers'
 /// subscriber buffers hold 2 × this + 8 samples (within every topic's `max_buffer`, 512), so no

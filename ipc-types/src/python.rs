@@ -21,6 +21,8 @@ pub struct Entry {
     pub align: usize,
     pub fields: &'static [Field],
     pub offsets: &'static [usize],
+    /// What its consumers check ([`Message::LIMITS`]).
+    pub limits: &'static [crate::Limit],
 }
 
 fn class_of(ros_name: &'static str) -> &'static str {
@@ -37,6 +39,7 @@ fn entry<T: Message + Schema>() -> Entry {
         align: core::mem::align_of::<T>(),
         fields: T::FIELDS,
         offsets: T::OFFSETS,
+        limits: T::LIMITS,
     }
 }
 
@@ -136,7 +139,37 @@ pub fn module() -> String {
     }
     out.push_str("}\n");
     protocol(&mut out);
+    limits(&mut out, &entries);
     out
+}
+
+/// The messages' validation ([`Message::validate`]) from the same bounds: `LIMITS` and
+/// `validate(msg)`.
+fn limits(out: &mut String, entries: &[Entry]) {
+    out.push_str(
+        "\n# topic name -> what its consumers check (ipc-types' Message::LIMITS): (field, label,\n\
+         #   limit), every value of the field finite with |v| <= limit\nLIMITS = {\n",
+    );
+    for e in entries {
+        let l: Vec<String> = e
+            .limits
+            .iter()
+            .map(|l| format!("(\"{}\", \"{}\", {:?})", l.field, l.label, l.limit))
+            .collect();
+        out.push_str(&format!("    \"{}\": [{}],\n", e.topic, l.join(", ")));
+    }
+    out.push_str(
+        "}\n_LIMITS_OF = {TOPICS[t]: v for t, v in LIMITS.items()}\n\n\n\
+         def validate(msg):\n    \
+         \"\"\"None when `msg` is valid (Message::validate), else the label and value of the first\n    \
+         value that is NaN, infinite or beyond its limit.\"\"\"\n    \
+         for field, label, limit in _LIMITS_OF[type(msg)]:\n        \
+         v = getattr(msg, field)\n        \
+         for x in (v,) if isinstance(v, float) else v:\n            \
+         if not abs(x) <= limit:  # (NaN compares false)\n                \
+         return label, x\n    \
+         return None\n",
+    );
 }
 
 /// What a stage needs of the runtime's protocol besides the messages: the tick, the stage
@@ -176,7 +209,8 @@ fn protocol(out: &mut String) {
     }
     out.push_str(
         "}\n\n# the stack's stages: the input each steps on, the inputs joined by tick, the\n\
-         # outputs (the first is its state)\nSTACK = {\n",
+         # inputs read as they come in real time, the outputs (the first is its state), and the\n\
+         # commands it takes and answers (topics), if any\nSTACK = {\n",
     );
     let names = |v: &[&TopicSpec]| {
         v.iter()
@@ -185,11 +219,16 @@ fn protocol(out: &mut String) {
             .join(", ")
     };
     for s in STACK.iter() {
+        let commands = match s.commands {
+            Some((c, a)) => format!("[\"{}\", \"{}\"]", c.name, a.name),
+            None => "None".into(),
+        };
         out.push_str(&format!(
-            "    \"{}\": {{\"primary\": \"{}\", \"secondary\": [{}], \"outputs\": [{}]}},\n",
+            "    \"{}\": {{\"primary\": \"{}\", \"secondary\": [{}], \"realtime\": [{}], \"outputs\": [{}], \"commands\": {commands}}},\n",
             s.name(),
             s.primary.name,
             names(s.secondary),
+            names(s.realtime),
             names(s.outputs)
         ));
     }

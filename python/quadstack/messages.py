@@ -434,11 +434,46 @@ QOS = {
 }
 
 # the stack's stages: the input each steps on, the inputs joined by tick, the
-# outputs (the first is its state)
+# inputs read as they come in real time, the outputs (the first is its state), and the
+# commands it takes and answers (topics), if any
 STACK = {
-    "sensors": {"primary": "quad/raw_imu", "secondary": [], "outputs": ["quad/imu"]},
-    "attitude": {"primary": "quad/imu", "secondary": [], "outputs": ["quad/attitude"]},
-    "heightflow": {"primary": "quad/attitude", "secondary": ["quad/range", "quad/flow"], "outputs": ["quad/height"]},
-    "controller": {"primary": "quad/attitude", "secondary": ["quad/height", "quad/battery"], "outputs": ["quad/setpoint", "quad/attitude_cmd", "quad/thrust_moments"]},
-    "mixer": {"primary": "quad/thrust_moments", "secondary": ["quad/battery"], "outputs": ["quad/motor_pwm"]},
+    "sensors": {"primary": "quad/raw_imu", "secondary": [], "realtime": [], "outputs": ["quad/imu"], "commands": None},
+    "attitude": {"primary": "quad/imu", "secondary": [], "realtime": [], "outputs": ["quad/attitude"], "commands": None},
+    "heightflow": {"primary": "quad/attitude", "secondary": ["quad/range", "quad/flow"], "realtime": [], "outputs": ["quad/height"], "commands": None},
+    "controller": {"primary": "quad/attitude", "secondary": ["quad/height", "quad/battery"], "realtime": [], "outputs": ["quad/setpoint", "quad/attitude_cmd", "quad/thrust_moments"], "commands": ["quad/command", "quad/command_ack"]},
+    "mixer": {"primary": "quad/thrust_moments", "secondary": ["quad/battery"], "realtime": ["quad/attitude", "quad/raw_imu"], "outputs": ["quad/motor_pwm"], "commands": None},
 }
+
+# topic name -> what its consumers check (ipc-types' Message::LIMITS): (field, label,
+#   limit), every value of the field finite with |v| <= limit
+LIMITS = {
+    "quad/raw_imu": [("gyro_dps", "gyro_dps", 100000.0), ("accel_g", "accel_g", 1000.0)],
+    "quad/range": [("distance_m", "distance_m", 100.0)],
+    "quad/flow": [("flow_rad_s", "flow_rad_s", 1000.0), ("window_s", "window_s", 1.0)],
+    "quad/truth": [],
+    "quad/battery": [("voltage_v", "voltage_v", 100.0)],
+    "quad/rig/tachometer": [("rotor_speed", "rotor_speed", 100000.0)],
+    "quad/imu": [("gyro", "gyro", 1000.0), ("accel", "accel", 10000.0), ("gyro_bias", "gyro_bias", 10.0)],
+    "quad/attitude": [("euler", "euler", 10000.0), ("rates", "rates", 1000.0), ("accel_angles", "accel_angles", 10000.0), ("rho", "rho", 1.0)],
+    "quad/height": [("height", "height", 1000.0), ("vz", "vz", 1000.0), ("v_body", "v_body", 1000.0), ("position", "position", 10000.0)],
+    "quad/setpoint": [("height", "height", 1000.0), ("position", "position", 10000.0), ("yaw", "yaw", 10000.0)],
+    "quad/attitude_cmd": [("euler", "euler", 1000.0), ("thrust", "thrust", 1000.0)],
+    "quad/thrust_moments": [("thrust", "thrust", 100.0), ("moments", "moments", 10.0)],
+    "quad/motor_pwm": [("pwm", "pwm", 10000.0), ("thrust", "thrust", 1000.0)],
+    "quad/lifecycle": [],
+    "quad/observer_ack": [],
+    "quad/command": [("target", "target", 1000.0), ("yaw", "yaw", 1000.0), ("speed", "speed", 1000.0), ("velocity", "velocity", 1000.0), ("duration_s", "duration_s", 1000000.0), ("wp_x", "waypoints", 1000000.0), ("wp_y", "waypoints", 1000000.0), ("wp_z", "waypoints", 1000000.0), ("wp_yaw", "waypoints", 1000000.0), ("wp_hold", "waypoints", 1000000.0)],
+    "quad/command_ack": [],
+}
+_LIMITS_OF = {TOPICS[t]: v for t, v in LIMITS.items()}
+
+
+def validate(msg):
+    """None when `msg` is valid (Message::validate), else the label and value of the first
+    value that is NaN, infinite or beyond its limit."""
+    for field, label, limit in _LIMITS_OF[type(msg)]:
+        v = getattr(msg, field)
+        for x in (v,) if isinstance(v, float) else v:
+            if not abs(x) <= limit:  # (NaN compares false)
+                return label, x
+    return None
