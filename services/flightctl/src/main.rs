@@ -96,8 +96,8 @@ enum Cmd {
         #[arg(long, requires = "mavlink")]
         mavlink_accept_any_sender: bool,
         /// Run a stage from a Python file instead of its Rust binary, e.g.
-        /// `--stage-python attitude=examples/python/attitude.py` (python3 on PATH, with the
-        /// project's virtual environment: `source scripts/setup-python.sh`).
+        /// `--stage-python attitude=examples/python/attitude.py` (with the project's venv:
+        /// `QUAD_PY`, else `QUAD_VENV`, else target/py-venv; `scripts/setup-python.sh` makes it).
         #[arg(long = "stage-python", value_name = "STAGE=FILE")]
         stage_python: Vec<String>,
         /// With --mavlink: MAVLink 2 signing with this key file (64 hex digits); unsigned or
@@ -191,8 +191,8 @@ enum Cmd {
         /// The new binary (default: the one the stage runs now).
         #[arg(long, conflicts_with = "python")]
         bin: Option<PathBuf>,
-        /// A Python stage file instead (e.g. examples/python/attitude.py; the pipeline must run
-        /// with QUAD_BELLS=0).
+        /// A Python stage file instead (e.g. examples/python/attitude.py), run with the
+        /// supervisor's venv Python (as `run --stage-python`).
         #[arg(long)]
         python: Option<PathBuf>,
         /// Configuration overrides for the new instance, e.g. `attitude_estimator.rho=0.02`.
@@ -222,6 +222,9 @@ enum Cmd {
         /// Measure memory over a 10-minute real-time run (default: the ~20 s latency run).
         #[arg(long)]
         long: bool,
+        /// Only the rows of one section (`python`: the Python stage beside the Rust one).
+        #[arg(long, value_parser = ["python"])]
+        only: Option<String>,
     },
     /// The echo side of the bench's raw iceoryx2 ping-pong (internal).
     #[command(hide = true)]
@@ -567,9 +570,13 @@ fn run(cli: Cli) -> Result<()> {
             write,
             config,
             long,
+            only,
         } => {
             let dir = config.unwrap_or_else(StackConfig::default_dir);
-            flightctl::bench::run(&dir, quick, long, write.as_deref())?;
+            match only.as_deref() {
+                Some("python") => flightctl::bench::run_python(&dir, quick, write.as_deref())?,
+                _ => flightctl::bench::run(&dir, quick, long, write.as_deref())?,
+            };
             Ok(())
         }
         Cmd::BenchPeer {

@@ -124,6 +124,31 @@ impl Bed {
     }
 }
 
+/// The bench bed of this process.
+fn bed(config_dir: &Path, quick: bool, long: bool) -> Bed {
+    Bed {
+        name: format!("bench-{}", std::process::id()),
+        scratch: std::env::temp_dir().join(format!("quad-bench-{}", std::process::id())),
+        bins: launcher::bin_dir(),
+        config_dir: config_dir.to_path_buf(),
+        quick,
+        long,
+    }
+}
+
+/// `flightctl bench --only python`: the Python stage's rows alone.
+pub fn run_python(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row>> {
+    let machine = format!("{} at the start", machine());
+    let started = Instant::now();
+    let bed = bed(config_dir, quick, false);
+    std::fs::create_dir_all(&bed.scratch)?;
+    let rows = python::rows(&bed);
+    let _ = std::fs::remove_dir_all(&bed.scratch);
+    let rows = rows?;
+    table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;
+    Ok(rows)
+}
+
 pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Result<Vec<Row>> {
     // the load average as the run starts (at its end the bench's own processes are gone)
     let machine = format!("{} at the start", machine());
@@ -131,14 +156,7 @@ pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Re
     let cfg = StackConfig::load_dir(config_dir)?;
     let mut rows = hop::rows(quick)?;
     rows.extend(harness::rows(&cfg, quick)?);
-    let bed = Bed {
-        name: format!("bench-{}", std::process::id()),
-        scratch: std::env::temp_dir().join(format!("quad-bench-{}", std::process::id())),
-        bins: launcher::bin_dir(),
-        config_dir: config_dir.to_path_buf(),
-        quick,
-        long,
-    };
+    let bed = bed(config_dir, quick, long);
     std::fs::create_dir_all(&bed.scratch)?;
     rows.extend(lockstep::rows(&bed)?);
     rows.extend(realtime::rows(&bed)?);

@@ -94,10 +94,8 @@ fn answer_swap(
                 if !Path::new(f).is_file() {
                     return refuse(&format!("no Python stage at {f}"));
                 }
-                if runtime::settings::bells() {
-                    return refuse(
-                        "this pipeline wakes its stages through futex doorbells, which a Python stage does not ring: start it with QUAD_BELLS=0 (as --stage-python does) to swap a Python stage in",
-                    );
+                if let Err(e) = super::python::interpreter() {
+                    return refuse(&format!("{e:#}"));
                 }
             }
             if let Err(e) =
@@ -134,7 +132,7 @@ fn status_json(
             "instance": p.instance,
             // (a Python stage: the interpreter and its file)
             "binary": match &p.stage {
-                Some((_, prog, args)) if prog == Path::new(super::PYTHON) => {
+                Some((_, prog, args)) if super::python::is_python(prog) => {
                     format!("{} {}", prog.display(), args.first().map_or("", String::as_str))
                 }
                 _ => p.program.display().to_string(),

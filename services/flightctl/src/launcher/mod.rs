@@ -8,6 +8,7 @@
 mod commands;
 mod control;
 mod placement;
+pub mod python;
 mod restart;
 mod spawn;
 mod summary;
@@ -55,10 +56,6 @@ pub struct RunOptions {
     /// Stages that run a Python file instead of `quad-stage` (`--stage-python STAGE=FILE`).
     pub python_stages: Vec<(Stage, PathBuf)>,
 }
-
-/// The interpreter of Python stages: `python3` on PATH (`source scripts/setup-python.sh` puts
-/// the project's virtual environment, which has iceoryx2, first).
-pub const PYTHON: &str = "python3";
 
 /// `run --mavlink URL` and its flags: the bridge process's arguments.
 #[derive(Debug, Clone, Default)]
@@ -254,6 +251,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
             );
         }
     }
+    // the venv's Python, before anything starts
+    let interp = match opts.python_stages.is_empty() {
+        true => None,
+        false => Some(python::interpreter()?),
+    };
     let mut stages = stack_processes(opts, &hover);
     for (st, file) in &opts.python_stages {
         if !file.is_file() {
@@ -263,13 +265,8 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, Summary)> {
         let p = stages.iter_mut().find(|p| p.0 == *st).ok_or_else(|| {
             anyhow::anyhow!("--stage-python: {} is not a stage of the stack", st.name())
         })?;
-        p.1 = PathBuf::from(PYTHON);
+        p.1 = interp.clone().expect("resolved above");
         p.2.insert(0, file.display().to_string());
-    }
-    if !opts.python_stages.is_empty() {
-        // a Python stage wakes its readers through iceoryx2 events, not the futex doorbells:
-        // every process of the pipeline waits on those events then
-        std::env::set_var(runtime::settings::BELLS.name, "0");
     }
     let started = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

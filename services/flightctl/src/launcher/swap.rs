@@ -19,7 +19,7 @@ pub struct SwapArgs {
     /// Configuration overrides for the new instance (on top of the run's).
     #[serde(default)]
     pub sets: Vec<String>,
-    /// A Python stage file to run instead (with [`super::PYTHON`]).
+    /// A Python stage file to run instead (with [`super::python::interpreter`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub python: Option<String>,
 }
@@ -121,14 +121,14 @@ impl Swaps {
             .expect("checked live");
         let (_, program, mut base_args) = procs[i].stage.clone().unwrap();
         // a Python stage's first argument is its file
-        let was_python = program == Path::new(super::PYTHON);
+        let was_python = super::python::is_python(&program);
         let program = match (&a.python, &a.bin) {
             (Some(file), _) => {
                 if was_python {
                     base_args.remove(0);
                 }
                 base_args.insert(0, file.clone());
-                PathBuf::from(super::PYTHON)
+                super::python::interpreter()?
             }
             (None, Some(bin)) => {
                 if was_python {
