@@ -4,8 +4,8 @@ filter of the write-up, rho from gains.toml), run as the stack's `attitude` stag
     flightctl run --stage-python attitude=examples/python/attitude.py
 
 Same arithmetic in the same order as the Rust library (IEEE doubles, libm's atan2 and sqrt), so
-its outputs are bit-identical to the Rust stage's. Unlike the Rust shell, it does not validate
-its input samples (the sensors stage's are valid).
+its outputs are bit-identical to the Rust stage's. The driver validates its input samples as the
+Rust shell does: a rejected one is answered with the last estimate, stamped with its tick.
 """
 
 import math

@@ -25,10 +25,13 @@ What the driver does, as the Rust shell does:
 * **lockstep join**: each primary sample is stepped in tick order once every secondary input due
   at that tick (``k % divider == 0``) has its sample of that tick; in real time a secondary is
   the newest sample up to the tick;
-* **wake-up**: the iceoryx2 events path — a listener on each input's event service, waited on
-  with a timeout (the process sleeps; it never spins). The Rust stages' futex doorbells are not
-  rung by Python, so a pipeline with a Python stage runs with ``QUAD_BELLS=0`` (the supervisor
-  sets it), where every stage wakes on these events;
+* **wake-up**: the pipeline's own mode, found as the Rust runtime finds it: the futex doorbells
+  (``runtime::bell``) unless ``QUAD_BELLS=0`` or the kernel lacks ``futex_waitv``; else the
+  iceoryx2 events (a WaitSet on the inputs' listeners). Every output notifies its iceoryx2 event
+  and, with doorbells, rings its bell (and in lockstep the due-tick bell of ``DUE``); the stage
+  sleeps on the bells of the inputs that complete a step (the primary, a secondary computed
+  beside it, the lifecycle topic and, as a shadow, the old instance's output), at most
+  ``BELL_SLEEP_MAX_S`` (the process sleeps; it never spins);
 * **resume**: from the supervisor's resume file of the state output (``--resume DIR``); samples
   up to its tick are dropped;
 * **shadow** (``--shadow-of INSTANCE``, a hot swap): starts from the old instance's newest state
@@ -39,7 +42,9 @@ What the driver does, as the Rust shell does:
 """
 
 import ctypes
+import mmap
 import os
+import platform
 import signal
 import sys
 import time
@@ -104,15 +109,157 @@ def open_event(node, topic):
     )
 
 
-class Output:
-    """A topic's writer: stamps instance and sequence, sends, wakes the readers."""
+# runtime::bell: (input, output) pairs whose input rings a due-tick bell of its own on the ticks
+# where the output is due (the slots after the topics' bells and the control word)
+DUE = [("quad/attitude", "quad/height")]
+# runtime::wake::bell_sleep_max: the longest sleep on the bells (lockstep, real time)
+BELL_SLEEP_MAX_S = {True: 0.020, False: 0.005}
 
-    def __init__(self, node, config, topic, instance):
+_libc = ctypes.CDLL(None, use_errno=True)
+_libc.syscall.restype = ctypes.c_long
+SYS_FUTEX = {"x86_64": 202, "aarch64": 98}.get(platform.machine())
+SYS_FUTEX_WAITV = 449
+FUTEX_WAKE_OP = 5
+FUTEX2_SIZE_U32 = 0x02
+CLOCK_MONOTONIC = 1
+
+
+def _futex_op_add(n):
+    """FUTEX_OP(FUTEX_OP_ADD, n, FUTEX_OP_CMP_EQ, 0): the kernel's atomic add on a word."""
+    return (1 << 28) | ((n & 0xFFF) << 12)
+
+
+class _Waitv(ctypes.Structure):
+    _fields_ = [("val", ctypes.c_uint64), ("uaddr", ctypes.c_uint64),
+                ("flags", ctypes.c_uint32), ("reserved", ctypes.c_uint32)]
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class Bells:
+    """The pipeline's futex doorbells (``services/runtime/src/bell.rs``), the same file and
+    protocol: per topic (indexed like ``messages.TOPICS``) a 64-byte line holding ``seq`` and
+    ``waiters`` (u32 each), then a control word, then the due-tick bells of ``DUE``.
+
+    Python has no atomic read-modify-write on shared memory, so the kernel does them:
+    ``FUTEX_WAKE_OP`` adds to a word atomically (a full barrier) and wakes the word's sleepers
+    in the same call. A ring is one such call (seq += 1, wake every sleeper; the Rust side skips
+    the call when ``waiters`` is 0); a wait registers in ``waiters`` the same way before
+    ``futex_waitv`` compares the counts read before the drain, and leaves after it."""
+
+    LINE = 64
+
+    def __init__(self, pipeline):
+        if SYS_FUTEX is None:
+            raise OSError(f"futex numbers unknown on {platform.machine()}")
+        if self._waitv(None, 0, None) == -1 and ctypes.get_errno() == 38:  # ENOSYS
+            raise OSError("futex_waitv is not supported by this kernel")
+        self.n = len(m.TOPICS) + 1 + len(DUE)
+        size = self.n * self.LINE
+        path = f"/dev/shm/{pipeline}_quad_bells_v{m.LAYOUT_VERSION}"
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            # growing is idempotent (zero-filled), and two creators agree on the size
+            if os.fstat(fd).st_size < size:
+                os.ftruncate(fd, size)
+            self.mm = mmap.mmap(fd, size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+        finally:
+            os.close(fd)
+        self.words = (ctypes.c_uint32 * (size // 4)).from_buffer(self.mm)
+        self.base = ctypes.addressof(self.words)
+
+    @staticmethod
+    def _waitv(arr, n, ts):
+        return _libc.syscall(ctypes.c_long(SYS_FUTEX_WAITV), arr, ctypes.c_uint(n),
+                             ctypes.c_uint(0), ts, ctypes.c_int(CLOCK_MONOTONIC))
+
+    def _wake_add(self, wake_addr, nr_wake, add_addr, n):
+        _libc.syscall(ctypes.c_long(SYS_FUTEX), ctypes.c_void_p(wake_addr),
+                      ctypes.c_int(FUTEX_WAKE_OP), ctypes.c_int(nr_wake), ctypes.c_void_p(0),
+                      ctypes.c_void_p(add_addr), ctypes.c_uint(_futex_op_add(n)))
+
+    def seq_addr(self, slot):
+        return self.base + slot * self.LINE
+
+    def ring(self, slot):
+        """After a sample was sent: its topic's count + 1, and every sleeper on it woken."""
+        a = self.seq_addr(slot)
+        self._wake_add(a, 0x7FFFFFFF, a, 1)
+
+    def snapshot(self, slots):
+        return [self.words[s * self.LINE // 4] for s in slots]
+
+    def wait_since(self, slots, since, timeout_s):
+        """Sleeps until a bell of `slots` rings after `since` was taken (at once if one rang
+        since), a signal arrives, or the timeout passes; True unless it timed out."""
+        n = len(slots)
+        arr = (_Waitv * n)()
+        for i, (s, v) in enumerate(zip(slots, since)):
+            a = self.seq_addr(s)
+            self._wake_add(a + 4, 0, a + 4, 1)  # registered before the kernel compares
+            arr[i].val, arr[i].uaddr, arr[i].flags = v, a, FUTEX2_SIZE_U32
+        deadline = time.clock_gettime_ns(time.CLOCK_MONOTONIC) + int(timeout_s * 1e9)
+        ts = _Timespec(deadline // 1_000_000_000, deadline % 1_000_000_000)
+        rc = self._waitv(arr, n, ctypes.byref(ts))
+        err = ctypes.get_errno()
+        for s in slots:
+            a = self.seq_addr(s) + 4
+            self._wake_add(a, 0, a, -1)
+        return rc >= 0 or err != 110  # ETIMEDOUT
+
+
+def topic_slot(topic):
+    return list(m.TOPICS).index(topic)
+
+
+def due_slot(topic):
+    """The due-tick bell a writer of `topic` also rings and the output it rings for, if any."""
+    for i, (inp, out) in enumerate(DUE):
+        if inp == topic:
+            return len(m.TOPICS) + 1 + i, out
+    return None
+
+
+def bells_enabled():
+    """``QUAD_BELLS`` (runtime::settings::BELLS: on unless off/0), as the Rust runtime reads it."""
+    v = os.environ.get("QUAD_BELLS")
+    if v is None:
+        return True
+    v = v.strip()
+    if v in ("on", "1"):
+        return True
+    if v in ("off", "0"):
+        return False
+    print(f"QUAD_BELLS={v!r}: expected on, off, 1 or 0; using on", file=sys.stderr)
+    return True
+
+
+def open_bells(pipeline):
+    """The pipeline's doorbells, if enabled and the kernel has them (``runtime::wake``)."""
+    if not bells_enabled():
+        return None
+    try:
+        return Bells(pipeline)
+    except OSError as e:
+        info(f"no doorbells ({e}): waiting on iceoryx2 events")
+        return None
+
+
+class Output:
+    """A topic's writer: stamps instance and sequence, sends, wakes the readers (the iceoryx2
+    event, and the doorbells when the pipeline has them)."""
+
+    def __init__(self, node, config, topic, instance, bells=None, lockstep=False):
         self.topic = topic
         self.publisher = open_pubsub(node, config, topic).publisher_builder().create()
         self.notifier = open_event(node, topic).notifier_builder().create()
         self.instance = instance
         self.seq = 0
+        self.bells = bells
+        self.slot = topic_slot(topic)
+        self.due = due_slot(topic) if lockstep else None
 
     def publish(self, msg):
         self.seq += 1
@@ -121,6 +268,13 @@ class Output:
         sample = self.publisher.loan_uninit()
         sample = sample.write_payload(msg)
         sample.send()
+        # (the bells first: a consumer asleep on them reads the sample a few µs sooner)
+        if self.bells is not None:
+            self.bells.ring(self.slot)
+            if self.due is not None:
+                divider = m.QOS[self.due[1]][0]
+                if divider != 0 and msg.header.tick % divider == 0:
+                    self.bells.ring(self.due[0])
         self.notifier.notify()
 
     def refresh(self):
@@ -234,9 +388,68 @@ def diff(a, b):
 IN_STEP_TICKS = 50  # runtime::swap::IN_STEP_TICKS
 
 
-def main(stage, fresh, resume, step):
+def held_outputs(last, header, classes):
+    """The answer to a primary sample that failed validation, as the Rust stages give it: the
+    last outputs (none yet: zeroed ones) with the sample's header."""
+    outs = []
+    for i, cls in enumerate(classes):
+        o = cls.from_buffer_copy(last[i]) if last is not None and last[i] is not None else cls()
+        o.header = header
+        outs.append(o)
+    return tuple(outs)
+
+
+def push_all(q, samples):
+    """Queues samples, a second one of a tick already queued dropped as a repeat (the first to
+    arrive is kept, as runtime::Pending keeps it)."""
+    have = {x.header.tick for x in q}
+    for x in samples:
+        if x.header.tick not in have:
+            have.add(x.header.tick)
+            q.append(x)
+
+
+def default_can_start(j, queue, joined):
+    """``StageLogic::can_start``'s default: every input from ``j + 1`` on is at hand."""
+    return bool(queue) and queue[0].header.tick <= j + 1 and all(
+        q and q[0].header.tick <= j + 1 for q in joined.values()
+    )
+
+
+def newest_upto(joined, j):
+    """The newest sample of each secondary input up to tick `j` (what a resumed stage joins)."""
+    out = {}
+    for t, q in joined.items():
+        upto = [s for s in q if s.header.tick <= j]
+        out[t] = max(upto, key=lambda s: s.header.tick) if upto else None
+    return out
+
+
+def main(stage, fresh, resume, step, reject=None, command=None, events=None, can_start=None):
     """Runs `stage` (a name of ``messages.STACK``) until SIGTERM. Exit status 0 on SIGTERM; an
-    exception in the stage's code ends the process with it (the supervisor restarts it)."""
+    exception in the stage's code ends the process with it (the supervisor restarts it).
+
+    Every input sample is validated first (``messages.validate``, the Rust messages' bounds): an
+    invalid secondary sample counts as absent, an invalid primary one is not stepped but answered
+    by ``reject(state, primary, joined)`` (default: the last outputs with its header); each is
+    counted, and logged with a REJECTED_INPUT event once per burst (the 1st, 2nd, 4th, ...).
+
+    ``resume(config, last)`` may take a third argument, the newest secondary samples up to the
+    last output's tick (``{topic: sample or None}``, from the supervisor's resume files or, as a
+    shadow, from the queues). A stage with commands (``messages.STACK``'s ``commands``) gives
+    ``command(state, cmd, tick) -> ack or None`` (applied in the order sent on the first step at
+    or after ``cmd.apply_tick``, before it; an ack is sent by a live instance only);
+    ``events(state, outputs) -> [(event, status, text)]`` are lifecycle events of a live
+    instance's step; ``can_start(j, queue, joined)`` tells a shadow whether it can start from
+    the old instance's output of tick ``j`` (default: every input from ``j + 1`` on at hand)."""
+    import inspect
+
+    takes_joined = len(inspect.signature(resume).parameters) >= 3
+    can_start = can_start or default_can_start
+
+    def resumed(last, joined_last):
+        return resume(config, last, joined_last) if takes_joined else resume(config, last)
+
     spec = m.STACK[stage]
     theirs = os.environ.get("QUAD_LAYOUT_VERSION")
     if theirs is not None and int(theirs) != m.LAYOUT_VERSION:
@@ -262,8 +475,9 @@ def main(stage, fresh, resume, step):
         .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
         .create(iox2.ServiceType.Ipc)
     )
-    lifecycle = Output(node, cfg, "quad/lifecycle", instance)
-    steps, last_tick, last_beat = 0, 0, None
+    bells = open_bells(pipeline)
+    lifecycle = Output(node, cfg, "quad/lifecycle", instance, bells, lockstep)
+    steps, last_tick, last_beat, rejected = 0, 0, None, 0
 
     def announce(event, status=0, text=""):
         s = m.StageStatus()
@@ -274,13 +488,22 @@ def main(stage, fresh, resume, step):
         s.pid = os.getpid()
         s.status = status
         s.steps = steps
+        s.rejected = rejected
         s.layout_version = m.LAYOUT_VERSION
         set_text(s, text)
         lifecycle.publish(s)
 
     primary = Input(node, cfg, spec["primary"], m.RESUME_HISTORY)
     secondary = [Input(node, cfg, t, m.RESUME_HISTORY) for t in spec["secondary"]]
-    outputs = [Output(node, cfg, t, instance) for t in spec["outputs"]]
+    outputs = [Output(node, cfg, t, instance, bells, lockstep) for t in spec["outputs"]]
+    # commands and their answers, where the table gives the stage some
+    cmd_in = ack_out = None
+    commands_in = []
+    if spec.get("commands"):
+        if command is None:
+            raise SystemExit(f"{stage}: the stage takes commands: give main() a `command`")
+        cmd_in = Input(node, cfg, spec["commands"][0], m.RESUME_HISTORY)
+        ack_out = Output(node, cfg, spec["commands"][1], instance, bells, lockstep)
     # the hand-over: as the old instance, a shadow's SWAP_READY; as a shadow, the old one's
     # state outputs and its SWAP
     life = Input(node, cfg, "quad/lifecycle", 0, 64)
@@ -297,13 +520,75 @@ def main(stage, fresh, resume, step):
     if shadow_of is not None:
         state, done = None, None
     else:
-        state = resume(config, last) if last is not None else fresh(config)
+        if last is not None:
+            saved = {t: load_resume(resume_dir, stage, t) for t in spec["secondary"]}
+            state = resumed(last, saved)
+        else:
+            state = fresh(config)
         done = last.header.tick if last is not None else None
     queue = []  # primary samples, in tick order
     joined = {t: [] for t in spec["secondary"]}
     announce("start", text=f"{sys.executable} {os.path.abspath(sys.argv[0])}")
     role = f", shadow of {shadow_of}" if shadow_of is not None else ""
     info(f"{stage} (python) started (instance {instance}, pipeline {pipeline}{role})")
+
+    out_classes = [m.TOPICS[t] for t in spec["outputs"]]
+    # the last outputs (a rejected primary sample's answer); a resumed instance's state output
+    last_outs = None
+    if last is not None:
+        last_outs = (last,) + (None,) * (len(outputs) - 1)
+
+    def valid(topic, x):
+        nonlocal rejected
+        bad = m.validate(x)
+        if bad is None:
+            return True
+        rejected += 1
+        if rejected & (rejected - 1) == 0:
+            label, value = bad
+            print(f"{stage} (python): rejected input on {topic}: field `{label}` has invalid "
+                  f"value {value} ({rejected} so far)", file=sys.stderr, flush=True)
+            announce("rejected_input", 0, f"{topic}: {label}")
+        return False
+
+    # real time: a short wait for the due sample of a secondary computed beside this stage
+    # (runtime::DueWait, QUAD_DUE_WAIT_US: default 200 µs, 0: off), so that a step finds the
+    # sample of its tick as lockstep's join does; after a wait that ran out, none until the
+    # producer has sent something newer
+    due_budget_s = int(os.environ.get("QUAD_DUE_WAIT_US", "200") or 200) * 1e-6
+    gave_up = {}
+
+    def due_wait(inp, k):
+        q = joined[inp.topic]
+
+        def has():
+            return any(x.header.tick >= k for x in q)
+
+        def newest():
+            return max((x.header.tick for x in q), default=-1)
+
+        if inp.topic in gave_up:
+            push_all(q, inp.take_all())
+            if not has() and newest() <= gave_up[inp.topic]:
+                return
+            del gave_up[inp.topic]
+        if has():
+            return
+        slot = [topic_slot(inp.topic)]
+        until = time.monotonic() + due_budget_s
+        while True:
+            since = bells.snapshot(slot) if bells is not None else None
+            push_all(q, inp.take_all())
+            if has():
+                return
+            now = time.monotonic()
+            if now >= until:
+                gave_up[inp.topic] = newest()
+                return
+            if bells is not None:
+                bells.wait_since(slot, since, until - now)
+            else:
+                time.sleep(0)
 
     def due(topic, k):
         divider = m.QOS[topic][0]
@@ -316,20 +601,65 @@ def main(stage, fresh, resume, step):
         elif live_from is None or msg.header.tick >= live_from:
             port.publish(msg)
 
+    # what wakes this stage (runtime::Runtime::run_phase): the primary (in lockstep its
+    # due-tick bell, if the runtime has one for it and the state output), a secondary computed
+    # beside it (one computed before it never completes a step), the lifecycle topic, and as a
+    # shadow the old instance's output
+    def beside(t):
+        return any(s["primary"] == spec["primary"] and t in s["outputs"] for s in m.STACK.values())
+
+    first = topic_slot(spec["primary"])
+    d = due_slot(spec["primary"]) if lockstep else None
+    if d is not None and d[1] == spec["outputs"][0]:
+        first = d[0]
+    sleep_max = min(IDLE_S, BELL_SLEEP_MAX_S[lockstep])
+
+    def wake_set():
+        """The bells (or the WaitSet) of the inputs that wake this stage now."""
+        triggers = [primary] + [i for i in secondary if beside(i.topic)] + [life]
+        slots = [first] + [topic_slot(i.topic) for i in triggers[1:]]
+        if watch is not None:
+            triggers.append(watch)
+            slots.append(topic_slot(watch.topic))
+        if bells is not None:
+            return slots, None, []
+        waitset = (
+            iox2.WaitSetBuilder.new()
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc)
+        )
+        return slots, waitset, [waitset.attach_notification(i.listener) for i in triggers]
+
+    slots, waitset, guards = wake_set()
+    mode = "futex doorbells" if bells is not None else "iceoryx2 events"
+    info(f"{stage} (python): waking on {mode}")
+    since = None  # the bells' counts before the last drain
+
     try:
         while not stop:
-            try:
-                primary.listener.timed_wait(iox2.Duration.from_secs_f64(IDLE_S))
-            except Exception as e:  # SIGTERM/SIGINT interrupt the wait: the loop ends
-                if "InterruptSignal" not in repr(e) and "InterruptSignal" not in str(e):
-                    raise
-                continue
-            for inp in secondary + [life] + ([watch] if watch else []):
+            if bells is not None:
+                if since is not None:
+                    bells.wait_since(slots, since, sleep_max)
+                since = bells.snapshot(slots)
+            elif since is not None:
+                try:
+                    waitset.wait_and_process_with_timeout(iox2.Duration.from_secs_f64(IDLE_S))
+                except Exception as e:  # SIGTERM/SIGINT interrupt the wait: the loop ends
+                    if "Interrupt" not in repr(e) and "Interrupt" not in str(e):
+                        raise
+                    continue
+            else:
+                since = True
+            if stop:
+                break
+            for inp in secondary + [primary, life] + ([watch] if watch else []):
                 inp.listener.try_wait()
             got = primary.take_all()
             queue.extend(got)
+            if cmd_in is not None:
+                commands_in.extend(cmd_in.take_all())
             for inp in secondary:
-                joined[inp.topic].extend(inp.take_all())
+                push_all(joined[inp.topic], inp.take_all())
             queue.sort(key=lambda p: p.header.tick)
             news = life.take_all()
             if held is None:
@@ -345,17 +675,31 @@ def main(stage, fresh, resume, step):
                 seen.extend(x for x in watch.take_all() if x.header.instance_id == shadow_of)
                 if state is None:
                     # start from the old instance's newest output whose next tick is at hand
-                    front = queue[0].header.tick if queue else None
-                    pick = [x for x in seen if front is not None and front <= x.header.tick + 1]
+                    for q in joined.values():
+                        q.sort(key=lambda s: s.header.tick)
+                    pick = [x for x in seen if can_start(x.header.tick, queue, joined)]
                     if not pick:
                         continue
                     last = pick[-1]
-                    state, done = resume(config, last), last.header.tick
+                    state = resumed(last, newest_upto(joined, last.header.tick))
+                    done = last.header.tick
+                    last_outs = (last,) + (None,) * (len(outputs) - 1)
                     seen = [x for x in seen if x.header.tick > done]
             if done is not None:
+                # (and the secondary samples up to it: in real time a join takes the newest up
+                # to the tick, and one left from the topic's history would be applied again)
                 queue = [p for p in queue if p.header.tick > done]
+                for t in joined:
+                    joined[t] = [x for x in joined[t] if x.header.tick > done]
             while queue:
                 k = queue[0].header.tick
+                if done is not None and k <= done:
+                    queue.pop(0)  # a repeat of a tick stepped (runtime::Pending drops it)
+                    continue
+                if not lockstep and due_budget_s > 0:
+                    for inp in secondary:
+                        if beside(inp.topic) and due(inp.topic, k):
+                            due_wait(inp, k)
                 samples = {}
                 ready_k = True
                 for t, q in joined.items():
@@ -377,8 +721,33 @@ def main(stage, fresh, resume, step):
                 for t in joined:
                     joined[t] = [s for s in joined[t] if s.header.tick > k]
                 p = queue.pop(0)
-                outs = step(state, p, samples)
-                if held is not None:
+                # the commands due by this tick, in the order they were sent
+                if commands_in:
+                    due_now = [c for c in commands_in if c.apply_tick <= k]
+                    commands_in = [c for c in commands_in if c.apply_tick > k]
+                    for c in due_now:
+                        a = command(state, c, k)
+                        if a is not None and held is None:
+                            ack_out.publish(a)
+                # secondary samples that fail validation count as absent
+                for t, x in samples.items():
+                    if x is not None and not valid(t, x):
+                        samples[t] = None
+                if valid(spec["primary"], p):
+                    outs = step(state, p, samples)
+                elif reject is not None:
+                    outs = reject(state, p, samples)
+                else:
+                    outs = held_outputs(last_outs, p.header, out_classes)
+                if outs is None:
+                    outs = ()
+                if outs:
+                    last_outs = outs
+                if held is None and events is not None and outs:
+                    for ev, status, text in events(state, outs):
+                        info(f"{stage} (python): {text} (tick {k})")
+                        announce(ev, status, text)
+                if held is not None and outs:
                     mine.append(outs[0])
                 for port, msg in zip(outputs, outs):
                     send(port, msg)
@@ -422,6 +791,11 @@ def main(stage, fresh, resume, step):
                         info(f"{stage} (python): took over from instance {shadow_of} at tick {h} "
                              f"({identical}/{compared} shadow outputs identical)")
                         shadow_of = None
+                        # (our own output no longer wakes us)
+                        watch = None
+                        guards = None
+                        slots, waitset, guards = wake_set()
+                        since = None  # a turn without a wait: the new set's counts first
                         break
             if not got:
                 for o in outputs:
