@@ -372,6 +372,16 @@ def same(a, b):
     return bytes(x) == bytes(y)
 
 
+def differing(a, b):
+    """The fields in which two messages differ (for the log)."""
+    return [f for f, _ in type(a)._fields_
+            if f != "header" and _value(getattr(a, f)) != _value(getattr(b, f))]
+
+
+def _value(v):
+    return list(v) if hasattr(v, "__len__") else v
+
+
 def diff(a, b):
     """Largest absolute difference of the f64 words after the header (for the report)."""
     import struct
@@ -558,19 +568,26 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
     due_budget_s = int(os.environ.get("QUAD_DUE_WAIT_US", "200") or 200) * 1e-6
     gave_up = {}
 
+    newest_in = {}  # the newest tick received of a secondary input (queued or stepped)
+
+    def take(inp):
+        q = joined[inp.topic]
+        got = inp.take_all()
+        push_all(q, got)
+        if got:
+            newest_in[inp.topic] = max(newest_in.get(inp.topic, -1),
+                                       max(x.header.tick for x in got))
+
     def due_wait(inp, k):
         q = joined[inp.topic]
 
         def has():
             return any(x.header.tick >= k for x in q)
 
-        def newest():
-            return max((x.header.tick for x in q), default=-1)
-
         if inp.topic in gave_up:
-            push_all(q, inp.take_all())
-            if not has() and newest() <= gave_up[inp.topic]:
-                return
+            take(inp)
+            if not has() and newest_in.get(inp.topic, -1) <= gave_up[inp.topic]:
+                return  # nothing newer since the last wait ran out
             del gave_up[inp.topic]
         if has():
             return
@@ -578,12 +595,12 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
         until = time.monotonic() + due_budget_s
         while True:
             since = bells.snapshot(slot) if bells is not None else None
-            push_all(q, inp.take_all())
+            take(inp)
             if has():
                 return
             now = time.monotonic()
             if now >= until:
-                gave_up[inp.topic] = newest()
+                gave_up[inp.topic] = newest_in.get(inp.topic, -1)
                 return
             if bells is not None:
                 bells.wait_since(slot, since, until - now)
@@ -659,7 +676,7 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
             if cmd_in is not None:
                 commands_in.extend(cmd_in.take_all())
             for inp in secondary:
-                push_all(joined[inp.topic], inp.take_all())
+                take(inp)
             queue.sort(key=lambda p: p.header.tick)
             news = life.take_all()
             if held is None:
@@ -769,6 +786,9 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
                         if same(a, b):
                             identical += 1
                         else:
+                            if compared - identical == 1:  # the first difference
+                                info(f"{stage} (python): shadow output of tick {a.header.tick} "
+                                     f"differs from the old instance's in {differing(a, b)}")
                             max_diff = max(max_diff, diff(a, b))
                         mine.pop(0)
                         seen.pop(0)
