@@ -4,10 +4,9 @@ use integration_tests::*;
 
 #[test]
 fn bench_runs_and_reports_every_row() {
-    // python3 with iceoryx2's bindings first on PATH: the Python stage's rows are measured
-    let venv = python().parent().unwrap().display().to_string();
-    let path = format!("{venv}:{}", std::env::var("PATH").unwrap_or_default());
-    let text = flightctl_env(&["bench", "--quick"], &[("PATH", &path)]);
+    // the venv's python (iceoryx2's bindings): the Python stage's rows are measured
+    let py = python().display().to_string();
+    let text = flightctl_env(&["bench", "--quick"], &[("QUAD_PY", &py)]);
     for row in [
         "plant step",
         "stack step",
@@ -52,16 +51,36 @@ fn bench_runs_and_reports_every_row() {
         "shared memory in use",
         "stage restart (attitude)",
         "stage swap (controller)",
-        "per hop through the attitude stage, Rust",
-        "per hop through the attitude stage, Python",
-        "lockstep full stack, Rust attitude stage",
-        "lockstep full stack, Python attitude stage",
-        "real-time sensor→actuator, Rust attitude stage",
-        "real-time sensor→actuator, Python attitude stage",
     ] {
         assert!(text.contains(row), "row `{row}` missing:\n{text}");
     }
-    assert!(!text.contains("not measured: `python3`"), "{text}");
+    assert_python_rows(&text);
+}
+
+/// The Python stage's rows, beside the Rust stage's, in both wake-up modes.
+fn assert_python_rows(text: &str) {
+    for mode in ["doorbells", "events (QUAD_BELLS=0)"] {
+        for who in ["Rust", "Python"] {
+            for row in [
+                format!("per hop through the attitude stage, {who}, {mode}"),
+                format!("lockstep full stack, {who} attitude stage, {mode}"),
+                format!("real-time sensor→actuator, {who} attitude stage, {mode}"),
+            ] {
+                assert!(text.contains(&row), "row `{row}` missing:\n{text}");
+            }
+        }
+    }
+    assert!(!text.contains("not measured"), "{text}");
+}
+
+#[test]
+fn bench_only_python_measures_the_python_stage_on_doorbells_and_events() {
+    let py = python().display().to_string();
+    let text = flightctl_env(
+        &["bench", "--quick", "--only", "python"],
+        &[("QUAD_PY", &py)],
+    );
+    assert_python_rows(&text);
 }
 
 #[test]

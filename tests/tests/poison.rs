@@ -1,7 +1,8 @@
 //! Poisoned messages: during a real-time hover, `quad-stage poison` publishes NaN, ±Inf and
 //! absurd values into each input topic in turn, beside the real writer. Every consumer rejects
 //! them (counted in its lifecycle events, REJECTED_INPUT logged once per burst), holds its last
-//! good state, and the vehicle survives.
+//! good state, and the vehicle survives. The Python attitude stage (examples/python/attitude.py)
+//! rejects its poisoned inputs as the Rust one does.
 
 use integration_tests::*;
 use ipc_types::*;
@@ -46,8 +47,12 @@ fn poison(name: &str, topic: &str) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("poison report")
 }
 
+/// One test at a time: two real-time flights must not share the two CPUs.
+static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn poisoned_inputs_are_rejected_and_the_vehicle_survives() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     let out = scratch("poison");
     let name = pipeline("poison");
     let mut child = spawn_flightctl(&[
@@ -166,5 +171,77 @@ fn poisoned_inputs_are_rejected_and_the_vehicle_survives() {
             );
         }
     }
+    assert_no_shm(&name);
+}
+
+#[test]
+fn the_python_attitude_stage_rejects_poisoned_imu_samples_and_the_vehicle_survives() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
+    std::env::set_var("QUAD_PY", python());
+    let out = scratch("poison-py");
+    let name = pipeline("poison-py");
+    let stage = format!(
+        "attitude={}",
+        repo_root().join("examples/python/attitude.py").display()
+    );
+    let mut child = spawn_flightctl(&[
+        "run",
+        "--realtime",
+        "--duration",
+        "12",
+        "--pipeline",
+        &name,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+        "--stage-python",
+        &stage,
+    ]);
+    wait_supervisor(&out);
+    wait_tick(&name, 3000); // hovering
+    let r = poison(&name, "quad/imu");
+    eprintln!("{r}");
+    let invalid = r["invalid"].as_u64().unwrap();
+    assert!(invalid > 0, "some poison fails validate()");
+    assert!(child.wait().unwrap().success(), "the run completes");
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    let m = &s["metrics"];
+    assert_eq!(m["crash"], false, "{m}");
+    assert_eq!(m["landed"], true, "{m}");
+    assert!(
+        s["restarts"].as_array().unwrap().is_empty(),
+        "the Python stage did not die of poison: {}",
+        s["restarts"]
+    );
+    let life = recorded_lifecycle(&dir.join("run.mcap"));
+    let ours =
+        |e: &&StageStatus| e.stage == Stage::Attitude as u64 && e.header.instance_id < 9_000_000;
+    let n = life
+        .iter()
+        .filter(ours)
+        .map(|e| e.rejected)
+        .max()
+        .unwrap_or(0);
+    let ev: Vec<String> = life
+        .iter()
+        .filter(ours)
+        .filter(|e| e.event == lifecycle::REJECTED_INPUT)
+        .map(|e| e.text())
+        .collect();
+    eprintln!("python attitude: rejected {n} of {invalid} invalid; events {ev:?}");
+    // (up to a tenth may lose the race with the real sample of their tick: see above)
+    assert!(
+        n >= invalid - invalid / 10 && n <= invalid,
+        "rejected {n}, expected {}..={invalid}",
+        invalid - invalid / 10
+    );
+    assert!(!ev.is_empty() && ev.len() < 16, "{ev:?}");
+    assert!(ev.iter().all(|t| t.starts_with("quad/imu: ")), "{ev:?}");
+    // the start event names the interpreter: it was the Python stage
+    assert!(life
+        .iter()
+        .filter(ours)
+        .any(|e| e.event == lifecycle::START && e.text().contains("python")));
     assert_no_shm(&name);
 }

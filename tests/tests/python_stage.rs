@@ -1,7 +1,9 @@
 //! Stages written in Python (python/quadstack/stage.py) in the multi-process pipeline: the
 //! attitude estimator's port (examples/python/attitude.py) flies a lockstep hover bit for bit
-//! like the Rust stage, hot-swaps in and out of a real-time flight without losing a tick, is
-//! restarted when it raises, and is refused when its messages are another layout version.
+//! like the Rust stage, and the controller's (examples/python/controller.py) a lockstep mission;
+//! both hot-swap in and out of a real-time flight on a default pipeline (doorbells on) without
+//! losing a tick; a stage that raises is restarted, one of another layout version refused, and
+//! without the venv `--stage-python` is refused in one line before anything starts.
 
 use integration_tests::*;
 use std::path::{Path, PathBuf};
@@ -10,19 +12,21 @@ use std::sync::Mutex;
 /// One test at a time: the real-time swap must not share the two CPUs with lockstep runs.
 static ONE: Mutex<()> = Mutex::new(());
 
-/// PATH with the test venv's python3 (iceoryx2's bindings) first.
-fn venv_path() -> String {
-    let bin = python().parent().unwrap().to_path_buf();
-    format!(
-        "{}:{}",
-        bin.display(),
-        std::env::var("PATH").unwrap_or_default()
-    )
+/// The test venv's python (iceoryx2's bindings), as `QUAD_PY` names it to flightctl.
+fn venv_py() -> String {
+    python().display().to_string()
 }
 
 fn example() -> String {
     repo_root()
         .join("examples/python/attitude.py")
+        .display()
+        .to_string()
+}
+
+fn controller() -> String {
+    repo_root()
+        .join("examples/python/controller.py")
         .display()
         .to_string()
 }
@@ -51,12 +55,12 @@ fn stage_file(tag: &str, body: &str) -> PathBuf {
 #[test]
 fn a_lockstep_hover_with_the_python_attitude_stage_is_the_rust_stage_bit_for_bit() {
     let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
-    let path = venv_path();
+    let path = venv_py();
     let py = format!("attitude={}", example());
     let run = |tag: &str, extra: &[&str]| {
         let mut args = vec!["--duration", "5", "--no-record"];
         args.extend_from_slice(extra);
-        fly_run_env(tag, &args, &[("PATH", &path)])
+        fly_run_env(tag, &args, &[("QUAD_PY", &path)])
     };
     let (a, sa) = run("py-hover-a", &["--stage-python", &py]);
     let (b, _) = run("py-hover-b", &["--stage-python", &py]);
@@ -77,74 +81,125 @@ fn a_lockstep_hover_with_the_python_attitude_stage_is_the_rust_stage_bit_for_bit
     );
 }
 
+/// Every tick from the first to the last once (in tick order: the recorder takes the two
+/// writers' samples of a hand-over in either order, and logs a late one at the newest time it
+/// has seen); the first and last tick.
+fn every_tick_once(what: &str, mut ticks: Vec<u64>) -> (u64, u64) {
+    ticks.sort_unstable();
+    for w in ticks.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "{what} ticks {} then {}", w[0], w[1]);
+    }
+    (ticks[0], *ticks.last().unwrap())
+}
+
 #[test]
-fn in_real_time_rust_python_rust_hot_swaps_lose_no_tick() {
+fn in_real_time_on_a_default_pipeline_attitude_and_controller_swap_to_python_and_back() {
     let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
-    let path = venv_path();
-    let (name, out, mut child) = {
-        // (QUAD_BELLS=0: the Python stage wakes its readers through iceoryx2 events; the
-        // supervisor starts the shadow with the python3 of its PATH)
-        let saved = std::env::var("PATH").unwrap_or_default();
-        std::env::set_var("QUAD_BELLS", "0");
-        std::env::set_var("PATH", &path);
-        let r = start_run("py-swap", &["--realtime", "--duration", "14"]);
-        std::env::remove_var("QUAD_BELLS");
-        std::env::set_var("PATH", saved);
-        r
-    };
+    // a pipeline started the ordinary way (futex doorbells on); the supervisor starts the
+    // shadows with the venv's python (QUAD_PY)
+    std::env::set_var("QUAD_PY", venv_py());
+    let (name, out, mut child) = start_run("py-swap", &["--realtime", "--duration", "24"]);
     wait_tick(&name, 2500);
-    let ex = example();
-    let to_python = flightctl_env(
-        &["swap", "attitude", "--pipeline", &name, "--python", &ex],
-        &[("PATH", &path)],
-    );
-    wait_tick(&name, tick(&name) + 1000);
     let stage_bin = bin_dir().join("quad-stage");
-    let to_rust = flightctl(&[
-        "swap",
-        "attitude",
-        "--pipeline",
-        &name,
-        "--bin",
-        stage_bin.to_str().unwrap(),
-    ]);
-    eprintln!("{to_python}{to_rust}");
+    let stage_bin = stage_bin.to_str().unwrap();
+    let mut said = String::new();
+    for (st, file) in [("attitude", example()), ("controller", controller())] {
+        // (from a shell without the venv: the supervisor's Python runs the stage)
+        said += &flightctl(&["swap", st, "--pipeline", &name, "--python", &file]);
+        wait_tick(&name, tick(&name) + 1000);
+        said += &flightctl(&["swap", st, "--pipeline", &name, "--bin", stage_bin]);
+        wait_tick(&name, tick(&name) + 500);
+    }
+    eprintln!("{said}");
     assert!(child.wait().unwrap().success());
     assert_no_shm(&name);
     let dir = run_dir(&out);
     let s = summary(&dir);
     let swaps = s["swaps"].as_array().unwrap();
-    assert_eq!(swaps.len(), 2, "{swaps:?}");
-    assert!(swaps[0]["binary"].as_str().unwrap().contains("python"));
-    for w in swaps {
+    assert_eq!(swaps.len(), 4, "{swaps:?}");
+    for (w, (stage, python)) in swaps.iter().zip([
+        ("attitude", true),
+        ("attitude", false),
+        ("controller", true),
+        ("controller", false),
+    ]) {
+        assert_eq!(w["stage"], stage, "{w}");
+        assert_eq!(
+            w["binary"].as_str().unwrap().contains("python"),
+            python,
+            "{w}"
+        );
         assert_shadow_in_step(w);
     }
-    // every tick's attitude estimate once, across both hand-overs
+    // every tick's attitude estimate and every tick's controller outputs once, across the
+    // hand-overs
     let read = recording::read_run(&dir).unwrap();
     let att: Vec<ipc_types::AttitudeEst> = recording::topic(&read.messages).unwrap();
-    // (in tick order: the recorder takes the two writers' samples of a hand-over in either
-    // order, and logs a late one at the newest time it has seen)
-    let mut ticks: Vec<u64> = att.iter().map(|a| a.header.tick).collect();
-    ticks.sort_unstable();
-    for w in ticks.windows(2) {
-        assert_eq!(w[1], w[0] + 1, "attitude ticks {} then {}", w[0], w[1]);
-    }
-    let h = [
-        swaps[0]["tick"].as_u64().unwrap(),
-        swaps[1]["tick"].as_u64().unwrap(),
-    ];
-    assert!(ticks[0] < h[0] && h[1] < *ticks.last().unwrap(), "{h:?}");
+    let sp: Vec<ipc_types::Setpoint> = recording::topic(&read.messages).unwrap();
+    let tm: Vec<ipc_types::ThrustMoments> = recording::topic(&read.messages).unwrap();
+    let a = every_tick_once("attitude", att.iter().map(|a| a.header.tick).collect());
+    let c = every_tick_once("setpoint", sp.iter().map(|x| x.header.tick).collect());
+    every_tick_once("thrust_moments", tm.iter().map(|x| x.header.tick).collect());
+    let h: Vec<u64> = swaps.iter().map(|w| w["tick"].as_u64().unwrap()).collect();
+    assert!(a.0 < h[0] && h[1] < a.1, "{h:?}");
+    assert!(c.0 < h[2] && h[3] < c.1, "{h:?}");
+    assert_eq!(s["samples_lost"], 0, "{s}");
+    assert!(
+        s["restarts"].as_array().unwrap().is_empty(),
+        "{}",
+        s["restarts"]
+    );
     assert_eq!(s["metrics"]["landed"], true, "{}", s["metrics"]);
     eprintln!(
-        "Rust -> Python at tick {} ({}), Python -> Rust at tick {} ({}); {} attitude ticks, none lost or twice",
-        h[0], swaps[0]["shadow"], h[1], swaps[1]["shadow"], ticks.len()
+        "hand-overs at ticks {h:?} ({:?}); {} attitude and {} controller ticks, none lost or twice",
+        swaps
+            .iter()
+            .map(|w| w["shadow"].as_str().unwrap())
+            .collect::<Vec<_>>(),
+        a.1 - a.0 + 1,
+        c.1 - c.0 + 1
+    );
+}
+
+#[test]
+fn a_lockstep_mission_with_the_python_controller_is_the_rust_controllers_bit_for_bit() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
+    let py = venv_py();
+    let stage = format!("controller={}", controller());
+    let mission = repo_root().join("config/square.toml");
+    let mission = mission.to_str().unwrap();
+    let run = |tag: &str, extra: &[&str]| {
+        let mut args = vec!["--mission", mission, "--no-record"];
+        args.extend_from_slice(extra);
+        fly_run_env(tag, &args, &[("QUAD_PY", &py)])
+    };
+    let (a, sa) = run("py-ctl-a", &["--stage-python", &stage]);
+    let (b, _) = run("py-ctl-b", &["--stage-python", &stage]);
+    let (r, sr) = run("py-ctl-rust", &[]);
+    assert_eq!(sa["metrics"]["landed"], true, "{}", sa["metrics"]);
+    assert_eq!(sa["samples_lost"], 0);
+    assert!(truth(&a).len() > 1000);
+    assert!(
+        truth(&a) == truth(&b),
+        "two runs with the Python controller differ"
+    );
+    assert!(
+        truth(&a) == truth(&r),
+        "the Python controller's flight is not the Rust controller's"
+    );
+    eprintln!(
+        "python controller, square mission: truth.bin ({} bytes, {} ticks) bit-identical twice and to the Rust controller's run ({:.1}x vs {:.1}x real time)",
+        truth(&a).len(),
+        sa["metrics"]["ticks"],
+        sa["speed"].as_f64().unwrap_or(0.0),
+        sr["speed"].as_f64().unwrap_or(0.0)
     );
 }
 
 #[test]
 fn a_python_stage_that_raises_is_restarted_and_one_of_another_layout_is_refused() {
     let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
-    let path = venv_path();
+    let path = venv_py();
     // raises once, at tick 1500 (its restarted instance, given --resume, does not)
     let f = stage_file(
         "py-raise",
@@ -154,7 +209,7 @@ fn a_python_stage_that_raises_is_restarted_and_one_of_another_layout_is_refused(
     let (dir, s) = fly_run_env(
         "py-raise-run",
         &["--duration", "5", "--no-record", "--stage-python", &py],
-        &[("PATH", &path)],
+        &[("QUAD_PY", &path)],
     );
     let restarts = s["restarts"].to_string();
     assert!(restarts.contains("attitude"), "{restarts}");
@@ -176,7 +231,7 @@ fn a_python_stage_that_raises_is_restarted_and_one_of_another_layout_is_refused(
     let (name, _, args) = run_args("py-layout-run", &["--duration", "5", "--stage-python", &py]);
     let mut cmd = std::process::Command::new(bin_dir().join("flightctl"));
     cmd.args(&args)
-        .env("PATH", &path)
+        .env("QUAD_PY", &path)
         .env("QUAD_CONFIG", repo_root().join("config"));
     let o = output_within(&mut cmd, COMMAND_LIMIT, Some(&name));
     let err = String::from_utf8_lossy(&o.stderr);
@@ -187,4 +242,34 @@ fn a_python_stage_that_raises_is_restarted_and_one_of_another_layout_is_refused(
         "{err}"
     );
     assert_no_shm(&name);
+}
+
+#[test]
+fn without_the_venv_a_python_stage_is_refused_in_one_line_before_anything_starts() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
+    let missing = scratch("py-novenv").join("no-venv/bin/python");
+    let py = format!("attitude={}", example());
+    let (name, out, args) = run_args("py-novenv-run", &["--duration", "5", "--stage-python", &py]);
+    let mut cmd = std::process::Command::new(bin_dir().join("flightctl"));
+    cmd.args(&args)
+        .env("QUAD_PY", &missing)
+        .env("QUAD_CONFIG", repo_root().join("config"));
+    let o = output_within(&mut cmd, COMMAND_LIMIT, Some(&name));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {err}");
+    assert!(
+        lines[0].contains(&missing.display().to_string())
+            && lines[0].contains("scripts/setup-python.sh"),
+        "{err}"
+    );
+    // nothing started, nothing written
+    assert_no_shm(&name);
+    assert!(processes_of(&name).is_empty());
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .map(|d| d.flatten().map(|e| e.file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "left in {}: {left:?}", out.display());
+    eprintln!("refused: {}", lines[0]);
 }
