@@ -146,8 +146,8 @@ class Bells:
     Python has no atomic read-modify-write on shared memory, so the kernel does them:
     ``FUTEX_WAKE_OP`` adds to a word atomically (a full barrier) and wakes the word's sleepers
     in the same call. A ring is one such call (seq += 1, wake every sleeper; the Rust side skips
-    the call when ``waiters`` is 0); a wait registers in ``waiters`` the same way before
-    ``futex_waitv`` compares the counts read before the drain, and leaves after it."""
+    the call when ``waiters`` is 0); a stage registers in ``waiters`` the same way, before its
+    first ``futex_waitv`` compares the counts read before a drain (``register``)."""
 
     LINE = 64
 
@@ -191,23 +191,26 @@ class Bells:
     def snapshot(self, slots):
         return [self.words[s * self.LINE // 4] for s in slots]
 
+    def register(self, slots, n=1):
+        """Counts this process among the sleepers of `slots` (``n = -1``: no longer). A Python
+        stage stays registered on the bells it sleeps on for as long as it runs, instead of
+        around every sleep as the Rust stages do: two system calls per bell and sleep saved
+        here, for a futex wake per sample its publishers would otherwise skip."""
+        for s in slots:
+            a = self.seq_addr(s) + 4
+            self._wake_add(a, 0, a, n)
+
     def wait_since(self, slots, since, timeout_s):
-        """Sleeps until a bell of `slots` rings after `since` was taken (at once if one rang
-        since), a signal arrives, or the timeout passes; True unless it timed out."""
+        """Sleeps until a bell of `slots` (registered) rings after `since` was taken (at once if
+        one rang since), a signal arrives, or the timeout passes; True unless it timed out."""
         n = len(slots)
         arr = (_Waitv * n)()
         for i, (s, v) in enumerate(zip(slots, since)):
-            a = self.seq_addr(s)
-            self._wake_add(a + 4, 0, a + 4, 1)  # registered before the kernel compares
-            arr[i].val, arr[i].uaddr, arr[i].flags = v, a, FUTEX2_SIZE_U32
+            arr[i].val, arr[i].uaddr, arr[i].flags = v, self.seq_addr(s), FUTEX2_SIZE_U32
         deadline = time.clock_gettime_ns(time.CLOCK_MONOTONIC) + int(timeout_s * 1e9)
         ts = _Timespec(deadline // 1_000_000_000, deadline % 1_000_000_000)
         rc = self._waitv(arr, n, ctypes.byref(ts))
-        err = ctypes.get_errno()
-        for s in slots:
-            a = self.seq_addr(s) + 4
-            self._wake_add(a, 0, a, -1)
-        return rc >= 0 or err != 110  # ETIMEDOUT
+        return rc >= 0 or ctypes.get_errno() != 110  # ETIMEDOUT
 
 
 def topic_slot(topic):
@@ -567,6 +570,7 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
     # producer has sent something newer
     due_budget_s = int(os.environ.get("QUAD_DUE_WAIT_US", "200") or 200) * 1e-6
     gave_up = {}
+    due_counts = [0, 0]  # waits begun, waits that ran out
 
     newest_in = {}  # the newest tick received of a secondary input (queued or stepped)
 
@@ -591,6 +595,7 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
             del gave_up[inp.topic]
         if has():
             return
+        due_counts[0] += 1
         slot = [topic_slot(inp.topic)]
         until = time.monotonic() + due_budget_s
         while True:
@@ -601,6 +606,7 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
             now = time.monotonic()
             if now >= until:
                 gave_up[inp.topic] = newest_in.get(inp.topic, -1)
+                due_counts[1] += 1
                 return
             if bells is not None:
                 bells.wait_since(slot, since, until - now)
@@ -648,6 +654,8 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
         return slots, waitset, [waitset.attach_notification(i.listener) for i in triggers]
 
     slots, waitset, guards = wake_set()
+    if bells is not None:
+        bells.register(slots)
     mode = "futex doorbells" if bells is not None else "iceoryx2 events"
     info(f"{stage} (python): waking on {mode}")
     since = None  # the bells' counts before the last drain
@@ -814,7 +822,11 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
                         # (our own output no longer wakes us)
                         watch = None
                         guards = None
+                        if bells is not None:
+                            bells.register(slots, -1)
                         slots, waitset, guards = wake_set()
+                        if bells is not None:
+                            bells.register(slots)
                         since = None  # a turn without a wait: the new set's counts first
                         break
             if not got:
@@ -823,5 +835,11 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
     except Exception as e:
         announce("exit", 1, f"{type(e).__name__}: {e}"[:63])
         raise
+    finally:
+        if bells is not None:
+            bells.register(slots, -1)
     announce("exit")
+    if not lockstep and any(beside(t) for t in spec["secondary"]):
+        info(f"{stage} (python): waited for a due secondary input {due_counts[0]} times "
+             f"({due_counts[1]} ran out)")
     info(f"{stage} (python) exits after {steps} steps")
