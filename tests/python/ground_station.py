@@ -6,6 +6,11 @@ Usage:
       set through a hot swap (checked in `flightctl status`) and a refused one, arm, take-off,
       a position target flown to, bad input (malformed frames, an unknown command, a target
       outside the flight area, a stranger's command, a 1 kHz command flood) and landing.
+  ground_station.py protocol PORT
+      on the ground: PING, SET_MESSAGE_INTERVAL, COMMAND_INT (an unsupported one, a refused
+      take-off that names its value and the fence once), DO_SET_MODE refusals, GPS_RAW_INT,
+      and the mission protocol: an upload, its download, an unsupported item refused at
+      upload, an upload interrupted halfway (the previous mission stays), a clear.
   ground_station.py signing PORT KEY_HEX_FILE
       with signing on: unsigned and wrongly signed commands get no answer, signed ones do.
 
@@ -27,6 +32,7 @@ M = mavutil.mavlink
 ORIGIN_ALT = 488.0  # gains.toml [mavlink] origin altitude
 result = {}
 received = set()  # every message type that came in
+texts = []  # every STATUSTEXT that came in
 
 
 def log(*a):
@@ -57,7 +63,13 @@ def recv(c, types, timeout, cond=lambda m: True):
     """The first message of `types` within `timeout` s that satisfies `cond`."""
     end = time.time() + timeout
     while time.time() < end:
-        m = c.recv_match(type=types, blocking=True, timeout=max(0.01, end - time.time()))
+        want = types if isinstance(types, list) else [types]
+        m = c.recv_match(type=want + ["STATUSTEXT"], blocking=True,
+                         timeout=max(0.01, end - time.time()))
+        if m is not None and m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+            if "STATUSTEXT" not in want:
+                continue
         if m is not None:
             received.add("PROTOCOL_VERSION" if m.get_type() == "UNKNOWN_300" else m.get_type())
             if cond(m):
@@ -65,8 +77,8 @@ def recv(c, types, timeout, cond=lambda m: True):
     return None
 
 
-def command(c, cmd, p1=0.0, p7=0.0, timeout=8.0):
-    c.mav.command_long_send(c.target_system, 1, cmd, 0, p1, 0, 0, 0, 0, 0, p7)
+def command(c, cmd, p1=0.0, p7=0.0, timeout=8.0, p2=0.0):
+    c.mav.command_long_send(c.target_system, 1, cmd, 0, p1, p2, 0, 0, 0, 0, p7)
     a = recv(c, "COMMAND_ACK", timeout, lambda m: m.command == cmd)
     return None if a is None else a.result
 
@@ -87,6 +99,8 @@ def fly(port, pipeline, flightctl):
         "HEARTBEAT",
         "SYS_STATUS",
         "EXTENDED_SYS_STATE",
+        "GPS_RAW_INT",
+        "MISSION_CURRENT",
         "ATTITUDE",
         "LOCAL_POSITION_NED",
         "GLOBAL_POSITION_INT",
@@ -259,6 +273,125 @@ def fly(port, pipeline, flightctl):
     check(time.time() - t0 < 30.0, "down within 30 s")
     print(json.dumps(result))
 
+def mission_item(seq, command, x=0, y=0, z=0.0, p1=0.0, frame=None):
+    if frame is None:
+        frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    return (seq, frame, command, 0, 1, p1, 0.0, 0.0, float("nan"), x, y, z)
+
+
+def upload(c, items, stop_after=None):
+    """Uploads `items` (MISSION_ITEM_INT fields after the target); the vehicle's MISSION_ACK
+    type, or None. With `stop_after`, answers no request after that many items."""
+    c.mav.mission_count_send(1, 1, len(items), M.MAV_MISSION_TYPE_MISSION)
+    sent = 0
+    end = time.time() + 15.0
+    while time.time() < end:
+        m = recv(c, ["MISSION_REQUEST_INT", "MISSION_ACK"], 3.0)
+        if m is None:
+            return None
+        if m.get_type() == "MISSION_ACK":
+            return m.type
+        if stop_after is not None and sent >= stop_after:
+            continue  # silent: the vehicle asks again, then gives up
+        c.mav.mission_item_int_send(1, 1, *items[m.seq], M.MAV_MISSION_TYPE_MISSION)
+        sent = max(sent, m.seq + 1)
+    return None
+
+
+def download(c):
+    c.mav.mission_request_list_send(1, 1, M.MAV_MISSION_TYPE_MISSION)
+    m = recv(c, "MISSION_COUNT", 3.0)
+    check(m is not None, "MISSION_COUNT to a download")
+    items = []
+    for seq in range(m.count):
+        c.mav.mission_request_int_send(1, 1, seq, M.MAV_MISSION_TYPE_MISSION)
+        i = recv(c, "MISSION_ITEM_INT", 3.0, lambda i: i.seq == seq)
+        check(i is not None, f"item {seq} downloaded")
+        items.append((i.seq, i.frame, i.command, i.x, i.y, round(i.z, 4), i.param1))
+    c.mav.mission_ack_send(1, 1, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
+    return items
+
+
+def protocol(port):
+    c, hb = connect(port)
+    check(hb.autopilot == M.MAV_AUTOPILOT_PX4, f"PX4's mode layout: autopilot {hb.autopilot}")
+    # PING: answered to its sender
+    c.mav.ping_send(123456, 7, 0, 0)
+    m = recv(c, "PING", 3.0, lambda m: m.seq == 7)
+    check(m is not None and m.time_usec == 123456 and m.target_system == 255
+          and m.target_component == 190, f"PING answered to its sender: {m}")
+    # a COMMAND_ACK is addressed to the sender
+    r = recv_ack = None
+    c.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 24, 0, 0, 0, 0, 0, 0)
+    recv_ack = recv(c, "COMMAND_ACK", 3.0, lambda m: m.command == M.MAV_CMD_REQUEST_MESSAGE)
+    check(recv_ack is not None and recv_ack.target_system == 255 and recv_ack.target_component == 190,
+          f"COMMAND_ACK addressed to the sender: {recv_ack}")
+    g = recv(c, "GPS_RAW_INT", 3.0)
+    check(g is not None and g.fix_type == M.GPS_FIX_TYPE_NO_GPS, f"GPS_RAW_INT without GPS: {g}")
+    # SET_MESSAGE_INTERVAL: GPS_RAW_INT at 5 Hz, counted over 2 s
+    r = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, 24, p2=200000)
+    check(r == M.MAV_RESULT_ACCEPTED, f"SET_MESSAGE_INTERVAL accepted: {r}")
+    n, end = 0, time.time() + 2.0
+    while time.time() < end:
+        if recv(c, "GPS_RAW_INT", end - time.time()) is not None:
+            n += 1
+    check(8 <= n <= 12, f"GPS_RAW_INT at 5 Hz: {n} in 2 s")
+    result["gps_raw_int_in_2s_at_5hz"] = n
+    check(command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, 24, p2=0) == M.MAV_RESULT_ACCEPTED,
+          "interval back to the default")
+    # COMMAND_INT: an unsupported command, a take-off beyond the fence (its value, the fence once)
+    c.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL, M.MAV_CMD_DO_FLIGHTTERMINATION, 0, 0,
+                           1, 0, 0, 0, 0, 0, 0)
+    a = recv(c, "COMMAND_ACK", 3.0, lambda m: m.command == M.MAV_CMD_DO_FLIGHTTERMINATION)
+    check(a is not None and a.result == M.MAV_RESULT_UNSUPPORTED, f"COMMAND_INT unsupported: {a}")
+    c.mav.command_int_send(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_TAKEOFF, 0, 0,
+                           0, 0, 0, float("nan"), 0, 0, 2.5)
+    a = recv(c, "COMMAND_ACK", 8.0, lambda m: m.command == M.MAV_CMD_NAV_TAKEOFF)
+    check(a is not None and a.result == M.MAV_RESULT_DENIED, f"take-off to 2.5 m denied: {a}")
+    recv(c, "HEARTBEAT", 1.5)
+    t = [x for x in texts if x.startswith("takeoff")]
+    check(t and "2.50" in t[-1] and t[-1].count("refused") == 1,
+          f"the refusal names the value once: {t}")
+    result["takeoff_refusal"] = t[-1]
+    # offboard needs a flight and a setpoint stream
+    r = command(c, M.MAV_CMD_DO_SET_MODE, 1, p2=6)
+    check(r == M.MAV_RESULT_DENIED, f"offboard on the ground denied: {r}")
+
+    # the mission protocol
+    def wp(seq, n, e, hold=0.5):
+        lat = int(round((47.397742 + n / 111_200.0) * 1e7))
+        lon = int(round((8.545594 + e / 75_300.0) * 1e7))
+        return mission_item(seq, M.MAV_CMD_NAV_WAYPOINT, lat, lon, 0.8, hold)
+
+    first = [wp(0, 0.3, 0.0), wp(1, 0.3, 0.3)]
+    r = upload(c, first)
+    check(r == M.MAV_MISSION_ACCEPTED, f"a mission uploaded: {r}")
+    got = download(c)
+    want = [(i[0], i[1], i[2], i[9], i[10], round(i[11], 4), i[5]) for i in first]
+    check(got == want, f"downloaded as uploaded: {got} != {want}")
+    # an unsupported item: refused at upload, the mission stays
+    rtl = mission_item(1, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    r = upload(c, [wp(0, 0.1, 0.1), rtl])
+    check(r == M.MAV_MISSION_UNSUPPORTED, f"return-to-launch refused at upload: {r}")
+    # a waypoint outside the flight area: refused
+    r = upload(c, [wp(0, 5.0, 0.0)])
+    check(r == M.MAV_MISSION_DENIED, f"a waypoint outside the flight area refused: {r}")
+    # interrupted halfway: the vehicle asks again, then gives up; the mission stays
+    t0 = time.time()
+    r = upload(c, [wp(0, -0.3, 0.0), wp(1, -0.3, -0.3), wp(2, 0.0, -0.3)], stop_after=1)
+    result["interrupted_upload"] = {"ack": r, "seconds": round(time.time() - t0, 1)}
+    check(r == M.MAV_MISSION_OPERATION_CANCELLED, f"an interrupted upload cancelled: {r}")
+    check(download(c) == want, "the previous mission intact after the interrupted upload")
+    # geofence and rally points: none
+    c.mav.mission_request_list_send(1, 1, M.MAV_MISSION_TYPE_FENCE)
+    m = recv(c, "MISSION_COUNT", 3.0)
+    check(m is not None and m.count == 0, f"no geofence: {m}")
+    # starting it on the ground: denied
+    r = command(c, M.MAV_CMD_MISSION_START, 0)
+    check(r == M.MAV_RESULT_DENIED, f"a mission started on the ground denied: {r}")
+    result["mission_protocol"] = "ok"
+    print(json.dumps(result))
+
 
 def signing(port, key_file):
     key = bytes.fromhex(open(key_file).read().strip())
@@ -283,6 +416,8 @@ def signing(port, key_file):
 if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "fly":
         fly(int(sys.argv[2]), sys.argv[3], sys.argv[4])
+    elif len(sys.argv) == 3 and sys.argv[1] == "protocol":
+        protocol(int(sys.argv[2]))
     elif len(sys.argv) == 4 and sys.argv[1] == "signing":
         signing(int(sys.argv[2]), sys.argv[3])
     else:

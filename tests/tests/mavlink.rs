@@ -166,3 +166,82 @@ fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_
     );
     assert!(c["refused_busy"].as_u64().unwrap() >= 1, "{c}");
 }
+
+/// MAVSDK-Python (examples/mavsdk_flight.py) flies the vehicle as its users drive it: health,
+/// flight modes, parameters, arm, take-off, go-to, offboard position and velocity, a mission
+/// uploaded, downloaded, flown item by item, land; before it, on the ground, pymavlink checks
+/// the protocol's corners (PING, message intervals, COMMAND_INT, refusals, an interrupted
+/// mission upload that leaves the mission as it was).
+#[test]
+fn mavsdk_flies_the_vehicle_modes_offboard_and_a_mission() {
+    let port = free_port();
+    let url = format!("udpout:127.0.0.1:{port}");
+    let (name, out, mut child) = start_run(
+        "mavsdk",
+        &[
+            "--realtime",
+            "--commanded",
+            "--duration",
+            "240",
+            "--mavlink",
+            &url,
+        ],
+    );
+    let j = check("ground_station.py", &["protocol", &port.to_string()]);
+    eprintln!("protocol: {j}");
+    assert_eq!(j["mission_protocol"], "ok", "{j}");
+    let mut cmd = std::process::Command::new(python());
+    cmd.arg(repo_root().join("examples/mavsdk_flight.py"))
+        .arg(port.to_string());
+    let o = output_within(&mut cmd, std::time::Duration::from_secs(300), None);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    eprintln!("mavsdk: {stdout}");
+    assert!(
+        o.status.success(),
+        "examples/mavsdk_flight.py failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(j["armable"], true, "{j}");
+    assert_eq!(j["downloaded_identical"], true, "{j}");
+    assert_eq!(j["landed"], true, "{j}");
+    // the modes MAVSDK named on the way, in PX4's layout
+    let modes: Vec<&str> = j["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|m| m.as_str())
+        .collect();
+    for m in ["READY", "TAKEOFF", "HOLD", "OFFBOARD", "MISSION", "LAND"] {
+        assert!(modes.contains(&m), "{m} never named: {modes:?}");
+    }
+    // the mission's progress, item by item: 0, 1, 2, 3 and then done (4)
+    let seen: Vec<i64> = j["mission_progress"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|x| x.as_i64())
+        .collect();
+    for k in 0..4 {
+        assert!(seen.contains(&k), "item {k} never current: {seen:?}");
+    }
+    assert!(seen.windows(2).all(|w| w[0] <= w[1]), "{seen:?}");
+    assert!(
+        child.wait().unwrap().success(),
+        "the run ends after the landing"
+    );
+    assert_no_shm(&name);
+    let dir = run_dir(&out);
+    let s = summary(&dir);
+    assert_eq!(s["metrics"]["landed"], true, "{}", s["metrics"]);
+    assert_eq!(s["metrics"]["collision"], false, "{}", s["metrics"]);
+    let c = counts(&dir);
+    eprintln!("mavlink counts: {c}");
+    assert!(c["mission"]["uploads"].as_u64().unwrap() >= 2, "{c}");
+    assert!(
+        c["mission"]["uploads_timed_out"].as_u64().unwrap() >= 1,
+        "{c}"
+    );
+    assert!(c["pings"].as_u64().unwrap() >= 1, "{c}");
+    assert!(c["modes"]["offboard"].as_u64().unwrap() >= 1, "{c}");
+}

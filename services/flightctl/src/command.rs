@@ -152,7 +152,8 @@ pub enum CmdWhat {
         #[arg(long)]
         body: bool,
     },
-    /// Fly a mission file's waypoints, then hold at the last (e.g. config/square.toml).
+    /// Fly a mission file's waypoints, then hold at the last (e.g. config/square.toml, or a
+    /// QGroundControl `.plan`: its simple items about its planned home position, the start point).
     Mission { file: std::path::PathBuf },
 }
 
@@ -192,6 +193,12 @@ impl CmdWhat {
                 frame: Some(if *body { "body" } else { "world" }.into()),
                 ..CommandText::of("velocity")
             },
+            CmdWhat::Mission { file } if file.extension().is_some_and(|e| e == "plan") => {
+                CommandText {
+                    waypoints: crate::mavlink::plan_file::load(file, ipc_types::MAX_WAYPOINTS)?,
+                    ..CommandText::of("mission")
+                }
+            }
             CmdWhat::Mission { file } => {
                 let m = quad_config::MissionFile::load(file, ipc_types::MAX_WAYPOINTS)?;
                 CommandText {

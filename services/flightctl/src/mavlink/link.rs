@@ -26,12 +26,22 @@ pub struct Counts {
     pub malformed: u64,
     /// Frames whose message this dialect does not have, or whose payload does not parse.
     pub unknown: u64,
+    /// Those by message id.
+    pub unknown_ids: std::collections::BTreeMap<u32, u64>,
     /// Datagrams from another sender than the ground station.
     pub foreign: u64,
     /// Frames without a signature while signing is on.
     pub unsigned: u64,
     /// Frames with a wrong signature (or a replayed timestamp).
     pub bad_signature: u64,
+}
+
+/// Who a message goes to: the address and the MAVLink ids of the ground station.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Peer {
+    pub addr: SocketAddr,
+    pub system: u8,
+    pub component: u8,
 }
 
 /// One message in, with where it came from.
@@ -41,10 +51,21 @@ pub struct Incoming {
     pub message: Payload,
 }
 
+impl Incoming {
+    /// Its sender, to answer.
+    pub fn peer(&self) -> Peer {
+        Peer {
+            addr: self.from,
+            system: self.header.system_id as u8,
+            component: self.header.component_id,
+        }
+    }
+}
+
 pub enum Payload {
     Message(MavMessage),
-    /// A COMMAND_LONG whose command number the dialect does not have (it is answered
-    /// UNSUPPORTED like any command the vehicle does not carry out).
+    /// A COMMAND_LONG or COMMAND_INT whose command number the dialect does not have (it is
+    /// answered UNSUPPORTED like any command the vehicle does not carry out).
     UnknownCommand {
         command: u16,
         target_system: u8,
@@ -52,9 +73,10 @@ pub enum Payload {
     },
 }
 
-/// COMMAND_LONG's message id, and where its command and target sit in the payload (after seven
-/// floats).
+/// COMMAND_LONG's and COMMAND_INT's message ids, and where their command and target sit in
+/// the payload (after seven floats; four floats and three 4-byte numbers).
 const COMMAND_LONG_ID: u32 = 76;
+const COMMAND_INT_ID: u32 = 75;
 const COMMAND_AT: usize = 28;
 
 pub struct Link {
@@ -186,7 +208,10 @@ impl Link {
                         header,
                         message: Payload::Message(m),
                     }),
-                    Err(_) if raw.message_id() == COMMAND_LONG_ID => {
+                    Err(_)
+                        if raw.message_id() == COMMAND_LONG_ID
+                            || raw.message_id() == COMMAND_INT_ID =>
+                    {
                         // (MAVLink 2 drops trailing zero bytes of a payload)
                         let mut p = [0u8; 33];
                         let n = raw.payload().len().min(33);
@@ -201,7 +226,10 @@ impl Link {
                             },
                         });
                     }
-                    Err(_) => self.counts.unknown += 1,
+                    Err(_) => {
+                        self.counts.unknown += 1;
+                        *self.counts.unknown_ids.entry(raw.message_id()).or_default() += 1;
+                    }
                 }
             }
             if frames == 0 {
@@ -239,7 +267,13 @@ impl Link {
     /// COMMAND_ACK of a command number the dialect has no name for (so no [`MavMessage`] can
     /// carry it): an ACK of another command with its number written in, the checksum and the
     /// signature made again.
-    pub fn send_ack_of_number(&mut self, to: SocketAddr, command: u16, result: MavResult) {
+    pub fn send_ack_of_number(
+        &mut self,
+        to: SocketAddr,
+        command: u16,
+        result: MavResult,
+        target: (u8, u8),
+    ) {
         use ::mavlink::MessageData;
         let header = MavHeader {
             system_id: self.system_id as u32,
@@ -250,6 +284,9 @@ impl Link {
         let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
             command: MavCmd::MAV_CMD_NAV_WAYPOINT,
             result,
+            target_system: target.0,
+            target_component: target.1,
+            ..Default::default()
         });
         let mut raw = ::mavlink::MAVLinkV2MessageRaw::new();
         if self.signing.is_some() {

@@ -46,17 +46,35 @@ impl Geodetic {
     const A: f64 = 6_378_137.0;
     const E2: f64 = 6.694_379_990_14e-3;
 
-    /// (latitude deg, longitude deg, altitude m AMSL) of a point `ned` m from the origin.
-    pub fn of(&self, ned: [f64; 3]) -> [f64; 3] {
+    /// The radii of curvature north and east at the origin, m.
+    fn radii(&self) -> (f64, f64) {
         let lat0 = self.origin[0].to_radians();
         let s2 = lat0.sin().powi(2);
         let w = (1.0 - Self::E2 * s2).sqrt();
-        let r_north = Self::A * (1.0 - Self::E2) / (w * w * w);
-        let r_east = Self::A / w * lat0.cos();
+        (
+            Self::A * (1.0 - Self::E2) / (w * w * w),
+            Self::A / w * lat0.cos(),
+        )
+    }
+
+    /// (latitude deg, longitude deg, altitude m AMSL) of a point `ned` m from the origin.
+    pub fn of(&self, ned: [f64; 3]) -> [f64; 3] {
+        let (r_north, r_east) = self.radii();
         [
             self.origin[0] + (ned[0] / r_north).to_degrees(),
             self.origin[1] + (ned[1] / r_east).to_degrees(),
             self.origin[2] - ned[2],
+        ]
+    }
+
+    /// The inverse of [`Geodetic::of`]: north, east, down m from the origin of a point at
+    /// latitude, longitude (deg) and altitude (m AMSL).
+    pub fn ned_of(&self, geo: [f64; 3]) -> [f64; 3] {
+        let (r_north, r_east) = self.radii();
+        [
+            (geo[0] - self.origin[0]).to_radians() * r_north,
+            (geo[1] - self.origin[1]).to_radians() * r_east,
+            self.origin[2] - geo[2],
         ]
     }
 }
@@ -121,5 +139,10 @@ mod tests {
         assert!(((p[0] - 47.397742) * 111_200.0 - 1.0).abs() < 0.01, "{p:?}");
         assert!(((p[1] - 8.545594) * 75_300.0 - 1.0).abs() < 0.01, "{p:?}");
         assert!((p[2] - 488.8).abs() < 1e-9);
+        let back = g.ned_of(p);
+        assert!(
+            (0..3).all(|i| (back[i] - [1.0, 1.0, -0.8][i]).abs() < 1e-9),
+            "{back:?}"
+        );
     }
 }

@@ -4,7 +4,7 @@
 //! `attitude_control.tau_rate[1]` → `ATC_TAU_RATE_1`). A parameter set is the configuration
 //! override of its key (`--set section.key=value`), carried out by hot-swapping the stages that
 //! own the section. Text settings, lists of lists and the `[mavlink]` section are not
-//! parameters.
+//! parameters; one parameter is the bridge's own ([`TAKEOFF_ALT`]).
 
 use anyhow::{anyhow, bail, Result};
 use ipc_types::Stage;
@@ -24,6 +24,11 @@ pub const SECTIONS: &[(&str, &str, &[Stage])] = &[
 
 /// gains.toml sections that are no parameter (no stage reads them).
 pub const NOT_PARAMETERS: &[&str] = &["mavlink"];
+
+/// The bridge's own parameter (PX4's name, which MAVSDK's `set_takeoff_altitude` sets): the
+/// height of a take-off that gives none, m. It starts at `mission.takeoff_height`, and a set
+/// takes effect in the bridge at once (no stage reads it).
+pub const TAKEOFF_ALT: &str = "MIS_TAKEOFF_ALT";
 
 /// MAVLink's longest parameter id.
 pub const MAX_ID: usize = 16;
@@ -109,6 +114,15 @@ impl Params {
                 }
             }
         }
+        list.push(Param {
+            id: TAKEOFF_ALT.into(),
+            section: "mavlink",
+            key: "takeoff_alt".into(),
+            index: None,
+            kind: Kind::Float,
+            value: gains.mission.takeoff_height,
+            owners: &[],
+        });
         Ok(Params { list })
     }
 

@@ -6,24 +6,37 @@
 //! costs the pipeline nothing but the refusals.
 
 use super::commands::Target;
+use super::link::Peer;
+use super::mission::Flying;
 use crate::command::{self, CommandText};
 use crate::launcher::SwapArgs;
 use anyhow::Result;
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use ipc_types::{CommandAck, Stage};
-use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Requests that may wait for the worker.
 pub const QUEUE: usize = 8;
 
+/// What the bridge does once the commander takes a command.
+#[derive(Debug, Clone)]
+pub enum After {
+    /// It replaced whatever the ground station flew: no mission, no setpoint stream followed.
+    Replace,
+    /// It starts this mission.
+    Mission(Box<Flying>),
+    /// It is part of the mission flown (its landing).
+    Keep,
+}
+
 pub enum Request {
-    /// A COMMAND_LONG's command (`cmd`: its MAV_CMD number, for the answer).
+    /// A ground station's command (`cmd`: its MAV_CMD number, for the answer).
     Command {
         cmd: ::mavlink::dialects::common::MavCmd,
         text: CommandText,
-        to: SocketAddr,
+        after: After,
+        to: Peer,
     },
     /// A PARAM_SET of parameter `index`: the override, on every owner.
     Param {
@@ -31,23 +44,25 @@ pub enum Request {
         value: f64,
         set: String,
         owners: &'static [Stage],
-        to: SocketAddr,
+        to: Peer,
     },
 }
 
 pub enum Answer {
     Command {
         cmd: ::mavlink::dialects::common::MavCmd,
+        text: CommandText,
+        after: After,
         /// The commander's verdict, or why there was none.
         verdict: Result<CommandAck, String>,
-        to: SocketAddr,
+        to: Peer,
     },
     Param {
         index: usize,
         value: f64,
         /// The swaps done, or why the value was not taken.
         result: Result<Vec<String>, String>,
-        to: SocketAddr,
+        to: Peer,
     },
     /// Something for the ground station's log: a refused target, a stream that stopped.
     Note(String),
@@ -98,6 +113,14 @@ impl Worker {
         }
     }
 
+    /// How long ago the setpoint stream's newest target came (`None`: none since the last
+    /// hold it ended in).
+    pub fn stream_age(&self) -> Option<Duration> {
+        let s = self.stream.lock().unwrap();
+        s.target.as_ref()?;
+        s.received.map(|r| r.elapsed())
+    }
+
     /// A new setpoint of the stream.
     pub fn target(&self, t: Target) {
         let mut s = self.stream.lock().unwrap();
@@ -131,9 +154,21 @@ fn serve(
     };
     loop {
         match rx.recv_timeout(Duration::from_millis(10)) {
-            Ok(Request::Command { cmd, text, to }) => {
+            Ok(Request::Command {
+                cmd,
+                text,
+                after,
+                to,
+            }) => {
                 let verdict = send(&mut acks, &text);
-                if answers.send(Answer::Command { cmd, verdict, to }).is_err() {
+                let answer = Answer::Command {
+                    cmd,
+                    text,
+                    after,
+                    verdict,
+                    to,
+                };
+                if answers.send(answer).is_err() {
                     return;
                 }
             }

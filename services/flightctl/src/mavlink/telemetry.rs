@@ -2,6 +2,7 @@
 //! estimates and its commander's state, never the plant's truth) and converted to MAVLink's
 //! frames by [`super::ned`]. Pure: the same outputs give the same messages.
 
+use super::modes::Mode;
 use super::ned;
 use ::mavlink::dialects::common::*;
 use ipc_types::*;
@@ -28,6 +29,7 @@ fn sensors() -> MavSysStatusSensor {
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_BATTERY
+        | MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK
 }
 
 /// Milliseconds since the start of the flight (the plant's time, in either clock).
@@ -42,14 +44,20 @@ fn flying(phase: u64) -> bool {
     )
 }
 
-/// HEARTBEAT: a quadrotor; custom_mode is the commander's phase ([`phase::NAMES`]), the
-/// armed bit set while the motors run, guided while it takes commands.
-pub fn heartbeat(l: &Latest) -> MavMessage {
-    let (phase, armed, mode) = l
+/// Whether the motors run: armed, and not yet down after the landing.
+pub fn armed(l: &Latest) -> bool {
+    l.setpoint
+        .is_some_and(|s| s.armed != 0 && s.phase != phase::LANDED)
+}
+
+/// HEARTBEAT: a quadrotor flown by a PX4-compatible autopilot (MAV_AUTOPILOT_PX4: the
+/// custom mode in PX4's layout, [`super::modes`]), the armed bit set while the motors run,
+/// guided while it takes commands.
+pub fn heartbeat(l: &Latest, flight_mode: Mode) -> MavMessage {
+    let (phase, mode) = l
         .setpoint
-        .map_or((phase::WAIT_CAL, false, mode::MISSION), |s| {
-            (s.phase, s.armed != 0, s.mode)
-        });
+        .map_or((phase::WAIT_CAL, mode::MISSION), |s| (s.phase, s.mode));
+    let armed = armed(l);
     let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED;
     if armed {
@@ -66,17 +74,24 @@ pub fn heartbeat(l: &Latest) -> MavMessage {
         _ => MavState::MAV_STATE_STANDBY,
     };
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: phase as u32,
+        custom_mode: flight_mode.custom_mode(),
         mavtype: MavType::MAV_TYPE_QUADROTOR,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
         base_mode: base,
         system_status: status,
         mavlink_version: 3,
     })
 }
 
+/// Whether the commander would take an arm now: calibrated, on the ground, the flight not over.
+pub fn armable(l: &Latest) -> bool {
+    l.setpoint
+        .is_some_and(|s| matches!(s.phase, phase::IDLE | phase::ARMED | phase::SPIN_UP))
+}
+
 /// SYS_STATUS: the sensors, their health (the calibration, the estimates' validity, the
-/// range and flow quality), the battery's filtered voltage (remaining: unknown, -1).
+/// range and flow quality; the pre-arm check while an arm would be taken, [`armable`]), the
+/// battery's filtered voltage (remaining: unknown, -1).
 pub fn sys_status(l: &Latest) -> MavMessage {
     use MavSysStatusSensor as S;
     let mut health = S::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
@@ -91,6 +106,9 @@ pub fn sys_status(l: &Latest) -> MavMessage {
     }
     if l.flow.is_some_and(|f| f.valid != 0) {
         health |= S::MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW;
+    }
+    if armable(l) {
+        health |= S::MAV_SYS_STATUS_PREARM_CHECK;
     }
     let volts = l.setpoint.map_or(0.0, |s| s.battery_v);
     if volts > 0.0 {
@@ -107,6 +125,39 @@ pub fn sys_status(l: &Latest) -> MavMessage {
         },
         current_battery: -1,
         battery_remaining: -1,
+        ..Default::default()
+    })
+}
+
+/// GPS_RAW_INT: no GPS (MAVLink's GPS_FIX_TYPE_NO_GPS; the vehicle flies on flow and range),
+/// so a ground station shows the position of GLOBAL_POSITION_INT and waits for no fix.
+pub fn gps_raw_int(l: &Latest) -> MavMessage {
+    MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+        time_usec: l
+            .setpoint
+            .map_or(0, |s| (s.header.tick as f64 * TICK_S * 1e6) as u64),
+        fix_type: GpsFixType::GPS_FIX_TYPE_NO_GPS,
+        eph: u16::MAX,
+        epv: u16::MAX,
+        vel: u16::MAX,
+        cog: u16::MAX,
+        satellites_visible: u8::MAX,
+        ..Default::default()
+    })
+}
+
+/// MISSION_CURRENT: the item flown (or next to fly) of `total`; `flown`: whether the
+/// commander flies the mission (`Some`), and whether it reached every item.
+pub fn mission_current(seq: u16, total: u16, flown: Option<bool>) -> MavMessage {
+    MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA {
+        seq,
+        total,
+        mission_state: match flown {
+            _ if total == 0 => MissionState::MISSION_STATE_NO_MISSION,
+            None => MissionState::MISSION_STATE_NOT_STARTED,
+            Some(false) => MissionState::MISSION_STATE_ACTIVE,
+            Some(true) => MissionState::MISSION_STATE_COMPLETE,
+        },
         ..Default::default()
     })
 }
@@ -208,6 +259,7 @@ pub fn distance_sensor(r: &Range, range_limits: [f64; 2]) -> MavMessage {
         id: 0,
         orientation: MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270,
         covariance: 255,
+        ..Default::default()
     })
 }
 
@@ -233,7 +285,7 @@ pub fn optical_flow(f: &Flow, height: Option<f64>) -> MavMessage {
 }
 
 /// AUTOPILOT_VERSION: what the link can do (MAVLink 2, parameters as C-cast floats,
-/// local position targets).
+/// local position targets, COMMAND_INT, the mission protocol with MISSION_ITEM_INT).
 pub fn autopilot_version(uid: u64) -> MavMessage {
     use MavProtocolCapability as C;
     let v = env!("CARGO_PKG_VERSION")
@@ -245,7 +297,9 @@ pub fn autopilot_version(uid: u64) -> MavMessage {
     MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
         capabilities: C::MAV_PROTOCOL_CAPABILITY_MAVLINK2
             | C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-            | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
+            | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+            | C::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | C::MAV_PROTOCOL_CAPABILITY_MISSION_INT,
         uid,
         // major.minor.patch, release (0xff) in the low byte
         flight_sw_version: v[0] << 24 | v[1] << 16 | v[2] << 8 | 0xff,
@@ -265,14 +319,29 @@ pub fn protocol_version() -> MavMessage {
     })
 }
 
-/// STATUSTEXT: a line for the ground station's log (cut at 50 characters).
-pub fn status_text(severity: MavSeverity, text: &str) -> MavMessage {
-    let mut t = text.to_string();
-    while t.len() > 50 {
-        t.pop();
+/// STATUSTEXT: a line for the ground station's log, in chunks of 50 characters when it is
+/// longer (`id`, non-zero, ties them together; MAVLink's chunked STATUSTEXT).
+pub fn status_text(severity: MavSeverity, text: &str, id: u16) -> Vec<MavMessage> {
+    let mut chunks: Vec<String> = Vec::new();
+    let mut cur = String::new();
+    for ch in text.chars() {
+        if cur.len() + ch.len_utf8() > 50 {
+            chunks.push(std::mem::take(&mut cur));
+        }
+        cur.push(ch);
     }
-    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
-        severity,
-        text: t.as_str().into(),
-    })
+    chunks.push(cur);
+    let one = chunks.len() == 1;
+    chunks
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                severity,
+                text: t.as_str().into(),
+                id: if one { 0 } else { id },
+                chunk_seq: i as u8,
+            })
+        })
+        .collect()
 }
