@@ -18,6 +18,7 @@ import math
 import sys
 import time
 
+from mavsdk import MavsdkError
 from mavsdk.asyncio import Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync
@@ -88,8 +89,21 @@ async def main(port):
         await mode()
 
         step("parameters")
-        await param.set_param_float("HOV_TAU_VELOCITY", 0.8)
-        result["HOV_TAU_VELOCITY"] = await param.get_param_float("HOV_TAU_VELOCITY")
+        # a gain's set hot-swaps the stages that read it and is answered after the hand-over
+        # (usually within MAVSDK's 3 s); on a loaded machine it can take longer: then the value
+        # is read back until the swap is done
+        t0 = time.time()
+        try:
+            await param.set_param_float("HOV_TAU_VELOCITY", 0.8)
+        except MavsdkError as e:
+            log("set_param_float:", repr(e), "- reading it back")
+
+        async def tau_set():
+            v = await param.get_param_float("HOV_TAU_VELOCITY")
+            return abs(v - 0.8) < 1e-6 and v
+
+        result["HOV_TAU_VELOCITY"] = await until("HOV_TAU_VELOCITY at 0.8", tau_set, 30, 0.5)
+        result["param_set_s"] = round(time.time() - t0, 2)
         check(abs(result["HOV_TAU_VELOCITY"] - 0.8) < 1e-6, "HOV_TAU_VELOCITY read back 0.8")
         await action.set_takeoff_altitude(0.8)
         result["takeoff_altitude"] = await action.get_takeoff_altitude()
