@@ -247,7 +247,7 @@ fn serve(
             Ok(a) => {
                 // not flown: the same target is not tried again until it changes
                 flown = Some((target, Instant::now(), false));
-                let _ = answers.send(Answer::Note(format!("target refused: {}", a.text())));
+                let _ = answers.send(Answer::Note(format!("target {}", a.text())));
             }
             Err(e) => {
                 let _ = answers.send(Answer::Note(format!("target not sent: {e}")));
