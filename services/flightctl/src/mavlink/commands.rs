@@ -437,7 +437,7 @@ mod tests {
         let mut m = long(MAV_CMD_DO_SET_MODE, 1.0, f32::NAN);
         m.param2 = 6.0;
         m.param3 = 0.0;
-        assert_eq!(a(m), Action::Mode(Mode::Offboard));
+        assert_eq!(a(m.clone()), Action::Mode(Mode::Offboard));
         m.param2 = 4.0;
         m.param3 = 5.0; // return to launch
         assert!(matches!(
@@ -447,6 +447,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(deprecated)] // the _INT frames: still sent
     fn command_ints_read_their_frame() {
         use MavCmd::*;
         let c = ctx();

@@ -507,6 +507,7 @@ mod tests {
         }
     }
 
+    #[allow(deprecated)] // MAVSDK sends this frame
     fn wp(seq: u16, north: f64, east: f64, up: f32, hold: f32) -> MISSION_ITEM_INT_DATA {
         let g = geo().of([north, east, 0.0]);
         MISSION_ITEM_INT_DATA {
@@ -591,16 +592,11 @@ mod tests {
             gave_up,
             Some(Some(MavMissionResult::MAV_MISSION_OPERATION_CANCELLED))
         );
-        assert_eq!(
-            m.items,
-            first
-                .iter()
-                .map(|i| MISSION_ITEM_INT_DATA {
-                    current: 0,
-                    ..i.clone()
-                })
-                .collect::<Vec<_>>()
-        );
+        // (param4 is NaN, which equals nothing: the items compared by their place)
+        let place = |v: &[MISSION_ITEM_INT_DATA]| {
+            v.iter().map(|i| (i.seq, i.x, i.y, i.z)).collect::<Vec<_>>()
+        };
+        assert_eq!(place(&m.items), place(&first));
         // an unsupported item is refused at once, and the first mission stays
         let mut bad = wp(1, 0.0, 0.0, 0.5, 0.0);
         bad.command = MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH;
@@ -625,6 +621,7 @@ mod tests {
         (delay.param2, delay.param3, delay.param4) = (-1.0, -1.0, -1.0);
         let mut land = wp(3, 0.0, 0.0, 0.0, 0.0);
         land.command = MavCmd::MAV_CMD_NAV_LAND;
+        (land.x, land.y) = (0, 0); // no place: where the vehicle is
         let items = [
             wp(0, 0.5, 0.0, 0.8, 0.5),
             wp(1, 0.5, 0.5, 0.8, 0.5),
@@ -634,7 +631,8 @@ mod tests {
         let p = plan(&items, 0, &geo(), [0.0, 0.0, 0.6], 0.0, 16, |_| true).unwrap();
         assert_eq!(p.waypoints.len(), 3);
         // 0.5 m north is the stack's +x; 0.5 m east its -y
-        assert!((p.waypoints[1][0] - 0.5).abs() < 1e-3 && (p.waypoints[1][1] + 0.5).abs() < 1e-3);
+        // (to 1e-7 degree: a centimetre)
+        assert!((p.waypoints[1][0] - 0.5).abs() < 0.01 && (p.waypoints[1][1] + 0.5).abs() < 0.01);
         assert_eq!(
             p.waypoints[1][4], 2.5,
             "the delay holds at the waypoint before"
