@@ -1,8 +1,8 @@
 //! Where and how a process runs: its CPU (`QUAD_PIN_STAGES`, `QUAD_PIN_OBSERVERS`, the control
 //! chain dealt over the CPUs), its scheduling class (SCHED_BATCH on the stages' shared CPU,
-//! SCHED_FIFO in real time for the plant, the stages and the monitor, taken when the loop starts and given up when it ends) and the CPU
-//! wake-up latency it asks of the kernel, and what the kernel gave a thread. Every `sched_*`
-//! and affinity call of the runtime is here.
+//! SCHED_FIFO in real time for the plant, the stages and the monitor, taken when the loop
+//! starts and given up when it ends), the CPU wake-up latency it asks of the kernel, and what
+//! the kernel gave a thread. Every `sched_*` and affinity call of the runtime is here.
 
 use crate::observer::is_observer;
 use crate::runtime::Runtime;
