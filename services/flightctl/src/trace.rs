@@ -59,6 +59,12 @@ pub struct Metrics {
     pub max_horizontal_m: f64,
     /// True horizontal distance from the start at the end of the hover phase, m.
     pub final_horizontal_m: f64,
+    /// The take-off's horizontal drift: the largest true horizontal distance from the lift-off
+    /// point between lift-off and the first tick within [`HOVER_BAND_M`] of the commanded
+    /// height (the end of the run if it never got there), m.
+    pub takeoff_drift_m: f64,
+    /// From lift-off to that tick, s (none if the vehicle never got within the band).
+    pub takeoff_climb_s: Option<f64>,
     /// RMS errors during HOVER (airborne).
     pub rms_roll_deg: f64,
     pub rms_pitch_deg: f64,
@@ -179,6 +185,9 @@ pub struct Online {
     sq: [f64; 8],
     n: usize,
     takeoff: Option<u64>,
+    /// Where the vehicle lifted off, and the tick it first reached the commanded height.
+    liftoff_xy: Option<[f64; 2]>,
+    climbed: Option<u64>,
     end_tick: u64,
     min_tilt_cos: Option<f64>,
     /// Every tick's estimates and setpoint come before its truth ([`Online::in_order`]).
@@ -292,6 +301,11 @@ impl Online {
         }
         if t.on_ground == 0 && self.takeoff.is_none() {
             self.takeoff = Some(t.header.tick);
+            self.liftoff_xy = Some([t.position[0], t.position[1]]);
+        }
+        if let (Some(p0), None) = (self.liftoff_xy, self.climbed) {
+            let d = ((t.position[0] - p0[0]).powi(2) + (t.position[1] - p0[1]).powi(2)).sqrt();
+            m.takeoff_drift_m = m.takeoff_drift_m.max(d);
         }
         let dxy = ((t.position[0] - start[0]).powi(2) + (t.position[1] - start[1]).powi(2)).sqrt();
         m.max_horizontal_m = m.max_horizontal_m.max(dxy);
@@ -310,6 +324,13 @@ impl Online {
         };
         if sp.phase == phase::LANDED {
             m.landed = true;
+        }
+        if self.climbed.is_none()
+            && t.on_ground == 0
+            && matches!(sp.phase, phase::TAKE_OFF | phase::HOVER)
+            && (t.position[2] - sp.target[2]).abs() <= HOVER_BAND_M
+        {
+            self.climbed = Some(t.header.tick);
         }
         if matches!(sp.phase, phase::LAND | phase::LANDED) {
             self.land_reason = sp.land_reason;
@@ -393,6 +414,10 @@ impl Online {
             .takeoff
             .map(|t0| (self.end_tick - t0) as f64 * TICK_S)
             .unwrap_or(0.0);
+        m.takeoff_climb_s = match (self.takeoff, self.climbed) {
+            (Some(t0), Some(t1)) => Some((t1 - t0) as f64 * TICK_S),
+            _ => None,
+        };
         let rms = |s: f64| if n > 0 { (s / hover_ticks).sqrt() } else { 0.0 };
         let sq = self.sq;
         m.rms_roll_deg = rms(sq[0]).to_degrees();

@@ -1,0 +1,639 @@
+//! `experiment fleet`: every vehicle, not just ours. For each vehicle of the Crazyflie-class
+//! family (`plant::family`, `--vehicle family:N`) a config that holds only what a user can weigh
+//! and measure (the mass from a scale, the arm length from a ruler, the inertia estimated from
+//! both as the course vehicle's scaled by m·l²; everything else the shipped config's), then
+//! `identify` into it (PWM map, κ and thrust curve, motor lag, supply voltage), then the hover
+//! mission over seeds in the vehicle's own world (each seed another unit off its line), on every
+//! core. The table and figures: endurance, largest distance and take-off drift against the
+//! vehicle's properties, the identification's errors, and the envelope in which the stack held.
+//!
+//! The plant's truth is read here only to score (identification errors, the drawn properties
+//! on the figures' axes); the stack flies on the config identify wrote.
+
+use crate::identify::{self, Identified};
+use crate::plot::{self, Series, Style};
+use crate::report::Section;
+use crate::Ctx;
+use anyhow::{Context, Result};
+use flightctl::trace::{Metrics, Online};
+use plant::family::Member;
+use plant::spread::Imperfections;
+use plant::{PlantOptions, Profile, Rig};
+use quad_config::StackConfig;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+/// The seed of the unit the identification runs on (the flights fly units `seeds`).
+const ID_SEED: u64 = 1;
+
+/// The identification's errors on one vehicle, relative.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct IdErrors {
+    /// Largest error of the rotor speed the identified PWM map gives, over PWM 60..255.
+    pub pwm_map: f64,
+    pub kappa: f64,
+    /// Largest of the errors spinning up and down.
+    pub motor_lag: f64,
+}
+
+/// One flight of one vehicle.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Run {
+    pub seed: u64,
+    /// Hover time (within the band of the commanded height), capped at the run length, s.
+    pub hover_s: f64,
+    /// `full`, `low_battery`, `flow_lost`, `collision`, `crash`, `off_height`.
+    pub end: String,
+    /// Largest true horizontal distance from the start during the hover, m.
+    pub max_dist: f64,
+    /// Lift-off to the commanded height: largest horizontal distance from the lift-off point, m.
+    pub takeoff_drift_m: f64,
+    pub takeoff_climb_s: Option<f64>,
+}
+
+impl Run {
+    /// Held: hovered to the end, or landed on low battery; no contact, no crash.
+    pub fn held(&self) -> bool {
+        matches!(self.end.as_str(), "full" | "low_battery")
+    }
+}
+
+/// One vehicle of the fleet.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Vehicle {
+    pub member: Member,
+    pub id_err: IdErrors,
+    pub identified: [f64; 5],
+    pub runs: Vec<Run>,
+}
+
+/// The config a user of vehicle `m` starts from: the shipped vehicle.toml with the mass (a
+/// scale), the arm length (a ruler) and the inertia estimated from both.
+pub fn measured_vehicle(base: &str, m: &Member) -> Result<String> {
+    let s = (m.mass / 0.032) * (m.arm_length / 0.033).powi(2);
+    identify::set_keys(
+        base,
+        &[
+            ("mass", format!("{:.5}", m.mass)),
+            ("arm_length", format!("{:.5}", m.arm_length)),
+            (
+                "inertia",
+                format!(
+                    "[{:.3e}, {:.3e}, {:.3e}]",
+                    16.0e-6 * s,
+                    16.0e-6 * s,
+                    29.0e-6 * s
+                ),
+            ),
+        ],
+    )
+}
+
+/// The identification's errors against vehicle `p`'s unit `seed` (its own κ and lag spread).
+pub fn id_errors(p: &Profile, seed: u64, id: &Identified) -> IdErrors {
+    let unit = Imperfections::draw(p, seed);
+    let kappa = unit.kappa.iter().sum::<f64>() / 4.0;
+    let tau = |k: usize| unit.tau.iter().map(|t| t[k]).sum::<f64>() / 4.0;
+    let pwm_map = (0..=39)
+        .map(|i| 60.0 + 195.0 * i as f64 / 39.0)
+        .map(|pwm| {
+            let truth = p.omega_from_pwm(pwm);
+            let idd = (pwm - id.pwm_offset) / id.pwm_slope;
+            ((idd - truth) / truth).abs()
+        })
+        .fold(0.0, f64::max);
+    IdErrors {
+        pwm_map,
+        kappa: (id.kappa / kappa - 1.0).abs(),
+        motor_lag: (id.motor_tau_up / tau(0) - 1.0)
+            .abs()
+            .max((id.motor_tau_down / tau(1) - 1.0).abs()),
+    }
+}
+
+/// The hover mission of `cfg` on `profile`'s unit `seed` for `run_s` (the hover experiment's
+/// scoring, plus the take-off's drift).
+pub fn fly(profile: &Profile, cfg: &StackConfig, seed: u64, run_s: f64) -> (Run, Metrics) {
+    let cfg = cfg
+        .with_overrides(&[format!("mission.hover_s={run_s}")])
+        .expect("hover_s override");
+    let f = crate::flight::Flight::new(
+        profile.clone(),
+        PlantOptions {
+            seed,
+            noise: true,
+            rig: Rig::Free,
+        },
+        cfg,
+        run_s + 10.0,
+    );
+    let mut start = None;
+    let mut max_dist: f64 = 0.0;
+    let mut hover_start: Option<f64> = None;
+    let mut score = Online::in_order();
+    f.fly(|k| {
+        score.attitude(&k.out.attitude);
+        if let Some(h) = &k.out.height {
+            score.height(h);
+        }
+        score.setpoint(&k.out.control.setpoint);
+        score.motor(&k.out.pwm);
+        score.truth(&k.frame.truth);
+        let p = k.frame.truth.position;
+        let s = *start.get_or_insert(p);
+        if k.out.control.setpoint.phase == ipc_types::phase::HOVER {
+            hover_start.get_or_insert(k.t);
+            max_dist = max_dist.max(((p[0] - s[0]).powi(2) + (p[1] - s[1]).powi(2)).sqrt());
+        }
+    });
+    let m = score.finish();
+    let (hover_s, end) = match (&m.failure, hover_start) {
+        (Some(f), Some(t0)) => ((f.time_s - t0).clamp(0.0, run_s), f.reason.clone()),
+        (Some(f), None) => (0.0, f.reason.clone()),
+        (None, _) if matches!(m.end_reason.as_str(), "low_battery" | "flow_lost") => {
+            (m.hover_s, m.end_reason.clone())
+        }
+        (None, _) => (m.hover_s.min(run_s), "full".to_string()),
+    };
+    let run = Run {
+        seed,
+        hover_s: hover_s.min(run_s),
+        end,
+        max_dist,
+        takeoff_drift_m: m.takeoff_drift_m,
+        takeoff_climb_s: m.takeoff_climb_s,
+    };
+    (run, m)
+}
+
+/// Runs `jobs` on every core, in any order; the results in the jobs' order.
+fn parallel<J: Sync, R: Send>(
+    jobs: &[J],
+    msg: &str,
+    bar: bool,
+    f: impl Fn(&J) -> R + Sync,
+) -> Vec<R> {
+    let pb = crate::progress(jobs.len() as u64, msg, bar);
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<R>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|sc| {
+        for _ in 0..crate::workers() {
+            sc.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(j) = jobs.get(i) else { break };
+                let r = f(j);
+                out.lock().expect("results")[i] = Some(r);
+                pb.inc(1);
+            });
+        }
+    });
+    pb.finish_and_clear();
+    out.into_inner()
+        .expect("results")
+        .into_iter()
+        .map(|r| r.expect("every job ran"))
+        .collect()
+}
+
+/// Identifies vehicle `index` from its measured config into `dir` (vehicle.toml and the shipped
+/// gains.toml); returns the identification and the loaded config.
+pub fn identify_into(
+    index: u64,
+    shipped: &Path,
+    dir: &Path,
+    quick: bool,
+) -> Result<(Identified, StackConfig)> {
+    let profile = plant::family::profile(index)?;
+    let m = Member::draw(index);
+    let base = std::fs::read_to_string(shipped.join("vehicle.toml"))
+        .with_context(|| format!("reading {}", shipped.join("vehicle.toml").display()))?;
+    let measured = measured_vehicle(&base, &m)?;
+    let cfg0: quad_config::Vehicle = quad_config::parse_toml(&measured, "measured vehicle.toml")?;
+    let id = identify::identify(&profile, cfg0.mass, cfg0.gravity, ID_SEED, quick);
+    std::fs::create_dir_all(dir)?;
+    identify::write_vehicle(
+        &measured,
+        &id,
+        &format!("family:{index}"),
+        &dir.join("vehicle.toml"),
+    )?;
+    std::fs::copy(shipped.join("gains.toml"), dir.join("gains.toml"))
+        .with_context(|| format!("copying gains.toml into {}", dir.display()))?;
+    let cfg = StackConfig::load_dir(dir)?;
+    Ok((id, cfg))
+}
+
+/// The fleet: `vehicles` identified and flown over `seeds` for `run_s`.
+pub fn fleet(
+    shipped: &Path,
+    configs: &Path,
+    vehicles: &[u64],
+    seeds: &[u64],
+    run_s: f64,
+    quick_id: bool,
+    bar: bool,
+) -> Result<Vec<Vehicle>> {
+    let ids = parallel(vehicles, "identify", bar, |&n| {
+        identify_into(n, shipped, &configs.join(format!("family_{n}")), quick_id)
+    });
+    let ids: Vec<(Identified, StackConfig)> = ids.into_iter().collect::<Result<_>>()?;
+    let profiles: Vec<Profile> = vehicles
+        .iter()
+        .map(|&n| plant::family::profile(n))
+        .collect::<Result<_>>()?;
+    let jobs: Vec<(usize, u64)> = (0..vehicles.len())
+        .flat_map(|v| seeds.iter().map(move |s| (v, *s)))
+        .collect();
+    let runs = parallel(&jobs, "fleet hover", bar, |&(v, seed)| {
+        fly(&profiles[v], &ids[v].1, seed, run_s).0
+    });
+    Ok(vehicles
+        .iter()
+        .enumerate()
+        .map(|(v, &n)| {
+            let id = &ids[v].0;
+            Vehicle {
+                member: Member::draw(n),
+                id_err: id_errors(&profiles[v], ID_SEED, id),
+                identified: [
+                    id.pwm_offset,
+                    id.pwm_slope,
+                    id.kappa,
+                    id.motor_tau_up,
+                    id.motor_tau_down,
+                ],
+                runs: jobs
+                    .iter()
+                    .zip(&runs)
+                    .filter(|((j, _), _)| *j == v)
+                    .map(|(_, r)| r.clone())
+                    .collect(),
+            }
+        })
+        .collect())
+}
+
+/// The q-quantile (0..1) of `x` (nearest rank); NaN for none.
+pub fn quantile(x: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = x.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+    v[i]
+}
+
+/// The range of a property over the vehicles every run of which held.
+fn held_range(fleet: &[Vehicle], f: impl Fn(&Member) -> f64) -> (f64, f64) {
+    fleet
+        .iter()
+        .filter(|v| v.runs.iter().all(Run::held))
+        .map(|v| f(&v.member))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+            (lo.min(x), hi.max(x))
+        })
+}
+
+pub fn run(ctx: &Ctx) -> Result<Section> {
+    let (n, n_seeds, run_s) = if ctx.quick {
+        (6, 2, 60.0)
+    } else {
+        (100, 3, 600.0)
+    };
+    let vehicles: Vec<u64> = (0..n).collect();
+    let seeds: Vec<u64> = (ctx.seed..ctx.seed + n_seeds).collect();
+    let dir = ctx.out_dir.join("fleet");
+    std::fs::create_dir_all(&dir)?;
+    let configs = std::env::temp_dir().join(format!("quad-fleet-{}", std::process::id()));
+    println!(
+        "fleet — {n} vehicles of the family, identified, then {n_seeds} seeds × {run_s} s each, {} workers",
+        crate::workers()
+    );
+    let t0 = std::time::Instant::now();
+    let fl = fleet(
+        &ctx.config_dir,
+        &configs,
+        &vehicles,
+        &seeds,
+        run_s,
+        false,
+        true,
+    )?;
+    let wall = t0.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&configs);
+    let section = report(ctx, &dir, &fl, &seeds, run_s, wall)?;
+    std::fs::write(dir.join("fleet.json"), serde_json::to_string_pretty(&fl)?)?;
+    Ok(section)
+}
+
+fn report(
+    ctx: &Ctx,
+    dir: &Path,
+    fl: &[Vehicle],
+    seeds: &[u64],
+    run_s: f64,
+    wall: f64,
+) -> Result<Section> {
+    let runs: Vec<(&Vehicle, &Run)> = fl
+        .iter()
+        .flat_map(|v| v.runs.iter().map(move |r| (v, r)))
+        .collect();
+    let total = runs.len();
+    let held = runs.iter().filter(|(_, r)| r.held()).count();
+    let contact = runs
+        .iter()
+        .filter(|(_, r)| matches!(r.end.as_str(), "collision" | "crash"))
+        .count();
+    let dists: Vec<f64> = runs.iter().map(|(_, r)| r.max_dist).collect();
+    let drifts: Vec<f64> = runs.iter().map(|(_, r)| r.takeoff_drift_m).collect();
+    let worst = |f: fn(&IdErrors) -> f64| fl.iter().map(|v| f(&v.id_err)).fold(0.0, f64::max);
+    let (e_pwm, e_k, e_tau) = (
+        worst(|e| e.pwm_map),
+        worst(|e| e.kappa),
+        worst(|e| e.motor_lag),
+    );
+    for v in fl {
+        let m = &v.member;
+        println!(
+            "  family:{:<3} m {:4.1} g  l {:4.1} mm  κ {:.2e}  τ {:3.0}/{:3.0} ms  k {:.3}  T/W {:.2} | id err pwm {:.2} % κ {:.2} % τ {:.2} % | {}",
+            m.index,
+            m.mass * 1e3,
+            m.arm_length * 1e3,
+            m.kappa,
+            m.tau_up * 1e3,
+            m.tau_down * 1e3,
+            m.yaw_torque_ratio,
+            m.thrust_to_weight,
+            v.id_err.pwm_map * 100.0,
+            v.id_err.kappa * 100.0,
+            v.id_err.motor_lag * 100.0,
+            v.runs
+                .iter()
+                .map(|r| format!(
+                    "{} {:.0} s d {:.2} to {:.2}",
+                    r.end, r.hover_s, r.max_dist, r.takeoff_drift_m
+                ))
+                .collect::<Vec<_>>()
+                .join("; ")
+        );
+    }
+    println!("  fleet wall time {wall:.0} s");
+
+    // figures: each run against its vehicle's properties
+    let pts = |x: fn(&Member) -> f64, y: fn(&Run) -> f64, ok: bool| -> Vec<(f64, f64)> {
+        runs.iter()
+            .filter(|(_, r)| r.held() == ok)
+            .map(|(v, r)| (x(&v.member), y(r)))
+            .collect()
+    };
+    let figure = |name: &str,
+                  title: &str,
+                  xl: &str,
+                  yl: &str,
+                  x: fn(&Member) -> f64,
+                  y: fn(&Run) -> f64|
+     -> Result<PathBuf> {
+        let (a, b) = (pts(x, y, true), pts(x, y, false));
+        let p = dir.join(name);
+        plot::points(
+            &p,
+            title,
+            xl,
+            yl,
+            &[
+                Series {
+                    label: "held",
+                    points: &a,
+                },
+                Series {
+                    label: "did not hold",
+                    points: &b,
+                },
+            ],
+        )?;
+        Ok(p)
+    };
+    let f1 = figure(
+        "fleet_distance_lag.png",
+        "Largest distance from the start against the motor lag",
+        "motor lag spinning up [ms]",
+        "largest horizontal distance [m]",
+        |m| m.tau_up * 1e3,
+        |r| r.max_dist,
+    )?;
+    let f2 = figure(
+        "fleet_takeoff_mass.png",
+        "Take-off drift (lift-off to the commanded height) against the mass",
+        "mass [g]",
+        "take-off horizontal drift [m]",
+        |m| m.mass * 1e3,
+        |r| r.takeoff_drift_m,
+    )?;
+    let f3 = figure(
+        "fleet_endurance_mass.png",
+        "Endurance against the mass (heavier vehicles land on low battery)",
+        "mass [g]",
+        "hover time in the band [s]",
+        |m| m.mass * 1e3,
+        |r| r.hover_s,
+    )?;
+    let f4 = figure(
+        "fleet_distance_yaw.png",
+        "Largest distance against the yaw torque ratio (the config keeps 0.01 m)",
+        "yaw torque / thrust [m]",
+        "largest horizontal distance [m]",
+        |m| m.yaw_torque_ratio,
+        |r| r.max_dist,
+    )?;
+    let errs: Vec<[(f64, f64); 3]> = fl
+        .iter()
+        .map(|v| {
+            let i = v.member.index as f64;
+            [
+                (i, v.id_err.pwm_map * 100.0),
+                (i, v.id_err.kappa * 100.0),
+                (i, v.id_err.motor_lag * 100.0),
+            ]
+        })
+        .collect();
+    let col = |k: usize| errs.iter().map(|e| e[k]).collect::<Vec<_>>();
+    let (c0, c1, c2) = (col(0), col(1), col(2));
+    let f5 = dir.join("fleet_identification.png");
+    plot::mixed(
+        &f5,
+        "Identification errors over the fleet",
+        "vehicle",
+        "error [%]",
+        &[
+            (
+                Series {
+                    label: "PWM map (rotor speed, PWM 60-255)",
+                    points: &c0,
+                },
+                Style::Points,
+            ),
+            (
+                Series {
+                    label: "κ",
+                    points: &c1,
+                },
+                Style::Points,
+            ),
+            (
+                Series {
+                    label: "motor lag (up or down)",
+                    points: &c2,
+                },
+                Style::Points,
+            ),
+        ],
+    )?;
+
+    let mut s = Section::new(
+        "fleet",
+        "Fleet — every vehicle of the family, identified and flown",
+    );
+    s.row(
+        "runs that held",
+        "—",
+        format!(
+            "{held}/{total} ({:.1} %)",
+            100.0 * held as f64 / total.max(1) as f64
+        ),
+        &format!(
+            "{} vehicles × {} seeds × {run_s:.0} s: hovered to the end or landed on low battery; \
+             {contact} with wall contact or a crash",
+            fl.len(),
+            seeds.len()
+        ),
+    );
+    s.row(
+        "largest distance from the start",
+        "—",
+        format!(
+            "median {:.2} m, p95 {:.2} m, max {:.2} m",
+            quantile(&dists, 0.5),
+            quantile(&dists, 0.95),
+            quantile(&dists, 1.0)
+        ),
+        "per run, during the hover",
+    );
+    s.row(
+        "take-off drift",
+        "—",
+        format!(
+            "median {:.3} m, p95 {:.3} m, max {:.3} m",
+            quantile(&drifts, 0.5),
+            quantile(&drifts, 0.95),
+            quantile(&drifts, 1.0)
+        ),
+        "lift-off to the commanded height: largest horizontal distance from the lift-off point",
+    );
+    s.row(
+        "identification errors (worst vehicle)",
+        "—",
+        format!(
+            "PWM map {:.2} %, κ {:.2} %, motor lag {:.2} %",
+            e_pwm * 100.0,
+            e_k * 100.0,
+            e_tau * 100.0
+        ),
+        "against the identified unit's own κ and lag (its spread included)",
+    );
+    let rng = |f: fn(&Member) -> f64, scale: f64, unit: &str| {
+        let (lo, hi) = held_range(fl, f);
+        format!("{:.1}–{:.1} {unit}", lo * scale, hi * scale)
+    };
+    s.row(
+        "envelope held (every seed)",
+        "—",
+        format!(
+            "mass {}, arm {}, motor lag {}, κ {}",
+            rng(|m| m.mass, 1e3, "g"),
+            rng(|m| m.arm_length, 1e3, "mm"),
+            rng(|m| m.tau_up.max(m.tau_down), 1e3, "ms"),
+            rng(|m| m.kappa, 1e8, "e-8")
+        ),
+        "the ranges of the vehicles every run of which held",
+    );
+    let failed: Vec<String> = fl
+        .iter()
+        .filter(|v| !v.runs.iter().all(Run::held))
+        .map(|v| {
+            let m = &v.member;
+            format!(
+                "`family:{}` ({:.1} g, {:.1} mm, τ {:.0}/{:.0} ms, κ {:.2e}, k {:.3} m: {})",
+                m.index,
+                m.mass * 1e3,
+                m.arm_length * 1e3,
+                m.tau_up * 1e3,
+                m.tau_down * 1e3,
+                m.kappa,
+                m.yaw_torque_ratio,
+                v.runs
+                    .iter()
+                    .filter(|r| !r.held())
+                    .map(|r| format!("seed {} {} after {:.0} s", r.seed, r.end, r.hover_s))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })
+        .collect();
+    s.text =
+        format!(
+        "Vehicles 0–{} of the Crazyflie-class family (`plant/src/family.rs`: mass 27–45 g, arm \
+         30–46 mm, inertia from m·l², κ 1.6–5.5e-8, a PWM map for a thrust-to-weight ratio of \
+         1.9–2.6, motor lag 20–140 ms up and 0.75–2 times that down, yaw ratio 0.006–0.034 m, \
+         up to 20 % thrust lost at full throttle; each in `indoor`'s room, sensors, spreads and \
+         faults with a draft of 0–0.25 m/s, turbulence σ 0.05–0.2 m/s and 0.5–2 gusts a minute). \
+         Each vehicle's config started from the shipped one with only the mass, the arm length \
+         and the inertia estimated from both; `identify` (the full motor-stand sweep, pendulum and \
+         motor steps, on unit {ID_SEED}) wrote the rest; the gains are the shipped gains.toml. \
+         Then the hover mission ({run_s:.0} s) on units {:?}, in the in-process harness on {} \
+         threads; the whole run took {wall:.0} s of wall time. {}\n",
+        fl.len().saturating_sub(1),
+        seeds,
+        crate::workers(),
+        if failed.is_empty() {
+            "Every run held.".to_string()
+        } else {
+            format!("The vehicles that did not hold every run: {}.", failed.join("; "))
+        }
+    );
+    s.figures = [f1, f2, f3, f4, f5]
+        .iter()
+        .map(|f| f.strip_prefix(&ctx.out_dir).unwrap_or(f).to_path_buf())
+        .collect();
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_are_nearest_rank() {
+        let x: Vec<f64> = (1..=100).map(|i| i as f64).collect();
+        assert_eq!(quantile(&x, 0.5), 50.0);
+        assert_eq!(quantile(&x, 0.95), 95.0);
+        assert_eq!(quantile(&x, 1.0), 100.0);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn the_measured_config_holds_only_the_scale_and_the_ruler() {
+        let base =
+            std::fs::read_to_string(StackConfig::default_dir().join("vehicle.toml")).unwrap();
+        let m = Member::draw(3);
+        let text = measured_vehicle(&base, &m).unwrap();
+        let v: quad_config::Vehicle = quad_config::parse_toml(&text, "t").unwrap();
+        let shipped: quad_config::Vehicle = quad_config::parse_toml(&base, "t").unwrap();
+        assert!((v.mass - m.mass).abs() < 1e-5 && (v.arm_length - m.arm_length).abs() < 1e-5);
+        // the actuator stays the shipped one until identify writes it
+        assert_eq!(v.kappa, shipped.kappa);
+        assert_eq!(v.motor_tau_up, shipped.motor_tau_up);
+        assert_eq!(v.yaw_torque_ratio, shipped.yaw_torque_ratio);
+    }
+}
