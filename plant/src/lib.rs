@@ -19,4 +19,6 @@ pub use sim::{Frame, Plant, PlantOptions, Rig};
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
+mod tests_fidelity;
+#[cfg(test)]
 mod tests_world;

@@ -61,6 +61,16 @@ pub struct Motor {
     pub imbalance_accel: [f64; 4],
     #[serde(default)]
     pub imbalance_gyro: [f64; 4],
+    /// Speed-dependent lag (drone-models' identified rotor model): dΩ/dt = (c − Ω)/τ +
+    /// b·(c² − Ω²), `[b_up, b_down]` in 1/(rad/s · s), the direction's τ `tau_up`/`tau_down`
+    /// (which may be `inf` where that direction's b > 0: a lag from the quadratic term alone).
+    /// Absent or zero: the first-order lag of τ alone.
+    #[serde(default)]
+    pub lag_quadratic: [f64; 2],
+    /// Rotor inertia about its spin axis, kg m²: the reaction torque of rotor acceleration and
+    /// the gyroscopic torque of the rotors' angular momentum. Absent or 0: off.
+    #[serde(default)]
+    pub rotor_inertia: f64,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -72,6 +82,16 @@ pub struct Aero {
     pub ground_effect_height: f64,
     pub ground_effect_max: f64,
     pub rotor_height: f64,
+    /// Rotor drag at each hub from the hub's own air-relative velocity, the body's rotation
+    /// included (rotorpy's H force, `−Ω_i·K·(v + ω × r_i)` at r_i, with its moment). Absent or
+    /// false: one drag force at the centre of mass from the body's velocity alone.
+    #[serde(default)]
+    pub hub_drag: bool,
+    /// Yaw torque from rotor speed, k·κ·Ω², as a rotor's drag torque is (true), or k·T from the
+    /// thrust, which grows in ground effect and shrinks with the high-throttle loss (false,
+    /// absent).
+    #[serde(default)]
+    pub yaw_torque_from_speed: bool,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -209,16 +229,17 @@ impl Profile {
     }
 
     /// Names of the built-in profiles.
-    pub const BUILT_IN: [&'static str; 4] = ["course", "mismatch", "indoor", "gusty"];
+    pub const BUILT_IN: [&'static str; 5] = ["course", "mismatch", "indoor", "gusty", "writeup"];
 
-    /// A profile by name (`course`, `mismatch`, `indoor`, `gusty`: built in) or by path to a
-    /// TOML file.
+    /// A profile by name (`course`, `mismatch`, `indoor`, `gusty`, `writeup`: built in) or by
+    /// path to a TOML file.
     pub fn named(v: &str) -> anyhow::Result<Profile> {
         match v {
             "course" => parse_toml(COURSE, "plant/profiles/course.toml"),
             "mismatch" => parse_toml(MISMATCH, "plant/profiles/mismatch.toml"),
             "indoor" => parse_toml(INDOOR, "plant/profiles/indoor.toml"),
             "gusty" => parse_toml(GUSTY, "plant/profiles/gusty.toml"),
+            "writeup" => parse_toml(WRITEUP, "plant/profiles/writeup.toml"),
             path => Profile::load(Path::new(path)),
         }
         .and_then(|p: Profile| {
@@ -241,8 +262,6 @@ impl Profile {
             ("body.yaw_torque_ratio", self.body.yaw_torque_ratio),
             ("motor.pwm_slope", self.motor.pwm_slope),
             ("motor.kappa", self.motor.kappa),
-            ("motor.tau_up", self.motor.tau_up),
-            ("motor.tau_down", self.motor.tau_down),
             ("imu.hover_rotor_speed", self.imu.hover_rotor_speed),
             ("range.max_m", self.range.max_m),
             ("flow.rad_per_count", self.flow.rad_per_count),
@@ -252,6 +271,37 @@ impl Profile {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("key `{k}` must be a positive number, got {v}"));
             }
+        }
+        let lq = self.motor.lag_quadratic;
+        for (i, (k, tau)) in [
+            ("motor.tau_up", self.motor.tau_up),
+            ("motor.tau_down", self.motor.tau_down),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            if !(lq[i].is_finite() && lq[i] >= 0.0) {
+                return Err(format!(
+                    "key `motor.lag_quadratic` must hold two numbers ≥ 0 (up, down), got {lq:?}"
+                ));
+            }
+            let ok = tau > 0.0 && (tau.is_finite() || (tau == f64::INFINITY && lq[i] > 0.0));
+            if !ok {
+                return Err(format!(
+                    "key `{k}` must be a positive number (or inf where `motor.lag_quadratic` \
+                     of that direction is > 0), got {tau}"
+                ));
+            }
+        }
+        if !(self.motor.rotor_inertia.is_finite()
+            && self.motor.rotor_inertia >= 0.0
+            && self.motor.rotor_inertia < self.body.inertia[2][2])
+        {
+            return Err(format!(
+                "key `motor.rotor_inertia` must be a number ≥ 0 kg m² below the body's yaw \
+                 inertia, got {}",
+                self.motor.rotor_inertia
+            ));
         }
         for (i, s) in self.room.size.iter().enumerate() {
             if !(s.is_finite() && *s > 2.0 * self.body.collision_radius) {
@@ -395,6 +445,7 @@ pub const COURSE: &str = include_str!("../profiles/course.toml");
 pub const MISMATCH: &str = include_str!("../profiles/mismatch.toml");
 pub const INDOOR: &str = include_str!("../profiles/indoor.toml");
 pub const GUSTY: &str = include_str!("../profiles/gusty.toml");
+pub const WRITEUP: &str = include_str!("../profiles/writeup.toml");
 
 impl Profile {
     /// Text of the built-in course profile.

@@ -115,6 +115,17 @@ pub struct Plant {
     lag: [[[f64; 2]; 2]; 4],
     /// κ per rotor, N/(rad/s)².
     kappa: [f64; 4],
+    /// Whether any rotor's lag has a quadratic term (`motor.lag_quadratic`).
+    lag_quad: bool,
+    /// This tick's rotor-speed commands, rad/s, and each rotor's lag rates for the direction it
+    /// moves in this tick: (1/τ, b) of dΩ/dt = (c − Ω)/τ + b·(c² − Ω²).
+    cmd: [f64; 4],
+    lag_rates: [(f64, f64); 4],
+    /// The exact quadratic lag's factors for half and whole a substep this tick, per rotor:
+    /// (λ, expm1(λt)/λ) with λ = 1/τ + 2bc ([`Plant::omega_at`]).
+    quad_tick: [[(f64, f64); 2]; 4],
+    /// The rotors' positions (hubs) in body axes, m.
+    hubs: [Vector3<f64>; 4],
     /// Torque per newton of total thrust from the centre-of-mass offset (None: no offset).
     com_torque: Option<Vector3<f64>>,
     /// The vehicle's imperfections as drawn (fixed for the run).
@@ -388,11 +399,20 @@ impl Plant {
             (2.0 * imu.accel_sigma_off.powi(2), 2.0 * vib2)
         });
         let walk_sigma = imu.gyro_bias_walk * (ipc_types::TICK_S / IMU_PER_TICK as f64).sqrt();
+        let l = profile.body.arm_length;
+        let hubs = [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)]
+            .map(|(x, y)| Vector3::new(x * l, y * l, 0.0));
+        let lag_quad = imp.lag_quadratic.iter().flatten().any(|b| *b > 0.0);
         let mut plant = Plant {
             profile,
             substeps,
             lag,
             kappa: imp.kappa,
+            lag_quad,
+            cmd: [0.0; 4],
+            lag_rates: [(0.0, 0.0); 4],
+            quad_tick: [[(0.0, 0.0); 2]; 4],
+            hubs,
             com_torque,
             imp,
             air,
@@ -453,6 +473,21 @@ impl Plant {
     pub(crate) fn use_general_inertia(&mut self) {
         self.j_diag = None;
         self.last_deriv = None;
+    }
+
+    /// Tests: the body's acceleration and angular acceleration at the current state, rotor
+    /// speeds and this tick's command (`cmd`, rad/s per rotor).
+    #[cfg(test)]
+    pub(crate) fn accelerations(
+        &mut self,
+        w: [f64; 3],
+        cmd: [f64; 4],
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        self.body.w = v3(w);
+        self.last_deriv = None;
+        self.set_command(&cmd);
+        let d = self.deriv(&self.body, &self.omega);
+        (d.dv, d.dw)
     }
 
     /// Tests: the general drag path even for a drag that is the same along body x and y.
@@ -522,6 +557,13 @@ impl Plant {
     pub fn wind(&self) -> [f64; 3] {
         self.wind.into()
     }
+    /// A steady wind in place of the still air of a plant without its air model (noise off, or
+    /// a profile without `[air]`), world frame, m/s: scripted experiments and the peer test.
+    /// A plant with its air model overwrites it every tick.
+    pub fn set_steady_wind(&mut self, wind: [f64; 3]) {
+        self.wind = v3(wind);
+        self.last_deriv = None;
+    }
     /// The vehicle's imperfections as drawn for this run.
     pub fn imperfections(&self) -> &Imperfections {
         &self.imp
@@ -575,6 +617,11 @@ impl Plant {
             l * (-t[0] - t[1] + t[2] + t[3]),
             k * (t[0] - t[1] + t[2] - t[3]),
         );
+        if self.profile.aero.yaw_torque_from_speed {
+            // a rotor's drag torque follows its speed, not its thrust's ground-effect gain
+            let q: [f64; 4] = std::array::from_fn(|i| self.kappa[i] * om[i] * om[i]);
+            torque.z = k * (q[0] - q[1] + q[2] - q[3]);
+        }
         if let Some(c) = &self.com_torque {
             torque += c * t.iter().sum::<f64>();
         }
@@ -638,9 +685,96 @@ impl Plant {
         // one rotation matrix for both rotations (body → world force, world → body velocity);
         // exact for the RK4 stages' quaternions too, which are not normalised ([`Plant::stage`])
         let rot = rotation_of(b.q.quaternion());
-        let (t, tau) = (r.t, r.torque);
+        let (t, mut tau) = (r.t, r.torque);
         let gravity = Vector3::new(0.0, 0.0, GRAVITY);
-        let dv = match self.drag_axisym {
+        let m = &self.profile.motor;
+        if m.rotor_inertia > 0.0 {
+            tau += self.rotor_inertia_torque(&b.w, om);
+        }
+        let dv = if self.profile.aero.hub_drag {
+            let v_body = rot.tr_mul(&(b.v - self.wind));
+            let (f_hub, tau_hub) = self.hub_drag(&v_body, &b.w, om);
+            tau += tau_hub;
+            let f_body = Vector3::new(0.0, 0.0, t.iter().sum()) + f_hub;
+            (rot * f_body) * self.inv_mass - gravity
+        } else {
+            self.dv_centre_drag(b, &rot, om, r, &gravity)
+        };
+        let dw = match &self.j_diag {
+            // a diagonal inertia (the course vehicle): 6 products instead of two 3×3 ones
+            Some((j, jinv)) => jinv.component_mul(&(tau - b.w.cross(&j.component_mul(&b.w)))),
+            None => self.jinv * (tau - b.w.cross(&(self.j * b.w))),
+        };
+        let dq = b.q.into_inner() * Quaternion::new(0.0, b.w.x, b.w.y, b.w.z) * 0.5;
+        (
+            t,
+            Deriv {
+                dp: b.v,
+                dv,
+                dq,
+                dw,
+            },
+        )
+    }
+
+    /// Rotor drag at each hub (rotorpy's H force): H_i = −Ω_i·K·(v + ω × r_i) at hub r_i, its
+    /// sum and moment about the centre of mass, body axes.
+    fn hub_drag(
+        &self,
+        v_body: &Vector3<f64>,
+        w: &Vector3<f64>,
+        om: &[f64; 4],
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let k = v3(self.profile.aero.drag);
+        let (mut f, mut tau) = (Vector3::zeros(), Vector3::zeros());
+        for (r, o) in self.hubs.iter().zip(om) {
+            let u = v_body + w.cross(r);
+            let h = -k.component_mul(&u) * *o;
+            f += h;
+            tau += r.cross(&h);
+        }
+        (f, tau)
+    }
+
+    /// Rate of change of each rotor's speed at speeds `om` under this tick's command.
+    fn rotor_accel(&self, om: &[f64; 4]) -> [f64; 4] {
+        std::array::from_fn(|i| {
+            let (inv_tau, b) = self.lag_rates[i];
+            let (c, o) = (self.cmd[i], om[i]);
+            let lin = if inv_tau > 0.0 {
+                (c - o) * inv_tau
+            } else {
+                0.0
+            };
+            lin + b * (c * c - o * o)
+        })
+    }
+
+    /// Torque of the rotors' inertia J_r on the body: the reaction to their acceleration about
+    /// body z, J_r·Σ s_i·Ω̇_i, and the gyroscopic torque −ω × ΣH_i of their angular momentum
+    /// H_i = −s_i·J_r·Ω_i·e_z (s = +1, −1, +1, −1: rotor 1's drag torque on the body is +z, so
+    /// it spins about −z).
+    fn rotor_inertia_torque(&self, w: &Vector3<f64>, om: &[f64; 4]) -> Vector3<f64> {
+        let jr = self.profile.motor.rotor_inertia;
+        let acc = self.rotor_accel(om);
+        let h = om[0] - om[1] + om[2] - om[3];
+        let dh = acc[0] - acc[1] + acc[2] - acc[3];
+        Vector3::new(jr * h * w.y, -jr * h * w.x, jr * dh)
+    }
+
+    /// The body's acceleration with the drag at the centre of mass from its velocity alone.
+    #[inline(always)]
+    fn dv_centre_drag(
+        &self,
+        b: &Body,
+        rot: &Matrix3<f64>,
+        om: &[f64; 4],
+        r: &Rotors,
+        gravity: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        let t = r.t;
+        let gravity = *gravity;
+        match self.drag_axisym {
             // K = diag(a, a, c): the drag R·(−K·Rᵀv)·ΣΩ in world axes is −ΣΩ·(a·v + (c − a)·z·(z·v)),
             // z = R·e_z the body's z axis (R·Rᵀ = I). The velocity's own chain through a stage is
             // then one dot product; it was Rᵀv, the drag and R·f one after another, 16 stages a
@@ -658,22 +792,7 @@ impl Plant {
                 let (_, f_body, _) = self.forces_body(&rot.tr_mul(&(b.v - self.wind)), om, r);
                 (rot * f_body) * self.inv_mass - gravity
             }
-        };
-        let dw = match &self.j_diag {
-            // a diagonal inertia (the course vehicle): 6 products instead of two 3×3 ones
-            Some((j, jinv)) => jinv.component_mul(&(tau - b.w.cross(&j.component_mul(&b.w)))),
-            None => self.jinv * (tau - b.w.cross(&(self.j * b.w))),
-        };
-        let dq = b.q.into_inner() * Quaternion::new(0.0, b.w.x, b.w.y, b.w.z) * 0.5;
-        (
-            t,
-            Deriv {
-                dp: b.v,
-                dv,
-                dq,
-                dw,
-            },
-        )
+        }
     }
 
     /// An RK4 stage's state, `b + h·d`. Its quaternion is left as it is, off unit length by
@@ -693,6 +812,17 @@ impl Plant {
     /// Rotor speeds half (`at = 0`) or a whole (`at = 1`) substep in (exact first-order lag
     /// towards `cmd`).
     fn omega_at(&self, start: &[f64; 4], cmd: &[f64; 4], at: usize) -> [f64; 4] {
+        if self.lag_quad {
+            // e = c − Ω obeys e' = −λe + b·e² (λ = 1/τ + 2bc): e(t) = e₀ / (E − b·e₀·g) with
+            // g = expm1(λt)/λ, E = 1 + λg (a logistic decay; the denominator stays positive,
+            // so e keeps its sign and the direction of a tick holds through it)
+            return std::array::from_fn(|i| {
+                let (_, b) = self.lag_rates[i];
+                let (lam, g) = self.quad_tick[i][at];
+                let e0 = cmd[i] - start[i];
+                cmd[i] - e0 / (1.0 + lam * g - b * e0 * g)
+            });
+        }
         std::array::from_fn(|i| {
             let lag = if cmd[i] >= start[i] {
                 self.lag[i][0][at]
@@ -729,6 +859,7 @@ impl Plant {
         } else {
             cmd
         };
+        self.set_command(&cmd);
         if let Some(air) = self.air.as_mut() {
             let t = self.tick as f64 * ipc_types::TICK_S;
             self.wind = Vector3::from(air.step(t, ipc_types::TICK_S, self.body.p.z));
@@ -772,6 +903,34 @@ impl Plant {
         self.tick += 1;
         self.make_frame();
         &self.last_frame
+    }
+
+    /// This tick's rotor commands: each rotor's lag rates for the direction it moves in, and the
+    /// exact quadratic lag's factors.
+    fn set_command(&mut self, cmd: &[f64; 4]) {
+        self.cmd = *cmd;
+        let h = ipc_types::TICK_S / self.substeps as f64;
+        for i in 0..4 {
+            let dir = usize::from(cmd[i] < self.omega[i]);
+            let b = self.imp.lag_quadratic[i][dir];
+            let inv_tau = 1.0 / self.imp.tau[i][dir];
+            self.lag_rates[i] = (inv_tau, b);
+            if self.lag_quad {
+                let lam = inv_tau + 2.0 * b * cmd[i];
+                self.quad_tick[i] = [h / 2.0, h].map(|t| {
+                    let g = if lam > 0.0 {
+                        (lam * t).exp_m1() / lam
+                    } else {
+                        t
+                    };
+                    (lam, g)
+                });
+            }
+        }
+        if self.profile.motor.rotor_inertia > 0.0 {
+            // the rotors' acceleration (their reaction torque) follows the new command
+            self.last_deriv = None;
+        }
     }
 
     fn substep_free(&mut self, om0: &[f64; 4], om_mid: &[f64; 4], om1: &[f64; 4], h: f64) {

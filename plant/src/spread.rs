@@ -71,6 +71,9 @@ pub struct Imperfections {
     pub kappa: [f64; 4],
     /// Motor lag (up, down) per motor, s.
     pub tau: [[f64; 2]; 4],
+    /// Quadratic lag coefficient (up, down) per motor, 1/(rad/s · s) (`motor.lag_quadratic`;
+    /// the spread that slows τ by f divides it by f).
+    pub lag_quadratic: [[f64; 2]; 4],
     /// Centre-of-mass offset from the geometric centre (body axes), m.
     pub com: Vector3<f64>,
     /// Sensor axes = gyro_map · body axes (mounting rotation, misalignment, then scale).
@@ -88,6 +91,7 @@ impl Imperfections {
         Imperfections {
             kappa: [p.motor.kappa; 4],
             tau: [[p.motor.tau_up, p.motor.tau_down]; 4],
+            lag_quadratic: [p.motor.lag_quadratic; 4],
             com: Vector3::zeros(),
             gyro_map: r,
             accel_map: r,
@@ -132,6 +136,10 @@ impl Imperfections {
             tau: std::array::from_fn(|i| {
                 let f = (1.0 + dt[i] * s.tau_sigma).max(0.2);
                 [m.tau_up * f, m.tau_down * f]
+            }),
+            lag_quadratic: std::array::from_fn(|i| {
+                let f = (1.0 + dt[i] * s.tau_sigma).max(0.2);
+                m.lag_quadratic.map(|b| b / f)
             }),
             com,
             gyro_map: scale(p.imu.gyro_scale, dsg) * r_mis * mount,

@@ -220,6 +220,9 @@ fn imu_misalignment_and_scale_rotate_and_scale_what_it_reads() {
 fn the_battery_sags_under_load_and_the_thrust_per_pwm_falls() {
     let mut p = indoor();
     p.battery.initial_soc = 0.04;
+    // a fast first-order motor, so that the rotor follows the sagging supply within 1e-3
+    (p.motor.tau_up, p.motor.tau_down) = (0.03, 0.03);
+    p.motor.lag_quadratic = [0.0; 2];
     let mut pl = free(p.clone(), 1, false);
     let v_idle = pl.battery_volts();
     let om = pl.hover_omega();

@@ -28,8 +28,11 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> a
                 let start = s.start.min(text.len());
                 let line = text[..start].lines().count().max(1);
                 // a value error (wrong type, bad number) names the line only: add its key
+                // (an unknown-field error names it already)
                 match key_at(text, start) {
-                    Some(k) if !e.message().contains('`') => format!(" (line {line}, key `{k}`)"),
+                    Some(k) if !e.message().contains(&format!("`{}`", leaf(&k))) => {
+                        format!(" (line {line}, key `{k}`)")
+                    }
                     _ => format!(" (line {line})"),
                 }
             })
@@ -39,6 +42,11 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> a
 }
 
 /// The dotted key (`table.key`) of the `key = value` line holding byte `at` of `text`.
+/// The last part of a dotted key.
+fn leaf(key: &str) -> &str {
+    key.rsplit('.').next().unwrap_or(key)
+}
+
 fn key_at(text: &str, at: usize) -> Option<String> {
     let begin = text[..at].rfind('\n').map_or(0, |i| i + 1);
     let end = text[at..].find('\n').map_or(text.len(), |i| at + i);
@@ -136,8 +144,10 @@ pub enum FlowRotation {
 pub struct HeightFlow {
     /// Weight of a new range measurement in height and vertical velocity (write-up: 0.3).
     pub height_mix: f64,
-    /// Weight kept on the previous horizontal velocity when a flow sample arrives (write-up: 0.7).
-    pub flow_smoothing: f64,
+    /// Weight of a new flow measurement in the horizontal velocity, v = (1 − mix)·v +
+    /// mix·v_meas: the form of `height_mix` and of the write-up's framework (its handout: 0.1;
+    /// the write-up's tuning: 0.7).
+    pub flow_mix: f64,
     /// Range and flow samples older than this are rejected, s.
     pub max_age_s: f64,
     pub range_min: f64,
@@ -391,10 +401,7 @@ impl StackConfig {
             ("gains.battery.filter", g.battery.filter),
             ("gains.attitude_estimator.rho", g.attitude_estimator.rho),
             ("gains.height_flow.height_mix", g.height_flow.height_mix),
-            (
-                "gains.height_flow.flow_smoothing",
-                g.height_flow.flow_smoothing,
-            ),
+            ("gains.height_flow.flow_mix", g.height_flow.flow_mix),
         ] {
             if !(0.0..=1.0).contains(&x) {
                 anyhow::bail!("key `{k}` must lie in 0..1, got {x}");
@@ -587,6 +594,38 @@ impl StackConfig {
         Ok(cfg)
     }
 
+    /// The `section.key=value` overrides of a gains overlay (`--gains FILE`: a TOML file with
+    /// some of gains.toml's sections and keys, e.g. `config/writeup-default.toml`), checked on
+    /// `self`: an unknown key or a bad value is an error naming the file and the key. They apply
+    /// before any `--set`.
+    pub fn gains_file_overrides(&self, path: &Path) -> anyhow::Result<Vec<String>> {
+        fn flatten(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                match v {
+                    toml::Value::Table(sub) => flatten(&key, sub, out),
+                    v => out.push(format!("{key}={v}")),
+                }
+            }
+        }
+        let table: toml::Table = load_toml(path)?;
+        if let Some(k) = table.keys().find(|k| *k == "vehicle") {
+            anyhow::bail!(
+                "{}: section `{k}`: a gains file holds gains, the vehicle is vehicle.toml's",
+                path.display()
+            );
+        }
+        let mut sets = Vec::new();
+        flatten("", &table, &mut sets);
+        self.with_overrides(&sets)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(sets)
+    }
+
     /// Default location of the config folder: `$QUAD_CONFIG`, else `config/` of the repository.
     pub fn default_dir() -> PathBuf {
         std::env::var_os("QUAD_CONFIG")
@@ -658,6 +697,55 @@ mod tests {
         assert!(c
             .with_overrides(&["attitude_estimator.rho".into()])
             .is_err());
+    }
+
+    /// The write-up's parameter sets apply as gains overlays, in the framework's convention
+    /// (both mix weights on the measurement); a bad key names the file and the key.
+    #[test]
+    fn writeup_gains_files_apply_and_bad_keys_name_the_file() {
+        let c = StackConfig::defaults();
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config"));
+        let d = dir.join("writeup-default.toml");
+        let g = c
+            .with_overrides(&c.gains_file_overrides(&d).unwrap())
+            .unwrap()
+            .gains;
+        assert_eq!(g.attitude_control.tau_rate, [0.04, 0.04, 0.1]);
+        assert_eq!(g.attitude_control.tau_angle, [0.12, 0.12, 0.2]);
+        assert_eq!(
+            (g.height_flow.height_mix, g.height_flow.flow_mix),
+            (0.3, 0.1)
+        );
+        assert_eq!(g.hover.tau_velocity, 1.0);
+        assert!(!g.hover.position_hold && g.hover.height_ki == 0.0);
+        let t = dir.join("writeup-tuned.toml");
+        let g = c
+            .with_overrides(&c.gains_file_overrides(&t).unwrap())
+            .unwrap()
+            .gains;
+        assert_eq!(g.attitude_control.tau_rate, [0.035, 0.035, 0.15]);
+        assert_eq!(g.attitude_control.tau_angle, [0.097, 0.097, 0.2]);
+        assert_eq!(
+            (g.height_flow.height_mix, g.height_flow.flow_mix),
+            (0.3, 0.7)
+        );
+        let tmp = std::env::temp_dir().join(format!("gains-overlay-{}", std::process::id()));
+        std::fs::create_dir_all(&tmp).unwrap();
+        for (text, key) in [
+            ("[height_flow]\nflow_smoothing = 0.7\n", "flow_smoothing"),
+            ("[height_flow]\nflow_mix = 1.5\n", "flow_mix"),
+            ("[hoverr]\ntau_velocity = 1.0\n", "hoverr"),
+            ("[vehicle]\nmass = 0.03\n", "vehicle"),
+        ] {
+            let f = tmp.join("bad-gains.toml");
+            std::fs::write(&f, text).unwrap();
+            let e = c.gains_file_overrides(&f).unwrap_err().to_string();
+            assert!(
+                e.contains("bad-gains.toml") && e.contains(key),
+                "{key}: {e}"
+            );
+        }
+        std::fs::remove_dir_all(&tmp).ok();
     }
 
     #[test]

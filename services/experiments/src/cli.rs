@@ -18,6 +18,10 @@ pub struct ExperimentArgs {
     /// Folder with the stack's vehicle.toml and gains.toml.
     #[arg(long, global = true, env = "QUAD_CONFIG")]
     pub config: Option<PathBuf>,
+    /// A gains overlay over gains.toml, e.g. `config/writeup-tuned.toml` (the write-up's final
+    /// values).
+    #[arg(long, global = true, value_name = "FILE")]
+    pub gains: Option<PathBuf>,
     /// Shorter runs, fewer seeds.
     #[arg(long, global = true)]
     pub quick: bool,
@@ -75,6 +79,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
             .config
             .clone()
             .unwrap_or_else(quad_config::StackConfig::default_dir),
+        gains: args.gains.clone(),
         quick: args.quick,
         seed: args.seed,
     };

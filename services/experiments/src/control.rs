@@ -151,6 +151,68 @@ pub fn envelope(recs: &[Rec], from: f64, window: f64, n: usize) -> Vec<f64> {
         .collect()
 }
 
+/// The course framework's handout attitude gains (τ_rate, τ_angle), on which the write-up's
+/// phase-4 experiments ran (../shared/reference/writeup-framework.md).
+pub const HANDOUT: (f64, f64) = (0.04, 0.4);
+/// How long the step with the handout's gains is held, s.
+pub const HANDOUT_HOLD_S: f64 = 3.0;
+
+/// "reproduced (within ±p %)" or "not reproduced (x % off)" for a measurement against the
+/// write-up's number.
+fn within(x: f64, target: f64, tol: f64) -> String {
+    let off = x / target - 1.0;
+    if off.abs() <= tol {
+        format!(
+            "reproduced (within ±{:.0} %: {:+.0} %)",
+            tol * 100.0,
+            off * 100.0
+        )
+    } else {
+        format!(
+            "not reproduced ({:+.0} % off, ±{:.0} % asked)",
+            off * 100.0,
+            tol * 100.0
+        )
+    }
+}
+
+/// Step metrics over the first `hold` s after the step.
+pub fn metrics_over(recs: &[Rec], target_deg: f64, hold: f64) -> StepMetrics {
+    let pts: Vec<(f64, f64)> = recs
+        .iter()
+        .filter(|r| r.t <= hold)
+        .map(|r| (r.t, r.pitch_true))
+        .collect();
+    let pre: Vec<f64> = recs
+        .iter()
+        .filter(|r| r.t < 0.0)
+        .map(|r| r.pitch_true)
+        .collect();
+    let y0 = pre.iter().sum::<f64>() / pre.len().max(1) as f64;
+    step_metrics(&pts, 0.0, y0, target_deg, BAND)
+}
+
+/// Mean step metrics over seeds for a step held `hold` s (rise, overshoot, settling; worst
+/// overshoot).
+fn seeds_metrics_over(
+    profile: &Profile,
+    cfg: &StackConfig,
+    seeds: &[u64],
+    hold: f64,
+) -> (f64, f64, f64, f64) {
+    let mut r = (0.0, 0.0, 0.0, 0.0f64);
+    for &s in seeds {
+        let (recs, _) = fly_step(profile, cfg, vec![], s, hold);
+        let m = metrics_over(&recs, 30.0, hold);
+        r.0 += m.rise_s.unwrap_or(f64::INFINITY);
+        r.1 += m.overshoot_pct;
+        r.2 += m.settling_s.unwrap_or(f64::INFINITY);
+        r.3 = r.3.max(m.overshoot_pct);
+    }
+    let n = seeds.len() as f64;
+    (r.0 / n, r.1 / n, r.2 / n, r.3)
+}
+
 /// Loop delay assumed by the linearized predictions: half a tick of IMU averaging plus half a
 /// tick of command hold, s.
 pub const LOOP_DELAY_S: f64 = ipc_types::TICK_S;
@@ -220,7 +282,7 @@ fn series(recs: &[Rec], f: impl Fn(&Rec) -> f64) -> Vec<(f64, f64)> {
 
 pub fn run(ctx: &Ctx) -> Result<Section> {
     let profile = flightctl::load_profile(&ctx.vehicle)?;
-    let base = StackConfig::load_dir(&ctx.config_dir)?;
+    let base = crate::stack_config(ctx)?;
     let tau_m = profile.motor.tau_up;
     let seeds: Vec<u64> = if ctx.quick {
         vec![ctx.seed]
@@ -232,10 +294,24 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     let mut rows = Vec::new();
     let mut text = String::new();
     let mut figures = Vec::new();
+    // the write-up's final values (phase 6) and the framework's handout values its phase-4
+    // experiments ran on (the attitude lab: τ_rate 0.04 s, τ_angle 0.4 s)
     let wu = (0.035, 0.097);
+    let ho = HANDOUT;
 
-    // ---- 30° step: the write-up's gains, the complementary filter's runaway, our tuning
+    // ---- 30° step: the handout's gains (the write-up's step), the final gains, the
+    // complementary filter's runaway, our tuning
     let step = step_config(&base, 30.0)?;
+    // the handout's angle loop is 4× slower: the step is held 3 s
+    let hold = HANDOUT_HOLD_S;
+    let hcfg = with_gains(
+        &step.with_overrides(&[format!("mission.step_hold_s={hold}")])?,
+        ho.0,
+        ho.1,
+    );
+    let (hrecs, _) = fly_step(&profile, &hcfg, vec![], ctx.seed, hold);
+    let hm = metrics_over(&hrecs, 30.0, hold);
+    let hmean = seeds_metrics_over(&profile, &hcfg, &seeds, hold);
     let wcfg = with_gains(&step, wu.0, wu.1);
     let (wrecs, _) = fly_step(&profile, &wcfg, vec![], ctx.seed, STEP_HOLD_S + 1.0);
     let wm = metrics(&wrecs, 30.0);
@@ -258,6 +334,10 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     );
     println!("  gains (τ_rate, τ_angle)        rise     overshoot  settling(±5 %)");
     println!(
+        "  handout  ({:.3}, {:.3})       {:>7}   {:>6.1} %   {:>7}   (mean over seeds: rise {:.0} ms, overshoot {:.1} %, worst {:.1} %)",
+        ho.0, ho.1, ms(hm.rise_s), hm.overshoot_pct, ms(hm.settling_s), hmean.0 * 1e3, hmean.1, hmean.3
+    );
+    println!(
         "  write-up (0.035, 0.097)      {:>7}   {:>6.1} %   {:>7}   (mean over seeds: rise {:.0} ms, overshoot {:.1} %, worst {:.1} %)",
         ms(wm.rise_s), wm.overshoot_pct, ms(wm.settling_s), wmean.0 * 1e3, wmean.1, wmean.3
     );
@@ -272,8 +352,25 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         cend
     );
     rows.push(Row {
-        quantity: "30° pitch step, 0→90 % rise (write-up gains)".into(),
+        quantity: format!(
+            "30° pitch step, 0→90 % rise (handout gains τ_rate {}, τ_angle {})",
+            ho.0, ho.1
+        ),
         writeup: "1.03 s".into(),
+        ours: format!("{} (overshoot {:.1} %)", ms(hm.rise_s), hm.overshoot_pct),
+        comment: format!(
+            "{}; truth; gyro-only estimate; mean of {} seeds {:.0} ms",
+            within(hmean.0, 1.03, 0.2),
+            seeds.len(),
+            hmean.0 * 1e3
+        ),
+    });
+    rows.push(Row {
+        quantity: format!(
+            "30° pitch step, 0→90 % rise (final gains τ_rate {}, τ_angle {})",
+            wu.0, wu.1
+        ),
+        writeup: "— (its step flew the handout's)".into(),
         ours: format!("{} (overshoot {:.1} %)", ms(wm.rise_s), wm.overshoot_pct),
         comment: format!(
             "truth; gyro-only estimate; mean of {} seeds {:.0} ms",
@@ -322,12 +419,12 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
                 points: &series(&wrecs, |r| r.pitch_des),
             },
             plot::Series {
-                label: "write-up gains (truth)",
-                points: &series(&wrecs, |r| r.pitch_true),
+                label: "handout gains 0.04/0.4 (truth)",
+                points: &series(&hrecs, |r| r.pitch_true),
             },
             plot::Series {
-                label: "write-up gains (estimate)",
-                points: &series(&wrecs, |r| r.pitch_est),
+                label: "final gains 0.035/0.097 (truth)",
+                points: &series(&wrecs, |r| r.pitch_true),
             },
             plot::Series {
                 label: "tuned (truth)",
@@ -444,9 +541,9 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
 
     // ---- purposely unstable: inverted pitch-rate gain from STEP_AT_S on
     let hover = step_config(&base, 0.0)?.with_overrides(&["mission.attitude_steps=[]".into()])?;
-    let hover = with_gains(&hover, wu.0, wu.1);
+    let hover = with_gains(&hover, ho.0, ho.1);
     let mut unstable = hover.clone();
-    unstable.gains.attitude_control.tau_rate[1] = -wu.0;
+    unstable.gains.attitude_control.tau_rate[1] = -ho.0;
     let (urecs, _) = fly_step(
         &profile,
         &hover,
@@ -463,13 +560,13 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         .map(|r| (r.t, r.rate_true))
         .collect();
     let dbl = doubling_time(&upts, 0.05, 5.0);
-    let pred0 = dominant_root(tau_m, -wu.0, wu.1, 1e-9);
-    let pred1 = dominant_root(tau_m, -wu.0, wu.1, LOOP_DELAY_S);
-    let pred_nolag = dominant_root(1e-9, -wu.0, wu.1, 1e-9);
+    let pred0 = dominant_root(tau_m, -ho.0, ho.1, 1e-9);
+    let pred1 = dominant_root(tau_m, -ho.0, ho.1, LOOP_DELAY_S);
+    let pred_nolag = dominant_root(1e-9, -ho.0, ho.1, 1e-9);
     let ln2 = std::f64::consts::LN_2;
     println!(
         "  inverted rate gain (τ_rate = −{}): measured doubling {} (R² {:.4}); linearized: {:.1} ms (rigid body), {:.1} ms (+ motor lag {:.0} ms), {:.1} ms (+ {:.0} ms loop delay)",
-        wu.0,
+        ho.0,
         ms(dbl.map(|d| d.0)),
         dbl.map(|d| d.2).unwrap_or(f64::NAN),
         ln2 / pred_nolag.0 * 1e3,
@@ -487,8 +584,18 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             ln2 / pred1.0 * 1e3
         ),
         comment: format!(
-            "rate gain inverted (τ_rate = −{}); prediction: rigid body + motor lag + {:.0} ms delay; rigid body alone {:.1} ms",
-            wu.0, LOOP_DELAY_S * 1e3, ln2 / pred_nolag.0 * 1e3
+            "{}; handout rate gain inverted (τ_rate = −{}); prediction: rigid body + motor lag + {:.0} ms delay; rigid body alone {:.1} ms{}",
+            dbl.map(|d| within(d.0, 0.022, 0.3))
+                .unwrap_or_else(|| "no exponential growth measured".into()),
+            ho.0, LOOP_DELAY_S * 1e3, ln2 / pred_nolag.0 * 1e3,
+            if ln2 / pred_nolag.0 > 0.022 * 1.3 {
+                format!(
+                    ": no plant makes it 22 ms — even a rigid body without motors doubles in {:.0} ms at this gain",
+                    ln2 / pred_nolag.0 * 1e3
+                )
+            } else {
+                String::new()
+            }
         ),
     });
     let f4 = dir.join("unstable_rate.png");
@@ -566,11 +673,23 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             "10° step overshoot {:.1} %, settles in {} (0.035: {:.1} %, {})",
             mb.overshoot_pct, ms(mb.settling_s), ma.overshoot_pct, ms(ma.settling_s)
         ),
-        comment: format!(
-            "not reproduced: with motor lag {:.0} ms τ_rate drops out of the stability condition (τ_angle > τ_m); it would need {} of loop delay",
-            tau_m * 1e3,
-            crit.map(|d| format!("{:.1} ms", d * 1e3)).unwrap_or_else(|| "> 200 ms".into())
-        ),
+        comment: {
+            let osc = mb.settling_s.is_none();
+            let settles = ma.settling_s.is_some();
+            match (osc, settles) {
+                (true, true) => format!(
+                    "reproduced: 0.025 s does not settle within {STEP_HOLD_S} s, 0.035 s does (motor lag {:.0} ms; the linearized loop loses stability at τ_rate 0.025 s from {} of loop delay)",
+                    tau_m * 1e3,
+                    crit.map(|d| format!("{:.1} ms", d * 1e3)).unwrap_or_else(|| "> 200 ms".into())
+                ),
+                _ => format!(
+                    "not reproduced ({}): with motor lag {:.0} ms the loop needs {} of loop delay before 0.025 s oscillates",
+                    if osc { "0.035 s does not settle either" } else { "0.025 s settles" },
+                    tau_m * 1e3,
+                    crit.map(|d| format!("{:.1} ms", d * 1e3)).unwrap_or_else(|| "> 200 ms".into())
+                ),
+            }
+        },
     });
     let f5 = dir.join("tau_rate.png");
     plot::lines(
@@ -596,20 +715,36 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     for f in [&f1, &f2, &f3, &f4, &f5] {
         figures.push(f.strip_prefix(&ctx.out_dir).unwrap_or(f).to_path_buf());
     }
+    let rise_hint = 2.3 * ho.1 + ho.0 + tau_m;
     text.push_str(&format!(
-        "30° pitch steps in a 40 × 40 m hall (the course profile otherwise unchanged, motor lag {:.0} ms), \
-measured on plant truth. The write-up's gains rise in {} with {:.1} % overshoot: a cascaded first-order design \
-with τ_angle ≈ 0.1 s should rise in ≈ 2.3·τ_angle, and it does; the write-up's 1.03 s is not a property of the loop. \
+        "30° pitch steps in a 40 × 40 m hall (the `{}` profile otherwise unchanged, motor lag {:.0} ms), \
+measured on plant truth. The write-up's step ran on the course framework's handout gains (τ_rate {}, τ_angle {} s): \
+they rise in {} (mean of {} seeds {:.0} ms) against the write-up's 1.03 s, {}; an angle loop of τ alone rises in \
+2.3·τ = {:.2} s and the rate loop and the motors add about their time constants ({:.2} s in all). The final gains \
+(τ_rate {}, τ_angle {}) rise in {} with {:.1} % overshoot. \
 The steps use the gyro-only estimate: with the complementary filter (ρ = 0.01) the accelerometer reads ≈ 0° in \
 accelerated flight, the estimate decays towards it with τ = dt/ρ = 0.2 s and the controller, holding the estimate at 30°, \
 tilts the vehicle past 45° {} after the step. A grid search over τ_rate × τ_angle on {} seeds chose τ_rate = {ctr}, τ_angle = {cta}.\n\n\
-The inverted rate gain doubles the pitch rate every {}; the linearized loop (rigid body, first-order motor lag, {:.0} ms delay) \
-predicts {:.1} ms. τ_rate = 0.025 s does not oscillate here: for J·θ̈ = M with a motor lag τ_m the characteristic polynomial \
-τ_m s³ + s² + s/τ_r + 1/(τ_a τ_r) is stable iff τ_a > τ_m, whatever τ_r; only loop delay brings τ_r in. We kept the motor \
-lag at {:.0} ms (Crazyflie-class, inside the published 12.5–72 ms): any larger value that makes 0.025 s oscillate makes the \
-write-up's own 0.035 s oscillate too.\n",
-        tau_m * 1e3, ms(wm.rise_s), wm.overshoot_pct, ms(runaway), seeds.len(),
-        ms(dbl.map(|d| d.0)), LOOP_DELAY_S * 1e3, ln2 / pred1.0 * 1e3, tau_m * 1e3
+The inverted handout rate gain doubles the pitch rate every {} ({}); the linearized loop (rigid body, first-order motor lag, \
+{:.0} ms delay) predicts {:.1} ms, and a rigid body without motor lag {:.1} ms at this gain. \
+With τ_angle {} s, τ_rate = 0.025 s {} and 0.035 s {} within {STEP_HOLD_S} s of a 10° step: {}. For J·θ̈ = M with a motor lag \
+τ_m the characteristic polynomial τ_m s³ + s² + s/τ_r + 1/(τ_a τ_r) is stable iff τ_a > τ_m, whatever τ_r; the loop delay \
+brings τ_r in, and with τ_m = {:.0} ms against τ_a = {} s little of it is needed.\n",
+        ctx.vehicle, tau_m * 1e3, ho.0, ho.1, ms(hm.rise_s), seeds.len(), hmean.0 * 1e3,
+        within(hmean.0, 1.03, 0.2), 2.3 * ho.1, rise_hint,
+        wu.0, wu.1, ms(wm.rise_s), wm.overshoot_pct, ms(runaway), seeds.len(),
+        ms(dbl.map(|d| d.0)),
+        dbl.map(|d| within(d.0, 0.022, 0.3)).unwrap_or_else(|| "no exponential growth".into()),
+        LOOP_DELAY_S * 1e3, ln2 / pred1.0 * 1e3, ln2 / pred_nolag.0 * 1e3,
+        wu.1,
+        if mb.settling_s.is_none() { "oscillates without settling" } else { "settles" },
+        if ma.settling_s.is_none() { "does not settle" } else { "settles" },
+        if mb.settling_s.is_none() && ma.settling_s.is_some() {
+            "the write-up's finding reproduces"
+        } else {
+            "the write-up's finding does not reproduce here"
+        },
+        tau_m * 1e3, wu.1
     ));
     Ok(Section {
         id: "control".into(),

@@ -520,8 +520,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     sec.row(
         "horizontal velocity mix weight",
         "0.7",
-        format!("{}", base.gains.height_flow.flow_smoothing),
-        "config height_flow.flow_smoothing (weight kept on the previous estimate)",
+        format!("{}", base.gains.height_flow.flow_mix),
+        "config height_flow.flow_mix (weight on the measurement, the framework's form)",
     );
 
     // ---- figures

@@ -26,27 +26,43 @@ pub struct Variant {
     pub compensation: Compensation,
 }
 
-/// The write-up's hover structure: velocity damping a = −v/τh only, flow compensated with the
-/// raw gyro, velocity mix weight `mix`; none of what we added (position hold, thrust and torque
-/// trims, battery compensation and landing, flow quality gating and outlier rejection, the range
-/// gate, the lost-flow hold and landing).
+/// One of the write-up's parameter sets in `config/` (`writeup-default.toml`: the framework's
+/// hover-lab values, its "default parameters"; `writeup-tuned.toml`: its final values), each
+/// with the write-up's hover structure: velocity damping a = −v/τh only, flow compensated with
+/// the raw gyro; none of what we added (position hold, thrust and torque trims, battery
+/// compensation and landing, flow quality gating and outlier rejection, the range gate, the
+/// lost-flow hold and landing).
+pub fn writeup_set(base: &StackConfig, file: &str, extra: &[String]) -> Result<StackConfig> {
+    let path =
+        std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config")).join(file);
+    let mut sets = base.gains_file_overrides(&path)?;
+    sets.extend(extra.iter().cloned());
+    base.with_overrides(&sets)
+}
+
+/// The write-up's default parameters (`config/writeup-default.toml`) with the horizontal
+/// velocity mix weight `mix` (on the measurement, the framework's form) and τh: what its binary
+/// search varied.
 pub fn writeup(base: &StackConfig, mix: f64, tau_h: f64) -> Result<Variant> {
     Ok(Variant {
-        name: format!("write-up, mix {mix:.2}, τh {tau_h:.2} s"),
-        config: base.with_overrides(&[
-            "hover.position_hold=false".into(),
-            "hover.height_ki=0.0".into(),
-            format!("hover.tau_velocity={tau_h}"),
-            format!("height_flow.flow_smoothing={mix}"),
-            "attitude_control.torque_trim_s=[0.0, 0.0, 0.0]".into(),
-            "battery.compensation=false".into(),
-            "battery.land_v=0.0".into(),
-            "height_flow.min_squal=0.0".into(),
-            "height_flow.flow_outlier_counts=1e9".into(),
-            "height_flow.range_gate_m=1e3".into(),
-            "hover.flow_hold_s=1e9".into(),
-            "hover.flow_land_s=1e9".into(),
-        ])?,
+        name: format!("write-up defaults, mix {mix:.2}, τh {tau_h:.2} s"),
+        config: writeup_set(
+            base,
+            "writeup-default.toml",
+            &[
+                format!("hover.tau_velocity={tau_h}"),
+                format!("height_flow.flow_mix={mix}"),
+            ],
+        )?,
+        compensation: Compensation::Gyro,
+    })
+}
+
+/// A parameter set of the write-up's as it is (`writeup-default.toml`, `writeup-tuned.toml`).
+pub fn writeup_file(base: &StackConfig, name: &str, file: &str) -> Result<Variant> {
+    Ok(Variant {
+        name: name.into(),
+        config: writeup_set(base, file, &[])?,
         compensation: Compensation::Gyro,
     })
 }
@@ -266,7 +282,7 @@ fn search(
 
 pub fn run(ctx: &Ctx) -> Result<Section> {
     let profile = flightctl::load_profile(&ctx.vehicle)?;
-    let base = StackConfig::load_dir(&ctx.config_dir)?;
+    let base = crate::stack_config(ctx)?;
     let (n, run_s, search_s, search_n) = if ctx.quick {
         (4u64, 120.0, 60.0, 2u64)
     } else {
@@ -301,8 +317,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     );
     let tau_h = (tau_h * 100.0).round() / 100.0;
     println!("  → mix weight {mix:.2} (write-up: 0.7), τh {tau_h:.2} s (write-up: 1 s)");
-    let default = writeup(&base, 0.3, 1.0)?;
-    let wu07 = writeup(&base, 0.7, 1.0)?;
+    let default = writeup_file(&base, "write-up defaults", "writeup-default.toml")?;
+    let wu07 = writeup_file(&base, "write-up tuned", "writeup-tuned.toml")?;
     let tuned = writeup(&base, mix, tau_h)?;
     let us = ours(&base);
 
@@ -441,19 +457,19 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             "hover endurance, default parameters",
             "≈ 5 s",
             &results[0].1,
-            "write-up structure, mix 0.3, τh 1 s",
+            "config/writeup-default.toml: the framework's hover-lab values (angle 0.12 s, rate 0.04 s, mix 0.1 on the measurement, τh 1 s)",
         ),
         row(
             "hover endurance, write-up tuned",
             "≈ 30 s (mean)",
             &results[1].1,
-            "write-up structure, mix 0.7, τh 1 s",
+            "config/writeup-tuned.toml: the write-up's final values (rate 0.035 s, angle 0.097 s, yaw rate 0.15 s, mix 0.7)",
         ),
         row(
             "hover endurance, our binary searches",
             "mix 0.7 by hand",
             &results[2].1,
-            &format!("write-up structure, searched: mix {mix:.2}, τh {tau_h:.2} s"),
+            &format!("write-up defaults, searched: mix {mix:.2}, τh {tau_h:.2} s"),
         ),
         row(
             "hover endurance, our stack",

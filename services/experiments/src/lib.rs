@@ -37,6 +37,8 @@ pub struct Ctx {
     pub vehicle: String,
     /// Folder with the stack's vehicle.toml and gains.toml.
     pub config_dir: PathBuf,
+    /// A gains overlay over gains.toml (`--gains FILE`), if any.
+    pub gains: Option<PathBuf>,
     /// Shorter runs and fewer seeds (smoke tests).
     pub quick: bool,
     /// Base seed.
@@ -64,7 +66,11 @@ pub fn rms(x: &[f64]) -> f64 {
 
 /// The stack's configuration of an experiment (`<config_dir>/vehicle.toml` and `gains.toml`).
 pub fn stack_config(ctx: &Ctx) -> anyhow::Result<quad_config::StackConfig> {
-    quad_config::StackConfig::load_dir(&ctx.config_dir)
+    let c = quad_config::StackConfig::load_dir(&ctx.config_dir)?;
+    match &ctx.gains {
+        Some(f) => c.with_overrides(&c.gains_file_overrides(f)?),
+        None => Ok(c),
+    }
 }
 
 /// The plant's world for an experiment (never read by the stack's side of an experiment).

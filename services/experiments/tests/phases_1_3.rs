@@ -36,6 +36,7 @@ fn identification_recovers_a_generated_profile_and_writes_only_the_out_dir() {
         out_dir: dir.join("out"),
         vehicle: path.display().to_string(),
         config_dir: config_dir.clone(),
+        gains: None,
         quick: false,
         seed: 7,
     };

@@ -49,6 +49,7 @@ fn identified_mismatch_and_indoor_vehicles_hover_and_the_slow_motors_step_within
             out_dir: dir.clone(),
             vehicle: name.into(),
             config_dir: shipped.clone(),
+            gains: None,
             quick: true,
             seed: 3,
         };

@@ -37,6 +37,10 @@ struct MissionArgs {
     /// Folder with the stack's vehicle.toml and gains.toml.
     #[arg(long, env = "QUAD_CONFIG")]
     config: Option<PathBuf>,
+    /// A gains overlay: its keys over gains.toml (before any --set), e.g.
+    /// `--gains config/writeup-default.toml` (the write-up's default parameters).
+    #[arg(long, value_name = "FILE")]
+    gains: Option<PathBuf>,
     /// Override a configuration value, e.g. `--set attitude_estimator.rho=0.02`.
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -265,6 +269,16 @@ fn config_dir(m: &MissionArgs) -> PathBuf {
     m.config.clone().unwrap_or_else(StackConfig::default_dir)
 }
 
+/// The mission's overrides: those of its `--gains` file, then its `--set`s.
+fn mission_sets(m: &MissionArgs) -> Result<Vec<String>> {
+    let mut sets = match &m.gains {
+        Some(f) => StackConfig::load_dir(&config_dir(m))?.gains_file_overrides(f)?,
+        None => Vec::new(),
+    };
+    sets.extend(m.sets.iter().cloned());
+    Ok(sets)
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Run {
@@ -286,6 +300,7 @@ fn run(cli: Cli) -> Result<()> {
             stage_python,
         } => {
             let mut mission = mission;
+            mission.sets = mission_sets(&mission)?;
             if let Some(f) = &mission_file {
                 mission.sets.extend(
                     quad_config::MissionFile::load(f, quad_config::MAX_MISSION_WAYPOINTS)?
@@ -586,7 +601,7 @@ fn run(cli: Cli) -> Result<()> {
             flightctl::bench::pingpong::pong(&pipeline, mode)
         }
         Cmd::Sim { mission, truth_out } => {
-            let mut sets = mission.sets.clone();
+            let mut sets = mission_sets(&mission)?;
             sets.push(format!("mission.hover_s={}", mission.duration));
             let config = StackConfig::load_dir(&config_dir(&mission))?.with_overrides(&sets)?;
             let spec = RunSpec {

@@ -5,7 +5,8 @@
 //!   weight;
 //! * horizontal velocity from optical flow with rotation compensation (rates averaged over the
 //!   flow window) and height scaling: v_bx = (ω_y − σ1)·Δ, v_by = (−ω_x − σ2)·Δ,
-//!   Δ = h/(cos φ cos θ), smoothed with weight `flow_smoothing` on the previous estimate. The
+//!   Δ = h/(cos φ cos θ), mixed with weight `flow_mix` on each new measurement,
+//!   v = (1 − mix)·v + mix·v_meas (the write-up's framework's form, as `height_mix`). The
 //!   compensating rate is the calibrated gyro by default (`height_flow.flow_rotation = "gyro"`,
 //!   [`Compensation::Gyro`], the write-up's formula). The alternative, the rate of change of the
 //!   attitude estimate ([`Compensation::Attitude`]), sums over a window to the change of a
@@ -233,9 +234,9 @@ impl Estimator {
                     (wy - f.flow_rad_s[0]) * delta,
                     (-wx - f.flow_rad_s[1]) * delta,
                 ];
-                let a = c.flow_smoothing;
+                let mix = c.flow_mix;
                 for i in 0..2 {
-                    o.v_body[i] = a * o.v_body[i] + (1.0 - a) * meas[i];
+                    o.v_body[i] = (1.0 - mix) * o.v_body[i] + mix * meas[i];
                 }
                 o.v_flow_meas = meas;
                 o.last_flow_tick = f.header.tick;
@@ -243,8 +244,8 @@ impl Estimator {
                 o.flow_rejected += 1;
                 if o.height < c.flow_min_height {
                     // too low for flow: on or near the floor, where the vehicle is not translating
-                    let a = c.flow_smoothing;
-                    o.v_body = o.v_body.map(|v| a * v);
+                    let keep = 1.0 - c.flow_mix;
+                    o.v_body = o.v_body.map(|v| keep * v);
                 }
             }
         }
