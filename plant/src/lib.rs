@@ -5,6 +5,7 @@
 
 pub mod air;
 pub mod battery;
+pub mod family;
 pub mod faults;
 pub mod floor;
 pub mod profile;

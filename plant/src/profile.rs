@@ -231,9 +231,13 @@ impl Profile {
     /// Names of the built-in profiles.
     pub const BUILT_IN: [&'static str; 5] = ["course", "mismatch", "indoor", "gusty", "writeup"];
 
-    /// A profile by name (`course`, `mismatch`, `indoor`, `gusty`, `writeup`: built in) or by
-    /// path to a TOML file.
+    /// A profile by name (`course`, `mismatch`, `indoor`, `gusty`, `writeup`: built in; `family:N`: vehicle
+    /// N of the family) or by path to a TOML file.
     pub fn named(v: &str) -> anyhow::Result<Profile> {
+        // `family:N`: vehicle N of the Crazyflie-class family (plant/src/family.rs)
+        if let Some(n) = crate::family::index_of(v) {
+            return crate::family::profile(n?);
+        }
         match v {
             "course" => parse_toml(COURSE, "plant/profiles/course.toml"),
             "mismatch" => parse_toml(MISMATCH, "plant/profiles/mismatch.toml"),

@@ -11,8 +11,8 @@ pub struct ExperimentArgs {
     /// Where figures and the report go.
     #[arg(long, global = true, default_value = "reports")]
     pub out: PathBuf,
-    /// Plant truth profile to run against (`course`, `mismatch`, `indoor`, `gusty` or a TOML
-    /// file).
+    /// Plant truth profile to run against (`course`, `mismatch`, `indoor`, `gusty`, `family:N`
+    /// or a TOML file).
     #[arg(long, global = true, default_value = "course")]
     pub vehicle: String,
     /// Folder with the stack's vehicle.toml and gains.toml.
@@ -53,6 +53,10 @@ pub enum Which {
     /// Beyond the write-up: endurance over a grid of (mass error, κ error, wind, CoM offset),
     /// a heat map and the envelope in which the stack holds.
     Robustness,
+    /// Beyond the write-up: every vehicle of the Crazyflie-class family (`family:N`), its
+    /// config identified from its scale and ruler values, then hovered over seeds in its own
+    /// world; endurance, distance, take-off drift and identification errors over the fleet.
+    Fleet,
     /// Every phase on the plant asked for and on `indoor`, the robustness grid, then
     /// reports/REPORT.md.
     All,
@@ -188,6 +192,7 @@ fn one(w: Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
         Which::Hover => crate::hover::run(ctx),
         Which::Mission => crate::mission::run(ctx),
         Which::Robustness => crate::robustness::run(ctx),
+        Which::Fleet => crate::fleet::run(ctx),
         Which::All | Which::Inputs => unreachable!("{w:?} is run by `run`"),
     }
 }

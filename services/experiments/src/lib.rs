@@ -23,6 +23,7 @@ pub mod mission;
 pub mod stepmetrics;
 
 // Beyond the write-up: how far the stack's hold reaches
+pub mod fleet;
 pub mod robustness;
 
 use std::path::PathBuf;

@@ -28,7 +28,8 @@ struct MissionArgs {
     /// Seed of the plant's noise.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Plant truth profile: `course`, `mismatch`, `indoor`, `gusty` or a TOML file (never read by the stack).
+    /// Plant truth profile: `course`, `mismatch`, `indoor`, `gusty`, `family:N` (vehicle N of
+    /// the family) or a TOML file (never read by the stack).
     #[arg(long, default_value = "course")]
     vehicle: String,
     /// Turn every noise source off.
@@ -245,6 +246,15 @@ enum Cmd {
     Experiment {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
+    },
+    /// Print vehicle N of the Crazyflie-class family (`--vehicle family:N`) as a truth profile
+    /// (TOML), or write it to a file.
+    Family {
+        /// The vehicle's index.
+        index: u64,
+        /// Write the profile here instead of printing it.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Fly the same mission in the in-process harness (same stage code, one process).
     Sim {
@@ -599,6 +609,17 @@ fn run(cli: Cli) -> Result<()> {
                 _ => Mode::Event,
             };
             flightctl::bench::pingpong::pong(&pipeline, mode)
+        }
+        Cmd::Family { index, out } => {
+            let text = plant::family::profile_text(index)
+                .map_err(|e| anyhow::anyhow!("family:{index}: {e}"))?;
+            plant::family::profile(index)?;
+            match out {
+                Some(p) => std::fs::write(&p, text)
+                    .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?,
+                None => print!("{text}"),
+            }
+            Ok(())
         }
         Cmd::Sim { mission, truth_out } => {
             let mut sets = mission_sets(&mission)?;
