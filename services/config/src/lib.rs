@@ -196,9 +196,39 @@ pub struct AttitudeControl {
     /// Authority of the torque trim: the largest torque it may cancel, as a fraction of the
     /// weight times the lever (arm length for roll and pitch, yaw torque ratio for yaw).
     pub torque_trim_fraction: f64,
-    /// The motor lag the time constants above were tuned for, s: a vehicle with slower motors
-    /// (`vehicle.motor_tau_*`) flies them scaled by its lag over this one.
-    pub tuned_motor_tau: f64,
+    /// Phase margin of the rate loop that bounds its time constant from below, deg: the loop
+    /// α = (ω_des − ω)/τ_rate through the motors' lag (`vehicle.motor_tau_*`) and
+    /// `loop_delay_s` onto the body's inertia has this margin at τ_rate_min(lag)
+    /// ([`rate_tau_for_margin`]); a vehicle flies max(`tau_rate`, τ_rate_min), and its angle
+    /// loop and torque trim the same factor slower.
+    pub rate_phase_margin_deg: f64,
+    /// The loop's delay besides the motor lag (sampling, estimation, the mixer), s.
+    pub loop_delay_s: f64,
+}
+
+/// The rate loop's time constant for which the loop 1/(τ s (τ_m s + 1))·e^(−s d) (a commanded
+/// angular acceleration through a first-order motor lag τ_m and a delay d onto the inertia) has
+/// the phase margin `margin_deg`: the crossover ω_c solves 90° − atan(ω_c τ_m) − ω_c d = margin,
+/// and |L(ω_c)| = 1 gives τ = 1/(ω_c √(1 + (ω_c τ_m)²)).
+pub fn rate_tau_for_margin(motor_tau: f64, delay: f64, margin_deg: f64) -> f64 {
+    let target = (90.0 - margin_deg).to_radians();
+    let phase = |w: f64| (w * motor_tau).atan() + w * delay;
+    // the phase lag grows with ω from 0: bisect on [0, hi] with phase(hi) ≥ target
+    let mut hi = 1.0;
+    while phase(hi) < target && hi < 1e6 {
+        hi *= 2.0;
+    }
+    let mut lo = 0.0;
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if phase(mid) < target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let w = 0.5 * (lo + hi);
+    1.0 / (w * (1.0 + (w * motor_tau).powi(2)).sqrt())
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -375,8 +405,8 @@ impl StackConfig {
             ("vehicle.motor_tau_down", v.motor_tau_down),
             ("vehicle.battery_ref_v", v.battery_ref_v),
             (
-                "gains.attitude_control.tuned_motor_tau",
-                g.attitude_control.tuned_motor_tau,
+                "gains.attitude_control.loop_delay_s",
+                g.attitude_control.loop_delay_s,
             ),
             (
                 "gains.height_flow.flow_loss_decay_s",
@@ -417,6 +447,12 @@ impl StackConfig {
         {
             anyhow::bail!(
                 "key `vehicle.thrust_factor` must be [Ω, factor] points with Ω rising and factors in 0.2..5"
+            );
+        }
+        let pm = g.attitude_control.rate_phase_margin_deg;
+        if !(pm.is_finite() && (0.0..80.0).contains(&pm)) {
+            anyhow::bail!(
+                "key `gains.attitude_control.rate_phase_margin_deg` must lie in 0..80 deg, got {pm}"
             );
         }
         if g.attitude_control
@@ -465,19 +501,22 @@ impl StackConfig {
         Ok(())
     }
 
-    /// The attitude loops' time constants for this vehicle: the configured ones, scaled by the
-    /// vehicle's motor lag over the lag they were tuned for when its motors are slower (the
-    /// cascade keeps its shape, so its overshoot stays what it was tuned to).
+    /// The attitude loops' time constants for this vehicle: the configured ones, except where
+    /// the vehicle's identified motor lag (mean of up and down) needs a slower rate loop to keep
+    /// `rate_phase_margin_deg` ([`rate_tau_for_margin`]); then that axis's rate loop flies the
+    /// slowest time constant with that margin, and its angle loop and torque trim keep their
+    /// ratio to it (the cascade keeps its shape).
     pub fn attitude_gains(&self) -> AttitudeGains {
         let ac = &self.gains.attitude_control;
-        let lag = self.vehicle.motor_tau_up.max(self.vehicle.motor_tau_down);
-        let scale = (lag / ac.tuned_motor_tau).max(1.0);
+        let lag = 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down);
+        let min_rate = rate_tau_for_margin(lag, ac.loop_delay_s, ac.rate_phase_margin_deg);
+        let f: [f64; 3] = std::array::from_fn(|i| (min_rate / ac.tau_rate[i]).max(1.0));
         AttitudeGains {
-            tau_rate: ac.tau_rate.map(|t| t * scale),
-            tau_angle: ac.tau_angle.map(|t| t * scale),
-            torque_trim_s: ac.torque_trim_s.map(|t| t * scale),
-            motor_tau: 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down),
-            scale,
+            tau_rate: std::array::from_fn(|i| ac.tau_rate[i] * f[i]),
+            tau_angle: std::array::from_fn(|i| ac.tau_angle[i] * f[i]),
+            torque_trim_s: std::array::from_fn(|i| ac.torque_trim_s[i] * f[i]),
+            motor_tau: lag,
+            scale: f[0],
         }
     }
 }
@@ -540,7 +579,7 @@ pub struct AttitudeGains {
     /// The vehicle's motor lag (mean of up and down), s: the torque trim's model of how the
     /// commanded torque reaches the body.
     pub motor_tau: f64,
-    /// The factor applied to the configured time constants (1: as configured).
+    /// The factor applied to the configured roll/pitch time constants (1: as configured).
     pub scale: f64,
 }
 

@@ -448,35 +448,41 @@ fn lost_flow_holds_the_trimmed_level_then_lands() {
 }
 
 #[test]
-fn slower_motors_scale_the_attitude_time_constants() {
+fn slower_motors_slow_the_attitude_loops_only_below_the_phase_margin() {
     let cfg = StackConfig::defaults();
-    let v = &cfg.vehicle;
-    let tuned = cfg.gains.attitude_control.tuned_motor_tau;
-    let own = (v.motor_tau_up.max(v.motor_tau_down) / tuned).max(1.0);
-    assert_eq!(cfg.attitude_gains().scale, own);
-    assert!(
-        own < 1.05,
-        "the course vehicle is the one the gains were tuned for"
-    );
-    let slow = cfg
-        .with_overrides(&[
-            "vehicle.motor_tau_up=0.05".into(),
-            "vehicle.motor_tau_down=0.06".into(),
-        ])
-        .unwrap();
-    let g = slow.attitude_gains();
-    assert!((g.scale - 2.0).abs() < 1e-12);
     let ac = &cfg.gains.attitude_control;
-    assert!((g.tau_rate[0] - 2.0 * ac.tau_rate[0]).abs() < 1e-15);
-    assert!((g.tau_angle[2] - 2.0 * ac.tau_angle[2]).abs() < 1e-15);
-    // faster motors keep the configured ones
-    let fast = cfg
-        .with_overrides(&[
-            "vehicle.motor_tau_up=0.02".into(),
-            "vehicle.motor_tau_down=0.02".into(),
+    // the course vehicle (30 ms) and `mismatch` (50/60 ms) fly the tuned time constants
+    assert_eq!(cfg.attitude_gains().tau_rate, ac.tau_rate);
+    let lag = |up: f64, down: f64| {
+        cfg.with_overrides(&[
+            format!("vehicle.motor_tau_up={up}"),
+            format!("vehicle.motor_tau_down={down}"),
         ])
-        .unwrap();
-    assert_eq!(fast.attitude_gains().tau_rate, ac.tau_rate);
+        .unwrap()
+        .attitude_gains()
+    };
+    assert_eq!(lag(0.05, 0.06).tau_rate, ac.tau_rate);
+    // 140 ms motors: the rate loop slows to keep the margin, the angle loop and the trim by
+    // the same factor
+    let g = lag(0.14, 0.14);
+    let min = quad_config::rate_tau_for_margin(0.14, ac.loop_delay_s, ac.rate_phase_margin_deg);
+    assert!(
+        (g.tau_rate[0] - min).abs() < 1e-12 && g.scale > 1.5,
+        "{g:?}"
+    );
+    assert!((g.tau_angle[0] / g.tau_rate[0] - ac.tau_angle[0] / ac.tau_rate[0]).abs() < 1e-12);
+    assert!((g.torque_trim_s[1] - ac.torque_trim_s[1] * g.scale).abs() < 1e-12);
+    // the margin at that time constant is the configured one: the loop's phase at crossover
+    let w = {
+        // |L(jw)| = 1 for L = 1/(τ s (τ_m s + 1))
+        let (t, tm) = (g.tau_rate[0], 0.14);
+        let x2 = (-1.0 + (1.0 + 4.0 * (tm / t).powi(2)).sqrt()) / (2.0 * (tm / t).powi(2));
+        x2.sqrt() / t
+    };
+    let margin = 90.0 - (w * 0.14).atan().to_degrees() - (w * ac.loop_delay_s).to_degrees();
+    assert!((margin - ac.rate_phase_margin_deg).abs() < 1e-6, "{margin}");
+    // yaw's tuned 0.15 s is slower than the bound: kept
+    assert_eq!(g.tau_rate[2], ac.tau_rate[2]);
 }
 
 #[test]

@@ -62,10 +62,11 @@ fn identified_mismatch_and_indoor_vehicles_hover_and_the_slow_motors_step_within
             assert!(x.full(60.0), "{name}: {x:?}");
         }
         if name == "mismatch" {
-            // the identified lag (50-60 ms) slows the attitude loops: the shipped gains' 30°
-            // step keeps its overshoot
-            assert!(
-                cfg.attitude_gains().scale > 1.6,
+            // the identified lag (50-60 ms) leaves the rate loop its phase margin: the tuned
+            // time constants fly, and the 30° step keeps its overshoot
+            assert_eq!(
+                cfg.attitude_gains().scale,
+                1.0,
                 "{:?}",
                 cfg.attitude_gains()
             );
