@@ -404,7 +404,10 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
             (230.0, 70.0),
         ]
     };
-    let steps = motor_steps(profile, seed, &pairs, 0.6);
+    // recorded long enough to settle the slowest motors of the class (140 ms: the last quarter
+    // of 1.5 s is 8-11 time constants after the step; 0.6 s left 140 ms motors 4 % short of
+    // their final speed and their lag 9 % short)
+    let steps = motor_steps(profile, seed, &pairs, 1.5);
     let mean_tau = |up: bool| {
         let t: Vec<f64> = steps
             .iter()
