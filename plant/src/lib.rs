@@ -5,6 +5,7 @@
 
 pub mod air;
 pub mod battery;
+pub mod family;
 pub mod faults;
 pub mod floor;
 pub mod profile;
@@ -18,5 +19,7 @@ pub use sim::{Frame, Plant, PlantOptions, Rig};
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_fidelity;
 #[cfg(test)]
 mod tests_world;

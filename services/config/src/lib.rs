@@ -28,8 +28,11 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> a
                 let start = s.start.min(text.len());
                 let line = text[..start].lines().count().max(1);
                 // a value error (wrong type, bad number) names the line only: add its key
+                // (an unknown-field error names it already)
                 match key_at(text, start) {
-                    Some(k) if !e.message().contains('`') => format!(" (line {line}, key `{k}`)"),
+                    Some(k) if !e.message().contains(&format!("`{}`", leaf(&k))) => {
+                        format!(" (line {line}, key `{k}`)")
+                    }
                     _ => format!(" (line {line})"),
                 }
             })
@@ -39,6 +42,11 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> a
 }
 
 /// The dotted key (`table.key`) of the `key = value` line holding byte `at` of `text`.
+/// The last part of a dotted key.
+fn leaf(key: &str) -> &str {
+    key.rsplit('.').next().unwrap_or(key)
+}
+
 fn key_at(text: &str, at: usize) -> Option<String> {
     let begin = text[..at].rfind('\n').map_or(0, |i| i + 1);
     let end = text[at..].find('\n').map_or(text.len(), |i| at + i);
@@ -136,8 +144,10 @@ pub enum FlowRotation {
 pub struct HeightFlow {
     /// Weight of a new range measurement in height and vertical velocity (write-up: 0.3).
     pub height_mix: f64,
-    /// Weight kept on the previous horizontal velocity when a flow sample arrives (write-up: 0.7).
-    pub flow_smoothing: f64,
+    /// Weight of a new flow measurement in the horizontal velocity, v = (1 − mix)·v +
+    /// mix·v_meas: the form of `height_mix` and of the write-up's framework (its handout: 0.1;
+    /// the write-up's tuning: 0.7).
+    pub flow_mix: f64,
     /// Range and flow samples older than this are rejected, s.
     pub max_age_s: f64,
     pub range_min: f64,
@@ -186,9 +196,39 @@ pub struct AttitudeControl {
     /// Authority of the torque trim: the largest torque it may cancel, as a fraction of the
     /// weight times the lever (arm length for roll and pitch, yaw torque ratio for yaw).
     pub torque_trim_fraction: f64,
-    /// The motor lag the time constants above were tuned for, s: a vehicle with slower motors
-    /// (`vehicle.motor_tau_*`) flies them scaled by its lag over this one.
-    pub tuned_motor_tau: f64,
+    /// Phase margin of the rate loop that bounds its time constant from below, deg: the loop
+    /// α = (ω_des − ω)/τ_rate through the motors' lag (`vehicle.motor_tau_*`) and
+    /// `loop_delay_s` onto the body's inertia has this margin at τ_rate_min(lag)
+    /// ([`rate_tau_for_margin`]); a vehicle flies max(`tau_rate`, τ_rate_min), and its angle
+    /// loop and torque trim the same factor slower.
+    pub rate_phase_margin_deg: f64,
+    /// The loop's delay besides the motor lag (sampling, estimation, the mixer), s.
+    pub loop_delay_s: f64,
+}
+
+/// The rate loop's time constant for which the loop 1/(τ s (τ_m s + 1))·e^(−s d) (a commanded
+/// angular acceleration through a first-order motor lag τ_m and a delay d onto the inertia) has
+/// the phase margin `margin_deg`: the crossover ω_c solves 90° − atan(ω_c τ_m) − ω_c d = margin,
+/// and |L(ω_c)| = 1 gives τ = 1/(ω_c √(1 + (ω_c τ_m)²)).
+pub fn rate_tau_for_margin(motor_tau: f64, delay: f64, margin_deg: f64) -> f64 {
+    let target = (90.0 - margin_deg).to_radians();
+    let phase = |w: f64| (w * motor_tau).atan() + w * delay;
+    // the phase lag grows with ω from 0: bisect on [0, hi] with phase(hi) ≥ target
+    let mut hi = 1.0;
+    while phase(hi) < target && hi < 1e6 {
+        hi *= 2.0;
+    }
+    let mut lo = 0.0;
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if phase(mid) < target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let w = 0.5 * (lo + hi);
+    1.0 / (w * (1.0 + (w * motor_tau).powi(2)).sqrt())
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -365,8 +405,8 @@ impl StackConfig {
             ("vehicle.motor_tau_down", v.motor_tau_down),
             ("vehicle.battery_ref_v", v.battery_ref_v),
             (
-                "gains.attitude_control.tuned_motor_tau",
-                g.attitude_control.tuned_motor_tau,
+                "gains.attitude_control.loop_delay_s",
+                g.attitude_control.loop_delay_s,
             ),
             (
                 "gains.height_flow.flow_loss_decay_s",
@@ -391,10 +431,7 @@ impl StackConfig {
             ("gains.battery.filter", g.battery.filter),
             ("gains.attitude_estimator.rho", g.attitude_estimator.rho),
             ("gains.height_flow.height_mix", g.height_flow.height_mix),
-            (
-                "gains.height_flow.flow_smoothing",
-                g.height_flow.flow_smoothing,
-            ),
+            ("gains.height_flow.flow_mix", g.height_flow.flow_mix),
         ] {
             if !(0.0..=1.0).contains(&x) {
                 anyhow::bail!("key `{k}` must lie in 0..1, got {x}");
@@ -410,6 +447,12 @@ impl StackConfig {
         {
             anyhow::bail!(
                 "key `vehicle.thrust_factor` must be [Ω, factor] points with Ω rising and factors in 0.2..5"
+            );
+        }
+        let pm = g.attitude_control.rate_phase_margin_deg;
+        if !(pm.is_finite() && (0.0..80.0).contains(&pm)) {
+            anyhow::bail!(
+                "key `gains.attitude_control.rate_phase_margin_deg` must lie in 0..80 deg, got {pm}"
             );
         }
         if g.attitude_control
@@ -458,19 +501,22 @@ impl StackConfig {
         Ok(())
     }
 
-    /// The attitude loops' time constants for this vehicle: the configured ones, scaled by the
-    /// vehicle's motor lag over the lag they were tuned for when its motors are slower (the
-    /// cascade keeps its shape, so its overshoot stays what it was tuned to).
+    /// The attitude loops' time constants for this vehicle: the configured ones, except where
+    /// the vehicle's identified motor lag (mean of up and down) needs a slower rate loop to keep
+    /// `rate_phase_margin_deg` ([`rate_tau_for_margin`]); then that axis's rate loop flies the
+    /// slowest time constant with that margin, and its angle loop and torque trim keep their
+    /// ratio to it (the cascade keeps its shape).
     pub fn attitude_gains(&self) -> AttitudeGains {
         let ac = &self.gains.attitude_control;
-        let lag = self.vehicle.motor_tau_up.max(self.vehicle.motor_tau_down);
-        let scale = (lag / ac.tuned_motor_tau).max(1.0);
+        let lag = 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down);
+        let min_rate = rate_tau_for_margin(lag, ac.loop_delay_s, ac.rate_phase_margin_deg);
+        let f: [f64; 3] = std::array::from_fn(|i| (min_rate / ac.tau_rate[i]).max(1.0));
         AttitudeGains {
-            tau_rate: ac.tau_rate.map(|t| t * scale),
-            tau_angle: ac.tau_angle.map(|t| t * scale),
-            torque_trim_s: ac.torque_trim_s.map(|t| t * scale),
-            motor_tau: 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down),
-            scale,
+            tau_rate: std::array::from_fn(|i| ac.tau_rate[i] * f[i]),
+            tau_angle: std::array::from_fn(|i| ac.tau_angle[i] * f[i]),
+            torque_trim_s: std::array::from_fn(|i| ac.torque_trim_s[i] * f[i]),
+            motor_tau: lag,
+            scale: f[0],
         }
     }
 }
@@ -533,7 +579,7 @@ pub struct AttitudeGains {
     /// The vehicle's motor lag (mean of up and down), s: the torque trim's model of how the
     /// commanded torque reaches the body.
     pub motor_tau: f64,
-    /// The factor applied to the configured time constants (1: as configured).
+    /// The factor applied to the configured roll/pitch time constants (1: as configured).
     pub scale: f64,
 }
 
@@ -585,6 +631,38 @@ impl StackConfig {
         };
         cfg.check()?;
         Ok(cfg)
+    }
+
+    /// The `section.key=value` overrides of a gains overlay (`--gains FILE`: a TOML file with
+    /// some of gains.toml's sections and keys, e.g. `config/writeup-default.toml`), checked on
+    /// `self`: an unknown key or a bad value is an error naming the file and the key. They apply
+    /// before any `--set`.
+    pub fn gains_file_overrides(&self, path: &Path) -> anyhow::Result<Vec<String>> {
+        fn flatten(prefix: &str, t: &toml::Table, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                match v {
+                    toml::Value::Table(sub) => flatten(&key, sub, out),
+                    v => out.push(format!("{key}={v}")),
+                }
+            }
+        }
+        let table: toml::Table = load_toml(path)?;
+        if let Some(k) = table.keys().find(|k| *k == "vehicle") {
+            anyhow::bail!(
+                "{}: section `{k}`: a gains file holds gains, the vehicle is vehicle.toml's",
+                path.display()
+            );
+        }
+        let mut sets = Vec::new();
+        flatten("", &table, &mut sets);
+        self.with_overrides(&sets)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(sets)
     }
 
     /// Default location of the config folder: `$QUAD_CONFIG`, else `config/` of the repository.
@@ -658,6 +736,55 @@ mod tests {
         assert!(c
             .with_overrides(&["attitude_estimator.rho".into()])
             .is_err());
+    }
+
+    /// The write-up's parameter sets apply as gains overlays, in the framework's convention
+    /// (both mix weights on the measurement); a bad key names the file and the key.
+    #[test]
+    fn writeup_gains_files_apply_and_bad_keys_name_the_file() {
+        let c = StackConfig::defaults();
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config"));
+        let d = dir.join("writeup-default.toml");
+        let g = c
+            .with_overrides(&c.gains_file_overrides(&d).unwrap())
+            .unwrap()
+            .gains;
+        assert_eq!(g.attitude_control.tau_rate, [0.04, 0.04, 0.1]);
+        assert_eq!(g.attitude_control.tau_angle, [0.12, 0.12, 0.2]);
+        assert_eq!(
+            (g.height_flow.height_mix, g.height_flow.flow_mix),
+            (0.3, 0.1)
+        );
+        assert_eq!(g.hover.tau_velocity, 1.0);
+        assert!(!g.hover.position_hold && g.hover.height_ki == 0.0);
+        let t = dir.join("writeup-tuned.toml");
+        let g = c
+            .with_overrides(&c.gains_file_overrides(&t).unwrap())
+            .unwrap()
+            .gains;
+        assert_eq!(g.attitude_control.tau_rate, [0.035, 0.035, 0.15]);
+        assert_eq!(g.attitude_control.tau_angle, [0.097, 0.097, 0.2]);
+        assert_eq!(
+            (g.height_flow.height_mix, g.height_flow.flow_mix),
+            (0.3, 0.7)
+        );
+        let tmp = std::env::temp_dir().join(format!("gains-overlay-{}", std::process::id()));
+        std::fs::create_dir_all(&tmp).unwrap();
+        for (text, key) in [
+            ("[height_flow]\nflow_smoothing = 0.7\n", "flow_smoothing"),
+            ("[height_flow]\nflow_mix = 1.5\n", "flow_mix"),
+            ("[hoverr]\ntau_velocity = 1.0\n", "hoverr"),
+            ("[vehicle]\nmass = 0.03\n", "vehicle"),
+        ] {
+            let f = tmp.join("bad-gains.toml");
+            std::fs::write(&f, text).unwrap();
+            let e = c.gains_file_overrides(&f).unwrap_err().to_string();
+            assert!(
+                e.contains("bad-gains.toml") && e.contains(key),
+                "{key}: {e}"
+            );
+        }
+        std::fs::remove_dir_all(&tmp).ok();
     }
 
     #[test]

@@ -28,7 +28,8 @@ struct MissionArgs {
     /// Seed of the plant's noise.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Plant truth profile: `course`, `mismatch`, `indoor`, `gusty` or a TOML file (never read by the stack).
+    /// Plant truth profile: `course`, `mismatch`, `indoor`, `gusty`, `family:N` (vehicle N of
+    /// the family) or a TOML file (never read by the stack).
     #[arg(long, default_value = "course")]
     vehicle: String,
     /// Turn every noise source off.
@@ -37,6 +38,10 @@ struct MissionArgs {
     /// Folder with the stack's vehicle.toml and gains.toml.
     #[arg(long, env = "QUAD_CONFIG")]
     config: Option<PathBuf>,
+    /// A gains overlay: its keys over gains.toml (before any --set), e.g.
+    /// `--gains config/writeup-default.toml` (the write-up's default parameters).
+    #[arg(long, value_name = "FILE")]
+    gains: Option<PathBuf>,
     /// Override a configuration value, e.g. `--set attitude_estimator.rho=0.02`.
     #[arg(long = "set")]
     sets: Vec<String>,
@@ -247,6 +252,15 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// Print vehicle N of the Crazyflie-class family (`--vehicle family:N`) as a truth profile
+    /// (TOML), or write it to a file.
+    Family {
+        /// The vehicle's index.
+        index: u64,
+        /// Write the profile here instead of printing it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Fly the same mission in the in-process harness (same stage code, one process).
     Sim {
         #[command(flatten)]
@@ -270,6 +284,16 @@ fn config_dir(m: &MissionArgs) -> PathBuf {
     m.config.clone().unwrap_or_else(StackConfig::default_dir)
 }
 
+/// The mission's overrides: those of its `--gains` file, then its `--set`s.
+fn mission_sets(m: &MissionArgs) -> Result<Vec<String>> {
+    let mut sets = match &m.gains {
+        Some(f) => StackConfig::load_dir(&config_dir(m))?.gains_file_overrides(f)?,
+        None => Vec::new(),
+    };
+    sets.extend(m.sets.iter().cloned());
+    Ok(sets)
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Run {
@@ -291,6 +315,7 @@ fn run(cli: Cli) -> Result<()> {
             stage_python,
         } => {
             let mut mission = mission;
+            mission.sets = mission_sets(&mission)?;
             if let Some(f) = &mission_file {
                 mission.sets.extend(
                     quad_config::MissionFile::load(f, quad_config::MAX_MISSION_WAYPOINTS)?
@@ -594,8 +619,19 @@ fn run(cli: Cli) -> Result<()> {
             };
             flightctl::bench::pingpong::pong(&pipeline, mode)
         }
+        Cmd::Family { index, out } => {
+            let text = plant::family::profile_text(index)
+                .map_err(|e| anyhow::anyhow!("family:{index}: {e}"))?;
+            plant::family::profile(index)?;
+            match out {
+                Some(p) => std::fs::write(&p, text)
+                    .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?,
+                None => print!("{text}"),
+            }
+            Ok(())
+        }
         Cmd::Sim { mission, truth_out } => {
-            let mut sets = mission.sets.clone();
+            let mut sets = mission_sets(&mission)?;
             sets.push(format!("mission.hover_s={}", mission.duration));
             let config = StackConfig::load_dir(&config_dir(&mission))?.with_overrides(&sets)?;
             let spec = RunSpec {
