@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates reports/ (REPORT.md, every section and figure) from the current code: builds in
-# release, then runs every experiment on `course` and `indoor` and the robustness grid
-# (`flightctl experiment all`, a few minutes on 2 cores). REPORT.md records the hash of the
+# release, then runs every experiment on `course`, `writeup` and `indoor`, the robustness grid
+# and the fleet (`flightctl experiment all`). REPORT.md records the hash of the
 # code and config it was measured with; the test suite fails when the tree's differs.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -63,6 +63,29 @@ def clamp(x, lo, hi):
     return x
 
 
+def rate_tau_for_margin(motor_tau, delay, margin_deg):
+    """quad_config::rate_tau_for_margin: the rate loop's time constant whose crossover leaves
+    `margin_deg` of phase with the motor lag and the loop's delay (bisection on the crossover)."""
+    target = (90.0 - margin_deg) * (PI / 180.0)
+
+    def phase(w):
+        return math.atan(w * motor_tau) + w * delay
+
+    hi = 1.0
+    while phase(hi) < target and hi < 1e6:
+        hi *= 2.0
+    lo = 0.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if phase(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    w = 0.5 * (lo + hi)
+    x = w * motor_tau
+    return 1.0 / (w * math.sqrt(1.0 + x * x))
+
+
 def rem_euclid(a, b):
     r = math.fmod(a, b)
     return r + abs(b) if r < 0.0 else r
@@ -125,12 +148,15 @@ class Config:
         self.max_tilt_deg = f(ac["max_tilt_deg"])
         self.torque_trim_fraction = f(ac["torque_trim_fraction"])
         # StackConfig::attitude_gains
-        lag = fmax(self.motor_tau_up, self.motor_tau_down)
-        scale = fmax(lag / f(ac["tuned_motor_tau"]), 1.0)
-        self.tau_rate = [f(t) * scale for t in ac["tau_rate"]]
-        self.tau_angle = [f(t) * scale for t in ac["tau_angle"]]
-        self.torque_trim_s = [f(t) * scale for t in ac["torque_trim_s"]]
-        self.motor_tau = 0.5 * (self.motor_tau_up + self.motor_tau_down)
+        lag = 0.5 * (self.motor_tau_up + self.motor_tau_down)
+        min_rate = rate_tau_for_margin(
+            lag, f(ac["loop_delay_s"]), f(ac["rate_phase_margin_deg"])
+        )
+        scale = [fmax(min_rate / f(t), 1.0) for t in ac["tau_rate"]]
+        self.tau_rate = [f(t) * scale[i] for i, t in enumerate(ac["tau_rate"])]
+        self.tau_angle = [f(t) * scale[i] for i, t in enumerate(ac["tau_angle"])]
+        self.torque_trim_s = [f(t) * scale[i] for i, t in enumerate(ac["torque_trim_s"])]
+        self.motor_tau = lag
 
     def inside(self, p):
         return all(self.fence_min[i] <= p[i] <= self.fence_max[i] for i in range(3))

@@ -57,20 +57,22 @@ pub enum Which {
     /// config identified from its scale and ruler values, then hovered over seeds in its own
     /// world; endurance, distance, take-off drift and identification errors over the fleet.
     Fleet,
-    /// Every phase on the plant asked for and on `indoor`, the robustness grid, then
-    /// reports/REPORT.md.
+    /// Every phase on the plant asked for, on `writeup` and on `indoor`, the mission, the
+    /// robustness grid and the fleet, then reports/REPORT.md.
     All,
     /// Print the hash of the reports' inputs (the code and config that decide their numbers);
     /// REPORT.md carries the one it was measured with.
     Inputs,
 }
 
-/// The plants `experiment all` runs every phase on: the one asked for, then `indoor` (the
-/// report keeps a table for each).
+/// The plants `experiment all` runs every phase on: the one asked for, then `writeup` (the
+/// write-up's simulator) and `indoor` (the report keeps a table for each).
 fn plants_of_all(asked: &str) -> Vec<String> {
     let mut v = vec![asked.to_string()];
-    if asked != "indoor" {
-        v.push("indoor".into());
+    for p in ["writeup", "indoor"] {
+        if asked != p {
+            v.push(p.into());
+        }
     }
     v
 }
@@ -135,6 +137,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
                 Which::Hover,
                 Which::Mission,
                 Which::Robustness,
+                Which::Fleet,
             ]
         } else {
             &phases
