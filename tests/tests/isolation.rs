@@ -98,7 +98,8 @@ fn two_pipelines_fly_side_by_side_unseen_and_owner_only() {
         let dir = run_dir(&outs[i]);
         let s = summary(&dir);
         assert_eq!(s["completed"], true, "{}: {s}", names[i]);
-        assert_eq!(s["recording_samples_lost"], 0, "{}: {s}", names[i]);
+        // flown without the recorder: nothing recorded, so no recording loss to count
+        assert!(s["recording_samples_lost"].is_null(), "{}: {s}", names[i]);
         assert_eq!(s["monitor_samples_missed"], 0, "{}: {s}", names[i]);
         let mp = std::fs::read(dir.join("truth.bin")).unwrap();
         let h = outs[i].join("harness-truth.bin");
