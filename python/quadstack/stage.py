@@ -571,6 +571,7 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
     due_budget_s = int(os.environ.get("QUAD_DUE_WAIT_US", "200") or 200) * 1e-6
     gave_up = {}
     due_counts = [0, 0]  # waits begun, waits that ran out
+    woke_at = [None]  # when this turn's wait returned (the first due wait's start)
 
     newest_in = {}  # the newest tick received of a secondary input (queued or stepped)
 
@@ -597,7 +598,12 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
             return
         due_counts[0] += 1
         slot = [topic_slot(inp.topic)]
-        until = time.monotonic() + due_budget_s
+        # (the budget counts from this turn's wake-up, the moment a Rust shell starts its wait
+        # within a few µs of: a Python instance, tens of µs slower to get here, then joins the
+        # height a Rust one joins, and a swap between them stays in step)
+        start = woke_at[0] if woke_at[0] is not None else time.monotonic()
+        woke_at[0] = None
+        until = start + due_budget_s
         while True:
             since = bells.snapshot(slot) if bells is not None else None
             take(inp)
@@ -677,6 +683,7 @@ def main(stage, fresh, resume, step, reject=None, command=None, events=None, can
                 since = True
             if stop:
                 break
+            woke_at[0] = time.monotonic()
             for inp in secondary + [primary, life] + ([watch] if watch else []):
                 inp.listener.try_wait()
             got = primary.take_all()
