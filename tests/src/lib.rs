@@ -588,38 +588,5 @@ pub fn closest_pass(truth: &[ipc_types::Truth], p: [f64; 3]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// Busy loops, one thread each, that keep CPUs runnable until dropped: a machine doing other
-/// work at the normal priority (a build, a browser) beside a flight.
-pub struct BusyLoops {
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    threads: Vec<std::thread::JoinHandle<()>>,
-}
-
-impl BusyLoops {
-    pub fn start(n: usize) -> BusyLoops {
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let threads = (0..n)
-            .map(|_| {
-                let stop = stop.clone();
-                std::thread::spawn(move || {
-                    let mut x = 0u64;
-                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                        x = std::hint::black_box(
-                            x.wrapping_mul(6364136223846793005).wrapping_add(1),
-                        );
-                    }
-                })
-            })
-            .collect();
-        BusyLoops { stop, threads }
-    }
-}
-
-impl Drop for BusyLoops {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        for t in self.threads.drain(..) {
-            let _ = t.join();
-        }
-    }
-}
+/// Busy loops beside a flight: the bench's.
+pub use flightctl::bench::BusyLoops;

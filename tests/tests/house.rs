@@ -28,17 +28,7 @@ const NUMBERED: [&str; 2] = [concat!("it", "em"), concat!("is", "sue")];
 
 /// Lines allowed to hold one of the words because it is a technical term there: (path from the
 /// repository's root, text of the line). Keep it narrow: one entry per line, naming its text.
-const ALLOWED: &[(&str, &str)] = &[
-    // a mission's items, named by their index in a QGroundControl plan
-    (
-        "services/flightctl/src/mavlink/plan_file.rs",
-        r#"&& e.contains("landing"), "{e}");"#,
-    ),
-    (
-        "services/flightctl/src/mavlink/plan_file.rs",
-        r#"&& e.contains("not flown"), "{e}");"#,
-    ),
-];
+const ALLOWED: &[(&str, &str)] = &[];
 
 /// Variables with the project's prefix that programs other than the runtime read, each with a
 /// file that reads it (checked: the file names it, and the runtime's table does not).

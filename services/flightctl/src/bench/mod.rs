@@ -18,7 +18,7 @@ mod python;
 mod realtime;
 mod table;
 
-pub use realtime::RT_TUNED_BEFORE;
+pub use realtime::{BusyLoops, RT_TUNED_BEFORE};
 pub use table::{percentiles_us, Row};
 
 use crate::launcher::{self, RunOptions};

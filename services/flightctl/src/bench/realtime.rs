@@ -25,14 +25,14 @@ const RT_NO_BELLS: Env = &[("QUAD_BELLS", "0")];
 const RT_NORMAL_SCHEDULER: Env = &[("QUAD_RT_PRIORITY", "0")];
 
 /// Busy loops, one thread each at the normal priority, that keep CPUs runnable until dropped:
-/// the machine doing other work beside a flight.
-struct BusyLoops {
+/// the machine doing other work (a build, a browser) beside a flight.
+pub struct BusyLoops {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     threads: Vec<std::thread::JoinHandle<()>>,
 }
 
 impl BusyLoops {
-    fn start(n: usize) -> BusyLoops {
+    pub fn start(n: usize) -> BusyLoops {
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let threads = (0..n)
             .map(|_| {

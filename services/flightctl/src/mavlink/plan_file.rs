@@ -152,13 +152,15 @@ mod tests {
         // 6.6e-6 degree west is 0.5 m to the left (+y); heading 90 deg east is -90 deg
         assert!((w[2][1] - 0.5).abs() < 0.01, "{w:?}");
         assert!((w[2][3] + 90.0).abs() < 1e-9, "{w:?}");
-        let mut land: PlanFile = serde_json::from_str(PLAN).unwrap();
-        land.mission.items[2].command = Some(21);
-        let e = format!("{:#}", waypoints(&land, 16).unwrap_err());
-        assert!(e.contains("item 2") && e.contains("landing"), "{e}");
-        let mut rtl: PlanFile = serde_json::from_str(PLAN).unwrap();
-        rtl.mission.items[1].command = Some(20);
-        let e = format!("{:#}", waypoints(&rtl, 16).unwrap_err());
-        assert!(e.contains("item 1") && e.contains("not flown"), "{e}");
+        // a refused item is named by its index in the plan
+        for (at, command, why) in [(2, 21, "landing"), (1, 20, "not flown")] {
+            let mut plan: PlanFile = serde_json::from_str(PLAN).unwrap();
+            plan.mission.items[at].command = Some(command);
+            let e = format!("{:#}", waypoints(&plan, 16).unwrap_err());
+            assert!(
+                e.contains(&format!("mission item {at}:")) && e.contains(why),
+                "{e}"
+            );
+        }
     }
 }
