@@ -37,9 +37,14 @@ fn counts(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("mavlink.json")).unwrap()).unwrap()
 }
 
+/// One flight at a time: two real-time pipelines on two cores would each miss deadlines the
+/// other causes, and the ground stations' timeouts with them.
+static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_in_once_signing_is_on(
 ) {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     let flightctl_bin = bin_dir().join("flightctl");
 
     // signing: a key file, a pipeline that waits on the ground, a ground station without the
@@ -174,6 +179,7 @@ fn a_ground_station_flies_the_vehicle_over_mavlink_and_only_signed_commands_get_
 /// mission upload that leaves the mission as it was).
 #[test]
 fn mavsdk_flies_the_vehicle_modes_offboard_and_a_mission() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     let port = free_port();
     let url = format!("udpout:127.0.0.1:{port}");
     let (name, out, mut child) = start_run(

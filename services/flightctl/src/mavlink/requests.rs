@@ -161,6 +161,12 @@ fn serve(
                 to,
             }) => {
                 let verdict = send(&mut acks, &text);
+                if ends_stream(&after, &text, &verdict) {
+                    // the ground station chose another mode: the stream it flew is over, and
+                    // its silence from now on is no reason to hold
+                    stream.lock().unwrap().target = None;
+                    flown = None;
+                }
                 let answer = Answer::Command {
                     cmd,
                     text,
@@ -254,4 +260,16 @@ fn serve(
             }
         }
     }
+}
+
+/// Whether a command's verdict ends the setpoint stream: a mode or manoeuvre the commander took
+/// in place of it (arming and disarming leave it be).
+fn ends_stream(after: &After, text: &CommandText, verdict: &Result<CommandAck, String>) -> bool {
+    let taken = matches!(verdict, Ok(a) if a.accepted != 0);
+    let replaces = match after {
+        After::Replace => text.kind != "arm" && text.kind != "disarm",
+        After::Mission(_) => true,
+        After::Keep => false,
+    };
+    taken && replaces
 }
