@@ -140,9 +140,10 @@ fn poisoned_inputs_are_rejected_and_the_vehicle_survives() {
             st.name(),
             events(st)
         );
-        // a poisoned copy is stamped with the writer's next tick and sent at once; one that
-        // loses the race with the real sample of that tick (the injector scheduled late) is
-        // dropped by the consumer as a repeat, never stepped: up to a tenth may go that way
+        // a poisoned copy is stamped with the writer's due tick after next and sent at once,
+        // a period ahead of the real sample of that tick; one the injector sends a period late
+        // (descheduled that long) is dropped by the consumer as a repeat, never stepped: up to
+        // a tenth may go that way
         let least = must - must / 10;
         assert!(
             n >= least && n <= may,
@@ -175,7 +176,6 @@ fn poisoned_inputs_are_rejected_and_the_vehicle_survives() {
 }
 
 #[test]
-#[ignore = "the Python driver loses more same-tick races than the tenth this allows (40 of 45 rejected in a suite run, 28-34 with the machine loaded); run with --ignored"]
 fn the_python_attitude_stage_rejects_poisoned_imu_samples_and_the_vehicle_survives() {
     let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     std::env::set_var("QUAD_PY", python());
@@ -231,7 +231,7 @@ fn the_python_attitude_stage_rejects_poisoned_imu_samples_and_the_vehicle_surviv
         .map(|e| e.text())
         .collect();
     eprintln!("python attitude: rejected {n} of {invalid} invalid; events {ev:?}");
-    // (up to a tenth may lose the race with the real sample of their tick: see above)
+    // (up to a tenth may come a period late: see above)
     assert!(
         n >= invalid - invalid / 10 && n <= invalid,
         "rejected {n}, expected {}..={invalid}",

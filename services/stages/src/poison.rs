@@ -2,9 +2,12 @@
 //! topic's real writer (every topic allows two publishers), it publishes copies of the newest
 //! real sample with one floating-point field replaced by NaN, ±Inf or an absurd magnitude,
 //! cycling over every f64 field of the payload and every bad value. Each copy is stamped with
-//! the topic's next due tick and sent at once, ahead of the real writer's sample of that tick:
-//! to a consumer it is the writer's own sample gone bad (consumers step each tick once and
-//! drop the late real sample as a repeat). The consumers must reject
+//! the topic's due tick after next and sent at once, a whole period ahead of the real writer's
+//! sample of that tick: to a consumer it is the writer's own sample gone bad (consumers step
+//! each tick once and drop the late real sample as a repeat). A copy stamped with the next due
+//! tick would race the real sample of that tick, and a consumer that takes both in one read
+//! (a slow one, a Python stage) cannot tell which came first: the publishers' order is
+//! iceoryx2's, not the arrival's. The consumers must reject
 //! them (counted, logged once per burst, REJECTED_INPUT on the lifecycle topic) and hold their
 //! last good state or their failsafe.
 //!
@@ -144,7 +147,7 @@ fn poison<T: Message>(args: &Args) -> Result<serde_json::Value> {
             bytes[word * 8..word * 8 + 8].copy_from_slice(&value.to_le_bytes());
             let mut bad: T = from_bytes(&bytes).ok_or_else(|| anyhow!("layout"))?;
             let h = bad.header_mut();
-            let next = (h.tick + 1..).find(|t| T::TOPIC.due(*t)).unwrap();
+            let next = (h.tick + 1..).filter(|t| T::TOPIC.due(*t)).nth(1).unwrap();
             h.sim_time_ns += (next - h.tick) * TICK_NS;
             h.tick = next;
             if bad.validate().is_err() {
