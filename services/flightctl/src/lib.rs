@@ -1,16 +1,15 @@
 //! `flightctl`: the launcher and tools of the flight stack, and the in-process harness.
 
 pub mod bench;
-pub mod columns;
-pub mod command;
+pub mod cmd;
 pub mod harness;
 pub mod launcher;
-pub mod mavlink;
 pub mod monitor;
 pub mod replay;
-pub mod swap_request;
 pub mod topic;
 pub mod trace;
+
+pub use quad_client::{columns, command, swap as swap_request};
 
 pub use harness::{fly, RunSpec, Stack, TickOut};
 pub use trace::{Metrics, Trace};

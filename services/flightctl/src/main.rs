@@ -112,14 +112,11 @@ enum Cmd {
         #[arg(long, requires = "mavlink", value_name = "FILE")]
         mavlink_signing_key: Option<PathBuf>,
     },
-    /// The MAVLink bridge process (`run --mavlink` starts it; internal).
-    #[command(hide = true)]
-    Mavlink(flightctl::mavlink::BridgeArgs),
     /// Command a running pipeline's vehicle; prints the commander's answer (exit status 1 if
     /// it refused).
     Cmd {
         #[command(subcommand)]
-        what: flightctl::command::CmdWhat,
+        what: flightctl::cmd::CmdWhat,
         #[arg(long, global = true, env = "QUAD_PIPELINE", default_value = "quad")]
         pipeline: String,
         /// Seconds to wait for the answer.
@@ -458,11 +455,10 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Topic(args) => flightctl::topic::run(&args),
-        Cmd::Mavlink(args) => flightctl::mavlink::run(&args),
         Cmd::Params { config, sets } => {
             let dir = config.unwrap_or_else(StackConfig::default_dir);
             let cfg = StackConfig::load_dir(&dir)?.with_overrides(&sets)?;
-            let p = flightctl::mavlink::params::Params::of(&cfg.gains)?;
+            let p = quad_mavlink::params::Params::of(&cfg.gains)?;
             print!("{}", p.table());
             Ok(())
         }

@@ -53,7 +53,7 @@ pub struct RunOptions {
     pub viewer: Option<String>,
     /// Pin the whole pipeline to one CPU (cross-core wake-ups cost more than sharing a core).
     pub pin_cpu: Option<usize>,
-    /// Start the MAVLink bridge with these arguments (`flightctl mavlink ...` after `--url`).
+    /// Start the MAVLink bridge with these arguments (`quad-mavlink ...` after `--url`).
     pub mavlink: Option<MavlinkOptions>,
     /// Stages that run a Python file instead of `quad-stage` (`--stage-python STAGE=FILE`).
     pub python_stages: Vec<(Stage, PathBuf)>,
@@ -379,24 +379,23 @@ fn recorder_process(opts: &RunOptions, dir: &Path) -> Result<(Stage, PathBuf, Ve
     Ok((Stage::Recorder, rec_bin, args))
 }
 
-/// (stage, program, args) of the MAVLink bridge (`flightctl mavlink`), reading the run's
-/// effective configuration in `dir` and writing its counts there.
+/// (stage, program, args) of the MAVLink bridge (`quad-mavlink`), reading the run's effective
+/// configuration in `dir` and writing its counts there.
 fn mavlink_process(
     opts: &RunOptions,
     m: &MavlinkOptions,
     dir: &Path,
 ) -> Result<(Stage, PathBuf, Vec<String>)> {
-    let bin = opts.bin_dir.join("flightctl");
+    let bin = opts.bin_dir.join("quad-mavlink");
     if !bin.exists() {
         bail!(
-            "binary flightctl not found in {} (run `cargo build --release`)",
+            "binary quad-mavlink not found in {} (run `cargo build --release`)",
             opts.bin_dir.display()
         );
     }
     // a bad URL or key: an error before anything flies
-    crate::mavlink::link::parse_url(&m.url)?;
+    quad_mavlink::link::parse_url(&m.url)?;
     let mut args: Vec<String> = vec![
-        "mavlink".into(),
         "--url".into(),
         m.url.clone(),
         "--config".into(),
@@ -411,7 +410,7 @@ fn mavlink_process(
         args.push("--accept-any-sender".into());
     }
     if let Some(k) = &m.signing_key {
-        crate::mavlink::link::load_key(k)?;
+        quad_mavlink::link::load_key(k)?;
         let k = std::fs::canonicalize(k)?;
         args.extend(["--signing-key".into(), k.display().to_string()]);
     }

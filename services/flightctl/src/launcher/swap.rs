@@ -6,41 +6,11 @@
 use super::spawn::{Launch, Proc};
 use anyhow::Result;
 use ipc_types::*;
-use serde::Serialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-/// Arguments of a swap request (JSON in the control request's text).
-#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
-pub struct SwapArgs {
-    /// The new binary (default: the one the stage runs).
-    pub bin: Option<String>,
-    /// Configuration overrides for the new instance (on top of the run's).
-    #[serde(default)]
-    pub sets: Vec<String>,
-    /// A Python stage file to run instead (with [`super::python::interpreter`]).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub python: Option<String>,
-}
-
-/// One completed hot swap.
-#[derive(Debug, Clone, Serialize, serde::Deserialize)]
-pub struct SwapRecord {
-    pub stage: String,
-    /// The first tick the new instance stepped live.
-    pub tick: u64,
-    pub old_pid: u32,
-    pub new_pid: u32,
-    pub binary: String,
-    /// FNV-1a 64 of the binary file, hex.
-    pub binary_hash: String,
-    pub sets: Vec<String>,
-    /// Wall time from the request to the hand-over (start-up, shadow sync, in-step check).
-    pub request_to_handover_ms: f64,
-    /// The shadow's comparison with the old instance ("N/M same, max diff ...").
-    pub shadow: String,
-}
+pub use quad_client::swap::{SwapArgs, SwapRecord};
 
 /// A shadow that is not in step by then is stopped; the old instance flies on.
 pub const SWAP_TIMEOUT: Duration = Duration::from_secs(20);

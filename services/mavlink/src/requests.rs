@@ -8,11 +8,11 @@
 use super::commands::Target;
 use super::link::Peer;
 use super::mission::Flying;
-use crate::command::{self, CommandText};
-use crate::launcher::SwapArgs;
 use anyhow::Result;
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use ipc_types::{CommandAck, Stage};
+use quad_client::command::{self, CommandText};
+use quad_client::swap::SwapArgs;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -192,7 +192,7 @@ fn serve(
                         sets: vec![set.clone()],
                         ..Default::default()
                     };
-                    match crate::swap_request::swap(pipeline, *st, &args, Duration::from_secs(30)) {
+                    match quad_client::swap::swap(pipeline, *st, &args, Duration::from_secs(30)) {
                         Ok(rec) => done.push(format!("{} at tick {}", rec.stage, rec.tick)),
                         Err(e) => {
                             result = Err(format!("{}: {e:#}", st.name()));

@@ -1,10 +1,41 @@
 //! Asking a running pipeline's supervisor for a hot swap (`flightctl swap`, a MAVLink
 //! PARAM_SET) and following its status until the hand-over or the failure.
 
-use crate::launcher::{SwapArgs, SwapRecord};
 use anyhow::{anyhow, bail, Result};
 use ipc_types::*;
+use serde::{Deserialize, Serialize};
 use std::time::{Duration, Instant};
+
+/// Arguments of a swap request (JSON in the control request's text).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct SwapArgs {
+    /// The new binary (default: the one the stage runs).
+    pub bin: Option<String>,
+    /// Configuration overrides for the new instance (on top of the run's).
+    #[serde(default)]
+    pub sets: Vec<String>,
+    /// A Python stage file to run instead (with the supervisor's Python interpreter).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub python: Option<String>,
+}
+
+/// One completed hot swap.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SwapRecord {
+    pub stage: String,
+    /// The first tick the new instance stepped live.
+    pub tick: u64,
+    pub old_pid: u32,
+    pub new_pid: u32,
+    pub binary: String,
+    /// FNV-1a 64 of the binary file, hex.
+    pub binary_hash: String,
+    pub sets: Vec<String>,
+    /// Wall time from the request to the hand-over (start-up, shadow sync, in-step check).
+    pub request_to_handover_ms: f64,
+    /// The shadow's comparison with the old instance ("N/M same, max diff ...").
+    pub shadow: String,
+}
 
 fn status(pipeline: &str) -> Result<serde_json::Value> {
     let r = runtime::control::request(

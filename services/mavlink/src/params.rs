@@ -183,7 +183,7 @@ impl Params {
         }
         format!(
             "{}{} parameters\n",
-            crate::columns::render(&rows, &[0]),
+            quad_client::columns::render(&rows, &[0]),
             self.list.len()
         )
     }

@@ -5,8 +5,8 @@
 
 use super::modes::Mode;
 use super::ned;
-use crate::command::CommandText;
 use ::mavlink::dialects::common::*;
+use quad_client::command::CommandText;
 
 /// What to do with a COMMAND_LONG or COMMAND_INT.
 #[derive(Debug, Clone, PartialEq)]

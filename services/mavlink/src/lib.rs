@@ -1,6 +1,6 @@
-//! The MAVLink bridge: a process of the pipeline (`flightctl run --mavlink udpout:HOST:PORT`
-//! starts it, the supervisor restarts and stops it) that shows the vehicle to a ground station
-//! and takes its commands, over UDP in MAVLink 2 (common dialect).
+//! The MAVLink bridge: a process of the pipeline (`quad-mavlink`; `flightctl run --mavlink
+//! udpout:HOST:PORT` starts it, the supervisor restarts and stops it) that shows the vehicle to
+//! a ground station and takes its commands, over UDP in MAVLink 2 (common dialect).
 //!
 //! | file | what |
 //! |---|---|
@@ -44,8 +44,12 @@ use std::time::{Duration, Instant};
 use telemetry::Latest;
 use topics::Topics;
 
-/// `flightctl mavlink`: the bridge process (the supervisor starts it for `run --mavlink`).
-#[derive(Debug, Clone, clap::Args)]
+/// `quad-mavlink`: the bridge process (the supervisor starts it for `run --mavlink`).
+#[derive(Debug, Clone, clap::Parser)]
+#[command(
+    name = "quad-mavlink",
+    about = "The MAVLink bridge of a pipeline (started by `flightctl run --mavlink`)"
+)]
 pub struct BridgeArgs {
     /// The ground station: `udpout:HOST:PORT` (QGroundControl listens on 14550).
     #[arg(long)]
@@ -583,7 +587,7 @@ impl Bridge {
             };
             let r = Request::Command {
                 cmd: MavCmd::MAV_CMD_NAV_LAND,
-                text: crate::command::CommandText::of("land"),
+                text: quad_client::command::CommandText::of("land"),
                 after: After::Keep,
                 to: gcs,
             };
@@ -711,7 +715,13 @@ impl Bridge {
         self.command_ack(command, MavResult::MAV_RESULT_DENIED, to);
     }
 
-    fn submit(&mut self, cmd: MavCmd, text: crate::command::CommandText, after: After, to: Peer) {
+    fn submit(
+        &mut self,
+        cmd: MavCmd,
+        text: quad_client::command::CommandText,
+        after: After,
+        to: Peer,
+    ) {
         let r = Request::Command {
             cmd,
             text,
@@ -726,8 +736,8 @@ impl Bridge {
     /// MAV_CMD_DO_SET_MODE: a mode as the commander's command (offboard: the bridge's own,
     /// taken while a setpoint stream flows in the air, as PX4 does).
     fn set_mode(&mut self, command: MavCmd, m: modes::Mode, to: Peer) {
-        use crate::command::CommandText;
         use modes::Mode;
+        use quad_client::command::CommandText;
         let ground = !self.airborne();
         match m {
             Mode::Offboard => {
@@ -792,9 +802,9 @@ impl Bridge {
             Ok(p) => p,
             Err((_, why)) => return self.deny(command, to, &format!("mission: {why}")),
         };
-        let text = crate::command::CommandText {
+        let text = quad_client::command::CommandText {
             waypoints: plan.waypoints.clone(),
-            ..crate::command::CommandText::of("mission")
+            ..quad_client::command::CommandText::of("mission")
         };
         self.missions.current = first;
         self.submit(
@@ -847,7 +857,7 @@ impl Bridge {
     }
 
     /// What a refused command asked for, and why, once: the value and the limit it broke.
-    fn refusal(&self, text: &crate::command::CommandText, a: &CommandAck) -> String {
+    fn refusal(&self, text: &quad_client::command::CommandText, a: &CommandAck) -> String {
         let what = match (text.kind.as_str(), text.target) {
             ("takeoff", Some(t)) => format!("takeoff to {:.2} m", t[2]),
             ("goto", Some(t)) => format!("goto {:.2}, {:.2}, {:.2} m", t[0], t[1], t[2]),
