@@ -524,15 +524,23 @@ impl StackConfig {
 impl Vehicle {
     /// The thrust factor at rotor speed `omega` ([`Vehicle::thrust_factor`]).
     pub fn factor_at(&self, omega: f64) -> f64 {
+        self.factor_and_slope_at(omega).0
+    }
+
+    /// The thrust factor at `omega` and its slope d factor / d omega there (0 beyond the
+    /// table's ends; at a breakpoint, the slope of the segment below it).
+    fn factor_and_slope_at(&self, omega: f64) -> (f64, f64) {
         let t = &self.thrust_factor;
         match t.len() {
-            0 => 1.0,
-            _ if omega <= t[0][0] => t[0][1],
-            n if omega >= t[n - 1][0] => t[n - 1][1],
+            0 => (1.0, 0.0),
+            _ if omega <= t[0][0] => (t[0][1], 0.0),
+            n if omega >= t[n - 1][0] => (t[n - 1][1], 0.0),
             _ => {
                 let i = t.windows(2).position(|w| omega <= w[1][0]).unwrap_or(0);
                 let (a, b) = (t[i], t[i + 1]);
-                a[1] + (b[1] - a[1]) * (omega - a[0]) / (b[0] - a[0])
+                // (the value in this order of operations: controller.py's port computes it so)
+                let f = a[1] + (b[1] - a[1]) * (omega - a[0]) / (b[0] - a[0]);
+                (f, (b[1] - a[1]) / (b[0] - a[0]))
             }
         }
     }
@@ -542,8 +550,10 @@ impl Vehicle {
         self.kappa * omega * omega * self.factor_at(omega)
     }
 
-    /// The rotor speed that gives thrust `t` (the inverse of [`Vehicle::thrust_of`]: Newton on
-    /// the piecewise curve from the κΩ² guess, a fixed number of steps).
+    /// The rotor speed that gives thrust `t` (the inverse of [`Vehicle::thrust_of`]): Newton on
+    /// the piecewise curve from the κΩ² guess, with the segment's own slope, until a step moves
+    /// the speed by less than 1e-12 of it (two or three steps; at most eight). The mixer calls
+    /// it for every rotor every tick.
     pub fn omega_for_thrust(&self, t: f64) -> f64 {
         let t = t.max(0.0);
         let mut om = (t / self.kappa).sqrt();
@@ -551,15 +561,18 @@ impl Vehicle {
             return om;
         }
         for _ in 0..8 {
-            let f = self.factor_at(om);
-            let d = 1e-3 * om.max(1.0);
-            let slope = (self.factor_at(om + d) - self.factor_at(om - d)) / (2.0 * d);
+            let (f, slope) = self.factor_and_slope_at(om);
             let g = self.kappa * om * om * f - t;
             let dg = self.kappa * (2.0 * om * f + om * om * slope);
             if dg <= 0.0 {
                 break;
             }
-            om = (om - g / dg).max(0.0);
+            let next = (om - g / dg).max(0.0);
+            let settled = (next - om).abs() <= 1e-12 * om.max(1.0);
+            om = next;
+            if settled {
+                break;
+            }
         }
         om
     }
@@ -797,5 +810,30 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("vehicle.mass"));
+    }
+
+    #[test]
+    fn omega_for_thrust_inverts_the_piecewise_thrust_curve() {
+        let v = StackConfig::defaults().vehicle;
+        assert!(v.thrust_factor.len() > 2, "the shipped curve has segments");
+        let (lo, hi) = (
+            v.thrust_factor[0][0],
+            v.thrust_factor[v.thrust_factor.len() - 1][0],
+        );
+        // below, on and between the breakpoints, and beyond the table's ends
+        let mut omegas: Vec<f64> = v.thrust_factor.iter().map(|p| p[0]).collect();
+        omegas.extend((0..=200).map(|i| 0.5 * lo + (1.2 * hi - 0.5 * lo) * i as f64 / 200.0));
+        for om in omegas {
+            let t = v.thrust_of(om);
+            let back = v.omega_for_thrust(t);
+            assert!(
+                (v.thrust_of(back) - t).abs() <= 1e-12 * t,
+                "thrust {t} at {om} rad/s: {back} rad/s gives {}",
+                v.thrust_of(back)
+            );
+            assert!((back - om).abs() <= 1e-9 * om, "{om} -> {back}");
+        }
+        assert_eq!(v.omega_for_thrust(0.0), 0.0);
+        assert_eq!(v.omega_for_thrust(-1.0), 0.0);
     }
 }
