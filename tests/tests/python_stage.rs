@@ -93,7 +93,6 @@ fn every_tick_once(what: &str, mut ticks: Vec<u64>) -> (u64, u64) {
 }
 
 #[test]
-#[ignore = "the swap of the Python attitude stage back to Rust failed in one suite run of four (swap_failed); run with --ignored"]
 fn in_real_time_on_a_default_pipeline_attitude_and_controller_swap_to_python_and_back() {
     let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     // a pipeline started the ordinary way (futex doorbells on); the supervisor starts the
