@@ -74,10 +74,18 @@ pub fn flightctl_env(args: &[&str], env: &[(&str, &str)]) -> String {
 /// The longest a control command (status, swap, restart, stop) may take.
 pub const COMMAND_LIMIT: Duration = Duration::from_secs(120);
 
+/// How long `flightctl bench` may run before it counts as hung.
+pub const BENCH_LIMIT: Duration = Duration::from_secs(600);
+
 /// How long a `flightctl` invocation may take: a run gets 2 × (its duration + 10 s) + 60 s (real
-/// time runs at 1×, lockstep much faster; a loaded machine is slower), anything else
+/// time runs at 1×, lockstep much faster; a loaded machine is slower), a bench [`BENCH_LIMIT`],
+/// anything else
 /// [`COMMAND_LIMIT`].
 fn limit_for(args: &[&str]) -> Duration {
+    if args.first() == Some(&"bench") {
+        // a score of real-time flights of 10-20 s each, even with --quick
+        return BENCH_LIMIT;
+    }
     if !matches!(args.first(), Some(&"run") | Some(&"sim")) {
         return COMMAND_LIMIT;
     }

@@ -2,8 +2,12 @@
 
 use integration_tests::*;
 
+/// One bench at a time: two would share the two CPUs and each measure the other.
+static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn bench_runs_and_reports_every_row() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     // the venv's python (iceoryx2's bindings): the Python stage's rows are measured
     let py = python().display().to_string();
     let text = flightctl_env(&["bench", "--quick"], &[("QUAD_PY", &py)]);
@@ -79,6 +83,7 @@ fn assert_python_rows(text: &str) {
 
 #[test]
 fn bench_only_python_measures_the_python_stage_on_doorbells_and_events() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     let py = python().display().to_string();
     let text = flightctl_env(
         &["bench", "--quick", "--only", "python"],
