@@ -598,3 +598,18 @@ pub fn closest_pass(truth: &[ipc_types::Truth], p: [f64; 3]) -> f64 {
 
 /// Busy loops beside a flight: the bench's.
 pub use flightctl::bench::BusyLoops;
+
+/// CPU time the hypervisor took from this machine's CPUs so far (the `steal` column of
+/// /proc/stat, all CPUs), ms. No priority in the guest gets that time back: a real-time bound
+/// allows a tick for each 2 ms of it.
+pub fn host_steal_ms() -> u64 {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let ticks: u64 = stat
+        .lines()
+        .find(|l| l.starts_with("cpu "))
+        .and_then(|l| l.split_whitespace().nth(8))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+    ticks * 1000 / hz
+}

@@ -70,6 +70,8 @@ struct Outcome {
     max_tilt_deg: f64,
     late: u64,
     missed: u64,
+    /// What the hypervisor took from this machine's CPUs during the flight, ms.
+    stolen_ms: u64,
 }
 
 fn fly(seed: u64, kill_recorder: bool) -> Outcome {
@@ -105,6 +107,7 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         s
     });
     wait_supervisor(&out);
+    let steal0 = host_steal_ms();
     let mut events: Vec<(u64, &str)> = plan.kills.clone();
     if let Some(t) = plan.recorder {
         events.push((t, "recorder"));
@@ -150,6 +153,7 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         killed += 1;
     }
     let ok = child.wait().unwrap().success();
+    let stolen_ms = host_steal_ms().saturating_sub(steal0);
     let errors = errors.join().unwrap();
     assert!(ok, "seed {seed} {plan:?}: the run failed:\n{errors}");
     for bad in ["IncompatibleTypes", "version mismatch", "cannot open"] {
@@ -212,6 +216,7 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         unrecorded,
         gap_s,
         max_tilt_deg: tilt,
+        stolen_ms,
         late: s["late_commands"].as_u64().unwrap_or(0),
         missed: s["missed_commands"].as_u64().unwrap_or(0),
     };
@@ -232,14 +237,16 @@ fn fly(seed: u64, kill_recorder: bool) -> Outcome {
         o.monitor_missed <= MAX_MONITOR_MISSED,
         "seed {seed} {plan:?}: {o:?}"
     );
-    // a restart costs the plant at most MAX_MISSED_PER_KILL ticks without a fresh command
-    let bound = MAX_MISSED_PER_KILL * plan.kills.len() as u64;
+    // a restart costs the plant at most MAX_MISSED_PER_KILL ticks without a fresh command,
+    // and the host's steal a tick each 2 ms it took (host_steal_ms)
+    let bound = MAX_MISSED_PER_KILL * plan.kills.len() as u64 + o.stolen_ms / 2;
     assert!(
         o.missed <= bound && o.late <= bound,
-        "seed {seed} {plan:?}: {} missed and {} late commands, more than {bound} for {} kills",
+        "seed {seed} {plan:?}: {} missed and {} late commands, more than {bound} for {} kills and {} ms of host steal",
         o.missed,
         o.late,
-        plan.kills.len()
+        plan.kills.len(),
+        o.stolen_ms
     );
     o
 }

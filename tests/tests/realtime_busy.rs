@@ -16,20 +16,6 @@ static ALONE: Mutex<()> = Mutex::new(());
 /// The default real-time priority of the plant and stages (`QUAD_RT_PRIORITY`'s default).
 const PRIORITY: i64 = 5;
 
-/// CPU time the hypervisor took from this machine's CPUs so far (the `steal` column of
-/// /proc/stat, all CPUs), ms.
-fn steal_ms() -> u64 {
-    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
-    let ticks: u64 = stat
-        .lines()
-        .find(|l| l.starts_with("cpu "))
-        .and_then(|l| l.split_whitespace().nth(8))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0);
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
-    ticks * 1000 / hz
-}
-
 /// The scheduling summary.json recorded for `process`: (policy, priority).
 fn scheduling_of(s: &serde_json::Value, process: &str) -> (String, i64) {
     let p = s["scheduling"]["processes"]
@@ -52,12 +38,12 @@ fn a_real_time_hover_beside_two_busy_loops_keeps_its_deadlines_and_misses_no_sam
         return;
     }
     let busy = BusyLoops::start(2);
-    let steal0 = steal_ms();
+    let steal0 = host_steal_ms();
     let (dir, s) = fly_run(
         "rt-busy",
         &["--realtime", "--duration", "10", "--seed", "81"],
     );
-    let stolen_ms = steal_ms().saturating_sub(steal0);
+    let stolen_ms = host_steal_ms().saturating_sub(steal0);
     drop(busy);
     assert_eq!(s["completed"], true, "{s}");
     // every process of the control chain under SCHED_FIFO, the monitor one below

@@ -2,8 +2,8 @@
 //! topic's real writer (every topic allows two publishers), it publishes copies of the newest
 //! real sample with one floating-point field replaced by NaN, ±Inf or an absurd magnitude,
 //! cycling over every f64 field of the payload and every bad value. Each copy is stamped with
-//! the topic's due tick after next and sent at once, a whole period ahead of the real writer's
-//! sample of that tick: to a consumer it is the writer's own sample gone bad (consumers step
+//! the topic's due tick after next and sent at once (a real sample that came while it was being
+//! made is poisoned instead), a whole period ahead of the real writer's sample of that tick: to a consumer it is the writer's own sample gone bad (consumers step
 //! each tick once and drop the late real sample as a repeat). A copy stamped with the next due
 //! tick would race the real sample of that tick, and a consumer that takes both in one read
 //! (a slow one, a Python stage) cannot tell which came first: the publishers' order is
@@ -150,6 +150,19 @@ fn poison<T: Message>(args: &Args) -> Result<serde_json::Value> {
             let next = (h.tick + 1..).filter(|t| T::TOPIC.due(*t)).nth(1).unwrap();
             h.sim_time_ns += (next - h.tick) * TICK_NS;
             h.tick = next;
+            // a real sample that came meanwhile (this process descheduled since it read one):
+            // poison that one instead, so that the copy still leads the real sample of its tick
+            let mut newer = None;
+            while let Some(m) = input.take()? {
+                if m.header().instance_id != common.instance {
+                    newer = Some(m);
+                }
+            }
+            if let Some(m) = newer {
+                newest = Some(m);
+                last_real = Instant::now();
+                continue;
+            }
             if bad.validate().is_err() {
                 invalid += 1;
             } else {
