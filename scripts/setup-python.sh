@@ -16,7 +16,8 @@
 # iceoryx2 the `iceoryx2` crate (=0.10.0, the Python client of our topics); pymavlink is the
 # ground station of the MAVLink tests and mavsdk (4.x wraps MAVSDK's C++ library) the ground-station
 # library users fly with; rotorpy and drone-models are other simulators' Crazyflie dynamics, the
-# plant's peers; the others are the versions this was validated with.
+# plant's peers; ray runs the sweeps on a cluster (python/quadstack/ray_sweep.py); the others
+# are the versions this was validated with.
 QUAD_PY_REQUIREMENTS=(
   "rerun-sdk==0.36.3"
   "mcap==1.6.0"
@@ -29,6 +30,7 @@ QUAD_PY_REQUIREMENTS=(
   "mavsdk==4.1.0"
   "rotorpy==3.0.0"
   "drone-models==0.1.0"
+  "ray==2.61.0"
 )
 QUAD_APT_PACKAGES=(mesa-vulkan-drivers libvulkan1)
 
@@ -74,7 +76,7 @@ _quad_py_venv() {
 
   if [ -x "$venv/bin/python" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] \
      && [ -x "$venv/bin/rerun" ] \
-     && "$venv/bin/python" -c 'import rerun, mcap, mcap_ros2.decoder, numpy, pyarrow, PIL, iceoryx2, pymavlink, mavsdk, rotorpy, drone_models' >/dev/null 2>&1; then
+     && "$venv/bin/python" -c 'import rerun, mcap, mcap_ros2.decoder, numpy, pyarrow, PIL, iceoryx2, pymavlink, mavsdk, rotorpy, drone_models, ray' >/dev/null 2>&1; then
     return 0
   fi
 
@@ -89,7 +91,7 @@ _quad_py_venv() {
   PIP_DISABLE_PIP_VERSION_CHECK=1 "$venv/bin/python" -m pip install -q --no-input \
     "${QUAD_PY_REQUIREMENTS[@]}" >&2 \
     || _quad_py_die "pip install into $venv failed" || return 1
-  "$venv/bin/python" -c 'import rerun, mcap, mcap_ros2.decoder, numpy, pyarrow, PIL, iceoryx2, pymavlink, mavsdk, rotorpy, drone_models; from rerun.experimental import RrdReader' \
+  "$venv/bin/python" -c 'import rerun, mcap, mcap_ros2.decoder, numpy, pyarrow, PIL, iceoryx2, pymavlink, mavsdk, rotorpy, drone_models, ray; from rerun.experimental import RrdReader' \
     || _quad_py_die "packages installed but do not import in $venv" || return 1
   [ -x "$venv/bin/rerun" ] || _quad_py_die "rerun CLI missing from $venv/bin" || return 1
   # The viewer/CLI would otherwise try to send anonymous usage events (only PyPI and Debian are

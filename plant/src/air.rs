@@ -19,7 +19,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Feet per metre (the Dryden model's scale laws are written in feet).
 const FT_PER_M: f64 = 3.280_84;
@@ -28,7 +28,7 @@ const FT_PER_M: f64 = 3.280_84;
 pub const MAX_INDOOR_AIR_M_S: f64 = 5.0;
 
 /// The `[air]` section of a truth profile. Absent: still air.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct AirProfile {
     /// Steady wind, world frame, m/s.

@@ -11,10 +11,10 @@
 //! * `capacity_mah = 0` is an ideal supply at `nominal_v`: no drain, no sag (the write-up's
 //!   course chain, and every bench rig).
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The `[battery]` section of a truth profile.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct BatteryProfile {
     /// Supply voltage at which the motor map holds, V.

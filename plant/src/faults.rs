@@ -6,10 +6,10 @@
 //! and the age of their newest real measurement grows as it would in silence. The IMU is the
 //! pipeline's clock and cannot be silenced.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// A sensor that can go silent.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Sensor {
     Range,
@@ -18,7 +18,7 @@ pub enum Sensor {
 }
 
 /// One silent window.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Silence {
     pub sensor: Sensor,
@@ -29,7 +29,7 @@ pub struct Silence {
 }
 
 /// The `[faults]` section of a truth profile. Absent: no scheduled fault.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct FaultsProfile {
     #[serde(default)]

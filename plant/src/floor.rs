@@ -2,11 +2,11 @@
 //! level from 0 (a featureless patch: nothing to track) to 9 (a richly textured floor). The
 //! sensor's quality figure (SQUAL-like) and its noise follow the texture under the vehicle.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The `[flow.floor]` section of a truth profile: rows of digits, north (+y) row first, the
 /// map centred on the room's floor centre.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FloorProfile {
     /// Edge length of a cell, m.

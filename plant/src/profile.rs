@@ -5,10 +5,10 @@ use crate::battery::BatteryProfile;
 use crate::faults::FaultsProfile;
 use crate::floor::{Floor, FloorProfile};
 use crate::spread::SpreadProfile;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Profile {
     pub body: Body,
@@ -32,7 +32,7 @@ pub struct Profile {
     pub faults: FaultsProfile,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Body {
     pub mass: f64,
@@ -45,7 +45,7 @@ pub struct Body {
     pub com_offset: [f64; 3],
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Motor {
     pub pwm_offset: f64,
@@ -73,7 +73,7 @@ pub struct Motor {
     pub rotor_inertia: f64,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Aero {
     pub drag: [f64; 3],
@@ -94,7 +94,7 @@ pub struct Aero {
     pub yaw_torque_from_speed: bool,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Room {
     pub size: [f64; 3],
@@ -102,14 +102,14 @@ pub struct Room {
     pub start_yaw: f64,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Contact {
     pub crash_speed: f64,
     pub tip_over_deg: f64,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Imu {
     pub rotation: [[f64; 3]; 3],
@@ -138,7 +138,7 @@ fn unit_scale() -> [f64; 3] {
 }
 
 /// How the range sensor's σ grows with distance.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RangeSigma {
     /// `sigma_near` up to `near_m`, then linear to `sigma_far` at `max_m`.
@@ -149,7 +149,7 @@ pub enum RangeSigma {
     Vl53l1x,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RangeSensor {
     pub sigma_near: f64,
@@ -170,7 +170,7 @@ fn range_outliers() -> [f64; 2] {
     [5.0, 10.0]
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct FlowSensor {
     pub rad_per_count: f64,
@@ -207,7 +207,7 @@ fn flow_outliers() -> [f64; 2] {
     [100.0, 200.0]
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Rig {
     pub pendulum_arm: f64,

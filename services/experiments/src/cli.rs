@@ -31,9 +31,14 @@ pub struct ExperimentArgs {
     /// `<out>/vehicle.toml`).
     #[arg(long, global = true)]
     pub write_config: bool,
+    /// Fly the sweeps' flights (hover, robustness, fleet, and those of `all`) on the Ray
+    /// cluster at this address (`ray start --head` prints it; `auto`: the cluster this machine
+    /// is part of) instead of this machine's cores; the results are the same.
+    #[arg(long, global = true, value_name = "ADDRESS")]
+    pub ray: Option<String>,
 }
 
-#[derive(Debug, Clone, Copy, clap::Subcommand, PartialEq, Eq)]
+#[derive(Debug, Clone, clap::Subcommand, PartialEq, Eq)]
 pub enum Which {
     /// Phase 1: IMU noise with motors off and on, axis signs.
     Imu,
@@ -63,6 +68,23 @@ pub enum Which {
     /// Print the hash of the reports' inputs (the code and config that decide their numbers);
     /// REPORT.md carries the one it was measured with.
     Inputs,
+    /// Fly a list of a sweep's flights (JSON, as a sweep on `--ray` sends them to each node)
+    /// on this machine's cores and print their outcomes as JSON, in the same order.
+    Shard {
+        /// The jobs' file (`-`: standard input).
+        #[arg(long)]
+        jobs: PathBuf,
+    },
+}
+
+impl Which {
+    /// Whether it flies sweeps (and so may fly them on Ray).
+    fn sweeps(&self) -> bool {
+        matches!(
+            self,
+            Which::Hover | Which::Robustness | Which::Fleet | Which::All
+        )
+    }
 }
 
 /// The plants `experiment all` runs every phase on: the one asked for, then `writeup` (the
@@ -88,7 +110,19 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         gains: args.gains.clone(),
         quick: args.quick,
         seed: args.seed,
+        backend: match &args.ray {
+            None => crate::shard::Backend::Local,
+            Some(a) if !args.which.sweeps() => anyhow::bail!(
+                "--ray {a}: `{:?}` flies no sweep (--ray serves hover, robustness, fleet and all)",
+                args.which
+            ),
+            Some(a) => crate::shard::Backend::Ray { address: a.clone() },
+        },
     };
+    if let Which::Shard { jobs } = &args.which {
+        crate::shard::serve(jobs)?;
+        return Ok(vec![]);
+    }
     if args.which == Which::Inputs {
         println!("{}", crate::inputs::hash(&crate::inputs::repo_root())?);
         return Ok(vec![]);
@@ -98,7 +132,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         .unwrap_or_else(|e| format!("unknown ({e:#})"));
     std::fs::create_dir_all(&ctx.out_dir)?;
     if args.which != Which::All {
-        let s = one(args.which, &ctx, args)?;
+        let s = one(&args.which, &ctx, args)?;
         s.print();
         crate::report::write_section(&ctx.out_dir, &s)?;
         return Ok(vec![s]);
@@ -142,7 +176,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
         } else {
             &phases
         };
-        for &w in list {
+        for w in list {
             match one(w, &c, args) {
                 Ok(s) => {
                     s.print();
@@ -180,7 +214,7 @@ pub fn run(args: &ExperimentArgs) -> Result<Vec<Section>> {
 
 /// One experiment on `ctx`'s plant. Identification writes the config only when asked and only
 /// on the plant asked for (never on the second plant of `all`).
-fn one(w: Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
+fn one(w: &Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
     match w {
         Which::Imu => crate::imu::run(ctx),
         Which::Identify => crate::identify::run_with(
@@ -196,6 +230,6 @@ fn one(w: Which, ctx: &Ctx, args: &ExperimentArgs) -> Result<Section> {
         Which::Mission => crate::mission::run(ctx),
         Which::Robustness => crate::robustness::run(ctx),
         Which::Fleet => crate::fleet::run(ctx),
-        Which::All | Which::Inputs => unreachable!("{w:?} is run by `run`"),
+        Which::All | Which::Inputs | Which::Shard { .. } => unreachable!("{w:?} is run by `run`"),
     }
 }

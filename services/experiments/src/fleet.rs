@@ -13,12 +13,12 @@
 use crate::identify::{self, Identified};
 use crate::plot::{self, Series, Style};
 use crate::report::Section;
+use crate::shard::{Backend, Job};
 use crate::Ctx;
 use anyhow::{Context, Result};
-use flightctl::trace::{Metrics, Online};
 use plant::family::Member;
 use plant::spread::Imperfections;
-use plant::{PlantOptions, Profile, Rig};
+use plant::Profile;
 use quad_config::StackConfig;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -37,27 +37,8 @@ pub struct IdErrors {
     pub motor_lag: f64,
 }
 
-/// One flight of one vehicle.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Run {
-    pub seed: u64,
-    /// Hover time (within the band of the commanded height), capped at the run length, s.
-    pub hover_s: f64,
-    /// `full`, `low_battery`, `flow_lost`, `collision`, `crash`, `off_height`.
-    pub end: String,
-    /// Largest true horizontal distance from the start during the hover, m.
-    pub max_dist: f64,
-    /// Lift-off to the commanded height: largest horizontal distance from the lift-off point, m.
-    pub takeoff_drift_m: f64,
-    pub takeoff_climb_s: Option<f64>,
-}
-
-impl Run {
-    /// Held: hovered to the end, or landed on low battery; no contact, no crash.
-    pub fn held(&self) -> bool {
-        matches!(self.end.as_str(), "full" | "low_battery")
-    }
-}
+/// One flight of one vehicle: the hover's endurance run, its take-off included.
+pub type Run = crate::hover::Endurance;
 
 /// One vehicle of the fleet.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -110,61 +91,6 @@ pub fn id_errors(p: &Profile, seed: u64, id: &Identified) -> IdErrors {
             .abs()
             .max((id.motor_tau_down / tau(1) - 1.0).abs()),
     }
-}
-
-/// The hover mission of `cfg` on `profile`'s unit `seed` for `run_s` (the hover experiment's
-/// scoring, plus the take-off's drift).
-pub fn fly(profile: &Profile, cfg: &StackConfig, seed: u64, run_s: f64) -> (Run, Metrics) {
-    let cfg = cfg
-        .with_overrides(&[format!("mission.hover_s={run_s}")])
-        .expect("hover_s override");
-    let f = crate::flight::Flight::new(
-        profile.clone(),
-        PlantOptions {
-            seed,
-            noise: true,
-            rig: Rig::Free,
-        },
-        cfg,
-        run_s + 10.0,
-    );
-    let mut start = None;
-    let mut max_dist: f64 = 0.0;
-    let mut hover_start: Option<f64> = None;
-    let mut score = Online::in_order();
-    f.fly(|k| {
-        score.attitude(&k.out.attitude);
-        if let Some(h) = &k.out.height {
-            score.height(h);
-        }
-        score.setpoint(&k.out.control.setpoint);
-        score.motor(&k.out.pwm);
-        score.truth(&k.frame.truth);
-        let p = k.frame.truth.position;
-        let s = *start.get_or_insert(p);
-        if k.out.control.setpoint.phase == ipc_types::phase::HOVER {
-            hover_start.get_or_insert(k.t);
-            max_dist = max_dist.max(((p[0] - s[0]).powi(2) + (p[1] - s[1]).powi(2)).sqrt());
-        }
-    });
-    let m = score.finish();
-    let (hover_s, end) = match (&m.failure, hover_start) {
-        (Some(f), Some(t0)) => ((f.time_s - t0).clamp(0.0, run_s), f.reason.clone()),
-        (Some(f), None) => (0.0, f.reason.clone()),
-        (None, _) if matches!(m.end_reason.as_str(), "low_battery" | "flow_lost") => {
-            (m.hover_s, m.end_reason.clone())
-        }
-        (None, _) => (m.hover_s.min(run_s), "full".to_string()),
-    };
-    let run = Run {
-        seed,
-        hover_s: hover_s.min(run_s),
-        end,
-        max_dist,
-        takeoff_drift_m: m.takeoff_drift_m,
-        takeoff_climb_s: m.takeoff_climb_s,
-    };
-    (run, m)
 }
 
 /// Runs `jobs` on every core, in any order; the results in the jobs' order.
@@ -224,7 +150,9 @@ pub fn identify_into(
     Ok((id, cfg))
 }
 
-/// The fleet: `vehicles` identified and flown over `seeds` for `run_s`.
+/// The fleet: `vehicles` identified (on this machine) and flown over `seeds` for `run_s` (on
+/// `backend`).
+#[allow(clippy::too_many_arguments)]
 pub fn fleet(
     shipped: &Path,
     configs: &Path,
@@ -232,6 +160,7 @@ pub fn fleet(
     seeds: &[u64],
     run_s: f64,
     quick_id: bool,
+    backend: &Backend,
     bar: bool,
 ) -> Result<Vec<Vehicle>> {
     let ids = parallel(vehicles, "identify", bar, |&n| {
@@ -245,9 +174,11 @@ pub fn fleet(
     let jobs: Vec<(usize, u64)> = (0..vehicles.len())
         .flat_map(|v| seeds.iter().map(move |s| (v, *s)))
         .collect();
-    let runs = parallel(&jobs, "fleet hover", bar, |&(v, seed)| {
-        fly(&profiles[v], &ids[v].1, seed, run_s).0
-    });
+    let flights: Vec<Job> = jobs
+        .iter()
+        .map(|&(v, seed)| Job::new(&profiles[v], &crate::hover::ours(&ids[v].1), seed, run_s))
+        .collect();
+    let runs = crate::shard::run(&flights, backend, "fleet hover", bar)?;
     Ok(vehicles
         .iter()
         .enumerate()
@@ -319,6 +250,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         &seeds,
         run_s,
         false,
+        &ctx.backend,
         true,
     )?;
     let wall = t0.elapsed().as_secs_f64();

@@ -10,13 +10,13 @@
 
 use crate::flight::Flight;
 use crate::report::{Row, Section};
+use crate::shard::{Backend, Job};
 use crate::{plot, Ctx};
 use anyhow::Result;
 use flightctl::trace::Online;
 use heightflow::Compensation;
 use plant::{PlantOptions, Profile, Rig};
 use quad_config::StackConfig;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// A stack variant to fly.
 #[derive(Debug, Clone)]
@@ -76,8 +76,9 @@ pub fn ours(base: &StackConfig) -> Variant {
     }
 }
 
-/// One endurance run.
-#[derive(Debug, Clone)]
+/// One endurance run (a sweep's outcome: [`crate::shard`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Endurance {
     pub seed: u64,
     /// Hover time until the flight failed or landed early, capped at the run length, s.
@@ -87,11 +88,20 @@ pub struct Endurance {
     pub end: String,
     /// Largest true horizontal distance from the start during the hover, m.
     pub max_dist: f64,
+    /// Largest horizontal distance from the lift-off point until the commanded height, m.
+    pub takeoff_drift_m: f64,
+    /// Lift-off to the commanded height, s (never reached: none).
+    pub takeoff_climb_s: Option<f64>,
 }
 
 impl Endurance {
     pub fn full(&self, run_s: f64) -> bool {
         self.hover_s >= run_s
+    }
+
+    /// Hovered to the end or landed on low battery (no wall, crash or lost height).
+    pub fn held(&self) -> bool {
+        matches!(self.end.as_str(), "full" | "low_battery")
     }
 }
 
@@ -160,42 +170,26 @@ pub fn endurance(
         hover_s: hover_s.min(run_s),
         end,
         max_dist,
+        takeoff_drift_m: m.takeoff_drift_m,
+        takeoff_climb_s: m.takeoff_climb_s,
     }
 }
 
-/// Endurance over `seeds` on every core, with a progress bar.
+/// Endurance over `seeds` on `backend` (this machine's cores, or a Ray cluster), with a
+/// progress bar; in the seeds' order.
 pub fn sweep(
     profile: &Profile,
     v: &Variant,
     seeds: &[u64],
     run_s: f64,
+    backend: &Backend,
     bar: bool,
-) -> Vec<Endurance> {
-    let pb = crate::progress(seeds.len() as u64, &v.name, bar);
-    let next = AtomicUsize::new(0);
-    let mut out: Vec<Endurance> = std::thread::scope(|sc| {
-        let workers: Vec<_> = (0..crate::workers())
-            .map(|_| {
-                sc.spawn(|| {
-                    let mut mine = Vec::new();
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&seed) = seeds.get(i) else { break };
-                        mine.push(endurance(profile, v, seed, run_s, None));
-                        pb.inc(1);
-                    }
-                    mine
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .flat_map(|w| w.join().expect("worker"))
-            .collect()
-    });
-    pb.finish_and_clear();
-    out.sort_by_key(|e| e.seed);
-    out
+) -> Result<Vec<Endurance>> {
+    let jobs: Vec<Job> = seeds
+        .iter()
+        .map(|&s| Job::new(profile, v, s, run_s))
+        .collect();
+    crate::shard::run(&jobs, backend, &v.name, bar)
 }
 
 pub fn mean(e: &[Endurance]) -> f64 {
@@ -257,6 +251,7 @@ fn endings(e: &[Endurance], run_s: f64) -> String {
 /// One binary search of the write-up's: its score is the mean endurance, and where every
 /// candidate lasts the same, less the mean largest distance (endurance decides; drift breaks
 /// ties). Returns the value, the log, and whether endurance told the candidates apart.
+#[allow(clippy::too_many_arguments)]
 fn search(
     label: &str,
     range: (f64, f64),
@@ -264,10 +259,18 @@ fn search(
     profile: &Profile,
     seeds: &[u64],
     run_s: f64,
-) -> (f64, Vec<(f64, f64)>, bool) {
+    backend: &Backend,
+) -> Result<(f64, Vec<(f64, f64)>, bool)> {
     let mut endurances = Vec::new();
+    let mut failed = None;
     let (x, log) = binary_search(range.0, range.1, 4, |m| {
-        let e = sweep(profile, &variant(m), seeds, run_s, false);
+        let e = match sweep(profile, &variant(m), seeds, run_s, backend, false) {
+            Ok(e) => e,
+            Err(e) => {
+                failed.get_or_insert(e);
+                return f64::NEG_INFINITY;
+            }
+        };
         let d = e.iter().map(|x| x.max_dist).sum::<f64>() / e.len() as f64;
         println!(
             "  {label} {m:.3}: mean endurance {:.1} s, mean largest distance {d:.2} m",
@@ -276,8 +279,11 @@ fn search(
         endurances.push(mean(&e));
         mean(&e) - d.min(1.0)
     });
+    if let Some(e) = failed {
+        return Err(e);
+    }
     let decided = endurances.iter().any(|e| (e - endurances[0]).abs() > 0.5);
-    (x, log, decided)
+    Ok((x, log, decided))
 }
 
 pub fn run(ctx: &Ctx) -> Result<Section> {
@@ -305,7 +311,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         &profile,
         &search_seeds,
         search_s,
-    );
+        &ctx.backend,
+    )?;
     let mix = (mix * 100.0).round() / 100.0;
     let (tau_h, log_tau, tau_decided) = search(
         "τh",
@@ -314,7 +321,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         &profile,
         &search_seeds,
         search_s,
-    );
+        &ctx.backend,
+    )?;
     let tau_h = (tau_h * 100.0).round() / 100.0;
     println!("  → mix weight {mix:.2} (write-up: 0.7), τh {tau_h:.2} s (write-up: 1 s)");
     let default = writeup_file(&base, "write-up defaults", "writeup-default.toml")?;
@@ -327,7 +335,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     );
     let mut results = Vec::new();
     for v in [&default, &wu07, &tuned, &us] {
-        let e = sweep(&profile, v, &seeds, run_s, true);
+        let e = sweep(&profile, v, &seeds, run_s, &ctx.backend, true)?;
         let mut hs: Vec<f64> = e.iter().map(|x| x.hover_s).collect();
         hs.sort_by(f64::total_cmp);
         println!(
@@ -587,7 +595,15 @@ mod tests {
         let profile = Profile::course();
         let base = StackConfig::defaults();
         let seeds = [11, 12, 13, 14];
-        let e = sweep(&profile, &ours(&base), &seeds, 120.0, false);
+        let e = sweep(
+            &profile,
+            &ours(&base),
+            &seeds,
+            120.0,
+            &Backend::Local,
+            false,
+        )
+        .unwrap();
         for x in &e {
             assert_eq!(x.end, "full", "{x:?}");
             assert!(x.max_dist < 0.6, "{x:?}");
@@ -597,8 +613,10 @@ mod tests {
             &writeup(&base, 0.7, 1.0).unwrap(),
             &seeds,
             120.0,
+            &Backend::Local,
             false,
-        );
+        )
+        .unwrap();
         let worst_ours = e.iter().map(|x| x.max_dist).fold(0.0, f64::max);
         let worst_wu = w.iter().map(|x| x.max_dist).fold(0.0, f64::max);
         assert!(worst_wu > worst_ours, "{worst_wu} vs {worst_ours}");

@@ -26,6 +26,9 @@ pub mod stepmetrics;
 pub mod fleet;
 pub mod robustness;
 
+// Sweeps as lists of flights, on this machine or a Ray cluster
+pub mod shard;
+
 use std::path::PathBuf;
 
 /// What every experiment gets.
@@ -44,6 +47,8 @@ pub struct Ctx {
     pub quick: bool,
     /// Base seed.
     pub seed: u64,
+    /// Where the sweeps' flights fly (this machine, or a Ray cluster).
+    pub backend: shard::Backend,
 }
 
 /// Mean and (population) standard deviation; `(NaN, NaN)` for an empty slice.

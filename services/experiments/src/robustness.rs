@@ -8,11 +8,11 @@
 
 use crate::hover::{self, Endurance, Variant};
 use crate::report::Section;
+use crate::shard::{Backend, Job};
 use crate::{plot, Ctx};
 use anyhow::Result;
 use plant::Profile;
 use quad_config::StackConfig;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// One cell of the grid.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,57 +61,30 @@ pub fn setup(truth: &Profile, base: &StackConfig, c: &Cell) -> Result<(Profile, 
     Ok((p, hover::ours(&cfg)))
 }
 
-/// Flies every cell over `seeds` on every core.
+/// Flies every cell over `seeds` on `backend` (this machine's cores, or a Ray cluster).
 pub fn fly(
     truth: &Profile,
     base: &StackConfig,
     cells: &[Cell],
     seeds: &[u64],
     run_s: f64,
+    backend: &Backend,
     bar: bool,
 ) -> Result<Vec<Outcome>> {
-    let jobs: Vec<(usize, u64)> = (0..cells.len())
-        .flat_map(|c| seeds.iter().map(move |s| (c, *s)))
-        .collect();
     let setups = cells
         .iter()
         .map(|c| setup(truth, base, c))
         .collect::<Result<Vec<_>>>()?;
-    let pb = crate::progress(jobs.len() as u64, "robustness grid", bar);
-    let next = AtomicUsize::new(0);
-    let mut done: Vec<(usize, Endurance)> = std::thread::scope(|sc| {
-        let workers: Vec<_> = (0..crate::workers())
-            .map(|_| {
-                sc.spawn(|| {
-                    let mut mine = Vec::new();
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&(c, seed)) = jobs.get(i) else { break };
-                        let (p, v) = &setups[c];
-                        mine.push((c, hover::endurance(p, v, seed, run_s, None)));
-                        pb.inc(1);
-                    }
-                    mine
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .flat_map(|w| w.join().expect("worker"))
-            .collect()
-    });
-    pb.finish_and_clear();
-    done.sort_by_key(|(c, e)| (*c, e.seed));
+    let jobs: Vec<Job> = setups
+        .iter()
+        .flat_map(|(p, v)| seeds.iter().map(move |&s| Job::new(p, v, s, run_s)))
+        .collect();
+    let mut done = crate::shard::run(&jobs, backend, "robustness grid", bar)?.into_iter();
     Ok(cells
         .iter()
-        .enumerate()
-        .map(|(i, c)| Outcome {
+        .map(|c| Outcome {
             cell: *c,
-            runs: done
-                .iter()
-                .filter(|(j, _)| *j == i)
-                .map(|(_, e)| e.clone())
-                .collect(),
+            runs: done.by_ref().take(seeds.len()).collect(),
         })
         .collect())
 }
@@ -187,8 +160,8 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         plane_b.len(),
         crate::workers()
     );
-    let a = fly(&truth, &base, &plane_a, &seeds, run_s, true)?;
-    let b = fly(&truth, &base, &plane_b, &seeds, run_s, true)?;
+    let a = fly(&truth, &base, &plane_a, &seeds, run_s, &ctx.backend, true)?;
+    let b = fly(&truth, &base, &plane_b, &seeds, run_s, &ctx.backend, true)?;
     // one error at a time, ±20 %, over more seeds
     let many: Vec<u64> = (ctx.seed..ctx.seed + if ctx.quick { 2 } else { 20 }).collect();
     let singles: Vec<Cell> = [(0.2, 0.0), (-0.2, 0.0), (0.0, 0.2), (0.0, -0.2)]
@@ -200,7 +173,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             com: 0.0,
         })
         .collect();
-    let single = fly(&truth, &base, &singles, &many, run_s, true)?;
+    let single = fly(&truth, &base, &singles, &many, run_s, &ctx.backend, true)?;
     let dir = ctx.out_dir.join("robustness");
     std::fs::create_dir_all(&dir)?;
     let pct = |x: f64| format!("{:+.0} %", x * 100.0);
@@ -366,6 +339,8 @@ mod tests {
                     "collision".into()
                 },
                 max_dist: 0.1,
+                takeoff_drift_m: 0.0,
+                takeoff_climb_s: None,
             }],
         }
     }

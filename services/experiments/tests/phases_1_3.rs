@@ -39,6 +39,7 @@ fn identification_recovers_a_generated_profile_and_writes_only_the_out_dir() {
         gains: None,
         quick: false,
         seed: 7,
+        backend: experiments::shard::Backend::Local,
     };
     let sec = identify::run(&ctx).unwrap();
     assert_eq!(sec.id, "identify");

@@ -3,6 +3,7 @@
 //! so does a steady wind with a centre-of-mass offset.
 
 use experiments::robustness::{fly, Cell};
+use experiments::shard::Backend;
 
 #[test]
 fn twenty_percent_of_mass_or_kappa_error_and_a_wind_with_a_com_offset_are_held() {
@@ -22,7 +23,16 @@ fn twenty_percent_of_mass_or_kappa_error_and_a_wind_with_a_com_offset_are_held()
         cell(0.0, 0.0, 1.0, 0.006),
     ];
     let run_s = 90.0;
-    let out = fly(&truth, &base, &cells, &[1, 2, 3], run_s, false).unwrap();
+    let out = fly(
+        &truth,
+        &base,
+        &cells,
+        &[1, 2, 3],
+        run_s,
+        &Backend::Local,
+        false,
+    )
+    .unwrap();
     for o in &out {
         for e in &o.runs {
             assert!(e.full(run_s), "{:?} seed {}: {e:?}", o.cell, e.seed);
@@ -52,12 +62,21 @@ fn identified_mismatch_and_indoor_vehicles_hover_and_the_slow_motors_step_settle
             gains: None,
             quick: true,
             seed: 3,
+            backend: Backend::Local,
         };
         identify::run(&ctx).unwrap();
         std::fs::copy(shipped.join("gains.toml"), dir.join("gains.toml")).unwrap();
         let cfg = quad_config::StackConfig::load_dir(&dir).unwrap();
         let profile = plant::Profile::named(name).unwrap();
-        let e = hover::sweep(&profile, &hover::ours(&cfg), &[1, 2], 60.0, false);
+        let e = hover::sweep(
+            &profile,
+            &hover::ours(&cfg),
+            &[1, 2],
+            60.0,
+            &Backend::Local,
+            false,
+        )
+        .unwrap();
         for x in &e {
             assert!(x.full(60.0), "{name}: {x:?}");
         }

@@ -1,0 +1,212 @@
+//! Sweeps as shards. A sweep (the hover endurance over seeds, the robustness grid, the fleet's
+//! hovers) is a list of independent flights, each a [`Job`] described by data alone: the plant's
+//! truth profile, the stack's configuration, the height/flow stage's rotation compensation, the
+//! seed and the hover time. The same code flies a job wherever it runs and returns its
+//! [`Endurance`]; a sweep's result is the outcomes in its jobs' order.
+//!
+//! [`Backend::Local`] flies the jobs on this machine's cores. [`Backend::Ray`] sends them to a
+//! Ray cluster (`python/quadstack/ray_sweep.py`: a task a chunk of jobs, each running this
+//! binary's `shard --jobs FILE` on its node) and reads the outcomes back. Jobs and outcomes
+//! cross as JSON with exact floating point (serde_json's `float_roundtrip`), so a sweep on a
+//! cluster equals the local one bit for bit.
+
+use crate::hover::{self, Endurance, Variant};
+use anyhow::{bail, Context, Result};
+use heightflow::Compensation;
+use plant::Profile;
+use quad_config::StackConfig;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+/// One flight of a sweep.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Job {
+    /// The world: the plant's truth profile (never read by the stack).
+    pub profile: Profile,
+    /// What the stack flies on.
+    pub config: StackConfig,
+    /// The height/flow stage's rotation compensation: `none`, `gyro` or `attitude`.
+    pub compensation: String,
+    pub seed: u64,
+    /// Hover time, s.
+    pub run_s: f64,
+}
+
+impl Job {
+    pub fn new(profile: &Profile, v: &Variant, seed: u64, run_s: f64) -> Job {
+        Job {
+            profile: profile.clone(),
+            config: v.config.clone(),
+            compensation: compensation_name(v.compensation).into(),
+            seed,
+            run_s,
+        }
+    }
+
+    /// Flies the job.
+    pub fn fly(&self) -> Result<Endurance> {
+        let v = Variant {
+            name: String::new(),
+            config: self.config.clone(),
+            compensation: compensation_of(&self.compensation)?,
+        };
+        Ok(hover::endurance(
+            &self.profile,
+            &v,
+            self.seed,
+            self.run_s,
+            None,
+        ))
+    }
+}
+
+fn compensation_name(c: Compensation) -> &'static str {
+    match c {
+        Compensation::None => "none",
+        Compensation::Gyro => "gyro",
+        Compensation::Attitude => "attitude",
+    }
+}
+
+fn compensation_of(s: &str) -> Result<Compensation> {
+    Ok(match s {
+        "none" => Compensation::None,
+        "gyro" => Compensation::Gyro,
+        "attitude" => Compensation::Attitude,
+        _ => bail!("unknown compensation `{s}` (none, gyro or attitude)"),
+    })
+}
+
+/// Where a sweep's jobs fly.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum Backend {
+    /// On this machine's cores.
+    #[default]
+    Local,
+    /// On the Ray cluster at this address (`ray start --head` prints it; `auto`: the cluster
+    /// this machine belongs to).
+    Ray { address: String },
+}
+
+/// Flies `jobs` on `backend`; the outcomes in the jobs' order. `label` names the progress bar.
+pub fn run(jobs: &[Job], backend: &Backend, label: &str, bar: bool) -> Result<Vec<Endurance>> {
+    match backend {
+        Backend::Local => local(jobs, label, bar),
+        Backend::Ray { address } => on_ray(jobs, address, label),
+    }
+}
+
+/// Flies `jobs` on every core of this machine.
+pub fn local(jobs: &[Job], label: &str, bar: bool) -> Result<Vec<Endurance>> {
+    let pb = crate::progress(jobs.len() as u64, label, bar);
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<Result<Endurance>>>> =
+        Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|sc| {
+        for _ in 0..crate::workers() {
+            sc.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(j) = jobs.get(i) else { break };
+                let r = j.fly();
+                out.lock().expect("outcomes")[i] = Some(r);
+                pb.inc(1);
+            });
+        }
+    });
+    pb.finish_and_clear();
+    out.into_inner()
+        .expect("outcomes")
+        .into_iter()
+        .map(|r| r.expect("every job flew"))
+        .collect()
+}
+
+/// `shard --jobs FILE` (`-`: standard input): flies the jobs of a JSON list on this machine's
+/// cores and prints their outcomes, a JSON list in the same order, on standard output.
+pub fn serve(jobs: &Path) -> Result<()> {
+    let text = if jobs == Path::new("-") {
+        std::io::read_to_string(std::io::stdin()).context("reading the jobs from stdin")?
+    } else {
+        std::fs::read_to_string(jobs).with_context(|| format!("reading {}", jobs.display()))?
+    };
+    let jobs: Vec<Job> = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a list of jobs", jobs.display()))?;
+    let out = local(&jobs, "shard", false)?;
+    println!("{}", serde_json::to_string(&out)?);
+    Ok(())
+}
+
+/// The project's Python (its venv, as the launcher finds it for Python stages).
+fn python() -> Result<PathBuf> {
+    flightctl::launcher::python::interpreter()
+}
+
+/// Sends `jobs` to the Ray cluster at `address` through python/quadstack/ray_sweep.py.
+fn on_ray(jobs: &[Job], address: &str, label: &str) -> Result<Vec<Endurance>> {
+    let py = python()?;
+    let script = crate::inputs::repo_root().join("python/quadstack/ray_sweep.py");
+    let me = std::env::current_exe().context("this binary's path")?;
+    let dir = std::env::temp_dir().join(format!("quad-ray-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let (jobs_file, out_file) = (dir.join("jobs.json"), dir.join("outcomes.json"));
+    std::fs::write(&jobs_file, serde_json::to_string(jobs)?)?;
+    let st = std::process::Command::new(&py)
+        .arg(&script)
+        .args(["--address", address, "--label", label])
+        .arg("--binary")
+        .arg(&me)
+        .arg("--jobs")
+        .arg(&jobs_file)
+        .arg("--out")
+        .arg(&out_file)
+        .status()
+        .with_context(|| format!("running {}", script.display()));
+    let read = st.and_then(|st| {
+        if !st.success() {
+            bail!("the sweep on Ray at {address} failed (its error is above)");
+        }
+        let text = std::fs::read_to_string(&out_file)?;
+        let out: Vec<Endurance> = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a list of outcomes", out_file.display()))?;
+        if out.len() != jobs.len() {
+            bail!(
+                "Ray returned {} outcomes for {} jobs",
+                out.len(),
+                jobs.len()
+            );
+        }
+        Ok(out)
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    read
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_job_crosses_json_exactly_and_flies_the_same() {
+        let profile = Profile::named("indoor").unwrap();
+        let base = StackConfig::defaults();
+        let job = Job::new(&profile, &hover::ours(&base), 3, 2.0);
+        let text = serde_json::to_string(&job).unwrap();
+        let back: Job = serde_json::from_str(&text).unwrap();
+        assert_eq!(serde_json::to_string(&back).unwrap(), text);
+        assert_eq!(back.config, job.config);
+        let (a, b) = (job.fly().unwrap(), back.fly().unwrap());
+        assert_eq!(
+            serde_json::to_string(&a).unwrap(),
+            serde_json::to_string(&b).unwrap()
+        );
+        // and an outcome crosses back exactly
+        let o: Endurance = serde_json::from_str(&serde_json::to_string(&a).unwrap()).unwrap();
+        assert_eq!(o.max_dist.to_bits(), a.max_dist.to_bits());
+        let mut bad = job.clone();
+        bad.compensation = "sideways".into();
+        assert!(format!("{:#}", bad.fly().unwrap_err()).contains("unknown compensation"));
+    }
+}
