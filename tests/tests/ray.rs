@@ -31,6 +31,14 @@ impl Cluster {
         let temp = PathBuf::from(format!("/tmp/qray-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&temp);
         std::fs::create_dir_all(&temp).unwrap();
+        // Ray's token authentication: a token of this cluster's, which every command of the
+        // test (ray start and stop, the sweeps' drivers) finds through RAY_AUTH_TOKEN_PATH
+        let token = temp.join("auth_token");
+        let random: String = (0..4)
+            .map(|_| format!("{:016x}", rand::random::<u64>()))
+            .collect();
+        std::fs::write(&token, random).unwrap();
+        std::env::set_var("RAY_AUTH_TOKEN_PATH", &token);
         let port = free_port();
         let out = Command::new(&ray)
             .args(["start", "--head", "--node-ip-address=127.0.0.1"])
@@ -42,11 +50,8 @@ impl Cluster {
                 "--disable-usage-stats",
                 "--object-store-memory=100000000",
             ])
-            .arg(format!("--ray-client-server-port={}", free_port()))
             .arg(format!("--node-manager-port={}", free_port()))
             .arg(format!("--object-manager-port={}", free_port()))
-            .arg(format!("--min-worker-port={}", 20000 + port % 1000 * 10))
-            .arg(format!("--max-worker-port={}", 20009 + port % 1000 * 10))
             .env("RAY_USAGE_STATS_ENABLED", "0")
             .output()
             .expect("ray start");
@@ -175,22 +180,32 @@ fn sweeps_on_a_ray_cluster_equal_the_local_ones_and_survive_a_dead_worker() {
         );
     }
 
-    // a task's worker killed mid-sweep: retried, the same results
+    // a task's worker killed mid-sweep (the Ray worker whose chunk is flying: the parent of a
+    // `shard` process): retried, the same results
     let (local, _, _) = experiment("hover", "ray-kill-local", &[]);
     let killer = std::thread::spawn(|| {
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(120) {
             let ps = Command::new("pgrep")
-                .args(["-f", "ray::fly_chunk"])
+                .args(["-f", "experiment shard --jobs"])
                 .output()
                 .unwrap();
             let pids = String::from_utf8_lossy(&ps.stdout).into_owned();
-            if let Some(pid) = pids.split_whitespace().next() {
-                std::thread::sleep(Duration::from_millis(300));
-                let _ = Command::new("kill").args(["-9", pid]).status();
+            let parent = pids.split_whitespace().find_map(|pid| {
+                let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+                // pid (comm) state ppid ...
+                stat.rsplit(") ")
+                    .next()?
+                    .split_whitespace()
+                    .nth(1)?
+                    .parse::<i32>()
+                    .ok()
+            });
+            if let Some(worker) = parent {
+                unsafe { libc::kill(worker, libc::SIGKILL) };
                 return true;
             }
-            std::thread::sleep(Duration::from_millis(50));
+            std::thread::sleep(Duration::from_millis(5));
         }
         false
     });

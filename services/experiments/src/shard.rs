@@ -144,44 +144,100 @@ fn python() -> Result<PathBuf> {
     flightctl::launcher::python::interpreter()
 }
 
-/// Sends `jobs` to the Ray cluster at `address` through python/quadstack/ray_sweep.py.
+/// The Ray driver of this process: python/quadstack/ray_sweep.py serving sweeps over its
+/// standard input and output, connected to one cluster for every sweep of the run (a driver's
+/// start-up and connection cost seconds; an experiment flies dozens of sweeps).
+struct Driver {
+    address: String,
+    child: std::process::Child,
+    to: std::process::ChildStdin,
+    from: std::io::BufReader<std::process::ChildStdout>,
+}
+
+static DRIVER: Mutex<Option<Driver>> = Mutex::new(None);
+
+impl Driver {
+    fn start(address: &str) -> Result<Driver> {
+        use std::process::{Command, Stdio};
+        let py = python()?;
+        let script = crate::inputs::repo_root().join("python/quadstack/ray_sweep.py");
+        let me = std::env::current_exe().context("this binary's path")?;
+        let mut child = Command::new(&py)
+            .arg(&script)
+            .args(["--address", address])
+            .arg("--binary")
+            .arg(&me)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("running {} {}", py.display(), script.display()))?;
+        let to = child.stdin.take().expect("piped");
+        let mut from = std::io::BufReader::new(child.stdout.take().expect("piped"));
+        let line = answer(&mut from)?;
+        if !line.is_some_and(|l| l.contains("\"ready\"")) {
+            let st = child.wait()?;
+            bail!("no sweep on Ray at {address}: its driver ended ({st}; its error is above)");
+        }
+        Ok(Driver {
+            address: address.into(),
+            child,
+            to,
+            from,
+        })
+    }
+}
+
+/// The driver's next answer (the text after its mark; the other lines it prints are Ray's and
+/// go to stderr); `None` when it ended.
+fn answer(from: &mut impl std::io::BufRead) -> std::io::Result<Option<String>> {
+    const MARK: &str = "@ray_sweep ";
+    loop {
+        let mut line = String::new();
+        if from.read_line(&mut line)? == 0 {
+            return Ok(None);
+        }
+        match line.strip_prefix(MARK) {
+            Some(a) => return Ok(Some(a.to_string())),
+            None => eprint!("{line}"),
+        }
+    }
+}
+
+/// Sends `jobs` to the Ray cluster at `address` through this process's driver.
 fn on_ray(jobs: &[Job], address: &str, label: &str) -> Result<Vec<Endurance>> {
-    let py = python()?;
-    let script = crate::inputs::repo_root().join("python/quadstack/ray_sweep.py");
-    let me = std::env::current_exe().context("this binary's path")?;
-    let dir = std::env::temp_dir().join(format!("quad-ray-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let (jobs_file, out_file) = (dir.join("jobs.json"), dir.join("outcomes.json"));
-    std::fs::write(&jobs_file, serde_json::to_string(jobs)?)?;
-    let st = std::process::Command::new(&py)
-        .arg(&script)
-        .args(["--address", address, "--label", label])
-        .arg("--binary")
-        .arg(&me)
-        .arg("--jobs")
-        .arg(&jobs_file)
-        .arg("--out")
-        .arg(&out_file)
-        .status()
-        .with_context(|| format!("running {}", script.display()));
-    let read = st.and_then(|st| {
-        if !st.success() {
-            bail!("the sweep on Ray at {address} failed (its error is above)");
-        }
-        let text = std::fs::read_to_string(&out_file)?;
-        let out: Vec<Endurance> = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a list of outcomes", out_file.display()))?;
-        if out.len() != jobs.len() {
-            bail!(
-                "Ray returned {} outcomes for {} jobs",
-                out.len(),
-                jobs.len()
-            );
-        }
-        Ok(out)
-    });
-    let _ = std::fs::remove_dir_all(&dir);
-    read
+    use std::io::Write;
+    let mut d = DRIVER.lock().expect("driver");
+    if d.as_ref().is_none_or(|d| d.address != address) {
+        *d = Some(Driver::start(address)?);
+    }
+    let drv = d.as_mut().expect("started");
+    let req = serde_json::json!({ "label": label, "jobs": jobs });
+    let answered = writeln!(drv.to, "{req}")
+        .and_then(|_| drv.to.flush())
+        .and_then(|_| answer(&mut drv.from));
+    let Ok(Some(line)) = answered else {
+        let st = drv.child.wait();
+        *d = None;
+        bail!(
+            "the sweep on Ray at {address} failed: its driver ended ({st:?}; its error is above)"
+        );
+    };
+    if line.trim_start().starts_with('{') {
+        let v: serde_json::Value = serde_json::from_str(&line)?;
+        bail!(
+            "the sweep on Ray at {address} failed: {}",
+            v["error"].as_str().unwrap_or(&line)
+        );
+    }
+    let out: Vec<Endurance> = serde_json::from_str(&line).context("the Ray driver's outcomes")?;
+    if out.len() != jobs.len() {
+        bail!(
+            "Ray returned {} outcomes for {} jobs",
+            out.len(),
+            jobs.len()
+        );
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
