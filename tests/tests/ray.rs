@@ -55,6 +55,9 @@ impl Cluster {
             .env("RAY_USAGE_STATS_ENABLED", "0")
             .output()
             .expect("ray start");
+        if !out.status.success() {
+            let _ = std::fs::remove_dir_all(&temp);
+        }
         assert!(
             out.status.success(),
             "ray start failed:\n{}{}",
