@@ -6,7 +6,7 @@
 
 use integration_tests::*;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 /// A Ray head on 127.0.0.1 for one test binary; `ray stop` when dropped.
@@ -86,36 +86,19 @@ impl Drop for Cluster {
 fn experiment(which: &str, tag: &str, extra: &[&str]) -> (Option<String>, String, bool) {
     let out = scratch(tag);
     let _ = std::fs::remove_dir_all(&out);
-    let child = Command::new(bin_dir().join("experiment"))
-        .args([which, "--quick", "--out", out.to_str().unwrap()])
+    let mut cmd = Command::new(bin_dir().join("experiment"));
+    cmd.args([which, "--quick", "--out", out.to_str().unwrap()])
         .args(extra)
         .env("QUAD_CONFIG", repo_root().join("config"))
         .env("QUAD_PY", python())
-        .env("RAY_USAGE_STATS_ENABLED", "0")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("experiment runs");
-    let o = wait_output(child, Duration::from_secs(600));
+        .env("RAY_USAGE_STATS_ENABLED", "0");
+    let o = output_within(&mut cmd, Duration::from_secs(600), None);
     let json = std::fs::read_to_string(out.join(format!("{which}.json"))).ok();
     (
         json,
         String::from_utf8_lossy(&o.stderr).into_owned(),
         o.status.success(),
     )
-}
-
-fn wait_output(child: Child, limit: Duration) -> std::process::Output {
-    let id = child.id();
-    let t0 = Instant::now();
-    let h = std::thread::spawn(move || child.wait_with_output().expect("output"));
-    while !h.is_finished() {
-        if t0.elapsed() > limit {
-            let _ = Command::new("kill").args(["-9", &id.to_string()]).status();
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    h.join().unwrap()
 }
 
 /// The sweep's report section without its wall time ("the whole run took N s of wall time":

@@ -21,8 +21,6 @@ use plant::spread::Imperfections;
 use plant::Profile;
 use quad_config::StackConfig;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 /// The seed of the unit the identification runs on (the flights fly units `seeds`).
 const ID_SEED: u64 = 1;
@@ -93,35 +91,6 @@ pub fn id_errors(p: &Profile, seed: u64, id: &Identified) -> IdErrors {
     }
 }
 
-/// Runs `jobs` on every core, in any order; the results in the jobs' order.
-fn parallel<J: Sync, R: Send>(
-    jobs: &[J],
-    msg: &str,
-    bar: bool,
-    f: impl Fn(&J) -> R + Sync,
-) -> Vec<R> {
-    let pb = crate::progress(jobs.len() as u64, msg, bar);
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<R>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
-    std::thread::scope(|sc| {
-        for _ in 0..crate::workers() {
-            sc.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                let Some(j) = jobs.get(i) else { break };
-                let r = f(j);
-                out.lock().expect("results")[i] = Some(r);
-                pb.inc(1);
-            });
-        }
-    });
-    pb.finish_and_clear();
-    out.into_inner()
-        .expect("results")
-        .into_iter()
-        .map(|r| r.expect("every job ran"))
-        .collect()
-}
-
 /// Identifies vehicle `index` from its measured config into `dir` (vehicle.toml and the shipped
 /// gains.toml); returns the identification and the loaded config.
 pub fn identify_into(
@@ -163,7 +132,7 @@ pub fn fleet(
     backend: &Backend,
     bar: bool,
 ) -> Result<Vec<Vehicle>> {
-    let ids = parallel(vehicles, "identify", bar, |&n| {
+    let ids = crate::parallel(vehicles, "identify", bar, |&n| {
         identify_into(n, shipped, &configs.join(format!("family_{n}")), quick_id)
     });
     let ids: Vec<(Identified, StackConfig)> = ids.into_iter().collect::<Result<_>>()?;

@@ -89,6 +89,36 @@ pub fn workers() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
+/// Runs `jobs` on every core, in any order; the results in the jobs' order.
+pub fn parallel<J: Sync, R: Send>(
+    jobs: &[J],
+    msg: &str,
+    bar: bool,
+    f: impl Fn(&J) -> R + Sync,
+) -> Vec<R> {
+    let pb = progress(jobs.len() as u64, msg, bar);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let out: std::sync::Mutex<Vec<Option<R>>> =
+        std::sync::Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|sc| {
+        for _ in 0..workers() {
+            sc.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(j) = jobs.get(i) else { break };
+                let r = f(j);
+                out.lock().expect("results")[i] = Some(r);
+                pb.inc(1);
+            });
+        }
+    });
+    pb.finish_and_clear();
+    out.into_inner()
+        .expect("results")
+        .into_iter()
+        .map(|r| r.expect("every job ran"))
+        .collect()
+}
+
 /// A progress bar for `n` runs labelled `msg` (hidden when `show` is false).
 pub fn progress(n: u64, msg: &str, show: bool) -> indicatif::ProgressBar {
     if !show {

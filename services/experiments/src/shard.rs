@@ -16,8 +16,7 @@ use heightflow::Compensation;
 use plant::Profile;
 use quad_config::StackConfig;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::path::Path;
 use std::sync::Mutex;
 
 /// One flight of a sweep.
@@ -101,26 +100,8 @@ pub fn run(jobs: &[Job], backend: &Backend, label: &str, bar: bool) -> Result<Ve
 
 /// Flies `jobs` on every core of this machine.
 pub fn local(jobs: &[Job], label: &str, bar: bool) -> Result<Vec<Endurance>> {
-    let pb = crate::progress(jobs.len() as u64, label, bar);
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<Result<Endurance>>>> =
-        Mutex::new((0..jobs.len()).map(|_| None).collect());
-    std::thread::scope(|sc| {
-        for _ in 0..crate::workers() {
-            sc.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                let Some(j) = jobs.get(i) else { break };
-                let r = j.fly();
-                out.lock().expect("outcomes")[i] = Some(r);
-                pb.inc(1);
-            });
-        }
-    });
-    pb.finish_and_clear();
-    out.into_inner()
-        .expect("outcomes")
+    crate::parallel(jobs, label, bar, Job::fly)
         .into_iter()
-        .map(|r| r.expect("every job flew"))
         .collect()
 }
 
@@ -139,11 +120,6 @@ pub fn serve(jobs: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The project's Python (its venv, as the launcher finds it for Python stages).
-fn python() -> Result<PathBuf> {
-    flightctl::launcher::python::interpreter()
-}
-
 /// The Ray driver of this process: python/quadstack/ray_sweep.py serving sweeps over its
 /// standard input and output, connected to one cluster for every sweep of the run (a driver's
 /// start-up and connection cost seconds; an experiment flies dozens of sweeps).
@@ -159,7 +135,8 @@ static DRIVER: Mutex<Option<Driver>> = Mutex::new(None);
 impl Driver {
     fn start(address: &str) -> Result<Driver> {
         use std::process::{Command, Stdio};
-        let py = python()?;
+        // the project's venv, as the launcher finds it for Python stages
+        let py = flightctl::launcher::python::interpreter()?;
         let script = crate::inputs::repo_root().join("python/quadstack/ray_sweep.py");
         let me = std::env::current_exe().context("this binary's path")?;
         let mut child = Command::new(&py)

@@ -893,12 +893,11 @@ impl Bridge {
                 let result = match &verdict {
                     Ok(a) if a.accepted != 0 => {
                         match after {
-                            After::Replace => {
-                                if text.kind != "arm" && text.kind != "disarm" {
-                                    self.flying = None;
-                                    self.offboard = false;
-                                }
+                            After::Replace if after.replaces(&text) => {
+                                self.flying = None;
+                                self.offboard = false;
                             }
+                            After::Replace => {}
                             After::Mission(f) => {
                                 let mut f = *f;
                                 f.from_tick = a.header.tick;

@@ -30,6 +30,18 @@ pub enum After {
     Keep,
 }
 
+impl After {
+    /// Whether `text`, once taken, replaces what the ground station flew (a mission started
+    /// does too; arming and disarming replace nothing).
+    pub fn replaces(&self, text: &CommandText) -> bool {
+        match self {
+            After::Replace => text.kind != "arm" && text.kind != "disarm",
+            After::Mission(_) => true,
+            After::Keep => false,
+        }
+    }
+}
+
 pub enum Request {
     /// A ground station's command (`cmd`: its MAV_CMD number, for the answer).
     Command {
@@ -263,13 +275,7 @@ fn serve(
 }
 
 /// Whether a command's verdict ends the setpoint stream: a mode or manoeuvre the commander took
-/// in place of it (arming and disarming leave it be).
+/// in place of it.
 fn ends_stream(after: &After, text: &CommandText, verdict: &Result<CommandAck, String>) -> bool {
-    let taken = matches!(verdict, Ok(a) if a.accepted != 0);
-    let replaces = match after {
-        After::Replace => text.kind != "arm" && text.kind != "disarm",
-        After::Mission(_) => true,
-        After::Keep => false,
-    };
-    taken && replaces
+    matches!(verdict, Ok(a) if a.accepted != 0) && after.replaces(text)
 }
