@@ -63,27 +63,54 @@ def clamp(x, lo, hi):
     return x
 
 
-def rate_tau_for_margin(motor_tau, delay, margin_deg):
-    """quad_config::rate_tau_for_margin: the rate loop's time constant whose crossover leaves
-    `margin_deg` of phase with the motor lag and the loop's delay (bisection on the crossover)."""
-    target = (90.0 - margin_deg) * (PI / 180.0)
+def cascade_angle(tau_rate, tau_angle, motor_tau, delay, w):
+    """quad_config's Cascade::angle: |L_a| and its phase at w."""
+    x = w * motor_tau
+    mag = 1.0 / (w * tau_rate * math.sqrt(1.0 + x * x))
+    p = -0.5 * PI - math.atan(x) - w * delay
+    re, im = 1.0 + mag * math.cos(p), mag * math.sin(p)
+    return mag / math.sqrt(re * re + im * im) / (w * tau_angle), p - math.atan2(im, re) - 0.5 * PI
 
-    def phase(w):
-        return math.atan(w * motor_tau) + w * delay
 
-    hi = 1.0
-    while phase(hi) < target and hi < 1e6:
-        hi *= 2.0
-    lo = 0.0
-    for _ in range(100):
+def margin(loop):
+    """quad_config::margin: the phase margin at the last crossover of |L| = 1, deg."""
+    w, last = 0.1, None
+    for _ in range(237):
+        if loop(w)[0] >= 1.0:
+            last = w
+        w *= 1.05
+    if last is None:
+        return 180.0
+    lo, hi = last, last * 1.05
+    for _ in range(50):
         mid = 0.5 * (lo + hi)
-        if phase(mid) < target:
+        if loop(mid)[0] >= 1.0:
             lo = mid
         else:
             hi = mid
-    w = 0.5 * (lo + hi)
-    x = w * motor_tau
-    return 1.0 / (w * math.sqrt(1.0 + x * x))
+    return 180.0 + loop(0.5 * (lo + hi))[1] * (180.0 / PI)
+
+
+def cascade_scale(tau_rate, tau_angle, motor_tau, delay, margin_deg):
+    """quad_config::cascade_scale: the smallest common slow-down of the cascade that leaves its
+    angle loop `margin_deg` of phase."""
+
+    def ok(f):
+        return margin(lambda w: cascade_angle(tau_rate * f, tau_angle * f, motor_tau, delay, w)) >= margin_deg
+
+    if margin_deg <= 0.0 or ok(1.0):
+        return 1.0
+    hi = 2.0
+    while not ok(hi) and hi < 1e3:
+        hi *= 2.0
+    lo = hi / 2.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if ok(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
 
 
 def rem_euclid(a, b):
@@ -147,12 +174,15 @@ class Config:
         ac = g["attitude_control"]
         self.max_tilt_deg = f(ac["max_tilt_deg"])
         self.torque_trim_fraction = f(ac["torque_trim_fraction"])
-        # StackConfig::attitude_gains
-        lag = 0.5 * (self.motor_tau_up + self.motor_tau_down)
-        min_rate = rate_tau_for_margin(
-            lag, f(ac["loop_delay_s"]), f(ac["rate_phase_margin_deg"])
-        )
-        scale = [fmax(min_rate / f(t), 1.0) for t in ac["tau_rate"]]
+        # StackConfig::effective_motor_tau and attitude_gains
+        target = f(g["mixer"]["lag_target_s"])
+
+        def eff(t):
+            return fmin(t, target) if target > 0.0 else t
+
+        lag = 0.5 * (eff(self.motor_tau_up) + eff(self.motor_tau_down))
+        scale = [cascade_scale(f(ac["tau_rate"][i]), f(ac["tau_angle"][i]), lag,
+                               f(ac["loop_delay_s"]), f(ac["phase_margin_deg"])) for i in range(3)]
         self.tau_rate = [f(t) * scale[i] for i, t in enumerate(ac["tau_rate"])]
         self.tau_angle = [f(t) * scale[i] for i, t in enumerate(ac["tau_angle"])]
         self.torque_trim_s = [f(t) * scale[i] for i, t in enumerate(ac["torque_trim_s"])]

@@ -553,12 +553,15 @@ schema_struct! {
 /// PWM per motor, 0..255 (≤ 0 stops the rotor).
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("quad.MotorPwm.v2")]
+#[type_name("quad.MotorPwm.v3")]
 pub struct MotorPwm {
     pub header: Header,
     pub pwm: [f64; 4],
     /// Per-motor thrust the mixer asked for after desaturation, N.
     pub thrust: [f64; 4],
+    /// The rotor speeds the mixer's model of the motors' lag expects after this command, rad/s
+    /// (the state of its lag compensation; 0 without one).
+    pub rotor_speed: [f64; 4],
     pub flags: u64,
     /// PWM values clamped to 0..255 since start.
     pub clamped: u64,

@@ -6,6 +6,7 @@
 pub mod air;
 pub mod battery;
 pub mod family;
+mod feet;
 pub mod faults;
 pub mod floor;
 pub mod profile;

@@ -107,6 +107,28 @@ pub struct Room {
 pub struct Contact {
     pub crash_speed: f64,
     pub tip_over_deg: f64,
+    /// The vehicle stands on four feet, one under each rotor (absent: a rigid floor that holds
+    /// it level until its thrust exceeds its weight, then lets it go at once).
+    #[serde(default)]
+    pub feet: Option<Feet>,
+}
+
+/// Four feet under the rotors, each a spring and damper against the floor with Coulomb
+/// friction: a vehicle whose thrust is off centre (a centre-of-mass offset, a weaker motor)
+/// pivots on the feet on one side before it lifts off, as a real one does, instead of being
+/// released level with the whole torque at once.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Feet {
+    /// How far the feet reach below the centre of mass, m.
+    pub height: f64,
+    /// Natural frequency of the vehicle bouncing on its four feet, Hz: each foot's stiffness is
+    /// m·(2π·hz)²/4, whatever the vehicle's mass.
+    pub hz: f64,
+    /// Damping ratio of that bounce.
+    pub damping: f64,
+    /// Coulomb friction coefficient of a foot on the floor.
+    pub friction: f64,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -306,6 +328,18 @@ impl Profile {
                  inertia, got {}",
                 self.motor.rotor_inertia
             ));
+        }
+        if let Some(f) = &self.contact.feet {
+            for (k, v, hi) in [
+                ("contact.feet.height", f.height, 0.1),
+                ("contact.feet.hz", f.hz, 200.0),
+                ("contact.feet.damping", f.damping, 5.0),
+                ("contact.feet.friction", f.friction, 5.0),
+            ] {
+                if !(v.is_finite() && v > 0.0 && v <= hi) {
+                    return Err(format!("key `{k}` must be a number in (0, {hi}], got {v}"));
+                }
+            }
         }
         for (i, s) in self.room.size.iter().enumerate() {
             if !(s.is_finite() && *s > 2.0 * self.body.collision_radius) {

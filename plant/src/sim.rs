@@ -4,6 +4,7 @@
 
 use crate::air::Air;
 use crate::battery::Battery;
+use crate::feet::Feet;
 use crate::floor::Floor;
 use crate::profile::{Profile, GRAVITY};
 use crate::spread::Imperfections;
@@ -128,6 +129,8 @@ pub struct Plant {
     hubs: [Vector3<f64>; 4],
     /// Torque per newton of total thrust from the centre-of-mass offset (None: no offset).
     com_torque: Option<Vector3<f64>>,
+    /// The feet on the floor (None: the rigid floor, or a rig).
+    feet: Option<Feet>,
     /// The vehicle's imperfections as drawn (fixed for the run).
     pub(crate) imp: Imperfections,
     /// The room's air (None: still) and its velocity over the current tick, world frame.
@@ -403,6 +406,10 @@ impl Plant {
         let hubs = [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)]
             .map(|(x, y)| Vector3::new(x * l, y * l, 0.0));
         let lag_quad = imp.lag_quadratic.iter().flatten().any(|b| *b > 0.0);
+        let feet = match (&profile.contact.feet, opts.rig) {
+            (Some(f), Rig::Free) => Some(Feet::new(f, profile.body.mass, l, imp.com)),
+            _ => None,
+        };
         let mut plant = Plant {
             profile,
             substeps,
@@ -414,6 +421,7 @@ impl Plant {
             quad_tick: [[(0.0, 0.0); 2]; 4],
             hubs,
             com_torque,
+            feet,
             imp,
             air,
             wind: Vector3::zeros(),
@@ -691,7 +699,7 @@ impl Plant {
         if m.rotor_inertia > 0.0 {
             tau += self.rotor_inertia_torque(&b.w, om);
         }
-        let dv = if self.profile.aero.hub_drag {
+        let mut dv = if self.profile.aero.hub_drag {
             let v_body = rot.tr_mul(&(b.v - self.wind));
             let (f_hub, tau_hub) = self.hub_drag(&v_body, &b.w, om);
             tau += tau_hub;
@@ -700,6 +708,12 @@ impl Plant {
         } else {
             self.dv_centre_drag(b, &rot, om, r, &gravity)
         };
+        if let Some(feet) = &self.feet {
+            if let Some((f, t)) = feet.force(&b.p, &b.v, &rot, &b.w) {
+                dv += f * self.inv_mass;
+                tau += t;
+            }
+        }
         let dw = match &self.j_diag {
             // a diagonal inertia (the course vehicle): 6 products instead of two 3×3 ones
             Some((j, jinv)) => jinv.component_mul(&(tau - b.w.cross(&j.component_mul(&b.w)))),
@@ -935,7 +949,8 @@ impl Plant {
 
     fn substep_free(&mut self, om0: &[f64; 4], om_mid: &[f64; 4], om1: &[f64; 4], h: f64) {
         let weight = self.profile.body.mass * GRAVITY;
-        if self.on_ground {
+        // (on feet the floor is a force like any other: the body is always integrated)
+        if self.on_ground && self.feet.is_none() {
             let (t, _, _) = self.forces(&self.body, om1);
             let lift: f64 = t.iter().sum::<f64>() * up_z(&self.body.q);
             if lift <= weight {
@@ -995,7 +1010,26 @@ impl Plant {
             self.events |= truth_events::COLLISION | truth_events::END;
             self.ended = true;
         }
-        if p.z < 0.0 {
+        if let Some(feet) = &self.feet {
+            let touching = feet.touching(&p, &rotation_of(self.body.q.quaternion()));
+            let tilt = up_z(&self.body.q).clamp(-1.0, 1.0).acos().to_degrees();
+            let tipped = tilt > self.profile.contact.tip_over_deg;
+            if touching && !self.on_ground {
+                self.impact_speed = -v.z;
+                self.events |= truth_events::TOUCHDOWN;
+                if -v.z > self.profile.contact.crash_speed || tipped {
+                    self.events |= truth_events::CRASH | truth_events::END;
+                    self.ended = true;
+                }
+            } else if touching && tipped {
+                // tipped over on its feet
+                self.events |= truth_events::CRASH | truth_events::END;
+                self.ended = true;
+            } else if !touching && self.on_ground {
+                self.events |= truth_events::LIFTOFF;
+            }
+            self.on_ground = touching;
+        } else if p.z < 0.0 {
             let speed = -v.z;
             let up = up_z(&self.body.q);
             let tilt = up.clamp(-1.0, 1.0).acos().to_degrees();
@@ -1065,7 +1099,7 @@ impl Plant {
     pub(crate) fn specific_force(&mut self) -> Vector3<f64> {
         let up = Vector3::new(0.0, 0.0, GRAVITY);
         let a_world = match self.opts.rig {
-            Rig::Free if !self.on_ground => self.deriv_here().1.dv,
+            Rig::Free if self.feet.is_some() || !self.on_ground => self.deriv_here().1.dv,
             Rig::Pendulum => {
                 let l = self.profile.rig.pendulum_arm;
                 let (b, bd) = (self.beta, self.beta_dot);

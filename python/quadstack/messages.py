@@ -259,12 +259,13 @@ class ThrustMoments(ctypes.Structure):
 
 
 class MotorPwm(ctypes.Structure):
-    """quad.MotorPwm.v2 on `quad/motor_pwm` (every tick, 500 Hz)."""
+    """quad.MotorPwm.v3 on `quad/motor_pwm` (every tick, 500 Hz)."""
 
     _fields_ = [
         ("header", Header),
         ("pwm", ctypes.c_double * 4),
         ("thrust", ctypes.c_double * 4),
+        ("rotor_speed", ctypes.c_double * 4),
         ("flags", ctypes.c_uint64),
         ("clamped", ctypes.c_uint64),
         ("battery_v", ctypes.c_double),
@@ -273,7 +274,7 @@ class MotorPwm(ctypes.Structure):
 
     @staticmethod
     def type_name() -> str:
-        return "quad.MotorPwm.v2"
+        return "quad.MotorPwm.v3"
 
 
 class StageStatus(ctypes.Structure):

@@ -196,39 +196,114 @@ pub struct AttitudeControl {
     /// Authority of the torque trim: the largest torque it may cancel, as a fraction of the
     /// weight times the lever (arm length for roll and pitch, yaw torque ratio for yaw).
     pub torque_trim_fraction: f64,
-    /// Phase margin of the rate loop that bounds its time constant from below, deg: the loop
-    /// α = (ω_des − ω)/τ_rate through the motors' lag (`vehicle.motor_tau_*`) and
-    /// `loop_delay_s` onto the body's inertia has this margin at τ_rate_min(lag)
-    /// ([`rate_tau_for_margin`]); a vehicle flies max(`tau_rate`, τ_rate_min), and its angle
-    /// loop and torque trim the same factor slower.
-    pub rate_phase_margin_deg: f64,
+    /// Phase margin the cascade keeps on this vehicle, deg (0: fly the time constants as
+    /// configured): that of the angle loop ω_des = (θ_des − θ)/τ_angle, closed through the rate
+    /// loop α = (ω_des − ω)/τ_rate, the motors' lag (`vehicle.motor_tau_*`) and `loop_delay_s`
+    /// onto the body's inertia ([`cascade_margins`]). An axis whose configured time constants
+    /// leave less flies them all (rate, angle, torque trim) the smallest common factor slower
+    /// that keeps it ([`cascade_scale`]).
+    pub phase_margin_deg: f64,
     /// The loop's delay besides the motor lag (sampling, estimation, the mixer), s.
     pub loop_delay_s: f64,
 }
 
-/// The rate loop's time constant for which the loop 1/(τ s (τ_m s + 1))·e^(−s d) (a commanded
-/// angular acceleration through a first-order motor lag τ_m and a delay d onto the inertia) has
-/// the phase margin `margin_deg`: the crossover ω_c solves 90° − atan(ω_c τ_m) − ω_c d = margin,
-/// and |L(ω_c)| = 1 gives τ = 1/(ω_c √(1 + (ω_c τ_m)²)).
-pub fn rate_tau_for_margin(motor_tau: f64, delay: f64, margin_deg: f64) -> f64 {
-    let target = (90.0 - margin_deg).to_radians();
-    let phase = |w: f64| (w * motor_tau).atan() + w * delay;
-    // the phase lag grows with ω from 0: bisect on [0, hi] with phase(hi) ≥ target
-    let mut hi = 1.0;
-    while phase(hi) < target && hi < 1e6 {
-        hi *= 2.0;
+/// The phase margins (rate loop, angle loop), deg, of the cascade with time constants
+/// `tau_rate` and `tau_angle` on a body whose commanded angular acceleration arrives through a
+/// first-order motor lag `motor_tau` and a delay `delay`:
+/// L_r = e^(−sd)/(τ_r s (τ_m s + 1)), and L_a = L_r/(1 + L_r) · 1/(τ_a s) (the angle is the
+/// rate's integral, the estimate taken as the true angle). Each margin is 180° plus the
+/// loop's phase at its last crossover of |L| = 1 (the angle loop's gain can peak above 1 where
+/// the rate loop rings).
+pub fn cascade_margins(tau_rate: f64, tau_angle: f64, motor_tau: f64, delay: f64) -> (f64, f64) {
+    let c = Cascade {
+        tau_rate,
+        tau_angle,
+        motor_tau,
+        delay,
+    };
+    (margin(|w| c.rate(w)), margin(|w| c.angle(w)))
+}
+
+/// The cascade's loops (written so that a port computes them to the bit: squares as
+/// products, no hypot or powi).
+struct Cascade {
+    tau_rate: f64,
+    tau_angle: f64,
+    motor_tau: f64,
+    delay: f64,
+}
+
+impl Cascade {
+    /// |L_r| and its phase at ω.
+    fn rate(&self, w: f64) -> (f64, f64) {
+        let x = w * self.motor_tau;
+        let m = 1.0 / (w * self.tau_rate * (1.0 + x * x).sqrt());
+        (m, -0.5 * std::f64::consts::PI - x.atan() - w * self.delay)
     }
-    let mut lo = 0.0;
-    for _ in 0..100 {
+
+    /// |L_a| and its phase at ω.
+    fn angle(&self, w: f64) -> (f64, f64) {
+        let (m, p) = self.rate(w);
+        let (re, im) = (1.0 + m * p.cos(), m * p.sin());
+        let mag = m / (re * re + im * im).sqrt() / (w * self.tau_angle);
+        (mag, p - im.atan2(re) - 0.5 * std::f64::consts::PI)
+    }
+}
+
+/// The phase margin of a loop given by its (|L|, phase) at ω, deg: at the last point with
+/// |L| ≥ 1 on a grid 5 % apart from 0.1 rad/s to 1e4, refined by bisection up to the next.
+fn margin(l: impl Fn(f64) -> (f64, f64)) -> f64 {
+    let (mut w, mut last) = (0.1, None);
+    for _ in 0..237 {
+        if l(w).0 >= 1.0 {
+            last = Some(w);
+        }
+        w *= 1.05;
+    }
+    let Some(lo) = last else { return 180.0 };
+    let (mut lo, mut hi) = (lo, lo * 1.05);
+    for _ in 0..50 {
         let mid = 0.5 * (lo + hi);
-        if phase(mid) < target {
+        if l(mid).0 >= 1.0 {
             lo = mid;
         } else {
             hi = mid;
         }
     }
-    let w = 0.5 * (lo + hi);
-    1.0 / (w * (1.0 + (w * motor_tau).powi(2)).sqrt())
+    180.0 + l(0.5 * (lo + hi)).1 * (180.0 / std::f64::consts::PI)
+}
+
+/// The smallest factor f ≥ 1 by which the time constants `tau_rate` and `tau_angle` slow so
+/// that the cascade's outer loop keeps `margin_deg` ([`cascade_margins`]: the angle loop, whose
+/// margin is the rate loop's too, as it closes through it and peaks where that rings); 1 when
+/// it does as given or the margin is 0.
+pub fn cascade_scale(tau_rate: f64, tau_angle: f64, motor_tau: f64, delay: f64, margin_deg: f64) -> f64 {
+    let ok = |f: f64| {
+        let c = Cascade {
+            tau_rate: tau_rate * f,
+            tau_angle: tau_angle * f,
+            motor_tau,
+            delay,
+        };
+        margin(|w| c.angle(w)) >= margin_deg
+    };
+    if margin_deg <= 0.0 || ok(1.0) {
+        return 1.0;
+    }
+    let mut hi = 2.0;
+    while !ok(hi) && hi < 1e3 {
+        hi *= 2.0;
+    }
+    let mut lo = hi / 2.0;
+    for _ in 0..40 {
+        let mid = 0.5 * (lo + hi);
+        if ok(mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -296,6 +371,11 @@ pub struct Mixer {
     pub descend_s: f64,
     /// Thrust fraction of the weight while descending blind.
     pub descend_thrust: f64,
+    /// The rotor-speed response the mixer makes of slower motors, s (0: the motors' own lag):
+    /// it commands each rotor through the inverse of its identified lag
+    /// (`vehicle.motor_tau_up`/`_down`), so that the rotor reaches a new speed target with
+    /// this time constant instead, as far as the motors' range allows.
+    pub lag_target_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -449,10 +529,10 @@ impl StackConfig {
                 "key `vehicle.thrust_factor` must be [Ω, factor] points with Ω rising and factors in 0.2..5"
             );
         }
-        let pm = g.attitude_control.rate_phase_margin_deg;
+        let pm = g.attitude_control.phase_margin_deg;
         if !(pm.is_finite() && (0.0..80.0).contains(&pm)) {
             anyhow::bail!(
-                "key `gains.attitude_control.rate_phase_margin_deg` must lie in 0..80 deg, got {pm}"
+                "key `gains.attitude_control.phase_margin_deg` must lie in 0..80 deg, got {pm}"
             );
         }
         if g.attitude_control
@@ -493,6 +573,7 @@ impl StackConfig {
                 g.height_flow.flow_outlier_counts,
             ),
             ("gains.battery.land_v", g.battery.land_v),
+            ("gains.mixer.lag_target_s", g.mixer.lag_target_s),
         ] {
             if !(x.is_finite() && x >= 0.0) {
                 anyhow::bail!("key `{k}` must be a number ≥ 0, got {x}");
@@ -501,16 +582,25 @@ impl StackConfig {
         Ok(())
     }
 
-    /// The attitude loops' time constants for this vehicle: the configured ones, except where
-    /// the vehicle's identified motor lag (mean of up and down) needs a slower rate loop to keep
-    /// `rate_phase_margin_deg` ([`rate_tau_for_margin`]); then that axis's rate loop flies the
-    /// slowest time constant with that margin, and its angle loop and torque trim keep their
-    /// ratio to it (the cascade keeps its shape).
+    /// The motors' lag as the attitude loops see it, s: the mean of up and down, each the
+    /// identified one or, where that is slower, the mixer's `lag_target_s`.
+    pub fn effective_motor_tau(&self) -> f64 {
+        let t = self.gains.mixer.lag_target_s;
+        let eff = |m: f64| if t > 0.0 { m.min(t) } else { m };
+        0.5 * (eff(self.vehicle.motor_tau_up) + eff(self.vehicle.motor_tau_down))
+    }
+
+    /// The attitude loops' time constants for this vehicle: the configured ones, except on an
+    /// axis where the vehicle's identified motor lag (mean of up and down) leaves the cascade
+    /// less than `phase_margin_deg` ([`cascade_scale`]); that axis flies its rate and angle
+    /// loops and its torque trim the smallest common factor slower that keeps the margin (the
+    /// cascade keeps its shape).
     pub fn attitude_gains(&self) -> AttitudeGains {
         let ac = &self.gains.attitude_control;
-        let lag = 0.5 * (self.vehicle.motor_tau_up + self.vehicle.motor_tau_down);
-        let min_rate = rate_tau_for_margin(lag, ac.loop_delay_s, ac.rate_phase_margin_deg);
-        let f: [f64; 3] = std::array::from_fn(|i| (min_rate / ac.tau_rate[i]).max(1.0));
+        let lag = self.effective_motor_tau();
+        let f: [f64; 3] = std::array::from_fn(|i| {
+            cascade_scale(ac.tau_rate[i], ac.tau_angle[i], lag, ac.loop_delay_s, ac.phase_margin_deg)
+        });
         AttitudeGains {
             tau_rate: std::array::from_fn(|i| ac.tau_rate[i] * f[i]),
             tau_angle: std::array::from_fn(|i| ac.tau_angle[i] * f[i]),
@@ -589,8 +679,8 @@ pub struct AttitudeGains {
     pub tau_rate: [f64; 3],
     pub tau_angle: [f64; 3],
     pub torque_trim_s: [f64; 3],
-    /// The vehicle's motor lag (mean of up and down), s: the torque trim's model of how the
-    /// commanded torque reaches the body.
+    /// The motors' lag as the loops see it ([`StackConfig::effective_motor_tau`]), s: the torque
+    /// trim's model of how the commanded torque reaches the body.
     pub motor_tau: f64,
     /// The factor applied to the configured roll/pitch time constants (1: as configured).
     pub scale: f64,

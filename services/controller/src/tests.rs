@@ -103,9 +103,9 @@ fn velocity_damping_commands_opposite_tilt() {
         ..Default::default()
     };
     let o = c.step(&att(5, [0.0; 3], [0.0; 3]), Some(&h), None);
-    let g = 9.81;
-    assert!((o.attitude_cmd.euler[1] - (-0.3 / g)).abs() < 1e-12);
-    assert!((o.attitude_cmd.euler[0] - (0.2 / g)).abs() < 1e-12);
+    let (g, tv) = (9.81, c.cfg.gains.hover.tau_velocity);
+    assert!((o.attitude_cmd.euler[1] - (-0.3 / (g * tv))).abs() < 1e-12);
+    assert!((o.attitude_cmd.euler[0] - (0.2 / (g * tv))).abs() < 1e-12);
 }
 
 #[test]
@@ -448,8 +448,26 @@ fn lost_flow_holds_the_trimmed_level_then_lands() {
 }
 
 #[test]
+fn the_cascade_margins_are_those_of_the_loops_in_closed_form() {
+    // no lag, no delay: L_r = 1/(τ_r s) has 90°; L_a = 1/(τ_a s (τ_r s + 1)) crosses where
+    // ω² τ_a² (1 + ω² τ_r²) = 1 and has 90° − atan(ω τ_r) there
+    let (tr, ta) = (0.035, 0.097);
+    let (r, a) = quad_config::cascade_margins(tr, ta, 0.0, 0.0);
+    let x = (-1.0 + (1.0 + 4.0 * (tr / ta).powi(2)).sqrt()) / (2.0 * tr * tr);
+    let w = x.sqrt();
+    assert!((r - 90.0).abs() < 1e-9, "{r}");
+    assert!((a - (90.0 - (w * tr).atan().to_degrees())).abs() < 1e-9, "{a}");
+    // a delay only takes phase: ω_c d off the rate loop's margin at its crossover 1/τ_r
+    let (r, _) = quad_config::cascade_margins(tr, ta, 0.0, 0.004);
+    assert!((r - (90.0 - (0.004 / tr).to_degrees())).abs() < 1e-9, "{r}");
+}
+
+#[test]
 fn slower_motors_slow_the_attitude_loops_only_below_the_phase_margin() {
-    let cfg = StackConfig::defaults();
+    // the motors' own lag (no compensation in the mixer)
+    let cfg = StackConfig::defaults()
+        .with_overrides(&["gains.mixer.lag_target_s=0.0".into()])
+        .unwrap();
     let ac = &cfg.gains.attitude_control;
     // the course vehicle (30 ms) and `mismatch` (50/60 ms) fly the tuned time constants
     assert_eq!(cfg.attitude_gains().tau_rate, ac.tau_rate);
@@ -462,27 +480,43 @@ fn slower_motors_slow_the_attitude_loops_only_below_the_phase_margin() {
         .attitude_gains()
     };
     assert_eq!(lag(0.05, 0.06).tau_rate, ac.tau_rate);
-    // 140 ms motors: the rate loop slows to keep the margin, the angle loop and the trim by
-    // the same factor
+    // 140 ms motors: the cascade slows, rate loop, angle loop and trim by one factor, until
+    // its weaker loop keeps the margin
     let g = lag(0.14, 0.14);
-    let min = quad_config::rate_tau_for_margin(0.14, ac.loop_delay_s, ac.rate_phase_margin_deg);
-    assert!(
-        (g.tau_rate[0] - min).abs() < 1e-12 && g.scale > 1.5,
-        "{g:?}"
-    );
+    assert!(g.scale > 1.5, "{g:?}");
     assert!((g.tau_angle[0] / g.tau_rate[0] - ac.tau_angle[0] / ac.tau_rate[0]).abs() < 1e-12);
     assert!((g.torque_trim_s[1] - ac.torque_trim_s[1] * g.scale).abs() < 1e-12);
-    // the margin at that time constant is the configured one: the loop's phase at crossover
-    let w = {
-        // |L(jw)| = 1 for L = 1/(τ s (τ_m s + 1))
-        let (t, tm) = (g.tau_rate[0], 0.14);
-        let x2 = (-1.0 + (1.0 + 4.0 * (tm / t).powi(2)).sqrt()) / (2.0 * (tm / t).powi(2));
-        x2.sqrt() / t
-    };
-    let margin = 90.0 - (w * 0.14).atan().to_degrees() - (w * ac.loop_delay_s).to_degrees();
-    assert!((margin - ac.rate_phase_margin_deg).abs() < 1e-6, "{margin}");
-    // yaw's tuned 0.15 s is slower than the bound: kept
-    assert_eq!(g.tau_rate[2], ac.tau_rate[2]);
+    let (_, a) = quad_config::cascade_margins(g.tau_rate[0], g.tau_angle[0], 0.14, ac.loop_delay_s);
+    assert!(a >= ac.phase_margin_deg && a < ac.phase_margin_deg + 1e-6, "{a}");
+    // a little faster and it would not
+    let (_, a) = quad_config::cascade_margins(
+        0.999 * g.tau_rate[0],
+        0.999 * g.tau_angle[0],
+        0.14,
+        ac.loop_delay_s,
+    );
+    assert!(a < ac.phase_margin_deg, "{a}");
+    // a margin of 0 flies the configured constants whatever the motors
+    let plain = cfg
+        .with_overrides(&[
+            "vehicle.motor_tau_up=0.14".into(),
+            "vehicle.motor_tau_down=0.14".into(),
+            "gains.attitude_control.phase_margin_deg=0.0".into(),
+        ])
+        .unwrap()
+        .attitude_gains();
+    assert_eq!(plain.tau_rate, ac.tau_rate);
+    // the mixer's lag compensation: 140 ms motors answer as the target's, and fly the tuned
+    // time constants
+    let led = StackConfig::defaults()
+        .with_overrides(&[
+            "vehicle.motor_tau_up=0.14".into(),
+            "vehicle.motor_tau_down=0.14".into(),
+        ])
+        .unwrap();
+    let g = led.attitude_gains();
+    assert_eq!(g.motor_tau, led.gains.mixer.lag_target_s);
+    assert_eq!(g.tau_rate, led.gains.attitude_control.tau_rate);
 }
 
 #[test]
@@ -494,7 +528,8 @@ fn a_commanded_manoeuvre_does_not_wind_the_torque_trim_up() {
     let mut c = Controller::new(&cfg);
     c.sp.phase = phase::HOVER;
     c.sp.override_att = 0;
-    let lag = 1.0 - (-TICK_S / cfg.vehicle.motor_tau_up).exp();
+    // (the moment reaches the body with the lag the controller flies on: the mixer's)
+    let lag = 1.0 - (-TICK_S / c.attitude_gains().motor_tau).exp();
     let (mut th, mut w, mut applied) = (0.0f64, 0.0f64, 0.0f64);
     let mut worst = 0.0f64;
     for k in 0..(3.0 / TICK_S) as u64 {

@@ -38,6 +38,48 @@ pub struct Mixer {
     last_out: MotorPwm,
     rejected: u64,
     fallback: Fallback,
+    /// The motors' lag compensation (None: off, or motors no slower than the target).
+    lead: Option<Lead>,
+    /// The rotor speeds the motor model expects after the last command, rad/s.
+    speed: [f64; 4],
+    /// The attitude loops' time constants (the failsafe's levelling law).
+    gains: quad_config::AttitudeGains,
+}
+
+/// The inverse of the motors' identified first-order lag, per direction: to bring a rotor
+/// from its expected speed r towards the target u with time constant τ_t instead of τ_m, the
+/// command is c = r + (u − r)·(1 − e^(−Δt/τ_t))/(1 − e^(−Δt/τ_m)), within the motors' range;
+/// the model then moves r as the motor does, r ← c + (r − c)·e^(−Δt/τ_m).
+#[derive(Debug, Clone, Copy)]
+struct Lead {
+    /// e^(−Δt/τ) spinning up and down, and the gain (≥ 1) for each.
+    decay: [f64; 2],
+    gain: [f64; 2],
+}
+
+impl Lead {
+    fn new(cfg: &StackConfig) -> Option<Lead> {
+        let t = cfg.gains.mixer.lag_target_s;
+        let v = &cfg.vehicle;
+        let taus = [v.motor_tau_up, v.motor_tau_down];
+        if t <= 0.0 || taus.iter().all(|m| *m <= t) {
+            return None;
+        }
+        let decay = taus.map(|m| (-TICK_S / m).exp());
+        let target = (-TICK_S / t).exp();
+        Some(Lead {
+            decay,
+            gain: decay.map(|d| ((1.0 - target) / (1.0 - d)).max(1.0)),
+        })
+    }
+
+    /// The command towards `u` from expected speed `r` within `range`; moves `r`.
+    fn command(&self, u: f64, r: &mut f64, range: (f64, f64)) -> f64 {
+        let d = (u < *r) as usize;
+        let c = (*r + (u - *r) * self.gain[d]).clamp(range.0, range.1.max(range.0));
+        *r = c + (*r - c) * self.decay[d];
+        c
+    }
 }
 
 /// The attitude the failsafe levels out on: the newest estimate, propagated with the raw gyro
@@ -164,6 +206,9 @@ impl Mixer {
                 rot_t: std::array::from_fn(|i| std::array::from_fn(|j| v.imu_rotation[j][i])),
                 ..Default::default()
             },
+            lead: Lead::new(cfg),
+            speed: [0.0; 4],
+            gains: cfg.attitude_gains(),
         }
     }
 
@@ -175,6 +220,7 @@ impl Mixer {
         m.last_cmd_tick = Some(last.header.tick);
         m.flying = last.flags & motor_flags::ARMED != 0;
         m.last_out = *last;
+        m.speed = last.rotor_speed;
         m
     }
 
@@ -238,7 +284,7 @@ impl Mixer {
             }
             Failsafe::Descend => {
                 let v = &self.cfg.vehicle;
-                let c = self.cfg.attitude_gains();
+                let c = self.gains;
                 let fresh = attitude.filter(|a| {
                     a.validate().is_ok()
                         && now.saturating_sub(a.header.tick) as f64 * TICK_S
@@ -262,8 +308,9 @@ impl Mixer {
                 out.thrust = f;
                 out.flags = motor_flags::ARMED | motor_flags::DESCEND;
                 for i in 0..4 {
-                    out.pwm[i] = self.pwm_of(f[i]).clamp(0.0, 255.0);
+                    out.pwm[i] = self.pwm_of(i, f[i]).clamp(0.0, 255.0);
                 }
+                out.rotor_speed = self.speed;
                 out.battery_v = self.battery_v;
                 out.compensation = self.compensation();
                 Some(out)
@@ -334,9 +381,19 @@ impl Mixer {
         }
     }
 
-    /// The PWM that gives thrust `f` on the battery as it is now.
-    fn pwm_of(&self, f: f64) -> f64 {
-        self.pwm_for_thrust(f) * self.compensation()
+    /// The PWM that brings motor `i` to thrust `f` on the battery as it is now: through the lag
+    /// compensation when there is one (which moves the motor model).
+    fn pwm_of(&mut self, i: usize, f: f64) -> f64 {
+        let v = &self.cfg.vehicle;
+        let u = v.omega_for_thrust(f);
+        let w = match &self.lead {
+            Some(l) => {
+                let range = (v.omega_for_thrust(self.f_min), v.omega_for_thrust(self.f_max));
+                l.command(u, &mut self.speed[i], range)
+            }
+            None => u,
+        };
+        (self.pwm_offset + self.pwm_slope * w) * self.compensation()
     }
 
     /// Sets the filtered battery voltage, and with it the largest thrust the motors can give.
@@ -407,7 +464,12 @@ impl Mixer {
 
     fn command(&mut self, cmd: &ThrustMoments, mut out: MotorPwm) -> MotorPwm {
         if cmd.armed == 0 {
+            // the rotors stop (spinning down)
+            if let Some(l) = &self.lead {
+                self.speed = self.speed.map(|r| r * l.decay[1]);
+            }
             out.clamped = self.clamped;
+            out.rotor_speed = self.speed;
             return out;
         }
         let (f, sat) = self.desaturate(cmd.thrust, cmd.moments);
@@ -417,13 +479,14 @@ impl Mixer {
             out.flags |= motor_flags::SATURATED;
         }
         for i in 0..4 {
-            let p = self.pwm_of(f[i]);
+            let p = self.pwm_of(i, f[i]);
             if !(0.0..=255.0).contains(&p) {
                 self.clamped += 1;
             }
             out.pwm[i] = p.clamp(0.0, 255.0);
         }
         out.clamped = self.clamped;
+        out.rotor_speed = self.speed;
         out
     }
 }
@@ -431,6 +494,72 @@ impl Mixer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The shipped config without the lag compensation: PWM from thrust alone.
+    fn unled() -> StackConfig {
+        StackConfig::defaults()
+            .with_overrides(&["gains.mixer.lag_target_s=0.0".into()])
+            .unwrap()
+    }
+
+    #[test]
+    fn slow_motors_answer_with_the_target_lag_through_the_compensation() {
+        // 120 ms motors, spinning down 150 ms, fed the mixer's PWM (a first-order lag of the
+        // true motor): a full step from idle stays within the motors' range (and the model
+        // follows the motor through it), then steps of ±10 % of the weight reach the new speed
+        // as a 25 ms motor would, not in 120 ms
+        let cfg = StackConfig::defaults()
+            .with_overrides(&[
+                "vehicle.motor_tau_up=0.12".into(),
+                "vehicle.motor_tau_down=0.15".into(),
+            ])
+            .unwrap();
+        let v = &cfg.vehicle;
+        let t_target = cfg.gains.mixer.lag_target_s;
+        let mut m = Mixer::new(&cfg);
+        let (mut omega, mut k) = (v.omega_of_pwm(cfg.gains.mixer.pwm_idle), 0u64);
+        m.speed = [omega; 4];
+        let mut step_to = |thrust: f64, m: &mut Mixer| -> Vec<f64> {
+            let mut trace = vec![];
+            for _ in 0..200 {
+                let cmd = ThrustMoments {
+                    header: Header::at(k),
+                    thrust,
+                    armed: 1,
+                    phase: phase::HOVER,
+                    ..Default::default()
+                };
+                let o = m.step(&cmd, None);
+                assert!(o.pwm.iter().all(|p| (0.0..=255.0).contains(p)));
+                let c = v.omega_of_pwm(o.pwm[0]);
+                let tau = if c >= omega { v.motor_tau_up } else { v.motor_tau_down };
+                omega = c + (omega - c) * (-TICK_S / tau).exp();
+                assert!((o.rotor_speed[0] - omega).abs() < 1e-9 * omega);
+                trace.push(omega);
+                k += 1;
+            }
+            trace
+        };
+        let w_of = |f: f64| v.omega_for_thrust(f / 4.0);
+        let weight = v.mass * v.gravity;
+        let up = step_to(weight, &mut m);
+        assert!((up[199] - w_of(weight)).abs() < 1e-6 * w_of(weight));
+        // one target lag after a step (to a tick): 63 % of the way
+        let n = (t_target / TICK_S).round() as usize;
+        let check = |trace: &[f64], from: f64, to: f64| {
+            let frac = (trace[n - 1] - from) / (to - from);
+            assert!((frac - (1.0 - (-1f64).exp())).abs() < 0.03, "{frac}");
+            assert!((trace[199] - to).abs() < 1e-6 * to);
+        };
+        let up = step_to(1.1 * weight, &mut m);
+        check(&up, w_of(weight), w_of(1.1 * weight));
+        // a resumed mixer continues from the published model
+        let last = m.last_out;
+        let mut r = Mixer::resume(&cfg, &last);
+        assert_eq!(r.speed, m.speed);
+        let down = step_to(weight, &mut r);
+        check(&down, w_of(1.1 * weight), w_of(weight));
+    }
 
     #[test]
     fn mixer_times_allocation_is_identity_and_signs_match_geometry() {
@@ -484,7 +613,7 @@ mod tests {
 
     #[test]
     fn thrust_to_pwm_through_identified_map_and_arming() {
-        let cfg = StackConfig::defaults();
+        let cfg = unled();
         let mut m = Mixer::new(&cfg);
         let mut cmd = ThrustMoments {
             thrust: 0.032 * 9.81,
@@ -650,7 +779,7 @@ mod tests {
 
     #[test]
     fn battery_compensation_scales_pwm_by_the_reference_over_the_filtered_voltage() {
-        let cfg = StackConfig::defaults();
+        let cfg = unled();
         let v_ref = cfg.vehicle.battery_ref_v;
         let mut m = Mixer::new(&cfg);
         let cmd = ThrustMoments {
