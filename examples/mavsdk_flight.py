@@ -94,17 +94,17 @@ async def main(port):
         # is read back until the swap is done
         t0 = time.time()
         try:
-            await param.set_param_float("HOV_TAU_VELOCITY", 0.8)
+            await param.set_param_float("HOV_TAU_VELOCITY", 0.3)
         except MavsdkError as e:
             log("set_param_float:", repr(e), "- reading it back")
 
         async def tau_set():
             v = await param.get_param_float("HOV_TAU_VELOCITY")
-            return abs(v - 0.8) < 1e-6 and v
+            return abs(v - 0.3) < 1e-6 and v
 
-        result["HOV_TAU_VELOCITY"] = await until("HOV_TAU_VELOCITY at 0.8", tau_set, 30, 0.5)
+        result["HOV_TAU_VELOCITY"] = await until("HOV_TAU_VELOCITY at 0.3", tau_set, 30, 0.5)
         result["param_set_s"] = round(time.time() - t0, 2)
-        check(abs(result["HOV_TAU_VELOCITY"] - 0.8) < 1e-6, "HOV_TAU_VELOCITY read back 0.8")
+        check(abs(result["HOV_TAU_VELOCITY"] - 0.3) < 1e-6, "HOV_TAU_VELOCITY read back 0.3")
         await action.set_takeoff_altitude(0.8)
         result["takeoff_altitude"] = await action.get_takeoff_altitude()
         check(abs(result["takeoff_altitude"] - 0.8) < 1e-6, "take-off altitude read back 0.8")

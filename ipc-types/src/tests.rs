@@ -23,7 +23,7 @@ fn sizes_and_alignment_are_fixed() {
             size_of::<ThrustMoments>(),
             80,
         ),
-        (MotorPwm::versioned_name(), size_of::<MotorPwm>(), 128),
+        (MotorPwm::versioned_name(), size_of::<MotorPwm>(), 160),
         (StageStatus::versioned_name(), size_of::<StageStatus>(), 152),
         (ObserverAck::versioned_name(), size_of::<ObserverAck>(), 40),
         (Command::versioned_name(), size_of::<Command>(), 792),

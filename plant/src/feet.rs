@@ -122,7 +122,10 @@ mod tests {
 
     fn tilt_deg(f: &Frame) -> f64 {
         let [w, x, y, z] = f.truth.quaternion;
-        (w * w - x * x - y * y + z * z).clamp(-1.0, 1.0).acos().to_degrees()
+        (w * w - x * x - y * y + z * z)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees()
     }
 
     #[test]

@@ -6,8 +6,8 @@
 pub mod air;
 pub mod battery;
 pub mod family;
-mod feet;
 pub mod faults;
+mod feet;
 pub mod floor;
 pub mod profile;
 mod sensing;

@@ -89,7 +89,18 @@ fn bad_config_is_refused_by_flightctl_and_quad_stage_naming_file_and_key() {
         ),
         (
             "gains.toml",
-            Box::new(|t: &str| t.replace("rho = 0.01", "rho = [0.01]")),
+            Box::new(|t: &str| {
+                t.lines()
+                    .map(|l| {
+                        if l.starts_with("rho = ") {
+                            "rho = [0.01]"
+                        } else {
+                            l
+                        }
+                    })
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            }),
             &["`attitude_estimator.rho`"],
         ),
         (

@@ -80,11 +80,15 @@ fn swapping_the_attitude_estimator_with_another_rho_takes_effect_at_the_swap_tic
     assert_eq!(s["metrics"]["landed"], true);
     let h = s["swaps"][0]["tick"].as_u64().unwrap();
     assert_eq!(s["swaps"][0]["sets"][0], "attitude_estimator.rho=0.005");
-    // the recording: ρ = 0.01 up to the tick before the hand-over, 0.005 from it on, every tick
-    // exactly once
+    // the recording: the shipped ρ up to the tick before the hand-over, 0.005 from it on,
+    // every tick exactly once
     let read = recording::read_messages(&dir.join("run.mcap")).unwrap();
     let att: Vec<ipc_types::AttitudeEst> = recording::topic(&read.messages).unwrap();
     assert!(att.len() > 10_000, "{} attitude samples", att.len());
+    let shipped_rho = quad_config::StackConfig::defaults()
+        .gains
+        .attitude_estimator
+        .rho;
     for w in att.windows(2) {
         assert_eq!(
             w[1].header.tick,
@@ -93,7 +97,11 @@ fn swapping_the_attitude_estimator_with_another_rho_takes_effect_at_the_swap_tic
         );
     }
     for a in &att {
-        let want = if a.header.tick < h { 0.01 } else { 0.005 };
+        let want = if a.header.tick < h {
+            shipped_rho
+        } else {
+            0.005
+        };
         assert_eq!(a.rho, want, "tick {} (hand-over at {h})", a.header.tick);
     }
     // the lifecycle topic shows the shadow getting in step and the hand-over

@@ -277,7 +277,13 @@ fn margin(l: impl Fn(f64) -> (f64, f64)) -> f64 {
 /// that the cascade's outer loop keeps `margin_deg` ([`cascade_margins`]: the angle loop, whose
 /// margin is the rate loop's too, as it closes through it and peaks where that rings); 1 when
 /// it does as given or the margin is 0.
-pub fn cascade_scale(tau_rate: f64, tau_angle: f64, motor_tau: f64, delay: f64, margin_deg: f64) -> f64 {
+pub fn cascade_scale(
+    tau_rate: f64,
+    tau_angle: f64,
+    motor_tau: f64,
+    delay: f64,
+    margin_deg: f64,
+) -> f64 {
     let ok = |f: f64| {
         let c = Cascade {
             tau_rate: tau_rate * f,
@@ -599,7 +605,13 @@ impl StackConfig {
         let ac = &self.gains.attitude_control;
         let lag = self.effective_motor_tau();
         let f: [f64; 3] = std::array::from_fn(|i| {
-            cascade_scale(ac.tau_rate[i], ac.tau_angle[i], lag, ac.loop_delay_s, ac.phase_margin_deg)
+            cascade_scale(
+                ac.tau_rate[i],
+                ac.tau_angle[i],
+                lag,
+                ac.loop_delay_s,
+                ac.phase_margin_deg,
+            )
         });
         AttitudeGains {
             tau_rate: std::array::from_fn(|i| ac.tau_rate[i] * f[i]),
@@ -787,12 +799,12 @@ mod tests {
     fn defaults_parse_and_check() {
         let c = StackConfig::defaults();
         c.check().unwrap();
-        assert_eq!(c.gains.attitude_estimator.rho, 0.01);
+        assert_eq!(c.gains.attitude_estimator.rho, 0.002);
     }
 
     #[test]
     fn errors_name_file_and_key() {
-        let bad = DEFAULT_GAINS.replace("rho = 0.01", "rhoo = 0.01");
+        let bad = DEFAULT_GAINS.replace("rho = 0.002", "rhoo = 0.002");
         let e = parse_toml::<Gains>(&bad, "config/gains.toml")
             .unwrap_err()
             .to_string();
@@ -814,7 +826,7 @@ mod tests {
             e.contains(&format!("line {line}")) && e.contains("`mass`"),
             "{e}"
         );
-        let wrong = DEFAULT_GAINS.replace("rho = 0.01", "rho = [1, 2]");
+        let wrong = DEFAULT_GAINS.replace("rho = 0.002", "rho = [1, 2]");
         let e = parse_toml::<Gains>(&wrong, "g.toml")
             .unwrap_err()
             .to_string();

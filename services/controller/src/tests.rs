@@ -456,7 +456,10 @@ fn the_cascade_margins_are_those_of_the_loops_in_closed_form() {
     let x = (-1.0 + (1.0 + 4.0 * (tr / ta).powi(2)).sqrt()) / (2.0 * tr * tr);
     let w = x.sqrt();
     assert!((r - 90.0).abs() < 1e-9, "{r}");
-    assert!((a - (90.0 - (w * tr).atan().to_degrees())).abs() < 1e-9, "{a}");
+    assert!(
+        (a - (90.0 - (w * tr).atan().to_degrees())).abs() < 1e-9,
+        "{a}"
+    );
     // a delay only takes phase: ω_c d off the rate loop's margin at its crossover 1/τ_r
     let (r, _) = quad_config::cascade_margins(tr, ta, 0.0, 0.004);
     assert!((r - (90.0 - (0.004 / tr).to_degrees())).abs() < 1e-9, "{r}");
@@ -487,7 +490,10 @@ fn slower_motors_slow_the_attitude_loops_only_below_the_phase_margin() {
     assert!((g.tau_angle[0] / g.tau_rate[0] - ac.tau_angle[0] / ac.tau_rate[0]).abs() < 1e-12);
     assert!((g.torque_trim_s[1] - ac.torque_trim_s[1] * g.scale).abs() < 1e-12);
     let (_, a) = quad_config::cascade_margins(g.tau_rate[0], g.tau_angle[0], 0.14, ac.loop_delay_s);
-    assert!(a >= ac.phase_margin_deg && a < ac.phase_margin_deg + 1e-6, "{a}");
+    assert!(
+        a >= ac.phase_margin_deg && a < ac.phase_margin_deg + 1e-6,
+        "{a}"
+    );
     // a little faster and it would not
     let (_, a) = quad_config::cascade_margins(
         0.999 * g.tau_rate[0],

@@ -779,11 +779,15 @@ mod tests {
 
     #[test]
     fn inverted_rate_gain_doubles_near_the_linearized_prediction() {
+        // (the prediction's motors: their own lag, no compensation in the mixer)
         let profile = Profile::course();
         let hover = with_gains(
             &step_config(&StackConfig::defaults(), 0.0)
                 .unwrap()
-                .with_overrides(&["mission.attitude_steps=[]".into()])
+                .with_overrides(&[
+                    "mission.attitude_steps=[]".into(),
+                    "mixer.lag_target_s=0.0".into(),
+                ])
                 .unwrap(),
             0.035,
             0.097,

@@ -44,6 +44,10 @@ pub struct Vehicle {
     pub member: Member,
     pub id_err: IdErrors,
     pub identified: [f64; 5],
+    /// What its config flies: the roll rate loop's time constant and the motor lag the loops
+    /// see (the mixer's target where that is faster), s.
+    pub tau_rate_s: f64,
+    pub lag_seen_s: f64,
     pub runs: Vec<Run>,
 }
 
@@ -100,23 +104,101 @@ pub fn identify_into(
     quick: bool,
 ) -> Result<(Identified, StackConfig)> {
     let profile = plant::family::profile(index)?;
-    let m = Member::draw(index);
-    let base = std::fs::read_to_string(shipped.join("vehicle.toml"))
-        .with_context(|| format!("reading {}", shipped.join("vehicle.toml").display()))?;
-    let measured = measured_vehicle(&base, &m)?;
-    let cfg0: quad_config::Vehicle = quad_config::parse_toml(&measured, "measured vehicle.toml")?;
-    let id = identify::identify(&profile, cfg0.mass, cfg0.gravity, ID_SEED, quick);
-    std::fs::create_dir_all(dir)?;
-    identify::write_vehicle(
+    let base = read_shipped_vehicle(shipped)?;
+    let measured = measured_vehicle(&base, &Member::draw(index))?;
+    identify_profile_into(
+        &profile,
         &measured,
-        &id,
         &format!("family:{index}"),
-        &dir.join("vehicle.toml"),
-    )?;
+        shipped,
+        dir,
+        quick,
+    )
+}
+
+fn read_shipped_vehicle(shipped: &Path) -> Result<String> {
+    std::fs::read_to_string(shipped.join("vehicle.toml"))
+        .with_context(|| format!("reading {}", shipped.join("vehicle.toml").display()))
+}
+
+/// Identifies the vehicle of `profile` (unit [`ID_SEED`]) from the vehicle.toml text `measured`
+/// into `dir`, with the shipped gains.toml beside it; the identification and the loaded config.
+pub fn identify_profile_into(
+    profile: &Profile,
+    measured: &str,
+    label: &str,
+    shipped: &Path,
+    dir: &Path,
+    quick: bool,
+) -> Result<(Identified, StackConfig)> {
+    let cfg0: quad_config::Vehicle = quad_config::parse_toml(measured, "measured vehicle.toml")?;
+    let id = identify::identify(profile, cfg0.mass, cfg0.gravity, ID_SEED, quick);
+    std::fs::create_dir_all(dir)?;
+    identify::write_vehicle(measured, &id, label, &dir.join("vehicle.toml"))?;
     std::fs::copy(shipped.join("gains.toml"), dir.join("gains.toml"))
         .with_context(|| format!("copying gains.toml into {}", dir.display()))?;
     let cfg = StackConfig::load_dir(dir)?;
     Ok((id, cfg))
+}
+
+/// `mismatch` (the published Crazyflie identification) in still air, and its body, motors,
+/// aerodynamics and battery in `indoor`'s room, air, spreads, sensors and faults.
+pub fn mismatch_worlds() -> Result<[(&'static str, Profile); 2]> {
+    let m = Profile::named("mismatch")?;
+    let mut air = Profile::named("indoor")?;
+    air.body = m.body.clone();
+    air.motor = m.motor.clone();
+    air.aero = m.aero.clone();
+    air.battery = m.battery.clone();
+    Ok([("still air", m), ("`indoor`'s air", air)])
+}
+
+/// One world of [`mismatch_worlds`] flown on the shipped config and on the one identified on
+/// the vehicle.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MismatchWorld {
+    pub world: String,
+    pub shipped: Vec<Run>,
+    pub identified: Vec<Run>,
+}
+
+/// `mismatch` on the shipped config and on its own identified one, in both worlds, over `seeds`.
+pub fn mismatch_check(
+    shipped: &Path,
+    dir: &Path,
+    seeds: &[u64],
+    run_s: f64,
+    quick_id: bool,
+    backend: &Backend,
+) -> Result<Vec<MismatchWorld>> {
+    let worlds = mismatch_worlds()?;
+    let base = StackConfig::load_dir(shipped)?;
+    let (_, own) = identify_profile_into(
+        &worlds[0].1,
+        &read_shipped_vehicle(shipped)?,
+        "mismatch",
+        shipped,
+        dir,
+        quick_id,
+    )?;
+    let mut jobs = vec![];
+    for (_, p) in &worlds {
+        for cfg in [&base, &own] {
+            let v = crate::hover::ours(cfg);
+            jobs.extend(seeds.iter().map(|&s| Job::new(p, &v, s, run_s)));
+        }
+    }
+    let runs = crate::shard::run(&jobs, backend, "mismatch hover", true)?;
+    let n = seeds.len();
+    Ok(worlds
+        .iter()
+        .enumerate()
+        .map(|(w, (name, _))| MismatchWorld {
+            world: name.to_string(),
+            shipped: runs[2 * w * n..(2 * w + 1) * n].to_vec(),
+            identified: runs[(2 * w + 1) * n..(2 * w + 2) * n].to_vec(),
+        })
+        .collect())
 }
 
 /// The fleet: `vehicles` identified (on this machine) and flown over `seeds` for `run_s` (on
@@ -163,6 +245,8 @@ pub fn fleet(
                     id.motor_tau_up,
                     id.motor_tau_down,
                 ],
+                tau_rate_s: ids[v].1.attitude_gains().tau_rate[0],
+                lag_seen_s: ids[v].1.attitude_gains().motor_tau,
                 runs: jobs
                     .iter()
                     .zip(&runs)
@@ -223,10 +307,63 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         true,
     )?;
     let wall = t0.elapsed().as_secs_f64();
+    let (m_seeds, m_run_s) = if ctx.quick {
+        ((ctx.seed..ctx.seed + 3).collect::<Vec<u64>>(), 60.0)
+    } else {
+        ((ctx.seed..ctx.seed + 20).collect(), 600.0)
+    };
+    println!(
+        "mismatch — on the shipped config and on its own identified one, {} seeds × {m_run_s} s, still air and indoor's",
+        m_seeds.len()
+    );
+    let mm = mismatch_check(
+        &ctx.config_dir,
+        &configs.join("mismatch"),
+        &m_seeds,
+        m_run_s,
+        false,
+        &ctx.backend,
+    )?;
     let _ = std::fs::remove_dir_all(&configs);
-    let section = report(ctx, &dir, &fl, &seeds, run_s, wall)?;
+    let mut section = report(ctx, &dir, &fl, &seeds, run_s, wall)?;
+    mismatch_rows(&mut section, &mm, m_run_s);
     std::fs::write(dir.join("fleet.json"), serde_json::to_string_pretty(&fl)?)?;
+    std::fs::write(
+        dir.join("mismatch.json"),
+        serde_json::to_string_pretty(&mm)?,
+    )?;
     Ok(section)
+}
+
+/// The rows of [`mismatch_check`]: per world, how many runs held and their largest distances
+/// on each config, and whether its own config flew it no worse (by the median distance).
+fn mismatch_rows(s: &mut Section, mm: &[MismatchWorld], run_s: f64) {
+    let sum = |r: &[Run]| {
+        let d: Vec<f64> = r.iter().map(|r| r.max_dist).collect();
+        (
+            r.iter().filter(|r| r.held()).count(),
+            quantile(&d, 0.5),
+            quantile(&d, 1.0),
+        )
+    };
+    for w in mm {
+        let (sh, sd, sx) = sum(&w.shipped);
+        let (ih, id, ix) = sum(&w.identified);
+        let n = w.shipped.len();
+        s.row(
+            &format!("`mismatch`, {}: its own identified config", w.world),
+            "—",
+            format!(
+                "{ih}/{n} held, largest distance median {id:.2} m, max {ix:.2} m (shipped config: \
+                 {sh}/{n}, median {sd:.2} m, max {sx:.2} m)"
+            ),
+            &format!(
+                "{n} seeds × {run_s:.0} s, held: to the end or a low-battery landing; its own \
+                 config flies it {} than the shipped one (median largest distance)",
+                if id <= sd { "no worse" } else { "worse" }
+            ),
+        );
+    }
 }
 
 fn report(
@@ -258,7 +395,7 @@ fn report(
     for v in fl {
         let m = &v.member;
         println!(
-            "  family:{:<3} m {:4.1} g  l {:4.1} mm  κ {:.2e}  τ {:3.0}/{:3.0} ms  k {:.3}  T/W {:.2} | id err pwm {:.2} % κ {:.2} % τ {:.2} % | {}",
+            "  family:{:<3} m {:4.1} g  l {:4.1} mm  κ {:.2e}  τ {:3.0}/{:3.0} ms  k {:.3}  T/W {:.2} | id err pwm {:.2} % κ {:.2} % τ {:.2} % | flies τ_rate {:.0} ms on a {:.0} ms lag | {}",
             m.index,
             m.mass * 1e3,
             m.arm_length * 1e3,
@@ -270,6 +407,8 @@ fn report(
             v.id_err.pwm_map * 100.0,
             v.id_err.kappa * 100.0,
             v.id_err.motor_lag * 100.0,
+            v.tau_rate_s * 1e3,
+            v.lag_seen_s * 1e3,
             v.runs
                 .iter()
                 .map(|r| format!(

@@ -17,7 +17,7 @@
 //!   towards level during a held 30° tilt; the write-up held the vehicle by hand, where the
 //!   accelerometer agrees with the tilt. A second flight *flies* with the correction off to show
 //!   what the uncorrected height does to the height loop.
-//! * **Flow** (default stack, complementary filter): a scripted translation (±6° pairs, 0.4 s each:
+//! * **Flow** (default stack, complementary filter): a scripted translation (±8° pairs, 0.5 s each:
 //!   forward, stop, left, stop) and a scripted rotation (±15° pitch, then roll, alternating every 0.2 s),
 //!   with the rotation compensation off (`height_flow.gyro_compensation = false`), the write-up's
 //!   gyro ([`heightflow::Compensation::Gyro`]) and the attitude-estimate rate
@@ -192,10 +192,10 @@ fn flow_steps() -> Vec<[f64; 3]> {
         }
     };
     // translation: forward and stop, then left and stop (roll < 0 accelerates +y)
-    hold(2.0, 2.4, 0.0, 6.0, &mut s);
-    hold(2.4, 2.8, 0.0, -6.0, &mut s);
-    hold(5.0, 5.4, -6.0, 0.0, &mut s);
-    hold(5.4, 5.8, 6.0, 0.0, &mut s);
+    hold(2.0, 2.5, 0.0, 8.0, &mut s);
+    hold(2.5, 3.0, 0.0, -8.0, &mut s);
+    hold(5.0, 5.5, -8.0, 0.0, &mut s);
+    hold(5.5, 6.0, 8.0, 0.0, &mut s);
     // rotation: ±15° alternating every 0.2 s, pitch then roll
     for i in 0..12 {
         let a = if i % 2 == 0 { 15.0 } else { -15.0 };
@@ -487,7 +487,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
             cms(ft.attitude)
         ),
         &format!(
-            "±6° pairs forward/left and the position hold's return, true speed RMS {}",
+            "±8° pairs forward/left and the position hold's return, true speed RMS {}",
             cms(ft.truth)
         ),
     );
@@ -725,7 +725,7 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
          true tilt the corrected estimate is off by {} RMS, the raw range by {} (mean {:+.0} mm; \
          h(1/cos − 1) predicts {:+.0} mm). {sign_sentence} Flying on the raw range, the lowest \
          true height during the tilts was {} against {} with the correction: {dip_sentence}\n\n\
-         **Flow.** Translation: ±6° pairs, 0.4 s each (forward, stop, left, stop) and the \
+         **Flow.** Translation: ±8° pairs, 0.5 s each (forward, stop, left, stop) and the \
          position hold's return, {:.0}–{:.0} s. Rotation: ±15° rocking every 0.2 s in pitch, then \
          roll, {:.0}–{:.1} s (gyro rate RMS {} rad/s). Velocity RMS error against the true \
          body-frame velocity, both axes: translation none {} / gyro {} / attitude-rate {}; \

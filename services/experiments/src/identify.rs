@@ -362,9 +362,14 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
         2.5,
         if quick { 1.0 } else { 2.0 },
     );
-    let om: Vec<f64> = pend.iter().map(|p| p.omega_cmd).collect();
-    let th: Vec<f64> = pend.iter().map(|p| p.thrust).collect();
+    // κ from the lower half of the sweep (up to 0.7 of the hover speed's top): the thrust of
+    // the upper points may already fall short of κΩ² (a high-throttle loss), which a fit
+    // through all of them would fold into κ; they enter the thrust curve instead
+    let low = |p: &&PendulumPoint| p.omega_cmd <= 0.7 * om_top;
+    let om: Vec<f64> = pend.iter().filter(low).map(|p| p.omega_cmd).collect();
+    let th: Vec<f64> = pend.iter().filter(low).map(|p| p.thrust).collect();
     let (kappa, tres) = fit_quadratic(&om, &th);
+    let fit_top = om.iter().cloned().fold(0.0, f64::max);
     // above the hover range: the front pair alone, up to 95 % of half the weight per rotor
     let om_top2 = (0.95 * mass * gravity / (2.0 * kappa)).sqrt();
     let n_p2 = if quick { 4 } else { 8 };
@@ -382,14 +387,16 @@ pub fn identify(profile: &Profile, mass: f64, gravity: f64, seed: u64, quick: bo
         2.5,
         if quick { 1.0 } else { 2.0 },
     );
-    // the thrust relative to κΩ²: one point for the hover range (the quadratic fit's own, 1 by
-    // construction, at its top), then the front pair's points
-    let mut thrust_factor = vec![[om_top, 1.0]];
+    // the thrust relative to κΩ²: 1 at the top of the fit's range (by construction), then the
+    // upper points of the four-rotor sweep, then the front pair's
+    let factor = |p: &PendulumPoint| [p.omega_cmd, p.thrust / (kappa * p.omega_cmd * p.omega_cmd)];
+    let mut thrust_factor = vec![[fit_top, 1.0]];
+    thrust_factor.extend(pend.iter().filter(|p| !low(p)).map(factor));
     thrust_factor.extend(
         pend2
             .iter()
             .filter(|p| p.omega_cmd > om_top + 20.0)
-            .map(|p| [p.omega_cmd, p.thrust / (kappa * p.omega_cmd * p.omega_cmd)]),
+            .map(factor),
     );
     // motor lag: steps between a quarter and three quarters of the throttle, up and down
     let pairs: Vec<(f64, f64)> = if quick {

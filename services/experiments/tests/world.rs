@@ -81,11 +81,9 @@ fn identified_mismatch_and_indoor_vehicles_hover_and_the_slow_motors_step_settle
             assert!(x.full(60.0), "{name}: {x:?}");
         }
         if name == "mismatch" {
-            // the identified lag (50-60 ms) leaves the rate loop its 35° phase margin: the tuned
-            // time constants fly. The 30° step then overshoots (26 % measured on seed 1: the
-            // tuned cascade on 55 ms motors) but settles; a 45° margin halves that overshoot
-            // but slows the loops enough that one take-off in 20 (indoor air, seed 13) reaches
-            // a wall, which is why the margin is 35°.
+            // the identified lag (50-60 ms) answers as the mixer's 25 ms target through its
+            // compensation, which leaves the cascade its phase margin: the tuned time
+            // constants fly, and the 30° step settles
             assert_eq!(
                 cfg.attitude_gains().scale,
                 1.0,

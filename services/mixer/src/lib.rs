@@ -388,7 +388,10 @@ impl Mixer {
         let u = v.omega_for_thrust(f);
         let w = match &self.lead {
             Some(l) => {
-                let range = (v.omega_for_thrust(self.f_min), v.omega_for_thrust(self.f_max));
+                let range = (
+                    v.omega_for_thrust(self.f_min),
+                    v.omega_for_thrust(self.f_max),
+                );
                 l.command(u, &mut self.speed[i], range)
             }
             None => u,
@@ -532,7 +535,11 @@ mod tests {
                 let o = m.step(&cmd, None);
                 assert!(o.pwm.iter().all(|p| (0.0..=255.0).contains(p)));
                 let c = v.omega_of_pwm(o.pwm[0]);
-                let tau = if c >= omega { v.motor_tau_up } else { v.motor_tau_down };
+                let tau = if c >= omega {
+                    v.motor_tau_up
+                } else {
+                    v.motor_tau_down
+                };
                 omega = c + (omega - c) * (-TICK_S / tau).exp();
                 assert!((o.rotor_speed[0] - omega).abs() < 1e-9 * omega);
                 trace.push(omega);
