@@ -98,7 +98,7 @@ def cascade_scale(tau_rate, tau_angle, motor_tau, delay, margin_deg):
     def ok(f):
         return margin(lambda w: cascade_angle(tau_rate * f, tau_angle * f, motor_tau, delay, w)) >= margin_deg
 
-    if margin_deg <= 0.0 or ok(1.0):
+    if margin_deg <= 0.0 or tau_rate <= 0.0 or tau_angle <= 0.0 or ok(1.0):
         return 1.0
     hi = 2.0
     while not ok(hi) and hi < 1e3:

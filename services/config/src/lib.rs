@@ -276,7 +276,7 @@ fn margin(l: impl Fn(f64) -> (f64, f64)) -> f64 {
 /// The smallest factor f ≥ 1 by which the time constants `tau_rate` and `tau_angle` slow so
 /// that the cascade's outer loop keeps `margin_deg` ([`cascade_margins`]: the angle loop, whose
 /// margin is the rate loop's too, as it closes through it and peaks where that rings); 1 when
-/// it does as given or the margin is 0.
+/// it does as given, the margin is 0 or a time constant is not positive.
 pub fn cascade_scale(
     tau_rate: f64,
     tau_angle: f64,
@@ -293,7 +293,8 @@ pub fn cascade_scale(
         };
         margin(|w| c.angle(w)) >= margin_deg
     };
-    if margin_deg <= 0.0 || ok(1.0) {
+    // (a loop flown with a sign flipped on purpose, as experiments do, is flown as given)
+    if margin_deg <= 0.0 || tau_rate <= 0.0 || tau_angle <= 0.0 || ok(1.0) {
         return 1.0;
     }
     let mut hi = 2.0;

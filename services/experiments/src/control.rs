@@ -55,6 +55,10 @@ pub fn step_config(base: &StackConfig, pitch_deg: f64) -> Result<StackConfig> {
 pub fn step_config_with(base: &StackConfig, pitch_deg: f64, mode: &str) -> Result<StackConfig> {
     base.with_overrides(&[
         format!("attitude_estimator.mode=\"{mode}\""),
+        // as in the write-up's framework: the motors on their own lag (no compensation in the
+        // mixer) and its 1 s velocity damping around the attitude loop these numbers are about
+        "mixer.lag_target_s=0.0".into(),
+        "hover.tau_velocity=1.0".into(),
         "mission.takeoff_height=1.0".into(),
         format!("mission.hover_s={}", STEP_AT_S + STEP_HOLD_S + 3.0),
         format!("mission.attitude_steps=[[{STEP_AT_S}, 0.0, {pitch_deg}]]"),
@@ -403,9 +407,10 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
         quantity: "held 30° with the complementary filter".into(),
         writeup: "—".into(),
         ours: format!("true pitch > 45° after {}", ms(runaway)),
-        comment:
-            "accelerometer reads ≈ 0° in accelerated flight; estimate decays to it (τ = 0.2 s)"
-                .into(),
+        comment: format!(
+            "accelerometer reads ≈ 0° in accelerated flight; estimate decays to it (τ = {:.1} s)",
+            ipc_types::TICK_S / comp.gains.attitude_estimator.rho
+        ),
     });
     let f1 = dir.join("step.png");
     plot::lines(
@@ -435,7 +440,10 @@ pub fn run(ctx: &Ctx) -> Result<Section> {
     let f2 = dir.join("step_complementary.png");
     plot::lines(
         &f2,
-        "30° step with the complementary filter (ρ = 0.01)",
+        &format!(
+            "30° step with the complementary filter (ρ = {})",
+            comp.gains.attitude_estimator.rho
+        ),
         "time from step, s",
         "pitch, deg",
         &[
@@ -722,8 +730,9 @@ measured on plant truth. The write-up's step ran on the course framework's hando
 they rise in {} (mean of {} seeds {:.0} ms) against the write-up's 1.03 s, {}; an angle loop of τ alone rises in \
 2.3·τ = {:.2} s and the rate loop and the motors add about their time constants ({:.2} s in all). The final gains \
 (τ_rate {}, τ_angle {}) rise in {} with {:.1} % overshoot. \
-The steps use the gyro-only estimate: with the complementary filter (ρ = 0.01) the accelerometer reads ≈ 0° in \
-accelerated flight, the estimate decays towards it with τ = dt/ρ = 0.2 s and the controller, holding the estimate at 30°, \
+The steps use the gyro-only estimate, the motors on their own lag and a 1 s velocity damping (the write-up's \
+framework): with the complementary filter (ρ = {}) the accelerometer reads ≈ 0° in \
+accelerated flight, the estimate decays towards it with τ = dt/ρ = {:.1} s and the controller, holding the estimate at 30°, \
 tilts the vehicle past 45° {} after the step. A grid search over τ_rate × τ_angle on {} seeds chose τ_rate = {ctr}, τ_angle = {cta}.\n\n\
 The inverted handout rate gain doubles the pitch rate every {} ({}); the linearized loop (rigid body, first-order motor lag, \
 {:.0} ms delay) predicts {:.1} ms, and a rigid body without motor lag {:.1} ms at this gain. \
@@ -732,7 +741,8 @@ With τ_angle {} s, τ_rate = 0.025 s {} and 0.035 s {} within {STEP_HOLD_S} s o
 brings τ_r in, and with τ_m = {:.0} ms against τ_a = {} s little of it is needed.\n",
         ctx.vehicle, tau_m * 1e3, ho.0, ho.1, ms(hm.rise_s), seeds.len(), hmean.0 * 1e3,
         within(hmean.0, 1.03, 0.2), 2.3 * ho.1, rise_hint,
-        wu.0, wu.1, ms(wm.rise_s), wm.overshoot_pct, ms(runaway), seeds.len(),
+        wu.0, wu.1, ms(wm.rise_s), wm.overshoot_pct, comp.gains.attitude_estimator.rho,
+        ipc_types::TICK_S / comp.gains.attitude_estimator.rho, ms(runaway), seeds.len(),
         ms(dbl.map(|d| d.0)),
         dbl.map(|d| within(d.0, 0.022, 0.3)).unwrap_or_else(|| "no exponential growth".into()),
         LOOP_DELAY_S * 1e3, ln2 / pred1.0 * 1e3, ln2 / pred_nolag.0 * 1e3,
@@ -779,15 +789,11 @@ mod tests {
 
     #[test]
     fn inverted_rate_gain_doubles_near_the_linearized_prediction() {
-        // (the prediction's motors: their own lag, no compensation in the mixer)
         let profile = Profile::course();
         let hover = with_gains(
             &step_config(&StackConfig::defaults(), 0.0)
                 .unwrap()
-                .with_overrides(&[
-                    "mission.attitude_steps=[]".into(),
-                    "mixer.lag_target_s=0.0".into(),
-                ])
+                .with_overrides(&["mission.attitude_steps=[]".into()])
                 .unwrap(),
             0.035,
             0.097,
