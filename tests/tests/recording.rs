@@ -258,12 +258,25 @@ fn check_segments(dir: &std::path::Path, s: &serde_json::Value) -> serde_json::V
     // the kill loses the segment's unfinished chunk and the queue behind it, then the restart
     assert!(gap_s > 0.0 && gap_s < 5.0, "{rec}");
     let unrecorded = rec["unrecorded_total"].as_u64().unwrap();
-    // at 500 Hz, every topic of the chain misses the gap's ticks
+    // every 500 Hz topic of the chain misses the gap's ticks (less the few a restarted
+    // recorder still gets from the topics' history, which varies with the timing of the kill)
     let ticks = gap_s / TICK_S;
-    assert!(
-        unrecorded as f64 >= 8.0 * ticks,
-        "{unrecorded} unrecorded over {ticks} ticks: {rec}"
-    );
+    for topic in [
+        "quad/raw_imu",
+        "quad/imu",
+        "quad/attitude",
+        "quad/setpoint",
+        "quad/attitude_cmd",
+        "quad/thrust_moments",
+        "quad/motor_pwm",
+        "quad/truth",
+    ] {
+        let n = rec["unrecorded"][topic].as_u64().unwrap_or(0);
+        assert!(
+            n as f64 >= 0.5 * ticks,
+            "{topic}: {n} unrecorded over {ticks} ticks: {rec}"
+        );
+    }
     assert_eq!(s["recording_samples_lost"], unrecorded, "{s}");
     let last = segs[1]["last_tick"].as_u64().unwrap();
     assert!(

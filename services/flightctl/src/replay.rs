@@ -111,9 +111,8 @@ fn compare<T: Message>(recorded: &[T], replayed: &[T]) -> (usize, Option<Diverge
 }
 
 /// The ticks of a segment a stage's replay steps on: after the output it resumed from, and,
-/// in a run of several segments, up to the segment's last truth tick (a recorder killed
-/// mid-write leaves the tail of its last batch incomplete: the truth of a tick is written after
-/// everything else of it).
+/// in a run of several segments, up to the last tick every periodic topic of the segment
+/// reaches ([`last_complete_tick`]).
 #[derive(Debug, Clone, Copy)]
 struct Span {
     after: Option<u64>,
@@ -147,13 +146,34 @@ fn over_segments<S, O>(
             }
         };
         let until = if segs.len() > 1 {
-            topic::<Truth>(m)?.iter().map(|t| t.header.tick).max()
+            last_complete_tick(m)?
         } else {
             None
         };
         out.extend(run(&mut s, m, Span { after, until })?);
     }
     Ok(out)
+}
+
+/// The last tick of a segment that every periodic topic of the stack reaches: a recorder
+/// killed mid-write loses what it still held of each topic, and a topic it drained less
+/// recently ends earlier than the others.
+fn last_complete_tick(m: &[Recorded]) -> Result<Option<u64>> {
+    fn last<T: Message>(m: &[Recorded]) -> Result<Option<u64>> {
+        Ok(topic::<T>(m)?.iter().map(|t| t.header().tick).max())
+    }
+    let lasts = [
+        last::<Truth>(m)?,
+        last::<RawImu>(m)?,
+        last::<ImuCal>(m)?,
+        last::<AttitudeEst>(m)?,
+        last::<HeightEst>(m)?,
+        last::<Battery>(m)?,
+        last::<Setpoint>(m)?,
+        last::<ThrustMoments>(m)?,
+        last::<MotorPwm>(m)?,
+    ];
+    Ok(lasts.into_iter().flatten().min())
 }
 
 /// The first recorded `T` of a segment.
