@@ -31,8 +31,13 @@ fn passes_every_corner(dir: &std::path::Path) -> f64 {
     misses.iter().cloned().fold(0.0, f64::max)
 }
 
+/// One flight at a time: the lockstep runs beside the real-time one on two cores would make it
+/// miss deadlines, and track the square worse than its bound for a reason that is not its own.
+static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn a_mission_flown_twice_in_lockstep_is_the_same_run_and_its_controller_replays_bit_for_bit() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     let args = ["--mission", &square_file(), "--seed", "3"];
     let (a, sa) = fly_run("mission-a", &args);
     let (b, _) = fly_run("mission-b", &args);
@@ -115,6 +120,7 @@ fn wait_setpoint(name: &str, limit: Duration, done: impl Fn(&Setpoint) -> bool) 
 
 #[test]
 fn in_real_time_flightctl_cmd_takes_off_flies_a_square_and_lands() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
     let (name, out, mut child) = start_run(
         "cmd-square",
         &["--realtime", "--commanded", "--duration", "90"],
