@@ -597,9 +597,10 @@ mod tests {
     fn desaturation_keeps_roll_pitch_moment() {
         let cfg = StackConfig::defaults();
         let m = Mixer::new(&cfg);
-        // near full thrust, with roll, pitch and yaw demands: collective and yaw give way
+        // near full thrust, with roll, pitch and a yaw demand beyond the motors' span:
+        // collective and yaw give way
         let thrust = 4.0 * m.f_max * 0.97;
-        let n = [2.0e-4, -1.5e-4, 3.0e-4];
+        let n = [2.0e-4, -1.5e-4, 4.0 * m.f_max * cfg.vehicle.yaw_torque_ratio];
         let (f, sat) = m.desaturate(thrust, n);
         assert!(sat);
         let out = m.allocation * Vector4::from(f);
