@@ -600,7 +600,11 @@ mod tests {
         // near full thrust, with roll, pitch and a yaw demand beyond the motors' span:
         // collective and yaw give way
         let thrust = 4.0 * m.f_max * 0.97;
-        let n = [2.0e-4, -1.5e-4, 4.0 * m.f_max * cfg.vehicle.yaw_torque_ratio];
+        let n = [
+            2.0e-4,
+            -1.5e-4,
+            4.0 * m.f_max * cfg.vehicle.yaw_torque_ratio,
+        ];
         let (f, sat) = m.desaturate(thrust, n);
         assert!(sat);
         let out = m.allocation * Vector4::from(f);
