@@ -9,6 +9,20 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+/// The topics the chain publishes every tick (their names from ipc-types).
+fn every_tick_topics() -> [&'static str; 8] {
+    [
+        RawImu::TOPIC.name,
+        ImuCal::TOPIC.name,
+        AttitudeEst::TOPIC.name,
+        Setpoint::TOPIC.name,
+        AttitudeCmd::TOPIC.name,
+        ThrustMoments::TOPIC.name,
+        MotorPwm::TOPIC.name,
+        Truth::TOPIC.name,
+    ]
+}
+
 /// The CPU-burning test runs alone: its two busy loops starve the lockstep runs of the tests
 /// beside it. With them, a lockstep recorder of another pipeline now and then saw none of the
 /// plant's topics for a whole run (its last 504 samples of each stage topic recorded, no truth),
@@ -261,16 +275,7 @@ fn check_segments(dir: &std::path::Path, s: &serde_json::Value) -> serde_json::V
     // every 500 Hz topic of the chain misses the gap's ticks (less the few a restarted
     // recorder still gets from the topics' history, which varies with the timing of the kill)
     let ticks = gap_s / TICK_S;
-    for topic in [
-        "quad/raw_imu",
-        "quad/imu",
-        "quad/attitude",
-        "quad/setpoint",
-        "quad/attitude_cmd",
-        "quad/thrust_moments",
-        "quad/motor_pwm",
-        "quad/truth",
-    ] {
+    for topic in every_tick_topics() {
         let n = rec["unrecorded"][topic].as_u64().unwrap_or(0);
         assert!(
             n as f64 >= 0.5 * ticks,
@@ -565,16 +570,7 @@ fn a_slow_starting_recorder_misses_no_tick() {
                 .unwrap();
         assert!(ticks > 1000, "round {round}: {ticks} ticks");
         // every topic the chain publishes each tick, from tick 0 (the truth once more: END)
-        for topic in [
-            "quad/raw_imu",
-            "quad/imu",
-            "quad/attitude",
-            "quad/setpoint",
-            "quad/attitude_cmd",
-            "quad/thrust_moments",
-            "quad/motor_pwm",
-            "quad/truth",
-        ] {
+        for topic in every_tick_topics() {
             let n = rec["counts"][topic].as_u64().unwrap();
             assert!(
                 n >= ticks,
