@@ -220,8 +220,16 @@ pub struct FlowSensor {
     /// The floor's texture (absent: uniformly rich).
     #[serde(default)]
     pub floor: Option<FloorProfile>,
+    /// A new frame every this many samples of the flow topic, 1..=16 (1: every sample). A
+    /// frame spans that many sample periods; the samples between frames report no motion
+    /// (valid 0), as a sensor read faster than it images does.
+    #[serde(default = "frame_every")]
+    pub frame_every: u32,
 }
 
+fn frame_every() -> u32 {
+    1
+}
 fn squal_max() -> f64 {
     150.0
 }
@@ -393,6 +401,12 @@ impl Profile {
                     "key `{k}` is a probability per sample: 0..1, got {v}"
                 ));
             }
+        }
+        if !(1..=16).contains(&self.flow.frame_every) {
+            return Err(format!(
+                "key `flow.frame_every` is a count of samples: 1..=16, got {}",
+                self.flow.frame_every
+            ));
         }
         if !(self.flow.squal_max > 0.0 && self.flow.squal_max <= 255.0) {
             return Err(format!(

@@ -219,7 +219,18 @@ impl Plant {
     fn flow_sample(&mut self, header: Header) -> Flow {
         let (_, tracks) = self.true_flow();
         let fl = &self.profile.flow;
-        let window = ipc_types::TICK_S * FLOW.divider as f64;
+        let period = ipc_types::TICK_S * FLOW.divider as f64;
+        let frame = u64::from(fl.frame_every.max(1));
+        self.flow_ticks += 1;
+        if self.flow_ticks % frame != 0 {
+            // read between two frames: no motion reported; the motion adds to the next frame
+            return Flow {
+                header,
+                window_s: period,
+                ..Default::default()
+            };
+        }
+        let window = period * frame as f64;
         // the quality figure: the texture under the vehicle (a uniformly rich floor without a map)
         let texture = match &self.floor {
             Some(f) => f.texture(self.body.p.x, self.body.p.y),
@@ -276,7 +287,6 @@ impl Plant {
             self.flow_frac = [0.0; 2];
         }
         self.flow_acc = [0.0; 2];
-        self.flow_ticks += 1;
         let c = fl.rad_per_count;
         Flow {
             header,

@@ -507,5 +507,104 @@ fn bad_profile_values_name_the_file_and_the_key() {
         let e = format!("{:#}", Profile::named(path.to_str().unwrap()).unwrap_err());
         assert!(e.contains("bad.toml") && e.contains(key), "{key}: {e}");
     }
+    for bad in ["0", "17"] {
+        let from = "frame_every = 6 ";
+        let text = crate::profile::WRITEUP;
+        assert!(text.contains(from), "{from}");
+        let path = dir.join("bad.toml");
+        std::fs::write(
+            &path,
+            text.replacen(from, &format!("frame_every = {bad} "), 1),
+        )
+        .unwrap();
+        let e = format!("{:#}", Profile::named(path.to_str().unwrap()).unwrap_err());
+        assert!(
+            e.contains("bad.toml") && e.contains("flow.frame_every"),
+            "{bad}: {e}"
+        );
+    }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A sensor that images slower than its topic is read (`flow.frame_every`): the samples between
+/// frames report no motion, and each frame carries the motion of its whole window, so that
+/// it reports the rate a sensor imaging at every sample reports.
+#[test]
+fn a_slow_flow_sensor_reports_whole_frames() {
+    let fly = |every: u32| {
+        let mut prof = Profile::course();
+        prof.flow.frame_every = every;
+        prof.check().expect("valid");
+        let mut p = Plant::new(
+            prof,
+            PlantOptions {
+                seed: 7,
+                noise: false,
+                rig: Rig::Free,
+            },
+        );
+        let om = p.hover_omega();
+        p.place([0.0, 0.0, 0.5], [0.3, -0.2, 0.0], [0.0; 3], [om; 4]);
+        let pw = p.true_pwm_for(om);
+        (0..600)
+            .filter_map(|_| p.step(&[pw; 4]).flow)
+            .collect::<Vec<Flow>>()
+    };
+    let (one, six) = (fly(1), fly(6));
+    assert_eq!(
+        one.len(),
+        six.len(),
+        "the topic's rate is the sensor's reads"
+    );
+    assert!(one.len() >= 100);
+    let period = TICK_S * FLOW.divider as f64;
+    let first = six.iter().position(|f| f.valid == 1).expect("a frame");
+    assert!(first < 6);
+    let mut frames = 0;
+    for (k, f) in six.iter().enumerate().skip(first) {
+        if (k - first) % 6 != 0 {
+            assert_eq!(
+                (f.valid, f.counts),
+                (0, [0, 0]),
+                "sample {k}: between frames"
+            );
+            continue;
+        }
+        frames += 1;
+        assert_eq!(f.valid, 1, "sample {k}: a frame");
+        assert!((f.window_s - 6.0 * period).abs() < 1e-12);
+        if k < 5 {
+            continue;
+        }
+        for i in 0..2 {
+            let fast: i64 = one[k - 5..=k].iter().map(|s| s.counts[i]).sum();
+            assert!(
+                (f.counts[i] - fast).abs() <= 1,
+                "sample {k}, axis {i}: {} counts against {fast}",
+                f.counts[i]
+            );
+        }
+    }
+    assert_eq!(frames, (six.len() - first).div_ceil(6));
+    // the same rate: a frame's counts over its longer window
+    let c = Profile::course().flow.rad_per_count;
+    for i in 0..2 {
+        let mean = |v: &[Flow], valid: bool| {
+            let r: Vec<f64> = v
+                .iter()
+                .filter(|f| !valid || f.valid == 1)
+                .map(|f| f.flow_rad_s[i])
+                .collect();
+            r.iter().sum::<f64>() / r.len() as f64
+        };
+        let (a, b) = (mean(&one, false), mean(&six, true));
+        assert!(
+            a.abs() > 0.2,
+            "axis {i}: the vehicle translates ({a} rad/s)"
+        );
+        assert!(
+            (a - b).abs() < c / (6.0 * period),
+            "axis {i}: {a} against {b} rad/s"
+        );
+    }
 }

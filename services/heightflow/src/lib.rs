@@ -68,8 +68,15 @@ pub struct Estimator {
     out: HeightEst,
     gyro_sum: [f64; 2],
     gyro_n: u32,
+    /// The compensating rates summed over each of the last flow sample periods (sum, count),
+    /// newest at `periods_head`: a frame spanning several periods is compensated over all of them.
+    periods: [([f64; 2], u32); PERIODS],
+    periods_head: usize,
     last_tick: Option<u64>,
 }
+
+/// Flow sample periods the rotation compensation can span (a plant's `flow.frame_every` ≤ this).
+pub const PERIODS: usize = 16;
 
 /// Is a sample taken at `sample` no older than `max_age` seconds at tick `now`?
 fn fresh(max_age: f64, now: u64, sample: u64) -> bool {
@@ -90,6 +97,8 @@ impl Estimator {
             out: HeightEst::default(),
             gyro_sum: [0.0; 2],
             gyro_n: 0,
+            periods: [([0.0; 2], 0); PERIODS],
+            periods_head: 0,
             last_tick: None,
         }
     }
@@ -224,10 +233,21 @@ impl Estimator {
                 && o.height >= c.flow_min_height
                 && tilt_cos >= c.min_tilt_cos
                 && fresh(c.max_age_s, tick, f.header.tick);
-            let n = self.gyro_n.max(1) as f64;
-            let (wx, wy) = (self.gyro_sum[0] / n, self.gyro_sum[1] / n);
+            self.periods_head = (self.periods_head + 1) % PERIODS;
+            self.periods[self.periods_head] = (self.gyro_sum, self.gyro_n);
             self.gyro_sum = [0.0; 2];
             self.gyro_n = 0;
+            // the rates over the sample's window: the periods it spans, newest first
+            let spans =
+                ((f.window_s / (TICK_S * FLOW.divider as f64)).round() as usize).clamp(1, PERIODS);
+            let (mut sum, mut n) = ([0.0; 2], 0u32);
+            for k in 0..spans {
+                let (s, c) = self.periods[(self.periods_head + PERIODS - k) % PERIODS];
+                sum = [sum[0] + s[0], sum[1] + s[1]];
+                n += c;
+            }
+            let n = n.max(1) as f64;
+            let (wx, wy) = (sum[0] / n, sum[1] / n);
             if ok {
                 let delta = o.height / tilt_cos;
                 let meas = [
@@ -444,6 +464,50 @@ mod tests {
             }
         }
         assert!(worst < 1e-9, "rotation leaks into velocity: {worst}");
+    }
+
+    /// A sensor imaging slower than its topic: a frame every 6 samples spans 6 sample periods
+    /// (`window_s`), and the rotation it saw is the rate averaged over all of them.
+    #[test]
+    fn a_frame_over_several_periods_is_compensated_over_all_of_them() {
+        let cfg = StackConfig::defaults();
+        let mut e = Estimator::new(&cfg);
+        let rate = |k: u64| 0.5 + 0.4 * (std::f64::consts::TAU * 3.0 * k as f64 * TICK_S).sin();
+        let span = 6 * FLOW.divider;
+        let (mut frames, mut worst, mut naive): (u32, f64, f64) = (0, 0.0, 0.0);
+        for k in 0..3000u64 {
+            let r = RANGE.due(k).then(|| range(k, 0.5));
+            let f = FLOW.due(k).then(|| {
+                if k < span || (k / FLOW.divider) % 6 != 0 {
+                    // between frames: no motion reported
+                    return Flow {
+                        header: Header::at(k),
+                        window_s: 0.01,
+                        ..Default::default()
+                    };
+                }
+                // still over the floor: the frame sees the rotation of its window (σ1 = ω_y)
+                let mean = |n: u64| (k + 1 - n..=k).map(rate).sum::<f64>() / n as f64;
+                // compensated over its last period alone, the frame would read this velocity
+                naive = naive.max(((mean(FLOW.divider) - mean(span)) * 0.5).abs());
+                Flow {
+                    window_s: 0.06,
+                    ..flow(k, [mean(span), 0.0])
+                }
+            });
+            let is_frame = f.is_some_and(|f| f.valid == 1);
+            let o = e.step(
+                &att(k, [0.0; 3], [0.0, rate(k), 0.0]),
+                r.as_ref(),
+                f.as_ref(),
+            );
+            if let (true, Some(o)) = (is_frame && k > 500, o) {
+                frames += 1;
+                worst = worst.max(o.v_flow_meas[0].abs());
+            }
+        }
+        assert!(frames > 40 && naive > 0.05, "{frames} frames, {naive} m/s");
+        assert!(worst < 1e-12, "rotation leaks into velocity: {worst}");
     }
 
     #[test]
