@@ -552,7 +552,26 @@ a = −v/τh with the raw gyro compensating the flow, and none of our additions.
             "every candidate lasted the same, so the drift term decided"
         }
     );
-    let wu = &results[0].1;
+    let (wu, wt) = (&results[0].1, &results[1].1);
+    let walls = wu.iter().filter(|x| x.end == "collision").count();
+    t += &format!(
+        "The write-up's defaults last {:.1} s on average ({}: about 5 s; {walls} of {} end at a wall), \
+the write-up's tuned values {:.1} s{}, {:.1}× the defaults' (the write-up: 6×). ",
+        mean(wu),
+        if (2.5..=10.0).contains(&mean(wu)) {
+            "within 2.5–10 s of the write-up's"
+        } else {
+            "not within 2.5–10 s of the write-up's"
+        },
+        wu.len(),
+        mean(wt),
+        if survived(wt, run_s) == wt.len() {
+            format!(" (the full {run_s:.0} s in every seed: the run's cap, not the tuning's limit)")
+        } else {
+            String::new()
+        },
+        mean(wt) / mean(wu).max(1e-9),
+    );
     let us = &results[3].1;
     if survived(us, run_s) > survived(wu, run_s) {
         t += &format!(
@@ -588,6 +607,38 @@ mod tests {
         let (x, log) = binary_search(0.0, 1.0, 8, |m| -(m - 0.7f64).powi(2));
         assert!((x - 0.7).abs() < 0.01, "{x}");
         assert_eq!(log.len(), 16);
+    }
+
+    /// The write-up's story on its simulator: its defaults spiral into a wall within a minute,
+    /// and its lever alone, the velocity mix weight 0.1 → 0.7, makes the same set hold.
+    #[test]
+    fn on_writeup_the_defaults_spiral_into_a_wall_and_the_mix_weight_holds_them() {
+        let profile = Profile::named("writeup").unwrap();
+        let vehicle = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../reports/writeup/vehicle.toml"
+        );
+        let gains = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/gains.toml");
+        let base = StackConfig::load(vehicle.as_ref(), gains.as_ref()).unwrap();
+        let seeds = [21, 22, 23, 24];
+        let fly = |mix: f64| {
+            sweep(
+                &profile,
+                &writeup(&base, mix, 1.0).unwrap(),
+                &seeds,
+                60.0,
+                &Backend::Local,
+                false,
+            )
+            .unwrap()
+        };
+        for x in fly(0.1) {
+            assert_eq!(x.end, "collision", "{x:?}");
+            assert!(x.hover_s < 40.0, "{x:?}");
+        }
+        for x in fly(0.7) {
+            assert_eq!(x.end, "full", "{x:?}");
+        }
     }
 
     #[test]
