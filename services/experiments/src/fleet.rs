@@ -235,6 +235,7 @@ pub fn fleet(
         .enumerate()
         .map(|(v, &n)| {
             let id = &ids[v].0;
+            let gains = ids[v].1.attitude_gains();
             Vehicle {
                 member: Member::draw(n),
                 id_err: id_errors(&profiles[v], ID_SEED, id),
@@ -245,8 +246,8 @@ pub fn fleet(
                     id.motor_tau_up,
                     id.motor_tau_down,
                 ],
-                tau_rate_s: ids[v].1.attitude_gains().tau_rate[0],
-                lag_seen_s: ids[v].1.attitude_gains().motor_tau,
+                tau_rate_s: gains.tau_rate[0],
+                lag_seen_s: gains.motor_tau,
                 runs: jobs
                     .iter()
                     .zip(&runs)

@@ -556,7 +556,7 @@ a = −v/τh with the raw gyro compensating the flow, and none of our additions.
     let walls = wu.iter().filter(|x| x.end == "collision").count();
     t += &format!(
         "The write-up's defaults last {:.1} s on average ({}: about 5 s; {walls} of {} end at a wall), \
-the write-up's tuned values {:.1} s{}, {:.1}× the defaults' (the write-up: 6×). ",
+the write-up's tuned values {:.1} s{}, {}{:.1}× the defaults' (the write-up: 6×). ",
         mean(wu),
         if (2.5..=10.0).contains(&mean(wu)) {
             "within 2.5–10 s of the write-up's"
@@ -569,6 +569,11 @@ the write-up's tuned values {:.1} s{}, {:.1}× the defaults' (the write-up: 6×)
             format!(" (the full {run_s:.0} s in every seed: the run's cap, not the tuning's limit)")
         } else {
             String::new()
+        },
+        if survived(wt, run_s) == wt.len() {
+            "at least "
+        } else {
+            ""
         },
         mean(wt) / mean(wu).max(1e-9),
     );

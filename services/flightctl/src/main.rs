@@ -229,6 +229,11 @@ enum Cmd {
         /// Only the rows of one section (`python`: the Python stage beside the Rust one).
         #[arg(long, value_parser = ["python"])]
         only: Option<String>,
+        /// A/B: this build's in-process rows, then this build and the one in DIR (another
+        /// tree's `target/release`) flying the scored harness and the lockstep full stack with
+        /// the recorder, interleaved in the same run.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["only", "long"])]
+        against: Option<PathBuf>,
     },
     /// The echo side of the bench's raw iceoryx2 ping-pong (internal).
     #[command(hide = true)]
@@ -594,10 +599,16 @@ fn run(cli: Cli) -> Result<()> {
             config,
             long,
             only,
+            against,
         } => {
             let dir = config.unwrap_or_else(StackConfig::default_dir);
-            match only.as_deref() {
-                Some("python") => flightctl::bench::run_python(&dir, quick, write.as_deref())?,
+            match (only.as_deref(), against) {
+                (_, Some(other)) => {
+                    flightctl::bench::run_against(&dir, &other, quick, write.as_deref())?
+                }
+                (Some("python"), None) => {
+                    flightctl::bench::run_python(&dir, quick, write.as_deref())?
+                }
                 _ => flightctl::bench::run(&dir, quick, long, write.as_deref())?,
             };
             Ok(())

@@ -77,8 +77,14 @@ impl Lead {
     fn command(&self, u: f64, r: &mut f64, range: (f64, f64)) -> f64 {
         let d = (u < *r) as usize;
         let c = (*r + (u - *r) * self.gain[d]).clamp(range.0, range.1.max(range.0));
-        *r = c + (*r - c) * self.decay[d];
+        self.follow(c, r);
         c
+    }
+
+    /// Moves the expected speed `r` as the motor moves on a command of speed `c`.
+    fn follow(&self, c: f64, r: &mut f64) {
+        let d = (c < *r) as usize;
+        *r = c + (*r - c) * self.decay[d];
     }
 }
 
@@ -446,6 +452,15 @@ impl Mixer {
             o.battery_v = self.battery_v;
             o.flags = (o.flags | motor_flags::HOLD) & !motor_flags::MISSION_DONE;
             o.clamped = self.clamped;
+            if let (Some(l), true) = (&self.lead, o.flags & motor_flags::ARMED != 0) {
+                // the motors go on towards the held command, and so does their model
+                let comp = self.compensation();
+                for i in 0..4 {
+                    let c = (o.pwm[i] / comp - self.pwm_offset) / self.pwm_slope;
+                    l.follow(c, &mut self.speed[i]);
+                }
+                o.rotor_speed = self.speed;
+            }
             return o;
         }
         self.last_cmd_tick = Some(cmd.header.tick);
@@ -522,17 +537,23 @@ mod tests {
         let mut m = Mixer::new(&cfg);
         let (mut omega, mut k) = (v.omega_of_pwm(cfg.gains.mixer.pwm_idle), 0u64);
         m.speed = [omega; 4];
-        let mut step_to = |thrust: f64, m: &mut Mixer| -> Vec<f64> {
+        // `poisoned`: the ticks whose command is not a number (the mixer holds its last output)
+        let mut step_to = |thrust: f64, poisoned: std::ops::Range<usize>, m: &mut Mixer| {
             let mut trace = vec![];
-            for _ in 0..200 {
+            for j in 0..200 {
                 let cmd = ThrustMoments {
                     header: Header::at(k),
-                    thrust,
+                    thrust: if poisoned.contains(&j) {
+                        f64::NAN
+                    } else {
+                        thrust
+                    },
                     armed: 1,
                     phase: phase::HOVER,
                     ..Default::default()
                 };
                 let o = m.step(&cmd, None);
+                assert_eq!(o.flags & motor_flags::HOLD != 0, poisoned.contains(&j));
                 assert!(o.pwm.iter().all(|p| (0.0..=255.0).contains(p)));
                 let c = v.omega_of_pwm(o.pwm[0]);
                 let tau = if c >= omega {
@@ -549,7 +570,7 @@ mod tests {
         };
         let w_of = |f: f64| v.omega_for_thrust(f / 4.0);
         let weight = v.mass * v.gravity;
-        let up = step_to(weight, &mut m);
+        let up = step_to(weight, 0..0, &mut m);
         assert!((up[199] - w_of(weight)).abs() < 1e-6 * w_of(weight));
         // one target lag after a step (to a tick): 63 % of the way
         let n = (t_target / TICK_S).round() as usize;
@@ -558,14 +579,18 @@ mod tests {
             assert!((frac - (1.0 - (-1f64).exp())).abs() < 0.03, "{frac}");
             assert!((trace[199] - to).abs() < 1e-6 * to);
         };
-        let up = step_to(1.1 * weight, &mut m);
+        let up = step_to(1.1 * weight, 0..0, &mut m);
         check(&up, w_of(weight), w_of(1.1 * weight));
         // a resumed mixer continues from the published model
         let last = m.last_out;
         let mut r = Mixer::resume(&cfg, &last);
         assert_eq!(r.speed, m.speed);
-        let down = step_to(weight, &mut r);
+        let down = step_to(weight, 0..0, &mut r);
         check(&down, w_of(1.1 * weight), w_of(weight));
+        // poisoned commands in the middle of a step: the motors go on towards the held output,
+        // and the model with them (checked at every tick by `step_to`), then the step completes
+        let held = step_to(1.1 * weight, 2..40, &mut r);
+        assert!((held[199] - w_of(1.1 * weight)).abs() < 1e-6 * w_of(1.1 * weight));
     }
 
     #[test]

@@ -8,6 +8,7 @@
 //! (`realtime`, with `memory`), a stage written in Python beside the Rust one (`python`), and
 //! restart and swap (`ops`); `table` formats them.
 
+mod ab;
 mod harness;
 mod hop;
 mod lockstep;
@@ -134,6 +135,28 @@ fn bed(config_dir: &Path, quick: bool, long: bool) -> Bed {
         quick,
         long,
     }
+}
+
+/// `flightctl bench --against DIR`: this build's in-process rows (the plant and stack steps, the
+/// harness), then this build and the one in DIR (its release folder) side by side in the same
+/// run: the scored harness and the lockstep full stack with the recorder ([`ab`]).
+pub fn run_against(
+    config_dir: &Path,
+    other: &Path,
+    quick: bool,
+    out: Option<&Path>,
+) -> Result<Vec<Row>> {
+    let machine = format!("{} at the start", machine());
+    let started = Instant::now();
+    let cfg = StackConfig::load_dir(config_dir)?;
+    let mut rows = harness::rows(&cfg, quick)?;
+    let bed = bed(config_dir, quick, false);
+    std::fs::create_dir_all(&bed.scratch)?;
+    let ab = ab::rows(other, &bed.scratch, quick);
+    let _ = std::fs::remove_dir_all(&bed.scratch);
+    rows.extend(ab?);
+    table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;
+    Ok(rows)
 }
 
 /// `flightctl bench --only python`: the Python stage's rows alone.
