@@ -92,6 +92,46 @@ fn bench_only_python_measures_the_python_stage_on_doorbells_and_events() {
     assert_python_rows(&text);
 }
 
+/// A/B in one run: this build on both sides here (another tree's `target/release` in use);
+/// each side's rows carry the revision its runs recorded.
+#[test]
+fn bench_against_another_build_flies_both_side_by_side() {
+    let _one = ONE.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = bin_dir().display().to_string();
+    let text = flightctl(&["bench", "--quick", "--against", &dir]);
+    for row in [
+        "| plant step",
+        "| stack step",
+        "| in-process harness |",
+        "| A/B in-process harness (`flightctl sim`), this build (git ",
+        &format!("| A/B in-process harness (`flightctl sim`), the build in {dir} (git "),
+        "| A/B lockstep full stack, recorder on (`flightctl run`), this build (git ",
+        &format!(
+            "| A/B lockstep full stack, recorder on (`flightctl run`), the build in {dir} (git "
+        ),
+    ] {
+        assert!(text.contains(row), "row `{row}` missing:\n{text}");
+    }
+    // a folder without a build: one clear line, nothing measured
+    let missing = scratch("bench-against");
+    let out = std::process::Command::new(bin_dir().join("flightctl"))
+        .args(["bench", "--quick", "--against", missing.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains(&format!("no flightctl in {}", missing.display()))
+            && !err.contains("panicked"),
+        "{err}"
+    );
+    assert!(
+        out.stdout.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+}
+
 #[test]
 fn replay_republishes_a_recording() {
     let out = scratch("republish");

@@ -56,7 +56,8 @@ fn sim_seconds(stdout: &str) -> Option<f64> {
     inner.split(" s sim in ").next()?.trim().parse().ok()
 }
 
-pub(super) fn rows(other: &Path, scratch: &Path, quick: bool) -> Result<Vec<Row>> {
+/// The two sides, or an error naming the folder that holds no build.
+fn builds(other: &Path) -> Result<[Build; 2]> {
     let builds = [
         Build {
             label: "this build".into(),
@@ -68,14 +69,23 @@ pub(super) fn rows(other: &Path, scratch: &Path, quick: bool) -> Result<Vec<Row>
         },
     ];
     for b in &builds {
-        let f = b.bins.join("flightctl");
-        if !f.is_file() {
+        if !b.bins.join("flightctl").is_file() {
             bail!(
                 "bench --against: no flightctl in {} (build that tree with `cargo build --release --bins`)",
                 b.bins.display()
             );
         }
     }
+    Ok(builds)
+}
+
+/// Checks that `other` holds a build before anything is measured.
+pub(super) fn check(other: &Path) -> Result<()> {
+    builds(other).map(|_| ())
+}
+
+pub(super) fn rows(other: &Path, scratch: &Path, quick: bool) -> Result<Vec<Row>> {
+    let builds = builds(other)?;
     let (rounds, sim_hover, run_hover) = if quick {
         (1, 60.0, 5.0)
     } else {
@@ -100,6 +110,7 @@ pub(super) fn rows(other: &Path, scratch: &Path, quick: bool) -> Result<Vec<Row>
             harness[i].push((sim, wall));
 
             let dir = scratch.join(format!("ab-{i}-{round}"));
+            let pipeline = format!("bench-ab-{}-{i}", std::process::id());
             let mut c = b.flightctl();
             c.args([
                 "run",
@@ -109,11 +120,13 @@ pub(super) fn rows(other: &Path, scratch: &Path, quick: bool) -> Result<Vec<Row>
                 "--duration",
                 &run_hover.to_string(),
                 "--pipeline",
-                &format!("bench-ab-{}-{i}", std::process::id()),
+                &pipeline,
                 "--out",
             ])
             .arg(&dir);
-            b.output(c, "`flightctl run`")?;
+            let ran = b.output(c, "`flightctl run`");
+            runtime::sweep_shm(&pipeline);
+            ran?;
             let summary = std::fs::read_dir(&dir)?
                 .filter_map(|e| e.ok())
                 .map(|e| e.path().join("summary.json"))

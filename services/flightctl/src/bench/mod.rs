@@ -146,6 +146,7 @@ pub fn run_against(
     quick: bool,
     out: Option<&Path>,
 ) -> Result<Vec<Row>> {
+    ab::check(other)?;
     let machine = format!("{} at the start", machine());
     let started = Instant::now();
     let cfg = StackConfig::load_dir(config_dir)?;
