@@ -25,6 +25,9 @@ pub struct Mixer {
     /// Largest per-motor thrust at the battery's present voltage (the map's at full duty, when
     /// the battery is at or above the reference voltage).
     f_max: f64,
+    /// The rotor speeds of `f_min` and `f_max` (the lag compensation's range), computed once
+    /// for each `f_max`: inverting the thrust curve takes a few Newton steps.
+    speed_range: Option<(f64, f64)>,
     /// Supply voltage the PWM map was identified at, V.
     v_ref: f64,
     /// The filtered battery voltage (0 before the first sample), V.
@@ -200,6 +203,7 @@ impl Mixer {
             pwm_slope: v.pwm_slope,
             f_min: v.thrust_of(v.omega_of_pwm(cfg.gains.mixer.pwm_idle)),
             f_max: v.thrust_of(v.omega_of_pwm(255.0)),
+            speed_range: None,
             v_ref: v.battery_ref_v,
             battery_v: 0.0,
             clamped: 0,
@@ -394,10 +398,17 @@ impl Mixer {
         let u = v.omega_for_thrust(f);
         let w = match &self.lead {
             Some(l) => {
-                let range = (
-                    v.omega_for_thrust(self.f_min),
-                    v.omega_for_thrust(self.f_max),
-                );
+                let range = match self.speed_range {
+                    Some(r) => r,
+                    None => {
+                        let r = (
+                            v.omega_for_thrust(self.f_min),
+                            v.omega_for_thrust(self.f_max),
+                        );
+                        self.speed_range = Some(r);
+                        r
+                    }
+                };
                 l.command(u, &mut self.speed[i], range)
             }
             None => u,
@@ -413,6 +424,7 @@ impl Mixer {
             let top = 255.0 * (volts / self.v_ref).min(1.0);
             let v = &self.cfg.vehicle;
             self.f_max = v.thrust_of(v.omega_of_pwm(top)).max(self.f_min);
+            self.speed_range = None;
         }
     }
 
