@@ -468,7 +468,7 @@ impl Mixer {
                 // the motors go on towards the held command, and so does their model
                 let comp = self.compensation();
                 for i in 0..4 {
-                    let c = (o.pwm[i] / comp - self.pwm_offset) / self.pwm_slope;
+                    let c = self.cfg.vehicle.omega_of_pwm(o.pwm[i] / comp);
                     l.follow(c, &mut self.speed[i]);
                 }
                 o.rotor_speed = self.speed;

@@ -137,6 +137,27 @@ fn bed(config_dir: &Path, quick: bool, long: bool) -> Bed {
     }
 }
 
+/// Measures `rows` on a fresh bed (its scratch folder removed after, whatever happened), then
+/// prints the table with the machine it ran on and writes it to `out`.
+fn measure(
+    config_dir: &Path,
+    quick: bool,
+    long: bool,
+    out: Option<&Path>,
+    rows: impl FnOnce(&Bed) -> Result<Vec<Row>>,
+) -> Result<Vec<Row>> {
+    // the load average as the run starts (at its end the bench's own processes are gone)
+    let machine = format!("{} at the start", machine());
+    let started = Instant::now();
+    let bed = bed(config_dir, quick, long);
+    std::fs::create_dir_all(&bed.scratch)?;
+    let rows = rows(&bed);
+    let _ = std::fs::remove_dir_all(&bed.scratch);
+    let rows = rows?;
+    table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;
+    Ok(rows)
+}
+
 /// `flightctl bench --against DIR`: this build's in-process rows (the plant and stack steps, the
 /// harness), then this build and the one in DIR (its release folder) side by side in the same
 /// run: the scored harness and the lockstep full stack with the recorder ([`ab`]).
@@ -147,46 +168,27 @@ pub fn run_against(
     out: Option<&Path>,
 ) -> Result<Vec<Row>> {
     ab::check(other)?;
-    let machine = format!("{} at the start", machine());
-    let started = Instant::now();
-    let cfg = StackConfig::load_dir(config_dir)?;
-    let mut rows = harness::rows(&cfg, quick)?;
-    let bed = bed(config_dir, quick, false);
-    std::fs::create_dir_all(&bed.scratch)?;
-    let ab = ab::rows(other, &bed.scratch, quick);
-    let _ = std::fs::remove_dir_all(&bed.scratch);
-    rows.extend(ab?);
-    table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;
-    Ok(rows)
+    measure(config_dir, quick, false, out, |bed| {
+        let mut rows = harness::rows(&StackConfig::load_dir(config_dir)?, quick)?;
+        rows.extend(ab::rows(other, &bed.scratch, quick)?);
+        Ok(rows)
+    })
 }
 
 /// `flightctl bench --only python`: the Python stage's rows alone.
 pub fn run_python(config_dir: &Path, quick: bool, out: Option<&Path>) -> Result<Vec<Row>> {
-    let machine = format!("{} at the start", machine());
-    let started = Instant::now();
-    let bed = bed(config_dir, quick, false);
-    std::fs::create_dir_all(&bed.scratch)?;
-    let rows = python::rows(&bed);
-    let _ = std::fs::remove_dir_all(&bed.scratch);
-    let rows = rows?;
-    table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;
-    Ok(rows)
+    measure(config_dir, quick, false, out, python::rows)
 }
 
 pub fn run(config_dir: &Path, quick: bool, long: bool, out: Option<&Path>) -> Result<Vec<Row>> {
-    // the load average as the run starts (at its end the bench's own processes are gone)
-    let machine = format!("{} at the start", machine());
-    let started = Instant::now();
-    let cfg = StackConfig::load_dir(config_dir)?;
-    let mut rows = hop::rows(quick)?;
-    rows.extend(harness::rows(&cfg, quick)?);
-    let bed = bed(config_dir, quick, long);
-    std::fs::create_dir_all(&bed.scratch)?;
-    rows.extend(lockstep::rows(&bed)?);
-    rows.extend(realtime::rows(&bed)?);
-    rows.extend(python::rows(&bed)?);
-    rows.extend(ops::rows(&bed)?);
-    let _ = std::fs::remove_dir_all(&bed.scratch);
-    table::publish(&rows, &machine, started.elapsed().as_secs(), out)?;
-    Ok(rows)
+    measure(config_dir, quick, long, out, |bed| {
+        let cfg = StackConfig::load_dir(config_dir)?;
+        let mut rows = hop::rows(quick)?;
+        rows.extend(harness::rows(&cfg, quick)?);
+        rows.extend(lockstep::rows(bed)?);
+        rows.extend(realtime::rows(bed)?);
+        rows.extend(python::rows(bed)?);
+        rows.extend(ops::rows(bed)?);
+        Ok(rows)
+    })
 }
